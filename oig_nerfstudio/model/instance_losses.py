@@ -1,0 +1,207 @@
+"""Stage 1 losses: class-agnostic instance features learnt from SAM masks.
+
+The paper's appendix "Contrastive Feature Learning" (METHOD.md section 2) trains a 6-D feature
+per Gaussian so that the rendered feature map ``M^f`` is constant inside every SAM mask and
+different between masks:
+
+- :func:`mask_mean_features` computes the per-mask mean feature ``mbar_i`` (the paper's
+  ``B_i . M^f / sum B_i``) with one scatter, no loop over masks;
+- :func:`intra_mask_smoothing_loss` is the intra-mask smoothing loss ``L_s``;
+- :func:`inter_mask_contrastive_loss` is the inter-mask contrastive loss ``L_c``.
+
+Conventions: a rendered feature map is ``[H, W, C]`` float (C = 6 in the method; any C works),
+a mask map is ``[H, W]`` int64 holding mask ids ``>= 0`` and ``-1`` where no mask covers the
+pixel. Ids need not be contiguous: only ids that own at least one pixel are masks here, so a
+mask id without pixels (a gap) simply does not take part. Every function is device-agnostic,
+vectorised and differentiable; the loss weights are applied by the caller.
+
+Example::
+
+    means, counts, ids = mask_mean_features(feat_map, mask_map)
+    loss = 0.1 * intra_mask_smoothing_loss(feat_map, mask_map) + inter_mask_contrastive_loss(means)
+"""
+
+from __future__ import annotations
+
+from typing import Literal, NamedTuple, Tuple
+
+import torch
+from torch import Tensor
+
+SmoothingForm = Literal["mean_l2", "mean_squared"]
+ContrastiveForm = Literal["inverse_square_plus_one", "inverse_square"]
+
+
+class _MaskStats(NamedTuple):
+    """Per-mask statistics shared by the losses (internal)."""
+
+    means: Tensor  # [M, C] mean feature of every mask
+    counts: Tensor  # [M] int64 pixels of every mask
+    ids: Tensor  # [M] int64 mask id of every row, ascending
+    pixel_feats: Tensor  # [P, C] features of the P masked pixels
+    pixel_mask: Tensor  # [P] int64 row (0..M-1) of each masked pixel
+
+
+def _check_feature_and_mask_maps(feat: Tensor, mask_map: Tensor) -> None:
+    if feat.dim() != 3:
+        raise ValueError(f"feature map must be [H, W, C], got shape {tuple(feat.shape)}")
+    if not feat.is_floating_point():
+        raise ValueError(f"feature map must be a float tensor, got {feat.dtype}")
+    if mask_map.shape != feat.shape[:2]:
+        raise ValueError(
+            f"mask map must be [H, W] = {tuple(feat.shape[:2])} like the feature map, got {tuple(mask_map.shape)}"
+        )
+    if mask_map.dtype.is_floating_point or mask_map.dtype == torch.bool:
+        raise ValueError(f"mask map must hold integer mask ids (-1 = no mask), got {mask_map.dtype}")
+    if mask_map.device != feat.device:
+        raise ValueError(f"feature map is on {feat.device} but mask map is on {mask_map.device}")
+
+
+def _mask_stats(feat: Tensor, mask_map: Tensor) -> _MaskStats:
+    _check_feature_and_mask_maps(feat, mask_map)
+    channels = feat.shape[-1]
+    flat_feat = feat.reshape(-1, channels)
+    flat_mask = mask_map.reshape(-1).long()
+    masked = flat_mask >= 0
+    pixel_feats = flat_feat[masked]
+    ids, pixel_mask, counts = torch.unique(flat_mask[masked], sorted=True, return_inverse=True, return_counts=True)
+    sums = flat_feat.new_zeros(ids.shape[0], channels).index_add_(0, pixel_mask, pixel_feats)
+    # mbar_i = (B_i . M^f) / sum(B_i); every row owns >= 1 pixel, so no division by zero.
+    means = sums / counts.unsqueeze(-1).to(sums.dtype)
+    return _MaskStats(means, counts, ids, pixel_feats, pixel_mask)
+
+
+def mask_mean_features(feat: Tensor, mask_map: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    """Mean rendered feature inside every mask of a view (the paper's ``mbar_i``).
+
+    Args:
+        feat: rendered instance-feature map. [H, W, C]
+        mask_map: mask id per pixel, ``-1`` = no mask; ids may have gaps. [H, W] int64
+
+    Returns:
+        ``(means, counts, ids)``: the mean feature of each of the M masks that own at least one
+        pixel [M, C] (differentiable w.r.t. ``feat``), their pixel counts [M] int64, and their
+        ids in ascending order [M] int64. M = 0 when no pixel is masked.
+
+    Example::
+
+        >>> feat = torch.tensor([[[0.0], [2.0]], [[4.0], [9.0]]])   # [2, 2, 1]
+        >>> masks = torch.tensor([[5, 5], [5, -1]])
+        >>> mask_mean_features(feat, masks)
+        (tensor([[2.]]), tensor([3]), tensor([5]))
+    """
+    stats = _mask_stats(feat, mask_map)
+    return stats.means, stats.counts, stats.ids
+
+
+def _safe_norm(squared: Tensor) -> Tensor:
+    """sqrt with a zero (not NaN) gradient where its argument is exactly 0."""
+    positive = squared > 0
+    root = torch.where(positive, squared, torch.ones_like(squared)).sqrt()
+    return torch.where(positive, root, torch.zeros_like(squared))
+
+
+def intra_mask_smoothing_loss(feat: Tensor, mask_map: Tensor, form: SmoothingForm = "mean_l2") -> Tensor:
+    """Intra-mask smoothing loss ``L_s``: pixels of a mask are pulled to the mask's mean feature.
+
+    The paper writes ``L_s = sum_i sum_{p in B_i} ||M^f_p - mbar_i||^2`` (a sum, so it grows with
+    the resolution). Two normalised forms are offered:
+
+    - ``"mean_l2"`` (default): the official release's form (OpenGaussian's ``cohesion_loss``),
+      the L2 distance (not squared) ``||M^f_p - mbar_i||`` averaged over the pixels of each mask,
+      then averaged over the masks, so every mask counts equally whatever its area. It is the
+      default because the published numbers were produced by that code (weight 0.1 there).
+    - ``"mean_squared"``: the paper's ``L_s`` divided by the number of masked pixels
+      (resolution-independent, big masks weigh more).
+
+    The means are not detached (as in the release). Pixels with id ``-1`` are ignored.
+
+    Args:
+        feat: rendered instance-feature map. [H, W, C]
+        mask_map: mask id per pixel, ``-1`` = no mask. [H, W] int64
+        form: ``"mean_l2"`` or ``"mean_squared"``, see above.
+
+    Returns:
+        The loss, a 0-d tensor; a differentiable 0 when no pixel is masked.
+
+    Example::
+
+        loss = 0.1 * intra_mask_smoothing_loss(feat_map, mask_map)
+    """
+    if form not in ("mean_l2", "mean_squared"):
+        raise ValueError(f"form must be 'mean_l2' or 'mean_squared', got {form!r}")
+    stats = _mask_stats(feat, mask_map)
+    if stats.pixel_mask.numel() == 0:
+        return feat.sum() * 0.0
+    # ||M^f_p - mbar_i||^2 for every masked pixel p of mask i
+    squared = (stats.pixel_feats - stats.means[stats.pixel_mask]).square().sum(-1)  # [P]
+    if form == "mean_squared":
+        return squared.sum() / squared.shape[0]
+    dist = _safe_norm(squared)  # [P]
+    per_mask = dist.new_zeros(stats.ids.shape[0]).index_add_(0, stats.pixel_mask, dist) / stats.counts.to(dist.dtype)
+    return per_mask.mean()
+
+
+def inter_mask_contrastive_loss(
+    means: Tensor,
+    form: ContrastiveForm = "inverse_square_plus_one",
+    eps: float = 1e-2,
+    rank_weighted: bool = False,
+) -> Tensor:
+    """Inter-mask contrastive loss ``L_c``: mean features of different masks are pushed apart.
+
+    ``L_c = 1 / (m (m + 1)) * sum_{i != j} g(||mbar_i - mbar_j||^2)`` with ``m`` masks and
+
+    - ``"inverse_square_plus_one"`` (default): ``g(d^2) = 1 / (d^2 + 1)``, the official release's
+      kernel (OpenGaussian's ``separation_loss``, epsilon = 1). It is the default because the
+      published numbers were produced by that code, and because it is bounded (at most 1 per
+      pair), so means that coincide at initialisation cannot blow the loss up.
+    - ``"inverse_square"``: the paper's ``g(d^2) = 1 / d^2``, guarded as ``1 / max(d^2, eps)``
+      so coinciding means give a finite value (and a zero gradient for that pair).
+
+    Both use the paper's normalisation ``1 / (m (m + 1))``; the release divides by
+    ``m (m - 1)`` instead, a constant factor for a given ``m`` that the caller's weight absorbs.
+
+    With ``rank_weighted=True`` every pair is also multiplied by the release's rank-based weight:
+    in each row i the off-diagonal kernels are ranked (ascending) and the r-th of them
+    (r = 1..m-1) gets ``0.1 + 0.9 r / (m - 1)``, so the closest pairs weigh 1 and the farthest
+    about 0.1. Weights are constants (no gradient through the ranking). The release's late
+    "weights below 0.9 set to 0.1 after epoch 10" switch is not reproduced.
+
+    Args:
+        means: mean feature of each mask of a view, e.g. from :func:`mask_mean_features`. [M, C]
+        form: ``"inverse_square_plus_one"`` or ``"inverse_square"``, see above.
+        eps: the guard of ``"inverse_square"``; ignored by the default form.
+        rank_weighted: apply the release's rank-based pair weights.
+
+    Returns:
+        The loss, a 0-d tensor; a differentiable 0 when fewer than two masks are given.
+
+    Example::
+
+        means, _, _ = mask_mean_features(feat_map, mask_map)
+        loss = inter_mask_contrastive_loss(means)
+    """
+    if form not in ("inverse_square_plus_one", "inverse_square"):
+        raise ValueError(f"form must be 'inverse_square_plus_one' or 'inverse_square', got {form!r}")
+    if means.dim() != 2:
+        raise ValueError(f"means must be [M, C], got shape {tuple(means.shape)}")
+    if form == "inverse_square" and not eps > 0:
+        raise ValueError(f"eps must be > 0 for the 'inverse_square' form, got {eps}")
+    m = means.shape[0]
+    if m < 2:
+        return means.sum() * 0.0
+    d2 = (means.unsqueeze(1) - means.unsqueeze(0)).square().sum(-1)  # [M, M] ||mbar_i - mbar_j||^2
+    if form == "inverse_square":
+        kernel = 1.0 / d2.clamp_min(eps)
+    else:
+        kernel = 1.0 / (d2 + 1.0)
+    off_diagonal = ~torch.eye(m, dtype=torch.bool, device=means.device)
+    kernel = torch.where(off_diagonal, kernel, torch.zeros_like(kernel))
+    if rank_weighted:
+        with torch.no_grad():
+            # diagonal (0) ranks first in each row, the off-diagonal kernels (> 0) rank 1..m-1
+            rank = kernel.argsort(dim=1).argsort(dim=1).to(kernel.dtype)
+            weight = 0.1 + 0.9 * rank / (m - 1)
+        kernel = kernel * weight
+    return kernel.sum() / (m * (m + 1))  # 1 / (m (m + 1)) sum_{i != j}
