@@ -5,3 +5,47 @@ import os
 # No test may reach the network: pretrained weights are never downloaded in tests.
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+
+def run_cli(args, timeout=1800, check=True):
+    """Run a console command of this environment (ns-train, ns-eval, oig-*) and return the result."""
+    exe = Path(sys.executable).parent / args[0]
+    proc = subprocess.run([str(exe), *map(str, args[1:])], capture_output=True, text=True, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{' '.join(map(str, args))} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-6000:]}")
+    return proc
+
+
+@pytest.fixture(scope="session")
+def tiny_scene(tmp_path_factory):
+    """A SYNTHETIC scene (4 objects on a floor, 24 views at 64x48, stand-in embeddings)."""
+    from oig_nerfstudio.data.synthetic import SyntheticSceneConfig, make_synthetic_scene
+
+    out = tmp_path_factory.mktemp("tiny_scene") / "scene"
+    return make_synthetic_scene(SyntheticSceneConfig(output=out, width=64, height=48, num_views=24, num_points=2000,
+                                                     progress=False))
+
+
+@pytest.fixture(scope="session")
+def trained_run(tiny_scene, tmp_path_factory):
+    """config.yml of one short ns-train run on the synthetic tiny scene (CPU, reference rasterizer)."""
+    from oig_nerfstudio.scripts.schedules import synthetic_args
+
+    out = tmp_path_factory.mktemp("tiny_run")
+    run_cli(["ns-train", *synthetic_args(tiny_scene, out), "--steps-per-save", "200"])
+    return sorted(out.glob("**/config.yml"))[-1]
+
+
+@pytest.fixture(scope="session")
+def trained_pipeline(trained_run):
+    """The trained pipeline loaded through nerfstudio's eval_setup (masks ready)."""
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    _, pipeline, _, step = eval_setup(trained_run, test_mode="val")
+    return pipeline

@@ -1,0 +1,93 @@
+"""End-to-end run on a synthetic scene: generate, train (ns-train), then measure against ground truth.
+
+SYNTHETIC data with stand-in embeddings (one vector per class plus noise): the figures say whether
+the pipeline recovers a known answer, not how it does on real scenes.
+
+    python benchmarks/synthetic_e2e.py --out /tmp/e2e [--width 64 --height 48 --views 24 ...]
+
+Writes ``<out>/result.json``: wall time per phase, leaf purity / coverage, per-class query hits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--width", type=int, default=64)
+    ap.add_argument("--height", type=int, default=48)
+    ap.add_argument("--views", type=int, default=24)
+    ap.add_argument("--points", type=int, default=2000)
+    ap.add_argument("--objects", type=int, default=4)
+    ap.add_argument("--device", default="cpu", help="device for the scene generation")
+    ap.add_argument("--rgb", type=int, default=200)
+    ap.add_argument("--instance", type=int, default=120)
+    ap.add_argument("--coarse", type=int, default=60)
+    ap.add_argument("--fine", type=int, default=80)
+    ap.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more ns-train arguments")
+    a = ap.parse_args()
+
+    from oig_nerfstudio.data.synthetic import SyntheticSceneConfig, make_synthetic_scene
+    from oig_nerfstudio.scripts.schedules import synthetic_args
+
+    a.out.mkdir(parents=True, exist_ok=True)
+    result = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()}}
+    t = time.perf_counter()
+    scene = make_synthetic_scene(SyntheticSceneConfig(
+        output=a.out / "scene", width=a.width, height=a.height, num_views=a.views, num_points=a.points,
+        num_objects=a.objects, device=a.device, overwrite=True, progress=False))
+    result["generate_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    cmd = ["ns-train", *synthetic_args(scene, a.out / "runs", rgb=a.rgb, instance=a.instance, coarse=a.coarse,
+                                       fine=a.fine), *a.extra]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    result["train_s"] = time.perf_counter() - t
+    (a.out / "train.log").write_text(proc.stdout[-20000:] + "\n" + proc.stderr[-20000:])
+    if proc.returncode != 0:
+        print(proc.stderr[-5000:], file=sys.stderr)
+        raise SystemExit(f"ns-train failed (exit {proc.returncode}); log in {a.out / 'train.log'}")
+
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from oig_nerfstudio.eval.synthetic_gt import cluster_quality, gaussian_labels, instance_names
+    from oig_nerfstudio.query.field import TextEncoder, query_leaves
+
+    config = sorted((a.out / "runs").glob("**/config.yml"))[-1]
+    _, pipe, _, _ = eval_setup(config, test_mode="test")
+    m, dm = pipe.model, pipe.datamanager
+    out = dm.train_dataparser_outputs
+    labels = gaussian_labels(m.means.detach(), scene, out.dataparser_transform, out.dataparser_scale)
+    book = m.codebook
+    result["num_gaussians"] = int(m.num_points)
+    result["coarse"] = vars(cluster_quality(book.coarse_ids, labels))
+    result["leaf"] = vars(cluster_quality(book.leaf_ids, labels))
+    result["language"] = dict(m.language_info)
+    enc = TextEncoder.from_table(scene / "text_embeddings.json")
+    hits = {}
+    for inst, name in instance_names(scene).items():
+        r = query_leaves(enc.encode([name])[0].to(m.device), m.leaf_embeddings, m.leaf_valid, book.leaf_ids,
+                         book.leaf_centers)
+        sel = labels[r.selected.to(labels.device)]
+        majority = int(torch.bincount(sel, minlength=inst + 1).argmax()) if sel.numel() else -1
+        hits[name] = {"instance": inst, "majority_of_selection": majority, "score": r.best_score,
+                      "selected": int(r.selected.sum())}
+    result["queries"] = hits
+    result["query_accuracy"] = sum(h["instance"] == h["majority_of_selection"] for h in hits.values()) / len(hits)
+    result["config"] = str(config)
+    (a.out / "result.json").write_text(json.dumps(result, indent=1))
+    print(json.dumps({k: result[k] for k in ("generate_s", "train_s", "num_gaussians", "query_accuracy")}))
+    print("leaf purity %.3f coverage %.3f" % (result["leaf"]["purity"], result["leaf"]["coverage"]))
+
+
+if __name__ == "__main__":
+    main()

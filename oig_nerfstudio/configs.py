@@ -1,0 +1,147 @@
+"""Method registration: ``openinsgaussian`` (LeRF-OVS setting) and ``openinsgaussian-scannet``.
+
+Both are nerfstudio ``MethodSpecification`` objects found through the entry-point group
+``nerfstudio.method_configs`` (see pyproject.toml). The ScanNet config is derived from the LeRF
+one (:func:`scannet_config`), not written twice. Importing this module is cheap: the model, the
+datamanager and their heavy dependencies (gsplat, SAM, open_clip) load only when a run starts.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+from typing import Type
+
+import torch
+from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
+from nerfstudio.engine.optimizers import AdamOptimizerConfig
+from nerfstudio.engine.schedulers import ExponentialDecayScheduler
+from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig as _NerfstudioExponentialDecayConfig
+from nerfstudio.engine.trainer import TrainerConfig
+from nerfstudio.plugins.types import MethodSpecification
+
+from oig_nerfstudio.data.datamanager import OIGDataManagerConfig
+from oig_nerfstudio.data.dataparser import OIGDataParserConfig
+from oig_nerfstudio.model.openinsgaussian import OpenInsGaussianModelConfig
+from oig_nerfstudio.pipeline import OIGPipelineConfig
+
+
+@dataclass
+class ExponentialDecaySchedulerConfig(_NerfstudioExponentialDecayConfig):
+    """nerfstudio's exponential decay, with learning rates kept as Python floats.
+
+    nerfstudio's version computes them with numpy, so checkpoints hold numpy scalars, which
+    ``torch.load`` refuses by default since torch 2.6 (``weights_only``): ns-eval and ns-viewer
+    could then not load the checkpoint.
+    """
+
+    _target: Type = field(default_factory=lambda: FloatExponentialDecayScheduler)
+
+
+class FloatExponentialDecayScheduler(ExponentialDecayScheduler):
+    """ExponentialDecayScheduler (same warm-up and log-linear decay) returning Python floats."""
+
+    def get_scheduler(self, optimizer, lr_init):
+        from torch.optim import lr_scheduler
+
+        c = self.config
+        lr_final = c.lr_final if c.lr_final is not None else lr_init
+
+        def func(step: int) -> float:
+            if step < c.warmup_steps:
+                if c.ramp == "cosine":
+                    lr = c.lr_pre_warmup + (lr_init - c.lr_pre_warmup) * math.sin(0.5 * math.pi * min(max(step / c.warmup_steps, 0.0), 1.0))
+                else:
+                    lr = c.lr_pre_warmup + (lr_init - c.lr_pre_warmup) * step / c.warmup_steps
+            else:
+                t = min(max((step - c.warmup_steps) / (c.max_steps - c.warmup_steps), 0.0), 1.0)
+                lr = math.exp(math.log(lr_init) * (1 - t) + math.log(lr_final) * t)
+            return float(lr / lr_init)
+
+        return lr_scheduler.LambdaLR(optimizer, lr_lambda=func)
+
+
+def _optimizers(schedule_steps: int) -> dict:
+    """splatfacto's optimisers plus one for the instance features."""
+    return {
+        "means": {
+            "optimizer": AdamOptimizerConfig(lr=1.6e-4, eps=1e-15),
+            "scheduler": ExponentialDecaySchedulerConfig(lr_final=1.6e-6, max_steps=schedule_steps),
+        },
+        "features_dc": {"optimizer": AdamOptimizerConfig(lr=0.0025, eps=1e-15), "scheduler": None},
+        "features_rest": {"optimizer": AdamOptimizerConfig(lr=0.0025 / 20, eps=1e-15), "scheduler": None},
+        "opacities": {"optimizer": AdamOptimizerConfig(lr=0.05, eps=1e-15), "scheduler": None},
+        "scales": {"optimizer": AdamOptimizerConfig(lr=0.005, eps=1e-15), "scheduler": None},
+        "quats": {"optimizer": AdamOptimizerConfig(lr=0.001, eps=1e-15), "scheduler": None},
+        "ins_feat": {"optimizer": AdamOptimizerConfig(lr=0.001, eps=1e-15), "scheduler": None},
+        "camera_opt": {
+            "optimizer": AdamOptimizerConfig(lr=1e-4, eps=1e-15),
+            "scheduler": ExponentialDecaySchedulerConfig(
+                lr_final=5e-7, max_steps=schedule_steps, warmup_steps=1000, lr_pre_warmup=0
+            ),
+        },
+        "bilateral_grid": {
+            "optimizer": AdamOptimizerConfig(lr=2e-3, eps=1e-15),
+            "scheduler": ExponentialDecaySchedulerConfig(
+                lr_final=1e-4, max_steps=schedule_steps, warmup_steps=1000, lr_pre_warmup=0
+            ),
+        },
+    }
+
+
+def lerf_config() -> TrainerConfig:
+    """The LeRF-OVS setting: densification on (stopped at 10k), 70k steps (30k/40k/50k/70k)."""
+    model = OpenInsGaussianModelConfig()
+    return TrainerConfig(
+        method_name="openinsgaussian",
+        steps_per_eval_image=500,
+        steps_per_eval_batch=0,
+        steps_per_save=5000,
+        steps_per_eval_all_images=100000,
+        max_num_iterations=model.fine_end_step,
+        mixed_precision=False,
+        pipeline=OIGPipelineConfig(
+            datamanager=OIGDataManagerConfig(dataparser=OIGDataParserConfig(), cache_images_type="uint8"),
+            model=model,
+        ),
+        optimizers=_optimizers(model.rgb_end_step),
+        viewer=ViewerConfig(num_rays_per_chunk=1 << 15),
+        vis="viewer",
+        # trains where it is run: the CUDA GPU if there is one, else the CPU (reference rasterizer)
+        machine=MachineConfig(device_type="cuda" if torch.cuda.is_available() else "cpu"),
+    )
+
+
+def scannet_config(base: TrainerConfig) -> TrainerConfig:
+    """The ScanNet protocol, derived from ``base``: Gaussian i stays initial point i.
+
+    Coordinates frozen; no densification, culling, opacity reset or reordering; images at half
+    resolution; 90k steps with stages at 30k/50k/70k; leaves seen in 2 views are kept; all SAM
+    levels merged (the official scripts pass level 0 on ScanNet); k2 = 5.
+    """
+    cfg = copy.deepcopy(base)
+    cfg.method_name = "openinsgaussian-scannet"
+    m = cfg.pipeline.model
+    m.freeze_coordinates = True
+    m.densify = False
+    m.rgb_end_step, m.instance_end_step, m.coarse_end_step, m.fine_end_step = 30000, 50000, 70000, 90000
+    m.position_weight = 1.0
+    m.fine_clusters = 5
+    m.min_views = 2
+    cfg.max_num_iterations = m.fine_end_step
+    dm = cfg.pipeline.datamanager
+    dm.camera_res_scale_factor = 0.5
+    dm.mask_level = "all"
+    return cfg
+
+
+openinsgaussian = MethodSpecification(
+    config=lerf_config(),
+    description="OpenInsGaussian (ICCV 2025): open-vocabulary instance segmentation of 3D Gaussians (LeRF-OVS setting)",
+)
+
+openinsgaussian_scannet = MethodSpecification(
+    config=scannet_config(lerf_config()),
+    description="OpenInsGaussian, ScanNet protocol: frozen initial points, no densification, half-resolution images",
+)

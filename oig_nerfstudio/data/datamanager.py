@@ -1,0 +1,283 @@
+"""The datamanager: full training images plus, per image, SAM masks and one language embedding per mask.
+
+For every training image it supplies (METHOD.md §1):
+
+- ``ins_mask``: the mask map at the training resolution (int16 ids, -1 where no mask), in the
+  batch dict next to ``image``;
+- one fused language embedding per mask, F = alpha * F_context + (1 - alpha) * F_local
+  (renormalised), looked up by :meth:`OIGDataManager.mask_embeddings` when language is bound.
+  The local and context features are kept separately so that re-binding with another alpha
+  (the ablations) needs no preprocessing.
+
+Mask sources (``mask_source``):
+
+- ``sam``: SAM automatic masks at LangSplat's levels + CLIP local / context features, computed
+  once per scene before training and cached (:mod:`oig_nerfstudio.data.preprocess`);
+- ``langsplat``: an existing ``language_features/`` folder in the LangSplat layout (features used as
+  given; ``fusion_alpha`` does not apply);
+- ``gt``: ground-truth instance masks of a synthetic scene (``gt_masks.npz``), with CLIP features
+  computed on them as for SAM masks;
+- ``auto``: ``langsplat`` when the data folder has ``language_features/``, else ``sam``;
+- ``none``: no masks at all, for RGB-only training (3DGS); the instance stages then stop with an error.
+
+Masks are computed on, or brought to, the images exactly as nerfstudio caches them: undistorted
+(nearest-neighbour remap of the id maps with the same camera model) and resized to the training
+resolution.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Literal, Optional, Tuple, Type, Union
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager, FullImageDatamanagerConfig
+from nerfstudio.data.datasets.base_dataset import InputDataset
+from nerfstudio.utils.rich_utils import CONSOLE
+
+from oig_nerfstudio.data.dataparser import OIGDataParserConfig
+from oig_nerfstudio.data.preprocess import PreprocessConfig
+
+MaskSource = Literal["auto", "sam", "langsplat", "gt", "none"]
+MaskLevel = Literal["whole", "part", "subpart", "all"]
+
+
+@dataclass
+class OIGDataManagerConfig(FullImageDatamanagerConfig):
+    """Full images with SAM masks and fused CLIP embeddings per mask."""
+
+    _target: Type = field(default_factory=lambda: OIGDataManager)
+    dataparser: OIGDataParserConfig = field(default_factory=OIGDataParserConfig)
+    """Scene reader (nerfstudio, instant-ngp or COLMAP layouts)."""
+    cache_images: Literal["cpu", "gpu"] = "gpu"
+    """Keep cached images on the training device ('gpu', also right on a CPU-only machine) or in host memory ('cpu')."""
+    mask_source: MaskSource = "auto"
+    """Where masks and embeddings come from: sam, langsplat (language_features/), gt (synthetic), auto; none = RGB only."""
+    mask_level: MaskLevel = "whole"
+    """SAM / LangSplat level: whole (l, the paper's level 3), part (m), subpart (s), all (levels merged)."""
+    fusion_alpha: float = 0.2
+    """alpha in F = alpha * F_context + (1 - alpha) * F_local (0: local only, 1: context only)."""
+    language_features_dir: Path = Path("language_features")
+    """LangSplat-layout folder, relative to the data folder."""
+    cache_dir: Optional[Path] = None
+    """Where per-image preprocessing results are cached (default: <data>/oig_cache)."""
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    """SAM and CLIP preprocessing settings (models, checkpoints, levels, resolution)."""
+
+
+class OIGDataManager(FullImageDatamanager[InputDataset]):
+    """FullImageDatamanager that adds per-image masks and per-mask embeddings (see module docstring)."""
+
+    config: OIGDataManagerConfig
+
+    def __init__(self, config: OIGDataManagerConfig, device: Union[torch.device, str] = "cpu",
+                 test_mode: Literal["test", "val", "inference"] = "val", world_size: int = 1,
+                 local_rank: int = 0, **kwargs):
+        if not 0.0 <= config.fusion_alpha <= 1.0:
+            raise ValueError(f"fusion_alpha must be in [0, 1], got {config.fusion_alpha}")
+        super().__init__(config, device=device, test_mode=test_mode, world_size=world_size,
+                         local_rank=local_rank, **kwargs)
+        self._original_cameras = copy.deepcopy(self.train_dataset.cameras)
+        self._masks_ready = False
+        self.train_mask_maps: List[Tensor] = []
+        self.mask_source: Optional[str] = None
+        if test_mode == "val":  # training: everything is ready before the first step
+            self.prepare_masks()
+
+    # ------------------------------------------------------------------------------------------
+    def prepare_masks(self) -> None:
+        """Compute (or load from cache) masks and embeddings for every training image; idempotent."""
+        if self._masks_ready:
+            return
+        cached = self.cached_train  # loads and undistorts the images, updating the cameras
+        data = Path(self.config.dataparser.data)
+        source = self.config.mask_source
+        if source == "auto":
+            source = "langsplat" if (data / self.config.language_features_dir).is_dir() else "sam"
+            CONSOLE.log(f"Mask source: {source} (auto: {'found' if source == 'langsplat' else 'no'} "
+                        f"{self.config.language_features_dir}/ in {data})")
+        self.mask_source = source
+        names = [Path(p).stem for p in self.train_dataset.image_filenames]
+        sizes = [(int(c["image"].shape[0]), int(c["image"].shape[1])) for c in cached]
+        if source == "none":
+            self.train_mask_maps, self.train_local_features, self.train_context_features = [], None, None
+            self._set_fused([])
+            CONSOLE.log("Mask source: none (RGB-only training; the instance stages need masks)")
+            self._masks_ready = True
+            return
+        if source == "langsplat":
+            maps, local, context, fused = self._load_langsplat(data, names, sizes)
+        elif source in ("sam", "gt"):
+            maps, local, context = self._run_preprocessing(data, names, sizes, cached, source)
+            fused = None
+        else:
+            raise ValueError(f"unknown mask_source {source!r}: use auto, sam, langsplat, gt or none")
+        self.train_mask_maps = maps
+        self.train_local_features = local
+        self.train_context_features = context
+        if fused is None:
+            self.set_fusion_alpha(self.config.fusion_alpha)
+        else:
+            self._set_fused(fused)
+        for c, m in zip(cached, maps):
+            c["ins_mask"] = m
+        n_masks = [int(f.shape[0]) for f in self.train_mask_features]
+        empty = sum(1 for n in n_masks if n == 0)
+        CONSOLE.log(
+            f"Masks ready for {len(maps)} training images ({source}, level {self.config.mask_level}): "
+            f"{sum(n_masks)} masks, {np.mean(n_masks) if n_masks else 0:.1f} per image"
+            + (f"; {empty} image(s) without any mask (they add no instance loss)" if empty else "")
+        )
+        self._masks_ready = True
+
+    def set_fusion_alpha(self, alpha: float) -> None:
+        """Re-fuse the cached local and context features with another alpha (no preprocessing)."""
+        from oig_nerfstudio.data.clip_features import fuse_features
+
+        if self.train_context_features is None:
+            raise ValueError(f"alpha cannot be changed for mask source {self.mask_source!r}: its features come fused")
+        fused = []
+        for loc, ctx in zip(self.train_local_features, self.train_context_features):
+            if ctx.shape[0] == 0:
+                fused.append(ctx.float())
+            elif loc is None:
+                if alpha != 1.0:
+                    raise ValueError("local (crop) features were not computed: only alpha = 1 is available")
+                fused.append(torch.nn.functional.normalize(ctx.float(), dim=-1))
+            else:
+                fused.append(fuse_features(loc.float(), ctx.float(), alpha))
+        self.fusion_alpha = float(alpha)
+        self._set_fused(fused)
+
+    def _set_fused(self, fused: List[Tensor]) -> None:
+        self.train_mask_features = [f.to(torch.float16) for f in fused]
+        dims = {int(f.shape[1]) for f in fused if f.shape[0] > 0}
+        if len(dims) > 1:
+            raise ValueError(f"mask embeddings of different dimensions across images: {sorted(dims)}")
+        self.embedding_dim = dims.pop() if dims else 0
+        counts = torch.tensor([f.shape[0] for f in fused], dtype=torch.long)
+        self._feature_offsets = torch.cumsum(counts, 0) - counts
+        self._feature_table = (
+            torch.cat([f for f in self.train_mask_features if f.shape[0] > 0])
+            if self.embedding_dim
+            else torch.zeros(0, 0, dtype=torch.float16)
+        )
+
+    def mask_embeddings(self, view_index: Tensor, mask_index: Tensor) -> Tensor:
+        """Fused embedding of mask ``mask_index[k]`` of training view ``view_index[k]``. [M, D]"""
+        self.prepare_masks()
+        rows = self._feature_offsets[view_index.cpu()] + mask_index.cpu()
+        return self._feature_table[rows].float()
+
+    # ------------------------------------------------------------------------------------------
+    def next_train(self, step: int) -> Tuple[Cameras, Dict]:
+        camera, data = super().next_train(step)
+        if "ins_mask" in data:
+            data["ins_mask"] = data["ins_mask"].to(self.device)
+        return camera, data
+
+    # ------------------------------------------------------------------------------------------
+    # sources
+    # ------------------------------------------------------------------------------------------
+    def _load_langsplat(self, data: Path, names: List[str], sizes: List[Tuple[int, int]]):
+        from oig_nerfstudio.data.langsplat_io import read_langsplat
+
+        folder = data / self.config.language_features_dir
+        level = self.config.mask_level
+        maps, feats = [], []
+        for i, (name, size) in enumerate(zip(names, sizes)):
+            m, f = read_langsplat(folder, name, level)
+            maps.append(self._to_training_frame(np.asarray(m), i, size))
+            feats.append(torch.as_tensor(f).float())
+        if self.config.fusion_alpha != 0.2:
+            CONSOLE.log("[yellow]fusion_alpha is ignored for LangSplat features: they come fused")
+        return maps, None, None, feats
+
+    def _run_preprocessing(self, data: Path, names, sizes, cached, source: str):
+        from oig_nerfstudio.data.preprocess import preprocess_images
+
+        cfg = copy.deepcopy(self.config.preprocess)
+        cfg.level = self.config.mask_level
+        given_masks = None
+        if source == "gt":
+            given_masks = [self._gt_mask(data, name) for name in names]
+        images = [c["image"].cpu().numpy() for c in cached]
+        if images and images[0].dtype != np.uint8:
+            images = [np.clip(im * 255.0 + 0.5, 0, 255).astype(np.uint8) for im in images]
+        cache_dir = self.config.cache_dir if self.config.cache_dir is not None else data / "oig_cache"
+        results = preprocess_images(images, names, cfg, cache_dir=cache_dir, device=self.device, masks=given_masks)
+        maps, local, context = [], [], []
+        for r, size in zip(results, sizes):
+            maps.append(_resize_nearest(torch.as_tensor(np.asarray(r.mask_map)), size))
+            local.append(None if r.local is None else torch.as_tensor(r.local))
+            context.append(torch.as_tensor(r.context))
+        return maps, local, context
+
+    def _gt_mask(self, data: Path, name: str) -> np.ndarray:
+        """Ground-truth instance map of a synthetic scene (255 = background -> -1), distorted frame."""
+        if not hasattr(self, "_gt_cache"):
+            path = data / "gt_masks.npz"
+            if not path.exists():
+                raise FileNotFoundError(f"mask_source 'gt' needs {path} (written by oig-synthetic)")
+            z = np.load(path)
+            self._gt_cache = {Path(str(n)).stem: z["masks"][i] for i, n in enumerate(z["names"])}
+        if name not in self._gt_cache:
+            raise KeyError(f"{data / 'gt_masks.npz'} has no mask for image {name}")
+        m = self._gt_cache[name].astype(np.int32)
+        m[m == 255] = -1
+        return m
+
+    def _to_training_frame(self, mask_map: np.ndarray, index: int, size: Tuple[int, int]) -> Tensor:
+        """An id map made on the original (distorted) image -> undistorted, training-resolution map."""
+        cam = self._original_cameras[index]
+        m = mask_map.astype(np.int32)
+        dist = cam.distortion_params
+        if dist is not None and bool(torch.any(dist != 0)):
+            m = _undistort_label_map(m, cam, self.train_dataset.cameras[index])
+        return _resize_nearest(torch.from_numpy(m), size)
+
+
+def _resize_nearest(mask_map: Tensor, size: Tuple[int, int]) -> Tensor:
+    """Nearest resize of an id map to (H, W), pixel centres aligned. int16 [H, W]"""
+    H, W = size
+    m = mask_map.long()
+    if tuple(m.shape) != (H, W):
+        h, w = m.shape
+        ys = ((torch.arange(H) + 0.5) * h / H).floor().long().clamp(0, h - 1)
+        xs = ((torch.arange(W) + 0.5) * w / W).floor().long().clamp(0, w - 1)
+        m = m[ys][:, xs]
+    if m.numel() and int(m.max()) > 32767:
+        raise ValueError("more than 32767 masks in one image: the mask maps are stored as int16")
+    return m.to(torch.int16)
+
+
+def _undistort_label_map(mask_map: np.ndarray, original: Cameras, undistorted: Cameras) -> np.ndarray:
+    """Remap an id map from the distorted camera to nerfstudio's undistorted one (nearest)."""
+    import cv2
+
+    h, w = mask_map.shape
+    sx, sy = w / float(original.width), h / float(original.height)
+    K = original.get_intrinsics_matrices().numpy().astype(np.float64)
+    K[0] *= sx
+    K[1] *= sy
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    newK = undistorted.get_intrinsics_matrices().numpy().astype(np.float64)
+    W2, H2 = int(undistorted.width), int(undistorted.height)
+    newK[0] *= sx
+    newK[1] *= sy
+    newK[0, 2] -= 0.5
+    newK[1, 2] -= 0.5
+    d = original.distortion_params.numpy()
+    dist = np.array([d[0], d[1], d[4], d[5], d[2], d[3], 0, 0], dtype=np.float64)
+    size = (max(1, int(round(W2 * sx))), max(1, int(round(H2 * sy))))
+    map1, map2 = cv2.initUndistortRectifyMap(K, dist, None, newK, size, cv2.CV_32FC1)
+    out = cv2.remap(mask_map.astype(np.float32), map1, map2, interpolation=cv2.INTER_NEAREST,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=-1)
+    return out.astype(np.int32)

@@ -1,0 +1,469 @@
+"""Instance-level 3D-2D association (paper appendix "Instance-Level 3D-2D Association", METHOD.md §4).
+
+For every leaf cluster i and training view, the leaf is rendered *alone* (only its own Gaussians,
+so nothing occludes it) and compared with every SAM mask j of that view:
+
+    S_ij = IoU(binarise(M^i), B^j) * (1 - ||M^i - P^j||_1)
+
+- ``binarise``: alpha > ``silhouette_threshold``;
+- ``M^i`` in the feature term is the leaf's mean rendered (quantised) feature over its silhouette,
+  un-premultiplied (sum of feature / sum of alpha), as the reference reads it;
+- ``P^j`` is mask j filled with the pseudo-ground-truth feature: the mean, over the mask, of the
+  full-scene render of the frozen stage-1 features;
+- the L1 distance is the L1 norm of the difference of the two C-dimensional mean features (the sum
+  over channels, features in [0, 1]); pairs whose features differ by more than 1 score below 0 and
+  are never matched, which is what lets the feature term veto occluded or unrelated masks;
+- the best mask is the leaf's match in that view when S > ``association_threshold`` (0.2).
+
+Two implementations compute exactly the same thing:
+
+- :func:`associate_reference`: one ``rasterization`` call per (leaf, view), as the reference does;
+  slow and obviously right, kept as the tests' reference;
+- :func:`associate_fast`: all Gaussians are projected once per group of views, then every visible
+  (leaf, view) pair is rendered as a *crop* covering only the tiles its Gaussians touch, many crops
+  per rasterization call, each crop compositing only its own leaf's Gaussians. Crops are aligned to
+  the 16-px tile grid and offsets are integers, so each crop composites exactly like the full-image,
+  leaf-only render (a test checks this to 1e-4); pairs where no Gaussian of the leaf is visible are
+  skipped, since their silhouette is empty.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import List, Optional, Tuple
+
+import torch
+from torch import Tensor
+
+from oig_nerfstudio.model import rendering
+
+
+@dataclass
+class AssociationInputs:
+    """Everything the association reads, at association resolution.
+
+    means [N,3], quats [N,4], scales [N,3] (activated), opacities [N] (activated),
+    leaf_ids [N], leaf_features [N, C] (quantised rendered features), viewmats [V,4,4],
+    Ks [V,3,3], sizes [V,2] (width, height), mask_maps [V,H,W] int64 (-1 none, padded with -1),
+    mask_areas [V, M] (pixels per mask), mask_features [V, M, C] (P^j), num_leaves.
+    """
+
+    means: Tensor
+    quats: Tensor
+    scales: Tensor
+    opacities: Tensor
+    leaf_ids: Tensor
+    leaf_features: Tensor
+    viewmats: Tensor
+    Ks: Tensor
+    sizes: Tensor
+    mask_maps: Tensor
+    mask_areas: Tensor
+    mask_features: Tensor
+    num_leaves: int
+    silhouette_threshold: float
+    score_threshold: float
+    rasterize_mode: str = "classic"
+
+    @property
+    def width(self) -> int:
+        return int(self.sizes[:, 0].max())
+
+    @property
+    def height(self) -> int:
+        return int(self.sizes[:, 1].max())
+
+
+@dataclass
+class AssociationResult:
+    """Matched (leaf, view, mask) triples with their scores; ``seconds`` is the time taken."""
+
+    leaf_index: Tensor
+    view_index: Tensor
+    mask_index: Tensor
+    score: Tensor
+    seconds: float
+    num_pairs_rendered: int = 0
+    num_calls: int = 0
+
+
+# ----------------------------------------------------------------------------------------------
+# inputs
+# ----------------------------------------------------------------------------------------------
+def downscale_mask_map(mask_map: Tensor, factor: int, height: int, width: int) -> Tensor:
+    """Nearest downscale by an integer factor, sampling each block's centre pixel. [h, w]"""
+    if factor > 1:
+        mask_map = mask_map[factor // 2 :: factor, factor // 2 :: factor]
+    out = torch.full((height, width), -1, dtype=torch.long, device=mask_map.device)
+    h, w = min(height, mask_map.shape[0]), min(width, mask_map.shape[1])
+    out[:h, :w] = mask_map[:h, :w].long()
+    return out
+
+
+@torch.no_grad()
+def build_inputs(model, datamanager) -> AssociationInputs:
+    """Collect cameras, masks, P^j and the Gaussians from a trained model and its datamanager."""
+    from oig_nerfstudio.model.openinsgaussian import get_viewmat
+
+    cfg = model.config
+    book = model.codebook
+    if book is None or not book.has_fine:
+        raise RuntimeError("association needs the fine codebook (leaf clusters)")
+    device = model.device
+    d = max(1, int(cfg.association_downscale))
+    cams = datamanager.train_dataset.cameras
+    V = len(cams)
+    cams_small = cams.to(device)
+    cams_small = type(cams_small)(
+        camera_to_worlds=cams_small.camera_to_worlds,
+        fx=cams_small.fx / d,
+        fy=cams_small.fy / d,
+        cx=cams_small.cx / d,
+        cy=cams_small.cy / d,
+        width=(cams_small.width // d),
+        height=(cams_small.height // d),
+        camera_type=cams_small.camera_type,
+    )
+    viewmats = get_viewmat(cams_small.camera_to_worlds)
+    Ks = cams_small.get_intrinsics_matrices().to(device)
+    sizes = torch.stack([cams_small.width[:, 0], cams_small.height[:, 0]], -1).long()
+    W, H = int(sizes[:, 0].max()), int(sizes[:, 1].max())
+    maps = [
+        downscale_mask_map(datamanager.train_mask_maps[v].to(device), d, int(sizes[v, 1]), int(sizes[v, 0]))
+        for v in range(V)
+    ]
+    mask_maps = torch.full((V, H, W), -1, dtype=torch.long, device=device)
+    for v, m in enumerate(maps):
+        mask_maps[v, : m.shape[0], : m.shape[1]] = m
+    M = max(1, int(mask_maps.max()) + 1)
+    valid = mask_maps >= 0
+    flat = (torch.arange(V, device=device)[:, None, None] * M + mask_maps.clamp_min(0))[valid]
+    mask_areas = torch.bincount(flat, minlength=V * M).reshape(V, M)
+
+    # P^j: per-mask mean of the full-scene render of the frozen stage-1 features
+    pgt = model.pgt_features if model.pgt_features is not None else model.rendered_instance_features()
+    C = pgt.shape[1]
+    sums = torch.zeros(V * M, C, device=device)
+    for v in range(V):
+        out = model.render(cams_small[v : v + 1], {"pgt": pgt.to(device)}, rgb=False)
+        f = out["pgt"][: maps[v].shape[0], : maps[v].shape[1]]
+        ok = maps[v] >= 0
+        sums.index_add_(0, v * M + maps[v][ok], f[ok])
+    mask_features = (sums / mask_areas.reshape(-1, 1).clamp_min(1)).reshape(V, M, C)
+
+    p = model.gauss_params
+    return AssociationInputs(
+        means=p["means"].detach(),
+        quats=p["quats"].detach(),
+        scales=torch.exp(p["scales"].detach()),
+        opacities=torch.sigmoid(p["opacities"].detach()).squeeze(-1),
+        leaf_ids=book.leaf_ids.to(device),
+        leaf_features=book.leaf_centers.to(device)[book.leaf_ids.to(device)],
+        viewmats=viewmats,
+        Ks=Ks,
+        sizes=sizes,
+        mask_maps=mask_maps,
+        mask_areas=mask_areas,
+        mask_features=mask_features,
+        num_leaves=int(book.num_leaves),
+        silhouette_threshold=float(cfg.silhouette_threshold),
+        score_threshold=float(cfg.association_threshold),
+        rasterize_mode=cfg.rasterize_mode,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# scoring, shared by both paths
+# ----------------------------------------------------------------------------------------------
+def score_pairs(
+    inputs: AssociationInputs, views: Tensor, inter: Tensor, sil_area: Tensor, leaf_feat: Tensor
+) -> Tuple[Tensor, Tensor]:
+    """S_ij for B (leaf, view) pairs against every mask of their view; best mask and its score.
+
+    Args:
+        views: view of each pair. [B]
+        inter: silhouette/mask intersections. [B, M]
+        sil_area: silhouette pixels. [B]
+        leaf_feat: the leaf's mean rendered feature over its silhouette. [B, C]
+
+    Returns:
+        best mask [B] (-1 when no mask scores above the threshold) and its score [B].
+    """
+    area = inputs.mask_areas[views].to(inter.dtype)  # [B, M]
+    union = sil_area[:, None].to(inter.dtype) + area - inter
+    iou = inter / union.clamp_min(1)
+    dist = (leaf_feat[:, None, :] - inputs.mask_features[views]).abs().sum(-1)  # L1 distance of the mean features
+    score = iou * (1.0 - dist)
+    score = torch.where(area > 0, score, torch.full_like(score, -1.0))
+    best_score, best = score.max(dim=1)
+    ok = (best_score > inputs.score_threshold) & (sil_area > 0)
+    return torch.where(ok, best, torch.full_like(best, -1)), best_score
+
+
+def _pair_stats(alpha: Tensor, feat: Tensor, ids: Tensor, valid: Tensor, thr: float, M: int):
+    """Per-image statistics of B renders. alpha [B,h,w], feat [B,h,w,C], ids [B,h,w] (-1 none),
+    valid [B,h,w] (pixel inside the camera image) -> inter [B,M], sil_area [B], leaf_feat [B,C]."""
+    B = alpha.shape[0]
+    sil = (alpha > thr) & valid
+    sil_area = sil.flatten(1).sum(1)
+    a_sum = (alpha * sil).flatten(1).sum(1)
+    f_sum = (feat * sil[..., None]).flatten(1, 2).sum(1)
+    leaf_feat = f_sum / a_sum.clamp_min(1e-12)[:, None]
+    hit = sil & (ids >= 0)
+    key = (torch.arange(B, device=alpha.device)[:, None, None] * M + ids.clamp_min(0))[hit]
+    inter = torch.bincount(key, minlength=B * M).reshape(B, M).to(alpha.dtype)
+    return inter, sil_area, leaf_feat
+
+
+# ----------------------------------------------------------------------------------------------
+# reference: one rasterization call per (leaf, view)
+# ----------------------------------------------------------------------------------------------
+@torch.no_grad()
+def render_leaf_reference(backend: str, inputs: AssociationInputs, leaf: int, view: int) -> Tuple[Tensor, Tensor]:
+    """The leaf rendered alone in one view at the view's size: alpha [H, W] and feature [H, W, C]."""
+    sel = inputs.leaf_ids == leaf
+    W, H = int(inputs.sizes[view, 0]), int(inputs.sizes[view, 1])
+    render, alpha, _ = rendering.rasterization(
+        backend,
+        means=inputs.means[sel],
+        quats=inputs.quats[sel],
+        scales=inputs.scales[sel],
+        opacities=inputs.opacities[sel],
+        colors=inputs.leaf_features[sel],
+        viewmats=inputs.viewmats[view : view + 1],
+        Ks=inputs.Ks[view : view + 1],
+        width=W,
+        height=H,
+        packed=False,
+        rasterize_mode=inputs.rasterize_mode,
+    )
+    return alpha[0, ..., 0], render[0]
+
+
+@torch.no_grad()
+def associate_reference(backend: str, inputs: AssociationInputs) -> AssociationResult:
+    """Slow, obviously-correct association: every leaf rendered alone in every view, one call each."""
+    t0 = time.perf_counter()
+    M = inputs.mask_areas.shape[1]
+    L, V = inputs.num_leaves, inputs.viewmats.shape[0]
+    leaves, views, masks, scores = [], [], [], []
+    calls = 0
+    for leaf in range(L):
+        for view in range(V):
+            alpha, feat = render_leaf_reference(backend, inputs, leaf, view)
+            calls += 1
+            H, W = alpha.shape
+            ids = inputs.mask_maps[view, :H, :W]
+            valid = torch.ones_like(ids, dtype=torch.bool)
+            inter, sil_area, leaf_feat = _pair_stats(alpha[None], feat[None], ids[None], valid[None],
+                                                     inputs.silhouette_threshold, M)
+            v = torch.tensor([view], device=alpha.device)
+            best, score = score_pairs(inputs, v, inter, sil_area, leaf_feat)
+            if int(best[0]) >= 0:
+                leaves.append(leaf)
+                views.append(view)
+                masks.append(int(best[0]))
+                scores.append(float(score[0]))
+    device = inputs.means.device
+    rendering.maybe_cuda_sync(device)
+    return AssociationResult(
+        torch.tensor(leaves, dtype=torch.long, device=device),
+        torch.tensor(views, dtype=torch.long, device=device),
+        torch.tensor(masks, dtype=torch.long, device=device),
+        torch.tensor(scores, dtype=torch.float32, device=device),
+        time.perf_counter() - t0,
+        num_pairs_rendered=L * V,
+        num_calls=calls,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# fast path: shared projection, tile-aligned crops, many crops per call
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class _Pairs:
+    """Visible (leaf, view) pairs of a group of views and their entries (Gaussians)."""
+
+    leaf: Tensor  # [P]
+    view: Tensor  # [P] (index into the group)
+    tile_min: Tensor  # [P, 2] (x, y) in tiles, inclusive
+    tile_max: Tensor  # [P, 2] exclusive
+    entry_pair: Tensor  # [E] pair of each entry, sorted
+    entry_gaussian: Tensor  # [E]
+    pair_start: Tensor  # [P] first entry of each pair
+    pair_count: Tensor  # [P]
+
+
+def _visible_pairs(proj: rendering.Projection, leaf_ids: Tensor, num_leaves: int, tile: int) -> _Pairs:
+    C = proj.radii.shape[0]
+    device = proj.radii.device
+    cam, g = torch.nonzero(proj.radii > 0, as_tuple=True)
+    leaf = leaf_ids[g]
+    key = leaf * C + cam
+    key, order = torch.sort(key, stable=True)
+    cam, g = cam[order], g[order]
+    uniq, inverse, counts = torch.unique_consecutive(key, return_inverse=True, return_counts=True)
+    P = uniq.numel()
+    r = proj.radii[cam, g].to(proj.means2d.dtype)
+    m = proj.means2d[cam, g]
+    tw = (proj.width + tile - 1) // tile
+    th = (proj.height + tile - 1) // tile
+    # gsplat's isect_tiles ranges, per Gaussian, then their union per pair
+    tmin = torch.stack([torch.floor((m[:, 0] - r) / tile).clamp(0, tw), torch.floor((m[:, 1] - r) / tile).clamp(0, th)], -1)
+    tmax = torch.stack([torch.ceil((m[:, 0] + r) / tile).clamp(0, tw), torch.ceil((m[:, 1] + r) / tile).clamp(0, th)], -1)
+    pmin = torch.full((P, 2), float("inf"), device=device).scatter_reduce(
+        0, inverse[:, None].expand(-1, 2), tmin, reduce="amin", include_self=True
+    )
+    pmax = torch.full((P, 2), float("-inf"), device=device).scatter_reduce(
+        0, inverse[:, None].expand(-1, 2), tmax, reduce="amax", include_self=True
+    )
+    start = torch.cumsum(counts, 0) - counts
+    return _Pairs(
+        leaf=uniq // C,
+        view=uniq % C,
+        tile_min=pmin.long(),
+        tile_max=pmax.long(),
+        entry_pair=inverse,
+        entry_gaussian=g,
+        pair_start=start,
+        pair_count=counts,
+    )
+
+
+@torch.no_grad()
+def associate_fast(
+    backend: str,
+    inputs: AssociationInputs,
+    views_per_group: int = 16,
+    batch_pixels: int = 1 << 25,
+    tile: int = 16,
+    keep_renders: bool = False,
+) -> AssociationResult:
+    """Batched association (see module docstring); same result as :func:`associate_reference`.
+
+    Args:
+        backend: concrete rasterizer backend.
+        inputs: from :func:`build_inputs`.
+        views_per_group: cameras projected together (memory: N x this).
+        batch_pixels: crop pixels composited per rasterization call.
+        keep_renders: also return every crop (for the tests): ``result.renders`` is a list of
+            (leaf, view, x0, y0, alpha [h, w], feature [h, w, C]).
+    """
+    t0 = time.perf_counter()
+    device = inputs.means.device
+    V = inputs.viewmats.shape[0]
+    M = inputs.mask_areas.shape[1]
+    W, H = inputs.width, inputs.height
+    out_leaf, out_view, out_mask, out_score = [], [], [], []
+    kept: List = []
+    n_pairs = n_calls = 0
+    for v0 in range(0, V, views_per_group):
+        vs = torch.arange(v0, min(V, v0 + views_per_group), device=device)
+        proj = rendering.project(
+            backend,
+            inputs.means,
+            inputs.quats,
+            inputs.scales,
+            inputs.opacities,
+            inputs.viewmats[vs],
+            inputs.Ks[vs],
+            W,
+            H,
+            rasterize_mode=inputs.rasterize_mode,
+        )
+        pairs = _visible_pairs(proj, inputs.leaf_ids, inputs.num_leaves, tile)
+        P = pairs.leaf.numel()
+        if P == 0:
+            continue
+        n_pairs += P
+        ext = (pairs.tile_max - pairs.tile_min).clamp_min(1)  # crop size in tiles
+        # bucket pairs by crop size (powers of two in tiles) so a batch shares one canvas size
+        bucket = torch.ceil(torch.log2(ext.float())).long()
+        bkey = bucket[:, 0] * 64 + bucket[:, 1]
+        for b in torch.unique(bkey).tolist():
+            idx = torch.nonzero(bkey == b).squeeze(1)
+            cw = int(ext[idx, 0].max()) * tile
+            ch = int(ext[idx, 1].max()) * tile
+            per_call = max(1, batch_pixels // (cw * ch))
+            for s in range(0, idx.numel(), per_call):
+                sel = idx[s : s + per_call]
+                B = sel.numel()
+                n_calls += 1
+                counts = pairs.pair_count[sel]
+                entry_image = torch.repeat_interleave(torch.arange(B, device=device), counts)
+                local = torch.arange(int(counts.sum()), device=device) - torch.repeat_interleave(
+                    torch.cumsum(counts, 0) - counts, counts
+                )
+                entry = torch.repeat_interleave(pairs.pair_start[sel], counts) + local
+                offset = pairs.tile_min[sel] * tile  # [B, 2] pixels (x, y)
+                render, alpha = rendering.rasterize_subsets(
+                    backend,
+                    proj,
+                    inputs.leaf_features,
+                    image_camera=pairs.view[sel],
+                    entry_image=entry_image,
+                    entry_gaussian=pairs.entry_gaussian[entry],
+                    image_offset=offset,
+                    width=cw,
+                    height=ch,
+                    tile_size=tile,
+                )
+                gview = vs[pairs.view[sel]]  # global view index
+                ys = offset[:, 1, None] + torch.arange(ch, device=device)[None]  # [B, ch]
+                xs = offset[:, 0, None] + torch.arange(cw, device=device)[None]  # [B, cw]
+                inside = (ys[:, :, None] < inputs.sizes[gview, 1, None, None]) & (
+                    xs[:, None, :] < inputs.sizes[gview, 0, None, None]
+                )
+                ids = inputs.mask_maps[
+                    gview[:, None, None], ys.clamp_max(H - 1)[:, :, None], xs.clamp_max(W - 1)[:, None, :]
+                ]
+                ids = torch.where(inside, ids, torch.full_like(ids, -1))
+                a = alpha[..., 0]
+                inter, sil_area, leaf_feat = _pair_stats(a, render, ids, inside, inputs.silhouette_threshold, M)
+                best, score = score_pairs(inputs, gview, inter, sil_area, leaf_feat)
+                ok = best >= 0
+                out_leaf.append(pairs.leaf[sel][ok])
+                out_view.append(gview[ok])
+                out_mask.append(best[ok])
+                out_score.append(score[ok])
+                if keep_renders:
+                    for i in range(B):
+                        kept.append((int(pairs.leaf[sel][i]), int(gview[i]), int(offset[i, 0]), int(offset[i, 1]),
+                                     (a[i] * inside[i]).cpu(), (render[i] * inside[i][..., None]).cpu()))
+    rendering.maybe_cuda_sync(device)
+
+    def cat(xs: List[Tensor], dtype) -> Tensor:
+        return torch.cat(xs) if xs else torch.zeros(0, dtype=dtype, device=device)
+
+    res = AssociationResult(
+        cat(out_leaf, torch.long),
+        cat(out_view, torch.long),
+        cat(out_mask, torch.long),
+        cat(out_score, torch.float32),
+        time.perf_counter() - t0,
+        num_pairs_rendered=n_pairs,
+        num_calls=n_calls,
+    )
+    if keep_renders:
+        res.renders = kept  # type: ignore[attr-defined]
+    return _sorted(res)
+
+
+def _sorted(res: AssociationResult) -> AssociationResult:
+    """Order matches by (leaf, view), the reference's order."""
+    if res.leaf_index.numel() == 0:
+        return res
+    key = res.leaf_index * (int(res.view_index.max()) + 1) + res.view_index
+    order = torch.argsort(key)
+    res.leaf_index, res.view_index = res.leaf_index[order], res.view_index[order]
+    res.mask_index, res.score = res.mask_index[order], res.score[order]
+    return res
+
+
+def associate_leaves(model, datamanager, fast: bool = True, inputs: Optional[AssociationInputs] = None) -> AssociationResult:
+    """Associate every leaf of a trained model with its best mask in every training view."""
+    inputs = inputs if inputs is not None else build_inputs(model, datamanager)
+    if fast:
+        return associate_fast(model.backend, inputs, batch_pixels=model.config.association_batch_pixels)
+    return associate_reference(model.backend, inputs)

@@ -1,0 +1,1 @@
+"""Command-line tools: the demo, text queries, export and the ablation scripts."""

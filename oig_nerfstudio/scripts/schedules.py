@@ -1,0 +1,51 @@
+"""Short training schedules for small synthetic scenes (demo, tests, CPU runs).
+
+The paper's schedule is 70k steps (30k RGB, 10k instance, 10k coarse, 20k fine); a tiny synthetic
+scene on a CPU needs a few hundred. These are ``ns-train openinsgaussian`` arguments: the same
+stages in the same order, compressed, with larger learning rates for the instance features so that
+they converge in a few hundred steps, fewer clusters for a scene of a handful of objects, and the
+association at full resolution.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List
+
+
+def short_schedule(rgb: int = 200, instance: int = 120, coarse: int = 60, fine: int = 80, every: int = 40) -> List[str]:
+    """``ns-train`` arguments for a compressed schedule of the given stage lengths."""
+    e1, e2, e3, e4 = rgb, rgb + instance, rgb + instance + coarse, rgb + instance + coarse + fine
+    return [
+        "--max-num-iterations", str(e4),
+        "--pipeline.model.rgb-end-step", str(e1),
+        "--pipeline.model.instance-end-step", str(e2),
+        "--pipeline.model.coarse-end-step", str(e3),
+        "--pipeline.model.fine-end-step", str(e4),
+        "--pipeline.model.warmup-length", str(max(10, rgb // 4)),
+        "--pipeline.model.refine-every", str(max(10, rgb // 4)),
+        "--pipeline.model.stop-split-at", str(max(20, (3 * rgb) // 4)),
+        "--pipeline.model.resolution-schedule", str(max(10, rgb // 4)),
+        "--pipeline.model.sh-degree-interval", str(max(10, rgb // 4)),
+        "--pipeline.model.codebook-update-every", str(every),
+        "--optimizers.ins-feat.optimizer.lr", "0.02",
+        "--optimizers.means.scheduler.max-steps", str(e1),
+    ]
+
+
+def synthetic_args(data: Path, output: Path, **schedule) -> List[str]:
+    """Arguments of a short ``ns-train openinsgaussian`` run on a synthetic scene."""
+    return [
+        "openinsgaussian",
+        "--data", str(data),
+        "--output-dir", str(output),
+        "--vis", "tensorboard",
+        "--steps-per-eval-image", "100000",
+        "--steps-per-save", "100000",
+        "--pipeline.model.background-color", "white",
+        "--pipeline.model.coarse-clusters", "8",
+        "--pipeline.model.fine-clusters", "3",
+        "--pipeline.model.min-views", "2",
+        "--pipeline.model.association-downscale", "1",
+        *short_schedule(**schedule),
+    ]
