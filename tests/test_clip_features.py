@@ -1,0 +1,154 @@
+"""Tests of oig_nerfstudio.data.clip_features with a random-weight open_clip convnext_base_w."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from oig_nerfstudio.data.clip_features import (
+    ClipModel,
+    ContextFeaturesUnsupported,
+    context_features,
+    context_features_reference,
+    dense_tower,
+    fuse_features,
+    image_to_tensor,
+    load_clip,
+    local_features,
+    local_features_reference,
+    mask_box,
+    mask_crop_square,
+    square_pad_geometry,
+)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Two threads on two busy shared cores run these small batches slower than one."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def clip() -> ClipModel:
+    return load_clip("convnext_base_w", device="cpu", random_weights=True)
+
+
+def _image(h: int, w: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = (rng.random((h, w, 3)) * 255).astype(np.uint8)
+    img[h // 4 : h // 2, w // 3 : w // 2] = [220, 30, 40]
+    return img
+
+
+def test_model_facts(clip):
+    assert clip.input_size == (256, 256)  # convnext_base_w's own size, not 224
+    assert clip.embed_dim == 640
+    assert clip.mean == pytest.approx((0.48145466, 0.4578275, 0.40821073))
+    assert dense_tower(clip).stride == 32
+
+
+def test_whole_image_mask_pools_to_the_global_embedding(clip):
+    img = _image(64, 96)  # a multiple of the stride: no padding, the trunk sees the same tensor
+    x = image_to_tensor(img, clip)
+    with torch.no_grad():
+        expected = F.normalize(clip.model.encode_image(x), dim=-1)
+    from_map = context_features(img, torch.zeros(64, 96, dtype=torch.int32), clip)
+    from_masks = context_features(img, torch.ones(1, 64, 96, dtype=torch.bool), clip)
+    torch.testing.assert_close(from_map, expected, atol=2e-5, rtol=0)
+    torch.testing.assert_close(from_masks, expected, atol=2e-5, rtol=0)
+
+
+def test_context_matches_reference_with_padding_and_vanishing_masks(clip):
+    h, w = 70, 100  # padded to 96 x 128: feature map 3 x 4
+    img = _image(h, w, seed=1)
+    mask_map = -torch.ones(h, w, dtype=torch.int32)
+    mask_map[:40, :60] = 0
+    mask_map[40:, 30:] = 1
+    mask_map[5:9, 70:75] = 2  # covers no cell centre: area-weighted fallback
+    mask_map[60:62, 90:92] = 3  # likewise, inside the padded border cells
+    # id 4 owns no pixel at all: the whole-image feature
+    ours = context_features(img, mask_map, clip, num_masks=5)
+    ref = context_features_reference(img, mask_map.numpy(), clip)
+    assert ours.shape == (5, 640) and ours.dtype == torch.float32
+    assert torch.isfinite(ours).all()
+    torch.testing.assert_close(ours[:4], ref[:4], atol=2e-5, rtol=0)
+    torch.testing.assert_close(ours.norm(dim=1), torch.ones(5), atol=1e-5, rtol=0)
+    # Bool masks (which may overlap) give the same features as the map they partition.
+    bool_masks = torch.stack([mask_map == i for i in range(4)])
+    torch.testing.assert_close(context_features(img, bool_masks, clip), ours[:4], atol=2e-5, rtol=0)
+
+
+def test_crop_geometry_by_hand():
+    mask = torch.zeros(20, 30, dtype=torch.bool)
+    mask[2:6, 10:20] = True  # 4 rows x 10 columns
+    mask[3, 10] = False
+    assert mask_box(mask) == (10, 2, 20, 6)
+    assert square_pad_geometry(4, 10) == (10, 3, 0)  # wide: centred vertically
+    assert square_pad_geometry(10, 4) == (10, 0, 3)  # tall: centred horizontally
+    image = torch.full((3, 20, 30), 200, dtype=torch.uint8)
+    crop = mask_crop_square(image, mask, 10)  # side 10: the resize is the identity
+    assert crop.shape == (3, 10, 10)
+    inside = torch.zeros(10, 10, dtype=torch.bool)
+    inside[3:7, :] = True
+    inside[4, 0] = False  # the pixel outside the mask is zeroed
+    torch.testing.assert_close(crop[0], inside.float() * 200 / 255)
+    assert mask_crop_square(image, mask, (32, 16)).shape == (3, 32, 16)
+    with pytest.raises(ValueError, match="empty mask"):
+        mask_box(torch.zeros(5, 5, dtype=torch.bool))
+
+
+def test_local_features_match_reference(clip):
+    img = _image(48, 64, seed=2)
+    masks = torch.zeros(3, 48, 64, dtype=torch.bool)
+    masks[0, 5:30, 10:20] = True
+    masks[1, 20:48, :] = True
+    masks[2, 7, 7] = True  # one pixel
+    ours = local_features(img, masks, clip, batch_size=2)
+    ref = local_features_reference(img, masks.numpy(), clip)
+    assert ours.shape == (3, 640) and ours.dtype == torch.float32
+    torch.testing.assert_close(ours, ref, atol=2e-5, rtol=0)
+    torch.testing.assert_close(ours.norm(dim=1), torch.ones(3), atol=1e-5, rtol=0)
+    assert local_features(img, masks[:0], clip).shape == (0, 640)
+
+
+def test_fuse_features():
+    g = torch.Generator().manual_seed(0)
+    local = F.normalize(torch.randn(4, 8, generator=g), dim=-1)
+    context = F.normalize(torch.randn(4, 8, generator=g), dim=-1)
+    torch.testing.assert_close(fuse_features(local, context, 0.0), local)
+    torch.testing.assert_close(fuse_features(local, context, 1.0), context)
+    torch.testing.assert_close(fuse_features(None, context, 1.0), context)  # the cheap mode
+    mixed = fuse_features(local, context, 0.2)
+    torch.testing.assert_close(mixed, F.normalize(0.2 * context + 0.8 * local, dim=-1))
+    torch.testing.assert_close(mixed.norm(dim=1), torch.ones(4))
+    with pytest.raises(ValueError, match="compute_local=True"):
+        fuse_features(None, context, 0.2)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        fuse_features(local, context, 1.5)
+
+
+def test_towers_without_dense_map_get_a_clear_error():
+    class ViTLike(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.visual = nn.Linear(3, 4)
+
+    fake = ClipModel(ViTLike(), "ViT-B-16", "random", (224, 224), (0.5,) * 3, (0.5,) * 3, 4)
+    with pytest.raises(ContextFeaturesUnsupported, match="alpha 0"):
+        context_features(np.zeros((32, 32, 3), np.uint8), torch.zeros(32, 32, dtype=torch.int32), fake)
+
+
+def test_bad_inputs(clip):
+    img = _image(32, 32)
+    with pytest.raises(ValueError, match="one resolution"):
+        local_features(img, torch.ones(1, 16, 16, dtype=torch.bool), clip)
+    with pytest.raises(ValueError, match="uint8"):
+        local_features(img.astype(np.float32), torch.ones(1, 32, 32, dtype=torch.bool), clip)
+    with pytest.raises(ValueError, match="ids must lie"):
+        context_features(img, torch.full((32, 32), 3, dtype=torch.int32), clip, num_masks=2)

@@ -1,0 +1,209 @@
+"""Tests of oig_nerfstudio.data.feature_cache (and of the preprocessing's cache key)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+import numpy as np
+import pytest
+
+from oig_nerfstudio.data import preprocess
+from oig_nerfstudio.data.feature_cache import (
+    CacheEntry,
+    CacheWarning,
+    FeatureCache,
+    image_digest,
+    make_key,
+)
+from oig_nerfstudio.data.preprocess import NOT_KEYED, NOT_KEYED_SAM, PreprocessConfig, cache_settings
+from oig_nerfstudio.data.sam_masks import SamMaskConfig
+
+
+def _entry(n: int = 3, d: int = 8, seed: int = 0, local: bool = True) -> CacheEntry:
+    rng = np.random.default_rng(seed)
+    mask_map = rng.integers(-1, max(n, 1), (12, 16)).astype(np.int32) if n else -np.ones((12, 16), np.int32)
+    feats = rng.normal(size=(n, d)).astype(np.float32)
+    feats /= np.linalg.norm(feats, axis=1, keepdims=True) + 1e-12
+    return CacheEntry(
+        mask_map=mask_map,
+        local=feats.copy() if local else None,
+        context=feats[::-1].copy(),
+        scores=rng.random(n).astype(np.float32),
+        meta={"note": "test"},
+    )
+
+
+IMAGE = np.arange(12 * 16 * 3, dtype=np.uint8).reshape(12, 16, 3)
+BASE = PreprocessConfig(random_weights=False)
+
+
+def test_hit_and_miss(tmp_path):
+    cache = FeatureCache(tmp_path / "oig_cache")
+    key = make_key(image_digest(IMAGE), cache_settings(BASE))
+    assert cache.lookup("frame_0001.png", key).status == "miss"
+    entry = _entry()
+    path = cache.save("frame_0001.png", key, entry)
+    assert path.parent == tmp_path / "oig_cache" and path.suffix == ".npz"
+    found = cache.lookup("frame_0001.png", key)
+    assert found.status == "hit"
+    np.testing.assert_array_equal(found.entry.mask_map, entry.mask_map)
+    np.testing.assert_allclose(found.entry.local, entry.local, atol=1e-3)  # stored as float16
+    np.testing.assert_allclose(found.entry.context, entry.context, atol=1e-3)
+    np.testing.assert_array_equal(found.entry.scores, entry.scores)
+    assert found.entry.meta["note"] == "test" and found.entry.meta["num_masks"] == 3
+    assert cache.lookup("frame_0002.png", key).status == "miss"
+    # Names never collide, even when their readable parts are the same.
+    assert cache.path_for("a/b.png") != cache.path_for("a_b.png")
+
+
+def test_zero_masks_and_missing_local(tmp_path):
+    cache = FeatureCache(tmp_path)
+    key = make_key(image_digest(IMAGE), cache_settings(BASE))
+    cache.save("empty", key, _entry(n=0))
+    found = cache.lookup("empty", key)
+    assert found.status == "hit" and found.entry.num_masks == 0 and found.entry.local.shape == (0, 8)
+    assert (found.entry.mask_map == -1).all()
+    cache.save("nolocal", key, _entry(local=False))
+    assert cache.lookup("nolocal", key).status == "hit"
+    assert cache.lookup("nolocal", key, need_local=True).status == "stale"
+
+
+def _variants():
+    """(label, config) pairs, each changing exactly one keyed setting of BASE."""
+    out = [
+        ("level", dataclasses.replace(BASE, level="part")),
+        ("sam_model_type", dataclasses.replace(BASE, sam_model_type="vit_b")),
+        ("sam_checkpoint", "FILE:sam"),
+        ("paint_order", dataclasses.replace(BASE, paint_order="given")),
+        ("max_height", dataclasses.replace(BASE, max_height=720)),
+        ("clip_model", dataclasses.replace(BASE, clip_model="convnext_base")),
+        ("clip_pretrained", dataclasses.replace(BASE, clip_pretrained="laion2b_s13b_b82k")),
+        ("clip_checkpoint", "FILE:clip"),
+        ("random_weights", dataclasses.replace(BASE, random_weights=True)),
+    ]
+    for f in dataclasses.fields(SamMaskConfig):
+        if f.name in NOT_KEYED_SAM:
+            continue
+        value = getattr(BASE.sam, f.name)
+        new = value + 1 if isinstance(value, int) else value * 0.9
+        out.append((f"sam.{f.name}", dataclasses.replace(BASE, sam=dataclasses.replace(BASE.sam, **{f.name: new}))))
+    return out
+
+
+VARIANTS = _variants()
+
+
+def test_every_setting_is_keyed_or_declared_unkeyed():
+    labels = {label.split(".")[0] for label, _ in VARIANTS} | {label for label, _ in VARIANTS}
+    for f in dataclasses.fields(PreprocessConfig):
+        assert f.name in labels or f.name in NOT_KEYED, f"PreprocessConfig.{f.name} is neither keyed nor in NOT_KEYED"
+    for f in dataclasses.fields(SamMaskConfig):
+        assert f"sam.{f.name}" in labels or f.name in NOT_KEYED_SAM
+
+
+@pytest.mark.parametrize("label,variant", VARIANTS, ids=[label for label, _ in VARIANTS])
+def test_invalidation_on_every_keyed_setting(tmp_path, label, variant):
+    if isinstance(variant, str):  # an explicit checkpoint file
+        weights = tmp_path / "weights.pth"
+        weights.write_bytes(b"0" * 10)
+        field = "sam_checkpoint" if variant.endswith("sam") else "clip_checkpoint"
+        variant = dataclasses.replace(BASE, **{field: weights})
+    cache = FeatureCache(tmp_path / "cache")
+    digest = image_digest(IMAGE)
+    cache.save("img", make_key(digest, cache_settings(BASE)), _entry())
+    new_key = make_key(digest, cache_settings(variant))
+    found = cache.lookup("img", new_key)
+    assert found.status == "stale" and "other settings" in found.reason
+    with pytest.warns(CacheWarning, match="recomputing"):
+        assert cache.load("img", new_key) is None
+
+
+def test_invalidation_on_image_content_and_code_version(tmp_path, monkeypatch):
+    cache = FeatureCache(tmp_path)
+    settings = cache_settings(BASE)
+    cache.save("img", make_key(image_digest(IMAGE), settings), _entry())
+    changed = IMAGE.copy()
+    changed[0, 0, 0] += 1
+    assert cache.lookup("img", make_key(image_digest(changed), settings)).status == "stale"
+    monkeypatch.setattr(preprocess, "CODE_VERSION", "another-version")
+    assert cache.lookup("img", make_key(image_digest(IMAGE), cache_settings(BASE))).status == "stale"
+
+
+def test_unkeyed_settings_keep_the_key():
+    key = make_key("x", cache_settings(BASE))
+    for cfg in (
+        dataclasses.replace(BASE, clip_batch_size=3, compute_local=False, compute_context=False, device="cpu"),
+        dataclasses.replace(BASE, sam=dataclasses.replace(BASE.sam, points_per_batch=7)),
+    ):
+        assert make_key("x", cache_settings(cfg)) == key
+    # Torch and numpy images of the same pixels hash alike.
+    import torch
+
+    assert image_digest(torch.from_numpy(IMAGE)) == image_digest(IMAGE)
+
+
+def test_recovery_from_truncated_and_garbage_entries(tmp_path):
+    cache = FeatureCache(tmp_path)
+    key = make_key(image_digest(IMAGE), cache_settings(BASE))
+    path = cache.save("img", key, _entry())
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])  # truncated, as by a full disk or a copy cut short
+    found = cache.lookup("img", key)
+    assert found.status == "corrupt" and "unreadable" in found.reason
+    with pytest.warns(CacheWarning, match="corrupt"):
+        assert cache.load("img", key) is None
+    path.write_bytes(b"not an npz at all")
+    assert cache.lookup("img", key).status == "corrupt"
+    with open(path, "wb") as f:
+        np.savez(f, mask_map=np.zeros((2, 2)))  # readable, but no scores / meta
+    assert cache.lookup("img", key).status == "corrupt"
+    cache.save("img", key, _entry())  # recomputed: readable again
+    assert cache.lookup("img", key).status == "hit"
+
+
+def test_inconsistent_entry_is_refused(tmp_path):
+    cache = FeatureCache(tmp_path)
+    bad = _entry()
+    bad.mask_map[0, 0] = 7  # an id without a feature row
+    with pytest.raises(ValueError, match="do not fit"):
+        cache.save("img", "k", bad)
+
+
+def test_crash_mid_write_leaves_no_valid_entry(tmp_path, monkeypatch):
+    cache = FeatureCache(tmp_path)
+    key = make_key(image_digest(IMAGE), cache_settings(BASE))
+
+    def crash(*args, **kwargs):
+        raise KeyboardInterrupt("killed between write and rename")
+
+    monkeypatch.setattr(os, "replace", crash)
+    with pytest.raises(KeyboardInterrupt):
+        cache.save("img", key, _entry())
+    monkeypatch.undo()
+    assert cache.lookup("img", key).status == "miss"
+    assert list(tmp_path.iterdir()) == []  # the temporary file was removed too
+
+    # An older entry survives a crashed rewrite untouched.
+    cache.save("img", key, _entry(seed=1))
+    monkeypatch.setattr(os, "replace", crash)
+    with pytest.raises(KeyboardInterrupt):
+        cache.save("img", key, _entry(seed=2))
+    monkeypatch.undo()
+    found = cache.lookup("img", key)
+    assert found.status == "hit"
+    np.testing.assert_array_equal(found.entry.scores, _entry(seed=1).scores)
+
+
+def test_leftover_temporaries_are_ignored_and_cleaned(tmp_path):
+    cache = FeatureCache(tmp_path)
+    key = make_key(image_digest(IMAGE), cache_settings(BASE))
+    stem = cache.path_for("img").stem
+    partial = tmp_path / f".{stem}.abc{FeatureCache.TEMP_SUFFIX}"  # what a killed process leaves
+    partial.write_bytes(b"PK\x03\x04 half an archive")
+    assert cache.lookup("img", key).status == "miss"
+    old = time.time() - 2 * FeatureCache.STALE_TEMP_SECONDS
+    os.utime(partial, (old, old))
+    FeatureCache(tmp_path)
+    assert not partial.exists()

@@ -1,0 +1,65 @@
+"""Tests of oig_nerfstudio.data.langsplat_io (LangSplat's language_features layout)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from oig_nerfstudio.data.langsplat_io import langsplat_paths, read_langsplat, write_langsplat
+
+
+def _level(n: int, seed: int, h: int = 6, w: int = 7, d: int = 4):
+    rng = np.random.default_rng(seed)
+    mask_map = rng.integers(-1, n, (h, w)).astype(np.int32) if n else -np.ones((h, w), np.int32)
+    if n:
+        mask_map.flat[:n] = np.arange(n)  # every id present
+    return mask_map, rng.normal(size=(n, d)).astype(np.float32)
+
+
+def test_roundtrip_every_level(tmp_path):
+    levels = {"all": _level(5, 0), "subpart": _level(3, 1), "part": _level(0, 2), "whole": _level(2, 3)}
+    seg_path, feat_path = write_langsplat(tmp_path, "frame_00001", levels)
+    seg, feats = np.load(seg_path), np.load(feat_path)
+    assert seg.shape == (4, 6, 7) and feats.shape == (10, 4) and feats.dtype == np.float16
+    assert seg[3].max() == 9 and seg[1][seg[1] >= 0].min() == 5  # ids are global rows
+    for name, (mask_map, f) in levels.items():
+        got_map, got_f = read_langsplat(tmp_path, "frame_00001", name)
+        assert got_map.dtype == np.int32 and got_f.dtype == np.float32
+        np.testing.assert_array_equal(got_map, mask_map)
+        np.testing.assert_allclose(got_f, f, atol=2e-3)
+    empty_map, empty_f = read_langsplat(tmp_path, "frame_00001", "m")  # LangSplat key works too
+    assert (empty_map == -1).all() and empty_f.shape == (0, 4)
+
+
+def test_reads_langsplat_float_maps_and_renumbers(tmp_path):
+    seg = -np.ones((4, 3, 3), dtype=np.float32)  # LangSplat saves its maps as float32
+    seg[3] = [[7, 7, -1], [9, -1, -1], [9, 9, 7]]  # level l uses global rows 7 and 9 only
+    feats = np.arange(10 * 2, dtype=np.float16).reshape(10, 2)
+    s, f = langsplat_paths(tmp_path, "img")
+    np.save(s, seg)
+    np.save(f, feats)
+    mask_map, rows = read_langsplat(tmp_path, "img", "whole")
+    assert mask_map.tolist() == [[0, 0, -1], [1, -1, -1], [1, 1, 0]]
+    np.testing.assert_array_equal(rows, feats[[7, 9]].astype(np.float32))
+
+
+def test_clear_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="frame_1_s.npy"):
+        read_langsplat(tmp_path, "frame_1", "whole")
+    s, f = langsplat_paths(tmp_path, "x")
+    np.save(s, np.zeros((3, 4, 4), np.int32))
+    np.save(f, np.zeros((2, 5), np.float16))
+    with pytest.raises(ValueError, match=r"\[4, H, W\]"):
+        read_langsplat(tmp_path, "x", "whole")
+    np.save(s, np.full((4, 4, 4), 2, np.int32))
+    with pytest.raises(ValueError, match="only 2 rows"):
+        read_langsplat(tmp_path, "x", "whole")
+    np.save(s, np.full((4, 4, 4), 0.5, np.float32))
+    with pytest.raises(ValueError, match="non-integer"):
+        read_langsplat(tmp_path, "x", "whole")
+    np.save(s, np.zeros((4, 4, 4), np.int32))
+    np.save(f, np.zeros(5, np.float16))
+    with pytest.raises(ValueError, match=r"\[masks, D\]"):
+        read_langsplat(tmp_path, "x", "whole")
+    with pytest.raises(ValueError, match="unknown mask level"):
+        read_langsplat(tmp_path, "x", "huge")

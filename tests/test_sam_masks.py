@@ -1,0 +1,221 @@
+"""Tests of oig_nerfstudio.data.sam_masks: the level generator against SAM's stock generator.
+
+A tiny SAM (random weights, 256 px input, 2 encoder blocks) makes these fast. Its decoder output is
+replaced by a bump around each point prompt (radius per output slot, so slot 0/1/2 give small /
+medium / large masks) plus the random decoder's logits as texture, so masks are object-like, vary
+per slot, and have holes and islands for the small-region step. The stock
+``SamAutomaticMaskGenerator`` run on the same model is the reference: its output is LangSplat's
+``default`` level, and restricted to one decoder slot it is LangSplat's level of that slot.
+"""
+
+from __future__ import annotations
+
+import time
+from functools import partial
+
+import numpy as np
+import pytest
+import torch
+
+from oig_nerfstudio.data.mask_nms import mask_nms_reference
+from oig_nerfstudio.data.sam_masks import (
+    LevelMasks,
+    SamMaskConfig,
+    SamMaskGenerator,
+    build_sam,
+    compact_id_map,
+    level_key,
+    masks_to_id_map,
+    masks_to_id_map_reference,
+)
+from oig_nerfstudio.data.weights import WeightsNotFoundError
+
+
+def tiny_bump_sam(seed: int = 0, radii=(4.0, 9.0, 18.0)):
+    """A small random-weight SAM whose masks are noisy discs around the point prompts."""
+    from segment_anything.modeling import ImageEncoderViT, MaskDecoder, PromptEncoder, Sam, TwoWayTransformer
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        encoder = ImageEncoderViT(
+            depth=2, embed_dim=32, img_size=256, mlp_ratio=2, norm_layer=partial(torch.nn.LayerNorm, eps=1e-6),
+            num_heads=2, patch_size=16, qkv_bias=True, use_rel_pos=True, global_attn_indexes=[1], window_size=4,
+            out_chans=32,
+        )
+        prompt = PromptEncoder(embed_dim=32, image_embedding_size=(16, 16), input_image_size=(256, 256), mask_in_chans=8)
+        decoder = MaskDecoder(
+            num_multimask_outputs=3, transformer=TwoWayTransformer(depth=2, embedding_dim=32, mlp_dim=64, num_heads=2),
+            transformer_dim=32, iou_head_depth=3, iou_head_hidden_dim=32,
+        )
+        sam = Sam(encoder, prompt, decoder, pixel_mean=[123.675, 116.28, 103.53], pixel_std=[58.395, 57.12, 57.375])
+    sam.eval().requires_grad_(False)
+    prompt_forward, decoder_forward = prompt.forward, decoder.forward
+    state = {}
+
+    def prompt_with_memory(points, boxes, masks):
+        state["coords"] = points[0].clone()  # [B, 1, 2] in model input pixels
+        return prompt_forward(points, boxes, masks)
+
+    def bump_decoder(**kwargs):
+        low, iou = decoder_forward(**kwargs)
+        _, _, h, w = low.shape
+        centre = state["coords"][:, 0, :].float() / (sam.image_encoder.img_size / h)
+        yy, xx = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
+        d2 = (xx[None] - centre[:, 0, None, None]) ** 2 + (yy[None] - centre[:, 1, None, None]) ** 2
+        r = torch.tensor(radii)[None, :, None, None]
+        low = 30 * (1 - d2[:, None] / r**2) + 6 * low / (low.std() + 1e-6)
+        return low, 0.8 + 0.3 * torch.tanh(5 * iou)
+
+    prompt.forward = prompt_with_memory
+    decoder.forward = bump_decoder
+    return sam
+
+
+def make_image(h: int = 90, w: int = 120, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return (rng.random((h, w, 3)) * 255).astype(np.uint8)
+
+
+TINY = dict(points_per_side=8, pred_iou_thresh=0.7, stability_score_thresh=0.85, crop_n_layers=1, min_mask_region_area=30)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """The tiny model's small kernels run faster on one thread than on two busy shared cores."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def sam():
+    return tiny_bump_sam()
+
+
+@pytest.fixture(scope="module")
+def levels(sam):
+    return SamMaskGenerator(sam, SamMaskConfig(**TINY)).generate(make_image())
+
+
+def _stock(sam, slot=None):
+    from segment_anything import SamAutomaticMaskGenerator
+
+    gen = SamAutomaticMaskGenerator(sam, **TINY)
+    if slot is not None:  # LangSplat's level of one slot: the stock pipeline fed that slot only
+        predict = gen.predictor.predict_torch
+
+        def one_slot(*args, **kwargs):
+            masks, iou, low = predict(*args, **kwargs)
+            return masks[:, slot : slot + 1], iou[:, slot : slot + 1], low[:, slot : slot + 1]
+
+        gen.predictor.predict_torch = one_slot
+    try:
+        return gen.generate(make_image())
+    except IndexError:  # the stock generator's crash when nothing survives
+        return []
+
+
+def _assert_same(ours: LevelMasks, stock) -> None:
+    assert len(ours) == len(stock)
+    for i, ann in enumerate(stock):
+        assert np.array_equal(ours.masks[i].cpu().numpy(), ann["segmentation"]), f"mask {i} differs"
+        assert ours.predicted_iou[i].item() == ann["predicted_iou"]
+        assert ours.stability_score[i].item() == ann["stability_score"]
+        x0, y0, x1, y1 = ours.boxes[i].tolist()
+        assert [x0, y0, x1 - x0, y1 - y0] == ann["bbox"]
+        assert ours.point_coords[i].tolist() == ann["point_coords"][0]
+
+
+def test_default_level_is_the_stock_generator(sam, levels):
+    stock = _stock(sam)
+    assert len(stock) > 20
+    _assert_same(levels["default"], stock)
+
+
+def test_slot_levels_are_the_stock_generator_on_one_slot(sam, levels):
+    sizes = {}
+    for slot, key in enumerate(("s", "m", "l")):
+        _assert_same(levels[key], _stock(sam, slot))
+        sizes[key] = len(levels[key])
+    assert sizes["s"] > 5 and sizes["l"] > 5  # the test model's "m" slot happens to keep nothing
+    # Slots are what split the levels: the small slot's masks are smaller than the large slot's.
+    assert levels["s"].masks.sum((1, 2)).float().median() < levels["l"].masks.sum((1, 2)).float().median()
+
+
+def test_requested_level_only_and_small_region_step(sam, levels):
+    gen = SamMaskGenerator(sam, SamMaskConfig(**TINY))
+    only = gen.generate(make_image(), levels=("whole",))
+    assert set(only) == {"l"}
+    assert torch.equal(only["l"].masks, levels["l"].masks)
+    plain = SamMaskGenerator(sam, SamMaskConfig(**{**TINY, "min_mask_region_area": 0})).generate(make_image(), ("l",))
+    changed = any(not torch.equal(a, b) for a, b in zip(plain["l"].masks, levels["l"].masks))
+    assert changed or len(plain["l"]) != len(levels["l"])  # holes / islands were cleaned
+
+
+def test_masks_for_level_applies_langsplat_nms(sam, levels):
+    gen = SamMaskGenerator(sam, SamMaskConfig(**TINY))
+    raw = levels["l"]
+    keep = mask_nms_reference(raw.masks, raw.scores, 0.8, 0.7, 0.5).sort().values
+    final = gen.masks_for_level(make_image(), "whole")
+    assert torch.equal(final.masks, raw.masks[keep])
+    assert 0 < len(final) < len(raw)
+
+
+def test_nothing_survives_gives_zero_masks(sam):
+    cfg = SamMaskConfig(**{**TINY, "pred_iou_thresh": 1.5, "crop_n_layers": 0})
+    gen = SamMaskGenerator(sam, cfg)
+    out = gen.generate(make_image())
+    for key in ("default", "s", "m", "l"):
+        assert len(out[key]) == 0 and out[key].masks.shape == (0, 90, 120)
+    final = gen.masks_for_level(make_image(), "all")
+    assert len(final) == 0
+    id_map = masks_to_id_map(final.masks)
+    assert id_map.shape == (90, 120) and bool((id_map == -1).all())
+
+
+def test_id_map_matches_reference_and_smaller_wins():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        n = int(rng.integers(0, 12))
+        masks = torch.from_numpy(rng.random((n, 17, 23)) < rng.uniform(0.05, 0.6, (n, 1, 1)))
+        for order in ("area_desc", "given"):
+            fast = masks_to_id_map(masks, order, chunk_pixels=50)
+            assert torch.equal(fast, masks_to_id_map_reference(masks, order))
+    big = torch.zeros(2, 8, 8, dtype=torch.bool)
+    big[1] = True
+    big[0, 2:4, 2:4] = True  # the small mask comes first but is painted last
+    id_map = masks_to_id_map(big)
+    assert id_map[2, 2] == 0 and id_map[0, 0] == 1
+    assert masks_to_id_map(big, "given")[2, 2] == 1  # LangSplat's literal order: later index wins
+
+
+def test_compact_id_map():
+    m = torch.tensor([[-1, 0, 2], [2, 4, -1]], dtype=torch.int32)
+    new, kept = compact_id_map(m, 5)
+    assert kept.tolist() == [0, 2, 4]
+    assert new.tolist() == [[-1, 0, 1], [1, 2, -1]]
+    with pytest.raises(ValueError, match="only 3 masks"):
+        compact_id_map(m, 3)
+
+
+def test_level_names():
+    assert [level_key(x) for x in ("whole", "part", "subpart", "all")] == ["l", "m", "s", "default"]
+    with pytest.raises(ValueError, match="unknown mask level"):
+        level_key("big")
+
+
+def test_build_sam_random_and_missing_checkpoint(tmp_path, monkeypatch):
+    monkeypatch.setenv("OIG_WEIGHTS_DIR", str(tmp_path))
+    monkeypatch.setenv("HOME", str(tmp_path))
+    start = time.perf_counter()
+    with pytest.raises(WeightsNotFoundError, match="sam_vit_b_01ec64.pth"):
+        build_sam("vit_b")  # random weights are never a silent fallback
+    assert time.perf_counter() - start < 5
+    with pytest.raises(ValueError, match="random_weights"):
+        build_sam("vit_b", checkpoint=tmp_path / "x.pth", random_weights=True)
+    a = build_sam("vit_b", random_weights=True)
+    b = build_sam("vit_b", random_weights=True)
+    assert not any(p.requires_grad for p in a.parameters())
+    pa, pb = next(a.mask_decoder.parameters()), next(b.mask_decoder.parameters())
+    assert torch.equal(pa, pb)  # seeded: the same random model every time (cache keys rely on it)
