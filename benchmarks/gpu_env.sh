@@ -10,7 +10,7 @@ python3 -m pip install -q --no-index --no-deps --no-build-isolation --no-cache-d
 export PYTHONPATH=/tmp/site
 export PATH=/tmp/site/bin:$PATH
 ext=$(python3 -c "import torch.utils.cpp_extension as c; print(c._get_build_directory('gsplat_cuda', False))" 2>/dev/null || true)
-if [ -n "$ext" ] && [ -f .gsplat_build/gsplat_cuda.tar ]; then
-  mkdir -p "$ext" && tar -xf .gsplat_build/gsplat_cuda.tar -C "$ext" && echo "restored gsplat build into $ext"
+if [ -n "$ext" ] && [ -f .gsplat_build/gsplat_build.tgz ]; then
+  mkdir -p "$ext" && tar -xzf .gsplat_build/gsplat_build.tgz -C "$ext" && echo "restored gsplat build into $ext"
 fi
 set +e

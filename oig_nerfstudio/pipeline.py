@@ -17,3 +17,7 @@ class OIGPipelineConfig(VanillaPipelineConfig):
 
 class OIGPipeline(VanillaPipeline):
     """VanillaPipeline whose eval also reports the open-vocabulary metrics."""
+
+    def __init__(self, config: OIGPipelineConfig, *args, **kwargs):
+        super().__init__(config, *args, **kwargs)
+        self.model.set_datamanager(self.datamanager)  # masks, embeddings, data folder (viewer, queries, eval)

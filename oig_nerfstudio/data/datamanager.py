@@ -141,7 +141,14 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         from oig_nerfstudio.data.clip_features import fuse_features
 
         if self.train_context_features is None:
-            raise ValueError(f"alpha cannot be changed for mask source {self.mask_source!r}: its features come fused")
+            if self.train_local_features is not None and alpha == 0.0:
+                self.fusion_alpha = 0.0
+                self._set_fused([f.float() for f in self.train_local_features])
+                return
+            raise ValueError(
+                f"alpha {alpha} needs context features, which mask source {self.mask_source!r} with these settings "
+                "does not provide (LangSplat features come fused; compute_context=False gives local features only)"
+            )
         fused = []
         for loc, ctx in zip(self.train_local_features, self.train_context_features):
             if ctx.shape[0] == 0:
@@ -216,7 +223,9 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         for r, size in zip(results, sizes):
             maps.append(_resize_nearest(torch.as_tensor(np.asarray(r.mask_map)), size))
             local.append(None if r.local is None else torch.as_tensor(r.local))
-            context.append(torch.as_tensor(r.context))
+            context.append(None if r.context is None else torch.as_tensor(r.context))
+        if any(c is None for c in context):
+            context = None  # local-only features (compute_context=False): alpha must be 0
         return maps, local, context
 
     def _gt_mask(self, data: Path, name: str) -> np.ndarray:

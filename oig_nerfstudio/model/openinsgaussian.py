@@ -19,7 +19,9 @@ OpenGaussian renders it); it is alpha-blended in the same rasterization pass as 
 
 from __future__ import annotations
 
+import json
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple, Type, Union
@@ -117,6 +119,10 @@ class OpenInsGaussianModelConfig(SplatfactoModelConfig):
     """Leaves matched in fewer views are left out of queries (reference: 5 on LeRF, 2 on ScanNet)."""
     query_neighbours: bool = True
     """Also select leaves among the top-10 of a query whose codebook centres are close to the best one (reference)."""
+    text_embeddings: Optional[Path] = None
+    """JSON table (text -> embedding) for queries; default: <data>/text_embeddings.json if present, else the CLIP text tower."""
+    record_stage_stats: bool = True
+    """Record wall time per step and peak GPU memory per stage (synchronises CUDA once per step); saved as stage_stats.json."""
 
 
 def get_viewmat(camera_to_world: Tensor) -> Tensor:
@@ -242,7 +248,10 @@ class OpenInsGaussianModel(SplatfactoModel):
         self._last_fit_step: Dict[str, int] = {}
         self.query_state = None  # set by oig_nerfstudio.query when a text query is active
         self._final_step: Optional[int] = None
-        self.datamanager = None
+        self.stage_stats: Dict[str, Dict[str, float]] = {}
+        self._step_start: Optional[float] = None
+        self._stats_stage: Optional[str] = None
+        self._run_dir: Optional[Path] = None
 
     def _initial_gaussians(self) -> Dict[str, Tensor]:
         cfg = self.config
@@ -301,6 +310,15 @@ class OpenInsGaussianModel(SplatfactoModel):
     # ------------------------------------------------------------------------------------------
     # properties and small helpers
     # ------------------------------------------------------------------------------------------
+    @property
+    def datamanager(self):
+        """The datamanager that supplies masks and embeddings (set by the pipeline; not a submodule)."""
+        return self.__dict__.get("_datamanager_ref")
+
+    def set_datamanager(self, dm) -> None:
+        """Attach the datamanager without registering it as a submodule (it must stay out of the state_dict)."""
+        self.__dict__["_datamanager_ref"] = dm
+
     @property
     def ins_feat(self) -> Tensor:
         return self.gauss_params["ins_feat"]
@@ -609,18 +627,45 @@ class OpenInsGaussianModel(SplatfactoModel):
                     f"[yellow]Training stops at step {self._final_step + 1}, before the schedule's end "
                     f"({self.schedule.total_steps}): stages after that are cut short"
                 )
+            self._run_dir = Path(attrs.trainer.base_dir)
         if attrs.pipeline is not None:
-            self.datamanager = attrs.pipeline.datamanager
+            self.set_datamanager(attrs.pipeline.datamanager)
         return [
             TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], self.step_cb, args=[attrs.optimizers]),
             TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], self.stage_cb),
             TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self.step_post_backward),
+            TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self.stats_cb),
             TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self.final_step_cb),
         ]
 
     def step_cb(self, optimizers: Optimizers, step: int) -> None:
         self.step = step
         self.optimizers = optimizers.optimizers
+        if self.config.record_stage_stats:
+            stage = self.stage_at(step)
+            cuda = self.device.type == "cuda"
+            if cuda:
+                torch.cuda.synchronize(self.device)
+                if stage != self._stats_stage:
+                    torch.cuda.reset_peak_memory_stats(self.device)
+            self._stats_stage = stage
+            self._step_start = time.perf_counter()
+
+    def stats_cb(self, step: int) -> None:
+        """Accumulates the step's wall time (forward, backward, optimiser, callbacks) and peak memory per stage."""
+        if not self.config.record_stage_stats or self._step_start is None:
+            return
+        cuda = self.device.type == "cuda"
+        if cuda:
+            torch.cuda.synchronize(self.device)
+        dt = time.perf_counter() - self._step_start
+        st = self.stage_stats.setdefault(self._stats_stage, {"steps": 0, "seconds": 0.0, "peak_memory_gb": 0.0})
+        st["steps"] += 1
+        st["seconds"] += dt
+        st["ms_per_step"] = 1000.0 * st["seconds"] / st["steps"]
+        if cuda:
+            st["peak_memory_gb"] = max(st["peak_memory_gb"], torch.cuda.max_memory_allocated(self.device) / 2**30)
+        st["num_gaussians"] = int(self.num_points)
 
     def step_post_backward(self, step: int) -> None:
         if self.stage_at(step) != "rgb" or not self.config.densify:
@@ -671,6 +716,10 @@ class OpenInsGaussianModel(SplatfactoModel):
             CONSOLE.log("[yellow]No datamanager to bind language from")
             return
         self.bind_language(self.datamanager)
+        if self._run_dir is not None and self.stage_stats:
+            self._run_dir.mkdir(parents=True, exist_ok=True)
+            (self._run_dir / "stage_stats.json").write_text(json.dumps(
+                {"stages": self.stage_stats, "language": self.language_info}, indent=1))
 
     # ------------------------------------------------------------------------------------------
     # codebook (stage 2)
@@ -828,6 +877,7 @@ class OpenInsGaussianModel(SplatfactoModel):
                 state[name] = value.detach().cpu()
         state["language_info"] = dict(self.language_info)
         state["last_fit_step"] = dict(self._last_fit_step)
+        state["stage_stats"] = {k: dict(v) for k, v in self.stage_stats.items()}
         return state
 
     def set_extra_state(self, state: Dict) -> None:
@@ -844,6 +894,7 @@ class OpenInsGaussianModel(SplatfactoModel):
             setattr(self, name, None if value is None else value.to(device))
         self.language_info = dict(state.get("language_info", {}))
         self._last_fit_step = dict(state.get("last_fit_step", {}))
+        self.stage_stats = {k: dict(v) for k, v in state.get("stage_stats", {}).items()}
 
     def load_state_dict(self, dict, **kwargs):  # type: ignore[override]
         # resize the per-Gaussian parameters to the checkpoint's number of Gaussians

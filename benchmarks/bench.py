@@ -1,0 +1,261 @@
+"""Benchmarks of oig-nerfstudio, one subcommand per measurement, each writing ``<out>/<name>.json``.
+
+    python benchmarks/bench.py kmeans --out DIR [--points 1000000]
+    python benchmarks/bench.py query --out DIR [--leaves 600 --gaussians 1000000 --dim 640]
+    python benchmarks/bench.py nms --out DIR [--masks 200 --height 1080 --width 607]
+    python benchmarks/bench.py preprocess --out DIR --images .fox/images [--num 8 --masks 100]
+    python benchmarks/bench.py association --out DIR --config <config.yml> [--reference-leaves 16]
+    python benchmarks/bench.py viewer --out DIR --config <config.yml> --text "red ball"
+
+Timings use CUDA synchronisation (median of repeats after warm-up). Scenes made by ``oig-synthetic``
+are SYNTHETIC with stand-in embeddings; real photographs (the fox capture) are used with random
+weights of the real architectures, which give the networks' true cost but arbitrary masks, so the
+mask-dependent stages run on a fixed, reported number of masks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+
+def sync():
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+
+
+def timeit(fn, repeat=10, warmup=2):
+    for _ in range(warmup):
+        fn()
+    sync()
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        sync()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def device_name():
+    return torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"
+
+
+def save(out: Path, name: str, result: dict) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    result = {"device": device_name(), "torch": torch.__version__, **result}
+    (out / f"{name}.json").write_text(json.dumps(result, indent=1))
+    print(name, json.dumps(result))
+
+
+# ----------------------------------------------------------------------------------------------
+def bench_kmeans(a):
+    from oig_nerfstudio.model.kmeans import kmeans, segmented_kmeans
+
+    dev = "cuda" if torch.cuda.is_available() else "cpu"
+    g = torch.Generator(device=dev).manual_seed(0)
+    x = torch.rand(a.points, 9, device=dev, generator=g)
+    t_coarse = timeit(lambda: kmeans(x, 64, iters=10, seed=0), repeat=5, warmup=1)
+    seg = torch.randint(0, 64, (a.points,), device=dev, generator=g)
+    k = torch.full((64,), 10, device=dev, dtype=torch.long)
+    t_fine = timeit(lambda: segmented_kmeans(x[:, :6], seg, k, 10, iters=10, seed=0), repeat=5, warmup=1)
+    save(a.out, "kmeans", {"points": a.points, "coarse_k64_9d_10it_s": t_coarse,
+                           "fine_64x10_6d_10it_s": t_fine, "init": "kmeans++"})
+
+
+def bench_query(a):
+    from oig_nerfstudio.query.field import query_leaves
+
+    dev = "cuda" if torch.cuda.is_available() else "cpu"
+    emb = torch.nn.functional.normalize(torch.randn(a.leaves, a.dim, device=dev), dim=-1)
+    valid = torch.ones(a.leaves, dtype=torch.bool, device=dev)
+    leaf_ids = torch.randint(0, a.leaves, (a.gaussians,), device=dev)
+    centers = torch.rand(a.leaves, 6, device=dev)
+    text = torch.nn.functional.normalize(torch.randn(a.dim, device=dev), dim=0)
+    t = timeit(lambda: query_leaves(text, emb, valid, leaf_ids, centers), repeat=50, warmup=5)
+    save(a.out, "query", {"leaves": a.leaves, "gaussians": a.gaussians, "dim": a.dim,
+                          "latency_ms_after_text_encoder": 1000 * t})
+
+
+def bench_nms(a):
+    from oig_nerfstudio.data.mask_nms import mask_nms, mask_nms_reference
+
+    dev = "cuda" if torch.cuda.is_available() else "cpu"
+    g = torch.Generator().manual_seed(0)
+    H, W, n = a.height, a.width, a.masks
+    # random boxes and ellipses, some nested and duplicated, like SAM's candidates
+    yy, xx = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    cy, cx = torch.rand(n, generator=g) * H, torch.rand(n, generator=g) * W
+    ry, rx = torch.rand(n, generator=g) * H / 4 + 8, torch.rand(n, generator=g) * W / 4 + 8
+    masks = ((yy[None] - cy[:, None, None]) / ry[:, None, None]) ** 2 + ((xx[None] - cx[:, None, None]) / rx[:, None, None]) ** 2 < 1
+    masks[n // 2 : n // 2 + n // 10] = masks[: n // 10]
+    scores = torch.rand(n, generator=g) * 0.3 + 0.7
+    masks, scores = masks.to(dev), scores.to(dev)
+    t_fast = timeit(lambda: mask_nms(masks, scores), repeat=5, warmup=1)
+    t0 = time.perf_counter()
+    ref = mask_nms_reference(masks, scores)
+    sync()
+    t_ref = time.perf_counter() - t0
+    fast = mask_nms(masks, scores)
+    same = bool(torch.equal(torch.as_tensor(fast).cpu(), torch.as_tensor(ref).cpu()))
+    save(a.out, "nms", {"masks": n, "height": H, "width": W, "vectorised_s": t_fast, "reference_s": t_ref,
+                        "speedup": t_ref / t_fast, "same_result": same})
+
+
+def _fixed_masks(h, w, n, device, seed=0):
+    """n SAM-like masks (ellipses of many sizes, some nested) at h x w. [n, h, w] bool"""
+    g = torch.Generator().manual_seed(seed)
+    yy, xx = torch.meshgrid(torch.arange(h, device=device), torch.arange(w, device=device), indexing="ij")
+    cy, cx = (torch.rand(n, generator=g) * h).to(device), (torch.rand(n, generator=g) * w).to(device)
+    r = torch.exp(torch.rand(n, generator=g) * 3.0).to(device) * min(h, w) / 60
+    ry, rx = r * (0.6 + torch.rand(n, generator=g).to(device)), r * (0.6 + torch.rand(n, generator=g).to(device))
+    return ((yy[None] - cy[:, None, None]) / ry[:, None, None]) ** 2 + ((xx[None] - cx[:, None, None]) / rx[:, None, None]) ** 2 < 1
+
+
+def bench_preprocess(a):
+    """Seconds per image of SAM automatic masks + CLIP features on real photographs (random weights).
+
+    Stage 1 (SAM) runs the real generator with the paper's settings on every photograph: image
+    encoder on the image and its 4 crops, decoder on all 5 x 32 x 32 prompts, every per-candidate
+    filter. Random weights let (almost) no candidate through, so stage 2 (mask NMS, id map, CLIP
+    crops + context pooling) runs on ``--masks`` fixed SAM-like masks per image.
+    """
+    import numpy as np
+    from PIL import Image
+
+    from oig_nerfstudio.data import preprocess as P
+    from oig_nerfstudio.data.clip_features import context_features, local_features
+    from oig_nerfstudio.data.mask_nms import mask_nms
+    from oig_nerfstudio.data.sam_masks import masks_to_id_map
+
+    dev = "cuda" if torch.cuda.is_available() else "cpu"
+    paths = sorted(Path(a.images).glob("*.jpg"))[: a.num]
+    images = [P.downscale_image(np.asarray(Image.open(p).convert("RGB")), 1080) for p in paths]
+    cfg = P.PreprocessConfig(random_weights=True, sam_model_type="vit_h")
+    t0 = time.perf_counter()
+    models = P.load_models(cfg, dev)
+    sync()
+    result = {"images": len(images), "preprocess_size": list(images[0].shape[:2]), "model_load_s": time.perf_counter() - t0,
+              "sam": "vit_h random weights", "clip": f"{cfg.clip_model} random weights", "fixed_masks": a.masks}
+    sam_t, rest_t, survivors = [], [], []
+    for i, img in enumerate(images):
+        sync()
+        t = time.perf_counter()
+        out = models.sam.masks_for_level(img, "whole")
+        sync()
+        sam_t.append(time.perf_counter() - t)
+        survivors.append(len(out))
+        h, w = img.shape[:2]
+        masks = _fixed_masks(h, w, a.masks, dev, seed=i)
+        scores = torch.rand(a.masks, device=dev) * 0.3 + 0.7
+        sync()
+        t = time.perf_counter()
+        keep = mask_nms(masks, scores)
+        m = masks[keep]
+        id_map = masks_to_id_map(m)
+        loc = local_features(img, m, models.clip, batch_size=cfg.clip_batch_size)
+        ctx = context_features(img, id_map, models.clip, num_masks=m.shape[0])
+        sync()
+        rest_t.append(time.perf_counter() - t)
+    # the first image pays cuDNN / allocator warm-up: report the median of the others
+    s = sam_t[1:] or sam_t
+    r = rest_t[1:] or rest_t
+    result.update({
+        "sam_s_per_image": statistics.median(s), "nms_idmap_clip_s_per_image": statistics.median(r),
+        "total_s_per_image": statistics.median(s) + statistics.median(r), "masks_after_nms_example": int(keep.numel()),
+        "sam_survivors_random_weights": survivors, "first_image_s": sam_t[0] + rest_t[0]})
+    save(a.out, "preprocess", result)
+
+
+def _load(config):
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    _, pipe, _, _ = eval_setup(Path(config), test_mode="val")
+    return pipe
+
+
+def bench_association(a):
+    from oig_nerfstudio.model import association as A
+
+    pipe = _load(a.config)
+    model, dm = pipe.model, pipe.datamanager
+    t0 = time.perf_counter()
+    inputs = A.build_inputs(model, dm)
+    sync()
+    t_inputs = time.perf_counter() - t0
+    fast = A.associate_fast(model.backend, inputs, batch_pixels=model.config.association_batch_pixels)
+    fast = A.associate_fast(model.backend, inputs, batch_pixels=model.config.association_batch_pixels)  # warm
+    # reference on a subset of leaves, extrapolated to all (it makes one call per leaf and view)
+    sub = A.AssociationInputs(**{**vars(inputs)})
+    keep = inputs.leaf_ids < a.reference_leaves
+    sub.leaf_ids = torch.where(keep, inputs.leaf_ids, torch.full_like(inputs.leaf_ids, 10**9))
+    sub.num_leaves = a.reference_leaves
+    ref = A.associate_reference(model.backend, sub)
+    fsel = fast.leaf_index < a.reference_leaves
+    same = (torch.equal(fast.leaf_index[fsel], ref.leaf_index) and torch.equal(fast.view_index[fsel], ref.view_index)
+            and torch.equal(fast.mask_index[fsel], ref.mask_index))
+    per_leaf = ref.seconds / a.reference_leaves
+    V = inputs.viewmats.shape[0]
+    save(a.out, "association", {
+        "leaves": inputs.num_leaves, "views": V, "gaussians": int(inputs.means.shape[0]),
+        "resolution": [inputs.height, inputs.width], "inputs_s": t_inputs,
+        "fast_s": fast.seconds, "fast_calls": fast.num_calls, "fast_pairs": fast.num_pairs_rendered,
+        "reference_s_measured": ref.seconds, "reference_leaves_measured": a.reference_leaves,
+        "reference_s_extrapolated": per_leaf * inputs.num_leaves, "reference_calls": inputs.num_leaves * V,
+        "speedup": per_leaf * inputs.num_leaves / fast.seconds, "same_matches_on_subset": bool(same),
+        "matches": int(fast.leaf_index.numel())})
+
+
+def bench_viewer(a):
+    from oig_nerfstudio.query.session import QuerySession
+
+    pipe = _load(a.config)
+    model, dm = pipe.model, pipe.datamanager
+    model.eval()
+    cam = dm.train_dataset.cameras[0:1].to(model.device)
+    t_plain = timeit(lambda: model.get_outputs_for_camera(cam), repeat=10, warmup=2)
+    session = QuerySession.for_model(model, data_dir=Path(dm.config.dataparser.data))
+    t_q = timeit(lambda: session.set_query(a.text), repeat=10, warmup=2)
+    t_active = timeit(lambda: model.get_outputs_for_camera(cam), repeat=10, warmup=2)
+    save(a.out, "viewer", {"resolution": [int(cam.height), int(cam.width)], "gaussians": int(model.num_points),
+                           "frame_ms_no_query": 1000 * t_plain, "frame_ms_query_active": 1000 * t_active,
+                           "set_query_ms_including_text_lookup": 1000 * t_q})
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    for name in ("kmeans", "query", "nms", "preprocess", "association", "viewer"):
+        p = sub.add_parser(name)
+        p.add_argument("--out", type=Path, required=True)
+        if name == "kmeans":
+            p.add_argument("--points", type=int, default=1_000_000)
+        if name == "query":
+            p.add_argument("--leaves", type=int, default=600)
+            p.add_argument("--gaussians", type=int, default=1_000_000)
+            p.add_argument("--dim", type=int, default=640)
+        if name == "nms":
+            p.add_argument("--masks", type=int, default=200)
+            p.add_argument("--height", type=int, default=1080)
+            p.add_argument("--width", type=int, default=607)
+        if name == "preprocess":
+            p.add_argument("--images", type=Path, required=True)
+            p.add_argument("--num", type=int, default=8)
+            p.add_argument("--masks", type=int, default=100)
+        if name in ("association", "viewer"):
+            p.add_argument("--config", type=Path, required=True)
+        if name == "association":
+            p.add_argument("--reference-leaves", type=int, default=16)
+        if name == "viewer":
+            p.add_argument("--text", default="red ball")
+    a = ap.parse_args()
+    globals()[f"bench_{a.cmd}"](a)
+
+
+if __name__ == "__main__":
+    main()
