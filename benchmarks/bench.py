@@ -211,6 +211,82 @@ def bench_association(a):
         "matches": int(fast.leaf_index.numel())})
 
 
+def bench_association_gt(a):
+    """Association fast path vs the per-leaf reference at realistic scale, from a SYNTHETIC scene's ground
+    truth (no training needed): Gaussians are the seed points, leaves are k-means pieces of the GT
+    instances (about ``--leaves`` in all), masks are the GT instance masks, features per instance."""
+    import numpy as np
+
+    from oig_nerfstudio.data.dataparser import OIGDataParserConfig, read_ply_points
+    from oig_nerfstudio.model import association as A
+    from oig_nerfstudio.model.kmeans import segmented_kmeans
+    from oig_nerfstudio.model.openinsgaussian import get_viewmat
+
+    dev = "cuda" if torch.cuda.is_available() else "cpu"
+    scene = Path(a.scene)
+    outs = OIGDataParserConfig(data=scene, eval_mode="all").setup().get_dataparser_outputs("train")
+    xyz, _ = read_ply_points(scene / "points3D.ply")
+    labels = torch.from_numpy(np.load(scene / "points3D_labels.npy")).long().to(dev)
+    T, sc = outs.dataparser_transform, outs.dataparser_scale
+    pts = torch.from_numpy(xyz)
+    means = ((torch.cat([pts, torch.ones_like(pts[:, :1])], 1) @ T.T) * sc).to(dev)
+    N = means.shape[0]
+    K = int(labels.max()) + 1
+    counts = torch.bincount(labels, minlength=K)
+    k_per = torch.clamp((counts.float() / N * a.leaves).round().long(), 1, 64)
+    res = segmented_kmeans(means, labels, k_per, int(k_per.max()), iters=5, seed=0)
+    pair = labels * int(k_per.max()) + res.labels
+    _, leaf_ids = torch.unique(pair, return_inverse=True)
+    L = int(leaf_ids.max()) + 1
+    g = torch.Generator(device=dev).manual_seed(0)
+    inst_feat = torch.rand(K, 6, device=dev, generator=g)
+    leaf_inst = torch.zeros(L, dtype=torch.long, device=dev).scatter_(0, leaf_ids, labels)
+    leaf_feat = (inst_feat[leaf_inst] + 0.02 * torch.randn(L, 6, device=dev, generator=g)).clamp(0, 1)
+    d = a.downscale
+    cams = outs.cameras.to(dev)
+    V = len(cams)
+    W, H = int(cams.width[0]) // d, int(cams.height[0]) // d
+    Ks = cams.get_intrinsics_matrices().to(dev)
+    Ks[:, :2] /= d
+    z = np.load(scene / "gt_masks.npz")
+    gt = {Path(str(n)).stem: i for i, n in enumerate(z["names"])}
+    maps = []
+    for p in outs.image_filenames:
+        m = torch.from_numpy(z["masks"][gt[Path(p).stem]].astype(np.int64))[d // 2 :: d, d // 2 :: d][:H, :W]
+        m[m == 255] = -1
+        maps.append(m)
+    mask_maps = torch.stack(maps).to(dev)
+    M = K
+    flat = (torch.arange(V, device=dev)[:, None, None] * M + mask_maps.clamp_min(0))[mask_maps >= 0]
+    areas = torch.bincount(flat, minlength=V * M).reshape(V, M)
+    inputs = A.AssociationInputs(
+        means=means, quats=torch.tensor([[1.0, 0, 0, 0]], device=dev).expand(N, 4).contiguous(),
+        scales=torch.full((N, 3), a.scale, device=dev), opacities=torch.full((N,), 0.9, device=dev),
+        leaf_ids=leaf_ids, leaf_features=leaf_feat[leaf_ids], viewmats=get_viewmat(cams.camera_to_worlds), Ks=Ks,
+        sizes=torch.tensor([[W, H]] * V, device=dev), mask_maps=mask_maps, mask_areas=areas,
+        mask_features=inst_feat[None].expand(V, M, 6).contiguous(), num_leaves=L, silhouette_threshold=0.5,
+        score_threshold=0.2)
+    backend = "gsplat" if dev == "cuda" else "torch"
+    A.associate_fast(backend, inputs, batch_pixels=a.batch_pixels)  # warm-up
+    fast = A.associate_fast(backend, inputs, batch_pixels=a.batch_pixels)
+    sub = A.AssociationInputs(**{**vars(inputs)})
+    sub.leaf_ids = torch.where(leaf_ids < a.reference_leaves, leaf_ids, torch.full_like(leaf_ids, 10**9))
+    sub.num_leaves = a.reference_leaves
+    ref = A.associate_reference(backend, sub)
+    fsel = fast.leaf_index < a.reference_leaves
+    same = (torch.equal(fast.leaf_index[fsel], ref.leaf_index) and torch.equal(fast.view_index[fsel], ref.view_index)
+            and torch.equal(fast.mask_index[fsel], ref.mask_index))
+    correct = float((leaf_inst[fast.leaf_index] == fast.mask_index).float().mean()) if fast.leaf_index.numel() else 0.0
+    per_leaf = ref.seconds / a.reference_leaves
+    save(a.out, "association_gt", {
+        "scene": "synthetic (oig-synthetic), GT leaves", "leaves": L, "views": V, "gaussians": N,
+        "resolution": [H, W], "fast_s": fast.seconds, "fast_calls": fast.num_calls,
+        "fast_pairs_rendered": fast.num_pairs_rendered, "reference_leaves_measured": a.reference_leaves,
+        "reference_s_measured": ref.seconds, "reference_s_extrapolated": per_leaf * L, "reference_calls": L * V,
+        "speedup": per_leaf * L / fast.seconds, "same_matches_on_subset": bool(same),
+        "matches": int(fast.leaf_index.numel()), "matches_to_own_instance": correct})
+
+
 def bench_viewer(a):
     from oig_nerfstudio.query.session import QuerySession
 
@@ -230,7 +306,7 @@ def bench_viewer(a):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name in ("kmeans", "query", "nms", "preprocess", "association", "viewer"):
+    for name in ("kmeans", "query", "nms", "preprocess", "association", "association_gt", "viewer"):
         p = sub.add_parser(name)
         p.add_argument("--out", type=Path, required=True)
         if name == "kmeans":
@@ -253,6 +329,13 @@ def main():
             p.add_argument("--reference-leaves", type=int, default=16)
         if name == "viewer":
             p.add_argument("--text", default="red ball")
+        if name == "association_gt":
+            p.add_argument("--scene", type=Path, required=True)
+            p.add_argument("--leaves", type=int, default=600)
+            p.add_argument("--downscale", type=int, default=2)
+            p.add_argument("--scale", type=float, default=0.01)
+            p.add_argument("--batch-pixels", type=int, default=1 << 25)
+            p.add_argument("--reference-leaves", type=int, default=12)
     a = ap.parse_args()
     globals()[f"bench_{a.cmd}"](a)
 

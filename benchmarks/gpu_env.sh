@@ -11,6 +11,7 @@ export PYTHONPATH=/tmp/site
 export PATH=/tmp/site/bin:$PATH
 ext=$(python3 -c "import torch.utils.cpp_extension as c; print(c._get_build_directory('gsplat_cuda', False))" 2>/dev/null || true)
 if [ -n "$ext" ] && [ -f .gsplat_build/gsplat_build.tgz ]; then
-  mkdir -p "$ext" && tar -xzf .gsplat_build/gsplat_build.tgz -C "$ext" && echo "restored gsplat build into $ext"
+  mkdir -p "$ext" && tar -xzf .gsplat_build/gsplat_build.tgz -C "$ext" && find "$ext" -type f -exec touch {} + && echo "restored gsplat build into $ext"
+  # (outputs touched after the sources were installed, so ninja sees nothing to rebuild)
 fi
 set +e

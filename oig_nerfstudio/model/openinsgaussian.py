@@ -248,6 +248,9 @@ class OpenInsGaussianModel(SplatfactoModel):
         self._last_fit_step: Dict[str, int] = {}
         self.query_state = None  # set by oig_nerfstudio.query when a text query is active
         self._final_step: Optional[int] = None
+        from oig_nerfstudio.query.viewer import QueryControls
+
+        self.query_controls = QueryControls(self)  # viewer text box, threshold, status (no parameters)
         self.stage_stats: Dict[str, Dict[str, float]] = {}
         self._step_start: Optional[float] = None
         self._stats_stage: Optional[str] = None

@@ -43,7 +43,7 @@ def synthetic_args(data: Path, output: Path, **schedule) -> List[str]:
         "--steps-per-eval-image", "100000",
         "--steps-per-save", "100000",
         "--pipeline.model.background-color", "white",
-        "--pipeline.model.coarse-clusters", "8",
+        "--pipeline.model.coarse-clusters", "16",
         "--pipeline.model.fine-clusters", "3",
         "--pipeline.model.min-views", "2",
         "--pipeline.model.association-downscale", "1",

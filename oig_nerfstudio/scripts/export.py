@@ -1,0 +1,126 @@
+"""``oig-export``: a trained scene as a 3DGS ``.ply`` with its instances, plus the leaf language embeddings.
+
+    oig-export --load-config .../config.yml --output scene.ply
+    oig-export --load-config ... --output teapot.ply --query teapot          # only the selection
+    oig-export --load-config ... --output labelled.ply --label-text chair --label-text table
+
+The ``.ply`` holds the standard 3DGS attributes (common Gaussian viewers read it; positions in the
+data's original world frame) plus, per Gaussian, ``ins_feat_0..5`` (the rendered instance feature),
+``coarse_id``, ``leaf_id`` and, with ``--label-text``, ``label`` (index of the best text) and
+``label_score``. Beside it, ``<output>.leaves.npz`` holds the leaf embeddings, their view counts,
+validity, codebook centres and the texts used for labels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Optional
+
+import tyro
+
+
+@dataclass
+class ExportCommand:
+    """Export a trained openinsgaussian run as a 3DGS .ply with instance attributes."""
+
+    load_config: Path
+    """config.yml of the trained run."""
+    output: Path = Path("openinsgaussian.ply")
+    """The .ply to write (the leaf embeddings go to <output>.leaves.npz)."""
+    query: Optional[str] = None
+    """Only export the Gaussians selected by this text."""
+    label_text: List[str] = field(default_factory=list)
+    """Label every Gaussian with the best of these texts (repeat the flag)."""
+    text_embeddings: Optional[Path] = None
+    """JSON table text -> embedding (default: the scene's text_embeddings.json, else the CLIP text tower)."""
+    world_frame: bool = True
+    """Write positions in the data's original frame (undo nerfstudio's dataparser transform); False keeps the training frame."""
+
+
+def export_ply(model, path: Path, selection=None, labels=None, label_scores=None, world_frame: bool = True,
+               transform=None, scale: Optional[float] = None) -> int:
+    """Write the model's Gaussians (optionally a selection) with instance attributes; returns the count."""
+    import numpy as np
+    import torch
+
+    from oig_nerfstudio.model.gaussian_io import GAUSSIAN_KEYS, untransform_gaussians, write_3dgs_ply
+
+    p = {k: model.gauss_params[k].detach().cpu() for k in GAUSSIAN_KEYS}
+    if world_frame:
+        if transform is None:
+            dm = model.datamanager
+            outs = dm.train_dataparser_outputs
+            transform, scale = outs.dataparser_transform, outs.dataparser_scale
+        p = untransform_gaussians(p, transform, float(scale))
+    extra = {"ins_feat": model.rendered_instance_features().detach().cpu()}
+    book = model.codebook
+    if book is not None:
+        extra["coarse_id"] = book.coarse_ids.cpu().to(torch.int32)
+        if book.has_fine:
+            extra["leaf_id"] = book.leaf_ids.cpu().to(torch.int32)
+    if labels is not None:
+        extra["label"] = labels.cpu().to(torch.int32)
+        extra["label_score"] = label_scores.cpu().float()
+    if selection is not None:
+        sel = selection.cpu()
+        p = {k: v[sel] for k, v in p.items()}
+        extra = {k: v[sel] for k, v in extra.items()}
+    write_3dgs_ply(path, p, extra)
+    return int(p["means"].shape[0])
+
+
+def save_leaves(model, path: Path, texts: Optional[List[str]] = None) -> None:
+    """The leaf language embeddings and codebook next to an exported .ply (npz)."""
+    import numpy as np
+
+    book = model.codebook
+    data = {}
+    if model.leaf_embeddings is not None:
+        data.update(embeddings=model.leaf_embeddings.cpu().numpy(), num_views=model.leaf_num_views.cpu().numpy(),
+                    valid=model.leaf_valid.cpu().numpy())
+    if book is not None and book.has_fine:
+        data.update(leaf_centers=book.leaf_centers.cpu().numpy(), leaf_to_coarse=book.leaf_to_coarse.cpu().numpy())
+    if texts:
+        data["label_texts"] = np.array(texts)
+    np.savez(path, **data)
+
+
+def run(cmd: ExportCommand) -> Path:
+    from nerfstudio.utils.eval_utils import eval_setup
+    from nerfstudio.utils.rich_utils import CONSOLE
+
+    from oig_nerfstudio.query.field import QueryError
+    from oig_nerfstudio.query.session import QuerySession
+
+    if not cmd.load_config.exists():
+        raise SystemExit(f"{cmd.load_config} does not exist: pass the config.yml of a trained run")
+    _, pipeline, _, _ = eval_setup(cmd.load_config, test_mode="test")
+    model = pipeline.model
+    selection = labels = scores = None
+    try:
+        if cmd.query is not None or cmd.label_text:
+            session = QuerySession.for_model(model, table=cmd.text_embeddings)
+            if cmd.query is not None:
+                res = session.query(cmd.query)
+                selection = res.selected
+                CONSOLE.print(f"{cmd.query!r}: leaf {res.best_leaf} (score {res.best_score:.3f}), "
+                              f"{int(selection.sum())} Gaussians")
+            if cmd.label_text:
+                s = session.label_points(cmd.label_text)
+                scores, labels = s.max(dim=1)
+    except QueryError as err:
+        raise SystemExit(f"cannot export by text: {err}") from err
+    n = export_ply(model, cmd.output, selection, labels, scores, world_frame=cmd.world_frame)
+    leaves = cmd.output.with_suffix(".leaves.npz")
+    save_leaves(model, leaves, cmd.label_text or None)
+    CONSOLE.print(f"wrote {n} Gaussians to {cmd.output} and the leaf embeddings to {leaves}")
+    return cmd.output
+
+
+def main() -> None:
+    run(tyro.cli(ExportCommand))
+
+
+if __name__ == "__main__":
+    main()
