@@ -193,15 +193,26 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
     # sources
     # ------------------------------------------------------------------------------------------
     def _load_langsplat(self, data: Path, names: List[str], sizes: List[Tuple[int, int]]):
+        """LangSplat layout; when ``<stem>_local.npy`` and ``<stem>_context.npy`` lie beside ``_f.npy``
+        (this project's extension of the layout: the two features before fusion, row-aligned with
+        ``_f``), they are used instead and fused with ``fusion_alpha``."""
         from oig_nerfstudio.data.langsplat_io import read_langsplat
 
         folder = data / self.config.language_features_dir
         level = self.config.mask_level
-        maps, feats = [], []
+        split = all((folder / f"{n}_local.npy").exists() and (folder / f"{n}_context.npy").exists() for n in names)
+        maps, feats, local, context = [], [], [], []
         for i, (name, size) in enumerate(zip(names, sizes)):
             m, f = read_langsplat(folder, name, level)
             maps.append(self._to_training_frame(np.asarray(m), i, size))
-            feats.append(torch.as_tensor(f).float())
+            if split:
+                local.append(torch.as_tensor(read_langsplat(folder, name, level, "local")[1]).float())
+                context.append(torch.as_tensor(read_langsplat(folder, name, level, "context")[1]).float())
+            else:
+                feats.append(torch.as_tensor(f).float())
+        if split:
+            CONSOLE.log(f"LangSplat layout with separate local / context features: fused with alpha {self.config.fusion_alpha}")
+            return maps, local, context, None
         if self.config.fusion_alpha != 0.2:
             CONSOLE.log("[yellow]fusion_alpha is ignored for LangSplat features: they come fused")
         return maps, None, None, feats

@@ -23,19 +23,23 @@ from oig_nerfstudio.data.sam_masks import LANGSPLAT_LEVELS, level_key
 PathLike = Union[str, Path]
 
 
-def langsplat_paths(folder: PathLike, stem: str) -> Tuple[Path, Path]:
-    """(``<stem>_s.npy``, ``<stem>_f.npy``) inside ``folder``."""
+def langsplat_paths(folder: PathLike, stem: str, feature_suffix: str = "f") -> Tuple[Path, Path]:
+    """(``<stem>_s.npy``, ``<stem>_<feature_suffix>.npy``) inside ``folder``."""
     folder = Path(folder)
-    return folder / f"{stem}_s.npy", folder / f"{stem}_f.npy"
+    return folder / f"{stem}_s.npy", folder / f"{stem}_{feature_suffix}.npy"
 
 
-def read_langsplat(folder: PathLike, stem: str, level: str = "whole") -> Tuple[np.ndarray, np.ndarray]:
+def read_langsplat(
+    folder: PathLike, stem: str, level: str = "whole", feature_suffix: str = "f"
+) -> Tuple[np.ndarray, np.ndarray]:
     """One level of one image from LangSplat's layout, with ids re-numbered from 0.
 
     Args:
         folder: the ``language_features`` folder.
         stem: image file name without extension (``frame_00001`` for ``frame_00001.jpg``).
         level: ``whole``/``part``/``subpart``/``all`` or LangSplat's ``l``/``m``/``s``/``default``.
+        feature_suffix: which row-aligned feature file to read: ``f`` (LangSplat's) or, in this
+            project's extension of the layout, ``local`` / ``context`` (the two features before fusion).
 
     Returns:
         (mask map [H, W] int32 with ids 0..n-1 and -1 = none, features [n, D] float32). Row i of
@@ -47,7 +51,7 @@ def read_langsplat(folder: PathLike, stem: str, level: str = "whole") -> Tuple[n
         ValueError: shapes that do not fit the layout, non-integer or out-of-range ids.
     """
     row_index = LANGSPLAT_LEVELS.index(level_key(level))
-    seg_path, feat_path = langsplat_paths(folder, stem)
+    seg_path, feat_path = langsplat_paths(folder, stem, feature_suffix)
     for path in (seg_path, feat_path):
         if not path.is_file():
             raise FileNotFoundError(

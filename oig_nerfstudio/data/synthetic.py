@@ -31,6 +31,10 @@ Output layout (``<output>/``)::
     language_features/frame_00000_s.npy  int16 [4, H, W] LangSplat levels (default, s, m, l); -1 = no mask;
                                   ids are global rows of _f.npy (level s ids start after default's, ...)
     language_features/frame_00000_f.npy  float32 [total masks, D] unit stand-in embeddings
+    language_features/frame_00000_local.npy / _context.npy  the same rows before fusion (this
+                                  project's extension of the layout): local = _f (class + noise, the
+                                  corrupted rows included), context = never corrupted but blended
+                                  with the view's other classes (``context_mix``)
     language_features/corrupted.json     which rows got a wrong class's vector
     text_embeddings.json          {class name: clean unit vector}, "floor" included
     scene.json                    the config, "synthetic": true and the stand-in-embedding note
@@ -109,6 +113,8 @@ class SyntheticSceneConfig:
     """Expected norm of the Gaussian noise added to a mask's unit class vector (per-component std = noise / sqrt(D))."""
     corrupt_fraction: float = 0.0
     """Share of all (view, mask) rows whose embedding is a wrong class's vector (listed in corrupted.json)."""
+    context_mix: float = 0.35
+    """Share of the view's other classes blended into the stand-in context features (_context.npy)."""
     label_every: int = 4
     """Write LeRF-OVS polygon labels for every n-th frame (frames 0, n, 2n, ...)."""
     min_label_area: int = 10
@@ -150,6 +156,8 @@ class SyntheticSceneConfig:
             problems.append(f"embedding_noise={self.embedding_noise}: must be a finite number >= 0.")
         if not 0.0 <= self.corrupt_fraction <= 1.0:
             problems.append(f"corrupt_fraction={self.corrupt_fraction}: must lie in [0, 1].")
+        if not 0.0 <= self.context_mix < 1.0:
+            problems.append(f"context_mix={self.context_mix}: must lie in [0, 1).")
         if self.cpu_threads < 0:
             problems.append(f"cpu_threads={self.cpu_threads}: use 0 (torch default) or a positive count.")
         if self.min_label_area < 1:
@@ -383,6 +391,27 @@ def stand_in_embeddings(
     return feats.astype(np.float32), corrupted, assigned
 
 
+def stand_in_context(
+    row_classes: np.ndarray, row_meta, vectors: np.ndarray, noise: float, mix: float, seed: int
+) -> np.ndarray:
+    """Stand-in *context* features: never corrupted, but blended with the view's other classes.
+
+    Row r of view v: normalize((1 - mix) * e_class + mix * mean of the classes in v + noise / 2).
+    This imitates, crudely, what the paper attributes to context-aware features (robust to a bad
+    crop, but carrying the surroundings); it is a stand-in, not a CLIP feature.
+    """
+    rng = np.random.default_rng([seed, 7])
+    dim = vectors.shape[1]
+    view_mean = []
+    for rows in row_meta:
+        classes = sorted({inst for _, inst, _ in rows})
+        m = vectors[classes].mean(0) if classes else np.zeros(dim)
+        view_mean += [m] * len(rows)
+    ctx = (1 - mix) * vectors[row_classes] + mix * np.asarray(view_mean).reshape(-1, dim)
+    ctx = ctx + 0.5 * noise / math.sqrt(dim) * rng.standard_normal(ctx.shape)
+    return (ctx / np.linalg.norm(ctx, axis=1, keepdims=True)).astype(np.float32)
+
+
 # ----------------------------------------------------------------------------------------------
 # Generator
 # ----------------------------------------------------------------------------------------------
@@ -542,8 +571,13 @@ def _write_language_features(
         row_classes, vectors, config.embedding_noise, config.corrupt_fraction, config.seed
     )
     starts = np.concatenate([[0], np.cumsum([len(r) for r in row_meta])]).astype(np.int64)
+    context = stand_in_context(row_classes, row_meta, vectors, config.embedding_noise, config.context_mix, config.seed)
     for i, stem in enumerate(stems):
-        np.save(out / "language_features" / f"{stem}_f.npy", feats[starts[i] : starts[i + 1]])
+        rows = slice(starts[i], starts[i + 1])
+        np.save(out / "language_features" / f"{stem}_f.npy", feats[rows])
+        # this project's extension of the layout: the two features before fusion (stand-ins)
+        np.save(out / "language_features" / f"{stem}_local.npy", feats[rows])
+        np.save(out / "language_features" / f"{stem}_context.npy", context[rows])
     view_of_row = np.searchsorted(starts, corrupted, side="right") - 1
     entries = []
     for g, v in zip(corrupted.tolist(), view_of_row.tolist()):

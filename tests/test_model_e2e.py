@@ -1,0 +1,105 @@
+"""End-to-end behaviour of a short ns-train run on a SYNTHETIC scene (CPU, reference rasterizer).
+
+The scene has known ground truth and stand-in embeddings (one vector per class plus noise), so these
+tests check that every stage does its job; the figures are not results on real data.
+Floors (measured on the tiny scene at the time of writing): leaf purity ~0.95, object coverage
+~0.7, held-out PSNR ~19 dB against ~13 dB untrained, every object query selects its object.
+"""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from oig_nerfstudio.eval.synthetic_gt import cluster_quality, gaussian_labels, instance_names
+
+
+@pytest.fixture(scope="module")
+def labels(trained_pipeline, tiny_scene):
+    m, dm = trained_pipeline.model, trained_pipeline.datamanager
+    out = dm.train_dataparser_outputs
+    return gaussian_labels(m.means.detach(), tiny_scene, out.dataparser_transform, out.dataparser_scale)
+
+
+def _eval_psnr(pipeline):
+    model = pipeline.model
+    model.eval()
+    vals = []
+    for cam, batch in pipeline.datamanager.fixed_indices_eval_dataloader:
+        with torch.no_grad():
+            out = model.get_outputs_for_camera(cam)
+        vals.append(model.get_image_metrics_and_images(out, batch)[0]["psnr"])
+    return float(np.mean(vals))
+
+
+def test_rgb_training_learns(trained_run, trained_pipeline):
+    """Held-out PSNR clearly above the untrained model's (same config, step 0)."""
+    from nerfstudio.configs.base_config import InstantiateConfig  # noqa: F401
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    trained = _eval_psnr(trained_pipeline)
+    config, fresh, _, _ = eval_setup(trained_run, test_mode="test")
+    # rebuild the pipeline without loading the checkpoint: the untrained Gaussians of the same run
+    untrained_pipe = config.pipeline.setup(device="cpu", test_mode="test")
+    untrained = _eval_psnr(untrained_pipe)
+    assert trained > untrained + 3.0, (trained, untrained)
+
+
+def test_leaves_are_pure_and_cover_instances(trained_pipeline, labels):
+    book = trained_pipeline.model.codebook
+    q = cluster_quality(book.leaf_ids, labels)
+    objects = [c for k, c in q.per_instance_coverage.items() if k != 0]  # the floor spans many leaves
+    assert q.purity >= 0.85, q
+    assert np.mean(objects) >= 0.5, q
+
+
+def test_every_object_query_selects_its_object(trained_pipeline, tiny_scene, labels):
+    from oig_nerfstudio.query.session import QuerySession
+
+    session = QuerySession.for_model(trained_pipeline.model)
+    for inst, name in instance_names(tiny_scene).items():
+        if inst == 0:
+            continue
+        res = session.query(name)
+        got = labels[res.selected.to(labels.device)]
+        assert got.numel() > 0, name
+        share = float((got == inst).float().mean())
+        assert share >= 0.6, (name, share)
+
+
+def test_text_matching_nothing_still_answers(trained_pipeline, tiny_scene, tmp_path):
+    """A text far from every leaf: the best leaf comes back with a low score, no crash."""
+    from oig_nerfstudio.query.session import QuerySession
+
+    table = json.loads((tiny_scene / "text_embeddings.json").read_text())
+    dim = len(next(iter(table.values())))
+    v = np.random.default_rng(0).normal(size=dim)
+    table["xylophone"] = (v / np.linalg.norm(v)).tolist()
+    path = tmp_path / "table.json"
+    path.write_text(json.dumps(table))
+    session = QuerySession.for_model(trained_pipeline.model, table=path)
+    res = session.query("xylophone")
+    good = session.query(instance_names(tiny_scene)[1])
+    assert res.best_score < 0.5 < good.best_score
+
+
+def test_language_binding_is_in_the_checkpoint(trained_pipeline):
+    m = trained_pipeline.model
+    assert m.codebook is not None and m.codebook.has_fine
+    assert m.leaf_embeddings is not None and bool(m.leaf_valid.any())
+    assert m.language_info["aggregation"] == "attention"
+    assert set(m.stage_stats) == {"rgb", "instance", "coarse", "fine"}
+
+
+def test_point_labelling_gives_each_gaussian_a_text(trained_pipeline, tiny_scene, labels):
+    from oig_nerfstudio.query.session import QuerySession
+
+    names = instance_names(tiny_scene)
+    texts = [names[k] for k in sorted(names)]
+    scores = QuerySession.for_model(trained_pipeline.model).label_points(texts)
+    assert scores.shape == (trained_pipeline.model.num_points, len(texts))
+    pred = scores.argmax(1).cpu()
+    bound = trained_pipeline.model.leaf_valid[trained_pipeline.model.codebook.leaf_ids].cpu()
+    objects = bound & (labels.cpu() > 0)
+    assert float((pred[objects] == labels.cpu()[objects]).float().mean()) >= 0.7
