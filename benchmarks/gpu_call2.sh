@@ -10,7 +10,7 @@
 #  7. viewer frame time with a query; 8. stock splatfacto on the same scene
 set -o pipefail
 SECONDS=0
-budget() { local want=$1; local left=$(( 490 - SECONDS )); [ $left -lt $want ] && echo $left || echo $want; }
+budget() { local want=$1; local left=$(( 395 - SECONDS )); [ $left -lt $want ] && echo $left || echo $want; }
 step() { local t=$(budget $1); shift; if [ $t -lt 15 ]; then echo "SKIPPED (time): $*" | tee -a $OUT/skipped.txt; return 1; fi
          echo "== [$SECONDS s] $*"; timeout $t "$@"; }
 source benchmarks/gpu_env.sh
@@ -19,11 +19,11 @@ B="python3 benchmarks/bench.py"
 step 40 $B kmeans --out $OUT 2>&1 | tail -1
 step 30 $B query --out $OUT 2>&1 | tail -1
 step 60 $B nms --out $OUT --masks 200 2>&1 | tail -1
-step 100 $B preprocess --out $OUT --images .fox/images --num 6 --masks 100 2>&1 | tail -1
+step 100 $B preprocess --out $OUT --images .fox/images --num 4 --masks 100 2>&1 | tail -1
 t0=$SECONDS
-step 110 ns-train openinsgaussian --data .fox --output-dir /tmp/fox --vis tensorboard --max-num-iterations 5000 \
+step 110 ns-train openinsgaussian --data .fox --output-dir /tmp/fox --vis tensorboard --max-num-iterations 4000 \
   --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.datamanager.mask-source none \
-  --pipeline.model.rgb-end-step 5000 --optimizers.means.scheduler.max-steps 5000 > /tmp/fox_train.log 2>&1
+  --pipeline.model.rgb-end-step 4000 --optimizers.means.scheduler.max-steps 4000 > /tmp/fox_train.log 2>&1
 echo "fox train exit $? in $(( SECONDS - t0 )) s" | tee $OUT/fox.txt; grep -E "train_iteration" /tmp/fox_train.log >> $OUT/fox.txt
 cfg=$(ls /tmp/fox/.fox/openinsgaussian/*/config.yml 2>/dev/null | head -1)
 [ -n "$cfg" ] && step 40 ns-eval --load-config $cfg --output-path $OUT/fox_eval.json > /tmp/fox_eval.log 2>&1

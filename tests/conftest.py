@@ -49,3 +49,9 @@ def trained_pipeline(trained_run):
 
     _, pipeline, _, step = eval_setup(trained_run, test_mode="val")
     return pipeline
+
+
+@pytest.fixture
+def cli():
+    """Run a console command of this environment: cli(["ns-train", ...], check=False)."""
+    return run_cli

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from oig_nerfstudio.eval.synthetic_gt import cluster_quality, gaussian_labels, instance_names
+from oig_test_helpers import eval_psnr
 
 
 @pytest.fixture(scope="module")
@@ -22,27 +23,15 @@ def labels(trained_pipeline, tiny_scene):
     return gaussian_labels(m.means.detach(), tiny_scene, out.dataparser_transform, out.dataparser_scale)
 
 
-def _eval_psnr(pipeline):
-    model = pipeline.model
-    model.eval()
-    vals = []
-    for cam, batch in pipeline.datamanager.fixed_indices_eval_dataloader:
-        with torch.no_grad():
-            out = model.get_outputs_for_camera(cam)
-        vals.append(model.get_image_metrics_and_images(out, batch)[0]["psnr"])
-    return float(np.mean(vals))
-
-
 def test_rgb_training_learns(trained_run, trained_pipeline):
     """Held-out PSNR clearly above the untrained model's (same config, step 0)."""
-    from nerfstudio.configs.base_config import InstantiateConfig  # noqa: F401
     from nerfstudio.utils.eval_utils import eval_setup
 
-    trained = _eval_psnr(trained_pipeline)
+    trained = eval_psnr(trained_pipeline)
     config, fresh, _, _ = eval_setup(trained_run, test_mode="test")
     # rebuild the pipeline without loading the checkpoint: the untrained Gaussians of the same run
     untrained_pipe = config.pipeline.setup(device="cpu", test_mode="test")
-    untrained = _eval_psnr(untrained_pipe)
+    untrained = eval_psnr(untrained_pipe)
     assert trained > untrained + 3.0, (trained, untrained)
 
 

@@ -70,6 +70,9 @@ class OIGDataParser(Nerfstudio):
         else:
             outputs = self._nerfstudio_outputs(split)
         _check_images_exist(outputs.image_filenames, data)
+        # the model needs these to bring pretrained Gaussians (a 3DGS .ply in the data's frame) into this frame
+        outputs.metadata["dataparser_transform"] = outputs.dataparser_transform
+        outputs.metadata["dataparser_scale"] = float(outputs.dataparser_scale)
         return outputs
 
     def _detect_format(self, data: Path) -> str:

@@ -525,7 +525,9 @@ class OpenInsGaussianModel(SplatfactoModel):
                 out = self.render(camera, rgb=True, depth=self.config.output_depth_during_training,
                                   train_geometry=True, train_color=True, background=background)
                 self.info = out.pop("info")
-                self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
+                if self.config.densify and self.info["means2d"].requires_grad:
+                    self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step,
+                                                    self.info)
             elif stage == "instance":
                 out = self.render(camera, {"instance_feature": self.rendered_instance_features()}, background=background)
             else:
@@ -671,7 +673,7 @@ class OpenInsGaussianModel(SplatfactoModel):
         st["num_gaussians"] = int(self.num_points)
 
     def step_post_backward(self, step: int) -> None:
-        if self.stage_at(step) != "rgb" or not self.config.densify:
+        if self.stage_at(step) != "rgb" or not self.config.densify or not self.info["means2d"].requires_grad:
             return
         self.strategy.step_post_backward(
             params=self.gauss_params,

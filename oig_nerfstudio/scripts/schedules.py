@@ -33,10 +33,10 @@ def short_schedule(rgb: int = 200, instance: int = 120, coarse: int = 60, fine: 
     ]
 
 
-def synthetic_args(data: Path, output: Path, **schedule) -> List[str]:
-    """Arguments of a short ``ns-train openinsgaussian`` run on a synthetic scene."""
+def synthetic_args(data: Path, output: Path, method: str = "openinsgaussian", **schedule) -> List[str]:
+    """Arguments of a short ``ns-train <method>`` run on a synthetic scene."""
     return [
-        "openinsgaussian",
+        method,
         "--data", str(data),
         "--output-dir", str(output),
         "--vis", "tensorboard",

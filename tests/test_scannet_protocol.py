@@ -1,0 +1,60 @@
+"""openinsgaussian-scannet on a SYNTHETIC scene written in the COLMAP layout (images/ + sparse/0, as
+LeRF-OVS scenes come): Gaussian i stays initial point i, point-level metrics, ns-eval on the layout
+without conversion, and a run interrupted mid-schedule that resumes from its checkpoint."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+
+@pytest.mark.slow
+def test_scannet_protocol_resume_and_point_metrics(tmp_path, cli):
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from oig_nerfstudio.data.synthetic import SyntheticSceneConfig, make_synthetic_scene
+
+    tiny_scene = make_synthetic_scene(SyntheticSceneConfig(output=tmp_path / "scene", layout="colmap",
+                                                           image_format="jpg", progress=False))
+
+    from oig_nerfstudio.data.dataparser import read_ply_points
+    from oig_nerfstudio.scripts.schedules import short_schedule, synthetic_args
+
+    # (the tiny scene is 64x48 already: the protocol's half resolution is switched off here)
+    args = synthetic_args(tiny_scene, tmp_path / "runs", method="openinsgaussian-scannet") + [
+        "--pipeline.datamanager.camera-res-scale-factor", "1.0"]
+    total = int(args[args.index("--max-num-iterations") + 1])
+    coarse_end = int(args[args.index("--pipeline.model.coarse-end-step") + 1])
+    first = coarse_end - 20  # stop inside the coarse stage
+    a1 = list(args)
+    a1[a1.index("--max-num-iterations") + 1] = str(first)
+    cli(["ns-train", *a1])
+    run_dir = sorted((tmp_path / "runs").glob("**/config.yml"))[-1].parent
+    ckpts = sorted((run_dir / "nerfstudio_models").glob("*.ckpt"))
+    assert ckpts and ckpts[-1].name == f"step-{first - 1:09d}.ckpt"
+    # resume: nerfstudio continues from the checkpoint's step for the remaining iterations
+    a2 = list(args)
+    a2[a2.index("--max-num-iterations") + 1] = str(total - first)
+    proc = cli(["ns-train", *a2, "--load-dir", run_dir / "nerfstudio_models", "--timestamp", "resumed"])
+    assert "Language bound" in proc.stdout
+    config = sorted((tmp_path / "runs").glob("**/resumed/config.yml"))[-1]
+    stats = json.loads((config.parent / "stage_stats.json").read_text())["stages"]
+    assert set(stats) == {"coarse", "fine"}  # the resumed run did only what was left
+    assert stats["coarse"]["steps"] == 20
+
+    _, pipe, _, step = eval_setup(config, test_mode="test")
+    assert step == total - 1
+    model = pipe.model
+    xyz, _ = read_ply_points(tiny_scene / "points3D.ply")
+    assert model.num_points == xyz.shape[0]  # no densification, no pruning
+    out = pipe.datamanager.train_dataparser_outputs
+    torch.testing.assert_close(model.means.detach().cpu(), out.metadata["points3D_xyz"])  # frozen, same order
+    metrics = pipe.open_vocab_metrics()
+    print({k: v for k, v in metrics.items() if k.startswith("scannet")})
+    assert metrics["scannetscene_miou"] >= 0.5
+    assert metrics["scannetscene_macc"] >= 0.6
+    # ns-eval on the COLMAP layout: LeRF-OVS and ScanNet metrics in one JSON
+    cli(["ns-eval", "--load-config", config, "--output-path", tmp_path / "eval.json"])
+    results = json.loads((tmp_path / "eval.json").read_text())["results"]
+    assert results["lerf_ovs_num_queries"] > 0 and "scannetscene_miou" in results
