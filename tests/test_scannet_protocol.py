@@ -40,8 +40,11 @@ def test_scannet_protocol_resume_and_point_metrics(tmp_path, cli):
     assert "Language bound" in proc.stdout
     config = sorted((tmp_path / "runs").glob("**/resumed/config.yml"))[-1]
     stats = json.loads((config.parent / "stage_stats.json").read_text())["stages"]
-    assert set(stats) == {"coarse", "fine"}  # the resumed run did only what was left
-    assert stats["coarse"]["steps"] == 20
+    # stage statistics travel in the checkpoint: over both runs every stage has exactly its steps,
+    # so the resumed run did only what was left (20 coarse steps, then the fine stage)
+    ends = [int(args[args.index(f"--pipeline.model.{k}-end-step") + 1]) for k in ("rgb", "instance", "coarse", "fine")]
+    lengths = dict(zip(("rgb", "instance", "coarse", "fine"), [ends[0]] + [b - a for a, b in zip(ends, ends[1:])]))
+    assert {k: v["steps"] for k, v in stats.items()} == lengths
 
     _, pipe, _, step = eval_setup(config, test_mode="test")
     assert step == total - 1

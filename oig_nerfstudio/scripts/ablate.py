@@ -63,12 +63,25 @@ def run(cmd: AblateCommand) -> List[dict]:
             res = evaluate_lerf_ovs(pipeline, cfg)
             sc = evaluate_scannet(pipeline, cfg)
             row = {"alpha": alpha, "aggregation": agg, **{k: v for k, v in res.metrics.items() if k != "per_query"},
-                   **sc.metrics, "bound_leaves": int(model.leaf_valid.sum())}
+                   **sc.metrics, "bound_leaves": int(model.leaf_valid.sum()),
+                   "mean_best_cosine": _mean_best_cosine(model, res.metrics.get("per_query", []))}
             rows.append(row)
             CONSOLE.print(f"alpha {alpha} {agg:9s} " + ", ".join(
                 f"{k} {v:.3f}" for k, v in row.items() if isinstance(v, float) and k != "alpha"))
     _write(cmd.output, rows, cmd)
     return rows
+
+
+def _mean_best_cosine(model, per_query) -> float:
+    """Mean, over the evaluated categories, of the cosine between the text and its best leaf: how
+    cleanly the language is bound, even where the selection (and so the IoU) does not change."""
+    from oig_nerfstudio.query.session import QuerySession
+
+    texts = sorted({q["category"] for q in per_query})
+    if not texts:
+        return float("nan")
+    session = QuerySession.for_model(model)
+    return float(sum(session.query(t).best_score for t in texts) / len(texts))
 
 
 def _rebind(model, dm, assoc, aggregation: str) -> None:
@@ -87,7 +100,8 @@ def _rebind(model, dm, assoc, aggregation: str) -> None:
 def _write(stem: Path, rows: List[dict], cmd: AblateCommand) -> None:
     stem.parent.mkdir(parents=True, exist_ok=True)
     Path(f"{stem}.json").write_text(json.dumps({"config": str(cmd.load_config), "rows": rows}, indent=1))
-    keys = [k for k in ("lerf_ovs_miou", "lerf_ovs_macc@0.25", "lerf_ovs_macc@0.5") if any(k in r for r in rows)]
+    keys = [k for k in ("lerf_ovs_miou", "lerf_ovs_macc@0.25", "lerf_ovs_macc@0.5", "mean_best_cosine")
+            if any(k in r for r in rows)]
     keys += sorted({k for r in rows for k in r if k.startswith("scannet")})
     lines = [f"Ablation of `{cmd.load_config}` (language re-bound, no retraining)", "",
              "| alpha | aggregation | " + " | ".join(keys) + " |", "|---|---|" + "---|" * len(keys)]
@@ -95,7 +109,8 @@ def _write(stem: Path, rows: List[dict], cmd: AblateCommand) -> None:
         a = "fused" if r["alpha"] is None else f"{r['alpha']:.1f}"
         lines.append(f"| {a} | {r['aggregation']} | " + " | ".join(
             f"{100 * r[k]:.2f}" if isinstance(r.get(k), float) else "-" for k in keys) + " |")
-    lines += ["", "Figures in percent. alpha 0 = local (crop) features only, 1 = context features only."]
+    lines += ["", "Figures in percent. alpha 0 = local (crop) features only, 1 = context features only. "
+              "mean_best_cosine: mean cosine between each evaluated category's text and its best leaf."]
     Path(f"{stem}.md").write_text("\n".join(lines) + "\n")
 
 

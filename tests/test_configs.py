@@ -1,0 +1,85 @@
+"""Method registration and configuration: both methods listed by ns-train, one derived from the other,
+every new config field documented (its docstring becomes its --help), registration cheap."""
+
+import dataclasses
+import subprocess
+import sys
+
+import pytest
+
+
+def _new_fields(cls, base):
+    base_names = {f.name for f in dataclasses.fields(base)} if base else set()
+    return [f for f in dataclasses.fields(cls) if f.name not in base_names and not f.name.startswith("_")]
+
+
+CONFIGS = [
+    ("oig_nerfstudio.model.openinsgaussian", "OpenInsGaussianModelConfig", "nerfstudio.models.splatfacto", "SplatfactoModelConfig"),
+    ("oig_nerfstudio.data.datamanager", "OIGDataManagerConfig", "nerfstudio.data.datamanagers.full_images_datamanager", "FullImageDatamanagerConfig"),
+    ("oig_nerfstudio.data.dataparser", "OIGDataParserConfig", "nerfstudio.data.dataparsers.nerfstudio_dataparser", "NerfstudioDataParserConfig"),
+    ("oig_nerfstudio.pipeline", "OIGPipelineConfig", "nerfstudio.pipelines.base_pipeline", "VanillaPipelineConfig"),
+    ("oig_nerfstudio.eval.open_vocab", "OpenVocabEvalConfig", None, None),
+    ("oig_nerfstudio.data.preprocess", "PreprocessConfig", None, None),
+    ("oig_nerfstudio.data.sam_masks", "SamMaskConfig", None, None),
+    ("oig_nerfstudio.data.synthetic", "SyntheticSceneConfig", None, None),
+    ("oig_nerfstudio.scripts.query", "QueryCommand", None, None),
+    ("oig_nerfstudio.scripts.export", "ExportCommand", None, None),
+    ("oig_nerfstudio.scripts.ablate", "AblateCommand", None, None),
+    ("oig_nerfstudio.scripts.demo", "DemoCommand", None, None),
+]
+
+
+@pytest.mark.parametrize("module,name,base_module,base_name", CONFIGS)
+def test_every_new_config_field_has_a_docstring(module, name, base_module, base_name):
+    import importlib
+
+    from tyro._docstrings import get_field_docstring
+
+    cls = getattr(importlib.import_module(module), name)
+    base = getattr(importlib.import_module(base_module), base_name) if base_module else None
+    missing = [f.name for f in _new_fields(cls, base) if not (get_field_docstring(cls, f.name, ()) or "").strip()]
+    assert not missing, f"{name}: fields without a docstring: {missing}"
+
+
+def test_both_methods_are_registered_and_scannet_is_derived():
+    from nerfstudio.plugins.registry import discover_methods
+
+    methods, _ = discover_methods()
+    assert {"openinsgaussian", "openinsgaussian-scannet"} <= set(methods)
+    lerf, scannet = methods["openinsgaussian"], methods["openinsgaussian-scannet"]
+    ml, ms = lerf.pipeline.model, scannet.pipeline.model
+    assert ml.densify and not ml.freeze_coordinates
+    assert (ml.rgb_end_step, ml.instance_end_step, ml.coarse_end_step, ml.fine_end_step) == (30000, 40000, 50000, 70000)
+    assert not ms.densify and ms.freeze_coordinates
+    assert (ms.rgb_end_step, ms.instance_end_step, ms.coarse_end_step, ms.fine_end_step) == (30000, 50000, 70000, 90000)
+    assert scannet.pipeline.datamanager.camera_res_scale_factor == 0.5
+    assert lerf.max_num_iterations == 70000 and scannet.max_num_iterations == 90000
+
+
+def test_registration_imports_no_heavy_optional_package():
+    # (cv2 is fine: nerfstudio's own datamanager imports it)
+    code = ("import sys, oig_nerfstudio.configs; "
+            "bad = [m for m in ('segment_anything', 'open_clip', 'timm', 'open3d') if m in sys.modules]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_ns_train_help_lists_both_methods(cli):
+    proc = cli(["ns-train", "--help"], timeout=300)
+    assert "openinsgaussian" in proc.stdout and "openinsgaussian-scannet" in proc.stdout
+
+
+def test_checkpoints_hold_no_numpy_scalars():
+    """torch >= 2.6 loads checkpoints with weights_only: learning rates must be Python floats."""
+    import torch
+
+    from oig_nerfstudio.configs import ExponentialDecaySchedulerConfig
+
+    opt = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=1e-3)
+    sched = ExponentialDecaySchedulerConfig(lr_final=1e-5, max_steps=100, warmup_steps=10).setup().get_scheduler(opt, 1e-3)
+    for _ in range(20):
+        opt.step()
+        sched.step()
+    assert type(opt.param_groups[0]["lr"]) is float
+    assert all(type(x) is float for x in sched.state_dict()["_last_lr"])
