@@ -20,6 +20,6 @@ timeout 300 ns-train openinsgaussian --data .fox --output-dir /tmp/fox --vis ten
   --pipeline.model.rgb-end-step 3000 --optimizers.means.scheduler.max-steps 3000 > /tmp/fox_train.log 2>&1
 echo "fox train exit $? in $(( $(date +%s) - t0 )) s" | tee $OUT/fox.txt
 tail -c 2000 /tmp/fox_train.log > $OUT/fox_train_tail.log
-cfg=$(ls /tmp/fox/*/openinsgaussian/*/config.yml | head -1)
+cfg=$(ls /tmp/fox/.fox/openinsgaussian/*/config.yml | head -1)  # (the data folder is the hidden .fox)
 timeout 90 ns-eval --load-config $cfg --output-path $OUT/fox_eval.json > /tmp/fox_eval.log 2>&1; echo "eval exit $?" >> $OUT/fox.txt
 tail -c 1500 /tmp/fox_eval.log >> $OUT/fox.txt; cat $OUT/fox_eval.json 2>/dev/null | head -30

@@ -9,11 +9,8 @@
 #  6. openinsgaussian end to end on a stated fraction of the schedule (stage times, memory)
 #  7. viewer frame time with a query; 8. stock splatfacto on the same scene
 set -o pipefail
-SECONDS=0
-budget() { local want=$1; local left=$(( 395 - SECONDS )); [ $left -lt $want ] && echo $left || echo $want; }
-step() { local t=$(budget $1); shift; if [ $t -lt 15 ]; then echo "SKIPPED (time): $*" | tee -a $OUT/skipped.txt; return 1; fi
-         echo "== [$SECONDS s] $*"; timeout $t "$@"; }
-source benchmarks/gpu_env.sh
+LIMIT=${LIMIT:-370}
+source benchmarks/gpu_env.sh  # (also defines step / budget)
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee $OUT/device.txt
 B="python3 benchmarks/bench.py"
 step 40 $B kmeans --out $OUT 2>&1 | tail -1

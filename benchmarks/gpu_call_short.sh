@@ -5,12 +5,8 @@
 # association resolution of a 1080p capture (960x540 = 1080p at association_downscale 2).
 # Carry .whl, .fox, .gsplat_build.
 set -o pipefail
-SECONDS=0
-LIMIT=${LIMIT:-230}
-budget() { local want=$1; local left=$(( LIMIT - SECONDS )); [ $left -lt $want ] && echo $left || echo $want; }
-step() { local t=$(budget $1); shift; if [ $t -lt 10 ]; then echo "SKIPPED (time): $*" | tee -a $OUT/skipped.txt; return 1; fi
-         echo "== [$SECONDS s] $*"; timeout $t "$@"; }
-source benchmarks/gpu_env.sh
+LIMIT=${LIMIT:-205}
+source benchmarks/gpu_env.sh  # (also defines step / budget)
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee $OUT/device.txt
 B="python3 benchmarks/bench.py"
 step 30 $B kmeans --out $OUT 2>&1 | tail -1

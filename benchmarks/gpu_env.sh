@@ -15,3 +15,11 @@ if [ -n "$ext" ] && [ -f .gsplat_build/gsplat_build.tgz ]; then
   # (outputs touched after the sources were installed, so ninja sees nothing to rebuild)
 fi
 set +e
+
+# Time-boxed steps for the device calls: `step MAX_SECONDS command ...` runs the command under a timeout
+# that never goes past LIMIT seconds of the call, and skips it (noted in $OUT/skipped.txt) when too
+# little time is left, so partial results still come back.
+SECONDS=0
+budget() { local want=$1; local left=$(( ${LIMIT:-470} - SECONDS )); [ $left -lt $want ] && echo $left || echo $want; }
+step() { local t=$(budget $1); shift; if [ $t -lt 10 ]; then echo "SKIPPED (time): $*" | tee -a $OUT/skipped.txt; return 1; fi
+         echo "== [$SECONDS s] $*"; timeout $t "$@"; }
