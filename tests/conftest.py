@@ -22,6 +22,17 @@ def run_cli(args, timeout=1800, check=True):
     return proc
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """torch on one thread for a module: small kernels run faster so on two busy shared cores."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="session")
 def tiny_scene(tmp_path_factory):
     """A SYNTHETIC scene (4 objects on a floor, 24 views at 64x48, stand-in embeddings)."""

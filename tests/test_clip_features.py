@@ -25,13 +25,7 @@ from oig_nerfstudio.data.clip_features import (
 )
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Two threads on two busy shared cores run these small batches slower than one."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # (see conftest)
 
 
 @pytest.fixture(scope="module")

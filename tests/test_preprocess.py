@@ -56,15 +56,7 @@ def real_run(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def one_thread_small():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
-def models(one_thread_small):
+def models(one_torch_thread):
     return PreprocessModels(
         sam=SamMaskGenerator(tiny_bump_sam(), SMALL_SAM),
         clip=load_clip(SMALL_CLIP, device="cpu", random_weights=True),

@@ -79,13 +79,7 @@ def make_image(h: int = 90, w: int = 120, seed: int = 0) -> np.ndarray:
 TINY = dict(points_per_side=8, pred_iou_thresh=0.7, stability_score_thresh=0.85, crop_n_layers=1, min_mask_region_area=30)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """The tiny model's small kernels run faster on one thread than on two busy shared cores."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # (see conftest)
 
 
 @pytest.fixture(scope="module")
