@@ -158,8 +158,8 @@ def bench_preprocess(a):
         keep = mask_nms(masks, scores)
         m = masks[keep]
         id_map = masks_to_id_map(m)
-        loc = local_features(img, m, models.clip, batch_size=cfg.clip_batch_size)
-        ctx = context_features(img, id_map, models.clip, num_masks=m.shape[0])
+        _ = local_features(img, m, models.clip, batch_size=cfg.clip_batch_size)
+        _ = context_features(img, id_map, models.clip, num_masks=m.shape[0])
         sync()
         rest_t.append(time.perf_counter() - t)
     # the first image pays cuDNN / allocator warm-up: report the median of the others

@@ -17,7 +17,6 @@ import sys
 import time
 from pathlib import Path
 
-import torch
 
 
 def main() -> None:
@@ -59,8 +58,8 @@ def main() -> None:
 
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from oig_nerfstudio.eval.synthetic_gt import cluster_quality, gaussian_labels, instance_names
-    from oig_nerfstudio.query.field import TextEncoder, query_leaves
+    from oig_nerfstudio.eval.synthetic_gt import cluster_quality, gaussian_labels, instance_names, selection_majority
+    from oig_nerfstudio.query.session import QuerySession
 
     config = sorted((a.out / "runs").glob("**/config.yml"))[-1]
     _, pipe, _, _ = eval_setup(config, test_mode="test")
@@ -72,13 +71,11 @@ def main() -> None:
     result["coarse"] = vars(cluster_quality(book.coarse_ids, labels))
     result["leaf"] = vars(cluster_quality(book.leaf_ids, labels))
     result["language"] = dict(m.language_info)
-    enc = TextEncoder.from_table(scene / "text_embeddings.json")
+    session = QuerySession.for_model(m, data_dir=scene)
     hits = {}
     for inst, name in instance_names(scene).items():
-        r = query_leaves(enc.encode([name])[0].to(m.device), m.leaf_embeddings, m.leaf_valid, book.leaf_ids,
-                         book.leaf_centers)
-        sel = labels[r.selected.to(labels.device)]
-        majority = int(torch.bincount(sel, minlength=inst + 1).argmax()) if sel.numel() else -1
+        r = session.query(name)
+        majority, _ = selection_majority(labels, r.selected)
         hits[name] = {"instance": inst, "majority_of_selection": majority, "score": r.best_score,
                       "selected": int(r.selected.sum())}
     result["queries"] = hits

@@ -4,11 +4,9 @@ Scenes here are SYNTHETIC (oig-synthetic) unless stated; the fox capture is used
 next to the checkout.
 """
 
-import json
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 

@@ -10,9 +10,8 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
-from oig_nerfstudio.eval.synthetic_gt import cluster_quality, gaussian_labels, instance_names
+from oig_nerfstudio.eval.synthetic_gt import cluster_quality, gaussian_labels, instance_names, selection_majority
 from oig_test_helpers import eval_psnr
 
 
@@ -50,11 +49,8 @@ def test_every_object_query_selects_its_object(trained_pipeline, tiny_scene, lab
     for inst, name in instance_names(tiny_scene).items():
         if inst == 0:
             continue
-        res = session.query(name)
-        got = labels[res.selected.to(labels.device)]
-        assert got.numel() > 0, name
-        share = float((got == inst).float().mean())
-        assert share >= 0.6, (name, share)
+        majority, share = selection_majority(labels, session.query(name).selected)
+        assert majority == inst and share >= 0.6, (name, majority, share)
 
 
 def test_text_matching_nothing_still_answers(trained_pipeline, tiny_scene, tmp_path):

@@ -7,10 +7,8 @@ pipeline against known ground truth; they are not results on real data.
 import copy
 import json
 import shutil
-from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
 
 from oig_nerfstudio.eval.open_vocab import OpenVocabEvalConfig, evaluate_lerf_ovs

@@ -4,7 +4,6 @@ without conversion, and a run interrupted mid-schedule that resumes from its che
 
 import json
 
-import numpy as np
 import pytest
 import torch
 
@@ -19,7 +18,7 @@ def test_scannet_protocol_resume_and_point_metrics(tmp_path, cli):
                                                            image_format="jpg", progress=False))
 
     from oig_nerfstudio.data.dataparser import read_ply_points
-    from oig_nerfstudio.scripts.schedules import short_schedule, synthetic_args
+    from oig_nerfstudio.scripts.schedules import synthetic_args
 
     # (the tiny scene is 64x48 already: the protocol's half resolution is switched off here)
     args = synthetic_args(tiny_scene, tmp_path / "runs", method="openinsgaussian-scannet") + [

@@ -25,8 +25,6 @@ def _free_port() -> int:
 
 def _camera_message(pipeline, index: int = 0) -> dict:
     """viser's ViewerCameraMessage for a training camera (OpenCV axes, nerfstudio's x10 viewer scale)."""
-    import torch
-
     from nerfstudio.viewer.viewer import VISER_NERFSTUDIO_SCALE_RATIO
 
     cam = pipeline.datamanager.train_dataset.cameras[index]

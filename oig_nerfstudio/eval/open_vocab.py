@@ -18,8 +18,6 @@ from typing import Dict, List, Literal, Optional
 import numpy as np
 import torch
 
-from nerfstudio.utils.rich_utils import CONSOLE
-
 Selector = Literal["model", "random_leaf", "shuffled"]
 
 

@@ -63,6 +63,21 @@ def cluster_quality(cluster_ids: Tensor, labels: Tensor) -> ClusterQuality:
     return ClusterQuality(int(used.sum()), purity, float(np.mean(list(cov.values()))), cov)
 
 
+def selection_majority(labels: Tensor, selected: Tensor) -> tuple:
+    """(majority instance, its share) among the selected Gaussians; (-1, 0.0) for an empty selection.
+
+    Args:
+        labels: instance label of every Gaussian (:func:`gaussian_labels`). [N]
+        selected: the query's selection. [N] bool
+    """
+    got = labels[selected.to(labels.device)]
+    if got.numel() == 0:
+        return -1, 0.0
+    counts = torch.bincount(got)
+    best = int(counts.argmax())
+    return best, float(counts[best]) / got.numel()
+
+
 def instance_names(data_dir: Path) -> Dict[int, str]:
     """Instance id -> query text of a synthetic scene (instances.json)."""
     return {int(i["id"]): str(i["name"]) for i in json.loads((Path(data_dir) / "instances.json").read_text())}

@@ -36,8 +36,11 @@ def feature_projection(features: Tensor) -> Tensor:
     x = features - features.mean(0, keepdim=True)
     if x.shape[0] < 3:
         return torch.full((x.shape[0], 3), 0.5, device=x.device)
-    _, _, v = torch.pca_lowrank(x, q=min(3, x.shape[1]), center=False)
-    y = x @ v[:, :3]
+    # exact PCA from the C x C covariance (deterministic, unlike torch.pca_lowrank), signs fixed
+    _, vecs = torch.linalg.eigh(x.T @ x)
+    v = vecs.flip(-1)[:, :3]
+    v = v * torch.sign(v[v.abs().argmax(0), torch.arange(v.shape[1])])
+    y = x @ v
     lo, hi = y.quantile(0.01, dim=0), y.quantile(0.99, dim=0)
     y = (y - lo) / (hi - lo).clamp_min(1e-6)
     if y.shape[1] < 3:
@@ -45,12 +48,23 @@ def feature_projection(features: Tensor) -> Tensor:
     return y.clamp(0, 1)
 
 
+def _cached_projection(model) -> Tensor:
+    """:func:`feature_projection` of the model's instance features, recomputed only when they change
+    (the viewer asks for it every frame; in ns-viewer the features never change)."""
+    param = model.gauss_params["ins_feat"]
+    key = (param.data_ptr(), param._version, tuple(param.shape), str(param.device))
+    cache = model.__dict__.get("_feature_projection_cache")
+    if cache is None or cache[0] != key:
+        cache = (key, feature_projection(model.rendered_instance_features()))
+        model.__dict__["_feature_projection_cache"] = cache
+    return cache[1]
+
+
 def eval_channels(model) -> Dict[str, Tensor]:
     """Per-Gaussian channels rendered in the same pass as RGB for eval/viewer outputs."""
     channels: Dict[str, Tensor] = {}
     with torch.no_grad():
-        feats = model.rendered_instance_features()
-        channels["instance_features"] = feature_projection(feats)
+        channels["instance_features"] = _cached_projection(model)
         book = model.codebook
         if book is not None:
             coarse = book.coarse_ids.to(model.device)

@@ -20,7 +20,6 @@ OpenGaussian renders it); it is alpha-blended in the same rasterization pass as 
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,7 +40,6 @@ from nerfstudio.models.splatfacto import (
     SplatfactoModelConfig,
     num_sh_bases,
     random_quat_tensor,
-    resize_image,
 )
 from nerfstudio.utils.colors import get_color
 from nerfstudio.utils.rich_utils import CONSOLE

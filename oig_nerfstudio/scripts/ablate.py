@@ -16,7 +16,7 @@ On a synthetic scene (``oig-synthetic``) the features are stand-ins (see the gen
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Tuple
 
@@ -85,8 +85,6 @@ def _mean_best_cosine(model, per_query) -> float:
 
 
 def _rebind(model, dm, assoc, aggregation: str) -> None:
-    import torch
-
     from oig_nerfstudio.model.aggregation import aggregate_leaves
 
     feats = dm.mask_embeddings(assoc.view_index, assoc.mask_index).to(model.device)

@@ -83,7 +83,7 @@ def _queries(config: Path, scene: Path, folder: Path) -> list:
     from nerfstudio.utils.eval_utils import eval_setup
     from PIL import Image
 
-    from oig_nerfstudio.eval.synthetic_gt import gaussian_labels, instance_names
+    from oig_nerfstudio.eval.synthetic_gt import gaussian_labels, instance_names, selection_majority
     from oig_nerfstudio.query.session import QuerySession
 
     _, pipeline, _, _ = eval_setup(config, test_mode="test")
@@ -99,8 +99,7 @@ def _queries(config: Path, scene: Path, folder: Path) -> list:
         if inst == 0:
             continue  # the floor: a surface, not an object (it is not in the LeRF-OVS labels either)
         res = session.set_query(name)
-        got = labels[res.selected.to(labels.device)]
-        majority = int(torch.bincount(got, minlength=inst + 1).argmax()) if got.numel() else -1
+        majority, _ = selection_majority(labels, res.selected)
         with torch.no_grad():
             img = model.get_outputs_for_camera(cam)["selection_overlay"].clamp(0, 1).cpu().numpy()
         path = folder / f"{name.replace(' ', '_')}.png"

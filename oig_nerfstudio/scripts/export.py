@@ -41,7 +41,6 @@ class ExportCommand:
 def export_ply(model, path: Path, selection=None, labels=None, label_scores=None, world_frame: bool = True,
                transform=None, scale: Optional[float] = None) -> int:
     """Write the model's Gaussians (optionally a selection) with instance attributes; returns the count."""
-    import numpy as np
     import torch
 
     from oig_nerfstudio.model.gaussian_io import GAUSSIAN_KEYS, untransform_gaussians, write_3dgs_ply
