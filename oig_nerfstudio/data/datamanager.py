@@ -232,7 +232,7 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         results = preprocess_images(images, names, cfg, cache_dir=cache_dir, device=self.device, masks=given_masks)
         maps, local, context = [], [], []
         for r, size in zip(results, sizes):
-            maps.append(_resize_nearest(torch.as_tensor(np.asarray(r.mask_map)), size))
+            maps.append(resize_label_map(torch.as_tensor(np.asarray(r.mask_map)), size))
             local.append(None if r.local is None else torch.as_tensor(r.local))
             context.append(None if r.context is None else torch.as_tensor(r.context))
         if any(c is None for c in context):
@@ -260,11 +260,11 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         dist = cam.distortion_params
         if dist is not None and bool(torch.any(dist != 0)):
             m = _undistort_label_map(m, cam, self.train_dataset.cameras[index])
-        return _resize_nearest(torch.from_numpy(m), size)
+        return resize_label_map(torch.from_numpy(m), size)
 
 
-def _resize_nearest(mask_map: Tensor, size: Tuple[int, int]) -> Tensor:
-    """Nearest resize of an id map to (H, W), pixel centres aligned. int16 [H, W]"""
+def resize_label_map(mask_map: Tensor, size: Tuple[int, int]) -> Tensor:
+    """Nearest resize of an id map to (H, W), pixel centres aligned. int16 [H, W] (ids < 32768)"""
     H, W = size
     m = mask_map.long()
     if tuple(m.shape) != (H, W):

@@ -87,16 +87,15 @@ def mask_instances(data_dir: Path, image_names: List[str], mask_maps: List[Tenso
     """For every view, the GT instance of each mask id (its majority instance). List of [M_v] int64."""
     z = np.load(Path(data_dir) / "gt_masks.npz")
     gt = {Path(str(n)).stem: z["masks"][i] for i, n in enumerate(z["names"])}
+    from oig_nerfstudio.data.datamanager import resize_label_map
+
     out = []
     for name, m in zip(image_names, mask_maps):
         g = torch.from_numpy(gt[Path(name).stem].astype(np.int64))
         g[g == 255] = -1
         m = m.long()
         if g.shape != m.shape:
-            h, w = m.shape
-            ys = ((torch.arange(h) + 0.5) * g.shape[0] / h).long()
-            xs = ((torch.arange(w) + 0.5) * g.shape[1] / w).long()
-            g = g[ys][:, xs]
+            g = resize_label_map(g, tuple(m.shape)).long()
         M = int(m.max()) + 1 if m.numel() and int(m.max()) >= 0 else 0
         res = torch.full((M,), -1, dtype=torch.long)
         ok = (m >= 0) & (g >= 0)
