@@ -122,8 +122,10 @@ def bench_preprocess(a):
 
     Stage 1 (SAM) runs the real generator with the paper's settings on every photograph: image
     encoder on the image and its 4 crops, decoder on all 5 x 32 x 32 prompts, every per-candidate
-    filter. Random weights let (almost) no candidate through, so stage 2 (mask NMS, id map, CLIP
-    crops + context pooling) runs on ``--masks`` fixed SAM-like masks per image.
+    filter. Random weights let (almost) no candidate through, so stage 2 (small-region cleaning,
+    mask NMS, id map, CLIP crops + context pooling) runs on ``--masks`` fixed SAM-like masks per
+    image. ``--all-pass`` sets the filter thresholds to 0 so that every candidate goes through the
+    per-candidate post-processing (upsampling, stability, boxes, box NMS): its worst case.
     """
     import numpy as np
     from PIL import Image
@@ -131,17 +133,25 @@ def bench_preprocess(a):
     from oig_nerfstudio.data import preprocess as P
     from oig_nerfstudio.data.clip_features import context_features, local_features
     from oig_nerfstudio.data.mask_nms import mask_nms
-    from oig_nerfstudio.data.sam_masks import masks_to_id_map
+    from concurrent.futures import ThreadPoolExecutor
+
+    from oig_nerfstudio.data.sam_masks import _clean_mask, masks_to_id_map
 
     dev = "cuda" if torch.cuda.is_available() else "cpu"
     paths = sorted(Path(a.images).glob("*.jpg"))[: a.num]
     images = [P.downscale_image(np.asarray(Image.open(p).convert("RGB")), 1080) for p in paths]
-    cfg = P.PreprocessConfig(random_weights=True, sam_model_type="vit_h")
+    from oig_nerfstudio.data.sam_masks import SamMaskConfig
+
+    sam_cfg = SamMaskConfig(points_per_side=a.points_per_side)
+    if a.all_pass:  # every candidate passes the per-mask filters: the post-processing's worst case
+        sam_cfg = SamMaskConfig(points_per_side=a.points_per_side, pred_iou_thresh=0.0, stability_score_thresh=0.0)
+    cfg = P.PreprocessConfig(random_weights=True, sam_model_type=a.sam_model, sam=sam_cfg)
     t0 = time.perf_counter()
     models = P.load_models(cfg, dev)
     sync()
     result = {"images": len(images), "preprocess_size": list(images[0].shape[:2]), "model_load_s": time.perf_counter() - t0,
-              "sam": "vit_h random weights", "clip": f"{cfg.clip_model} random weights", "fixed_masks": a.masks}
+              "sam": f"{a.sam_model} random weights", "points_per_side": a.points_per_side,
+              "crop_n_layers": sam_cfg.crop_n_layers, "all_candidates_pass_filters": a.all_pass, "clip": f"{cfg.clip_model} random weights", "fixed_masks": a.masks}
     sam_t, rest_t, survivors = [], [], []
     for i, img in enumerate(images):
         sync()
@@ -155,6 +165,10 @@ def bench_preprocess(a):
         scores = torch.rand(a.masks, device=dev) * 0.3 + 0.7
         sync()
         t = time.perf_counter()
+        # small-region cleaning of every survivor (SAM's min_mask_region_area step, threads as the generator)
+        arrays = list(masks.cpu().numpy())
+        with ThreadPoolExecutor(models.sam.num_threads) as pool:
+            list(pool.map(lambda m: _clean_mask(m, sam_cfg.min_mask_region_area), arrays))
         keep = mask_nms(masks, scores)
         m = masks[keep]
         id_map = masks_to_id_map(m)
@@ -166,10 +180,10 @@ def bench_preprocess(a):
     s = sam_t[1:] or sam_t
     r = rest_t[1:] or rest_t
     result.update({
-        "sam_s_per_image": statistics.median(s), "nms_idmap_clip_s_per_image": statistics.median(r),
+        "sam_s_per_image": statistics.median(s), "clean_nms_idmap_clip_s_per_image": statistics.median(r),
         "total_s_per_image": statistics.median(s) + statistics.median(r), "masks_after_nms_example": int(keep.numel()),
         "sam_survivors_random_weights": survivors, "first_image_s": sam_t[0] + rest_t[0]})
-    save(a.out, "preprocess", result)
+    save(a.out, "preprocess_all_pass" if a.all_pass else "preprocess", result)
 
 
 def _load(config):
@@ -323,6 +337,10 @@ def main():
             p.add_argument("--images", type=Path, required=True)
             p.add_argument("--num", type=int, default=8)
             p.add_argument("--masks", type=int, default=100)
+            p.add_argument("--sam-model", default="vit_h")
+            p.add_argument("--points-per-side", type=int, default=32)
+            p.add_argument("--all-pass", action="store_true",
+                           help="thresholds 0: every SAM candidate reaches the box NMS and mask post-processing")
         if name in ("association", "viewer"):
             p.add_argument("--config", type=Path, required=True)
         if name == "association":
