@@ -369,6 +369,45 @@ def compute_image_features(
     return id_map.cpu().numpy().astype(np.int32), numpy(local), numpy(context), numpy(scores)
 
 
+def compute_entry(
+    image: np.ndarray,
+    config: PreprocessConfig,
+    models: PreprocessModels,
+    settings: Dict[str, Any],
+    start: float,
+    mask_map: Optional[np.ndarray] = None,
+) -> CacheEntry:
+    """Compute one image (:func:`compute_image_features`, no autograd) and build the
+    :class:`CacheEntry` that is saved for it.
+
+    Every path that computes entries calls this, so they cannot drift.
+
+    Args:
+        image: [H, W, 3] uint8 RGB, original resolution.
+        config: the settings.
+        models: built models.
+        settings: :func:`cache_settings` (plus ``mask_source``), stored in the entry's meta.
+        start: ``time.perf_counter()`` at the start of the run; ``meta["elapsed_s"]`` is measured from it.
+        mask_map: given [H, W] int32 masks, or None for SAM's.
+    """
+    import torch
+
+    with torch.no_grad():
+        mask_map, local, context, scores = compute_image_features(image, config, models, mask_map)
+    return CacheEntry(
+        mask_map=mask_map,
+        local=local,
+        context=context,
+        scores=scores,
+        meta={
+            "settings": settings,
+            "image_size": list(image.shape[:2]),
+            "preprocess_size": list(mask_map.shape),
+            "elapsed_s": round(time.perf_counter() - start, 3),
+        },
+    )
+
+
 def _features_from_entry(name: str, entry: CacheEntry, image_size: Tuple[int, int], from_cache: bool) -> ImageFeatures:
     import torch
     import torch.nn.functional as F
@@ -480,8 +519,6 @@ def preprocess_images(
         warnings.warn(f"{len(unusable)} feature cache entries are recomputed: {shown}", CacheWarning, stacklevel=2)
 
     if todo:
-        import torch
-
         if models is None:
             models = load_models(config, device, sam=masks is None)
         check_models_match(config, models, need_sam=masks is None)
@@ -493,28 +530,15 @@ def preprocess_images(
         try:
             for i in todo:
                 arr, key, given = prepared[i]
-                with torch.no_grad():
-                    mask_map, local, context, scores = compute_image_features(arr, config, models, given)
-                entry = CacheEntry(
-                    mask_map=mask_map,
-                    local=local,
-                    context=context,
-                    scores=scores,
-                    meta={
-                        "settings": settings,
-                        "image_size": list(arr.shape[:2]),
-                        "preprocess_size": list(mask_map.shape),
-                        "elapsed_s": round(time.perf_counter() - start, 3),
-                    },
-                )
+                entry = compute_entry(arr, config, models, settings, start, given)
                 if cache is not None:
                     cache.save(names[i], key, entry)
                 # Same float16 rounding as a cache hit, so a first run and a re-run agree exactly.
                 stored = CacheEntry(
-                    mask_map=mask_map,
-                    local=None if local is None else local.astype(np.float16).astype(np.float32),
-                    context=None if context is None else context.astype(np.float16).astype(np.float32),
-                    scores=scores,
+                    mask_map=entry.mask_map,
+                    local=None if entry.local is None else entry.local.astype(np.float16).astype(np.float32),
+                    context=None if entry.context is None else entry.context.astype(np.float16).astype(np.float32),
+                    scores=entry.scores,
                 )
                 results[i] = _features_from_entry(names[i], stored, arr.shape[:2], from_cache=False)
                 if bar is not None:
@@ -534,6 +558,7 @@ __all__ = [
     "PreprocessModels",
     "cache_settings",
     "check_models_match",
+    "compute_entry",
     "compute_image_features",
     "downscale_image",
     "load_models",
