@@ -16,6 +16,10 @@ Images already in the cache with the same pixels and settings are not recomputed
 are built only if some image misses the cache. The fusion weight alpha is applied afterwards
 (:meth:`ImageFeatures.fused`), so it is not part of the cache key.
 
+With several GPUs (``PreprocessConfig.num_workers``, default one worker per visible GPU) the cache
+misses are computed by worker processes, one per GPU, all saving into the same cache
+(:mod:`oig_nerfstudio.data.sharded_preprocess`); with one worker (CPU, one GPU), in this process.
+
 Heavy libraries (torch models, segment_anything, open_clip, rich) are imported inside functions:
 importing this module is cheap.
 """
@@ -81,9 +85,11 @@ class PreprocessConfig:
     """Random SAM and CLIP weights (seeded) instead of pretrained ones: for tests and benchmarks only."""
     device: Optional[str] = None
     """Device of the models (cuda if available when None); preprocess_images' device argument overrides it."""
+    num_workers: int = 0
+    """Preprocessing worker processes: 0 = one per visible GPU (one in-process worker on CPU or a single GPU); >1 shards the images over that many processes (GPUs round-robin, or CPU threads split)."""
 
 
-NOT_KEYED = ("clip_batch_size", "compute_local", "compute_context", "device")
+NOT_KEYED = ("clip_batch_size", "compute_local", "compute_context", "device", "num_workers")
 """PreprocessConfig fields that are not part of the cache key: they do not change any cached value
 (compute_local/compute_context decide which values exist; an entry lacking a needed one is recomputed)."""
 NOT_KEYED_SAM = ("points_per_batch",)
@@ -380,7 +386,8 @@ def compute_entry(
     """Compute one image (:func:`compute_image_features`, no autograd) and build the
     :class:`CacheEntry` that is saved for it.
 
-    Every path that computes entries calls this, so they cannot drift.
+    The in-process loop of :func:`preprocess_images` and the sharded workers
+    (:mod:`oig_nerfstudio.data.sharded_preprocess`) both call this, so their entries cannot drift.
 
     Args:
         image: [H, W, 3] uint8 RGB, original resolution.
@@ -469,9 +476,12 @@ def preprocess_images(
         images: [H, W, 3] uint8 RGB images (numpy or torch; [H, W, 4] and float in [0, 1] accepted).
         names: one stable, unique name per image (e.g. the image file name): the cache entry's name.
         config: the settings.
-        cache_dir: cache folder (e.g. ``<data>/oig_cache``); None disables caching.
+        cache_dir: cache folder (e.g. ``<data>/oig_cache``); None disables caching (and sharding).
         device: device of the models (overrides ``config.device``); ignored when ``models`` is given.
-        models: prebuilt models; None builds them, only if some image misses the cache.
+            With several workers on CUDA, every visible GPU is used (``CUDA_VISIBLE_DEVICES`` limits them).
+        models: prebuilt models; None builds them, only if some image misses the cache. Prebuilt
+            models run in this process: ``config.num_workers=0`` then means one worker, and an
+            explicit ``num_workers > 1`` is a ValueError.
         progress: show a rich progress bar (images done, images/s).
         masks: optional given mask maps instead of SAM's, one [H, W] int array per image (-1 = none,
             same frame and resolution as its image), e.g. ground-truth instances. SAM is then neither
@@ -480,6 +490,10 @@ def preprocess_images(
     Returns:
         one :class:`ImageFeatures` per image, in order (tensors on the CPU; the mask map at
         preprocessing resolution, :meth:`ImageFeatures.mask_map_at` resizes it).
+
+    Raises:
+        RuntimeError: with several workers, when a worker died or failed; the entries finished by
+            then are kept, so calling again computes only the missing images.
     """
     images = list(images)
     names = list(names)
@@ -519,6 +533,21 @@ def preprocess_images(
         warnings.warn(f"{len(unusable)} feature cache entries are recomputed: {shown}", CacheWarning, stacklevel=2)
 
     if todo:
+        from oig_nerfstudio.data.sharded_preprocess import plan_workers
+
+        workers = plan_workers(config, device, len(todo), has_cache=cache is not None, has_models=models is not None)
+        if workers > 1:
+            from oig_nerfstudio.data.sharded_preprocess import run_sharded
+
+            assert cache is not None  # plan_workers never shards without a cache folder
+            computed = run_sharded(
+                [prepared[i] for i in todo], [names[i] for i in todo], config, settings, cache, device, workers,
+                progress=progress, given_masks=masks is not None,
+            )
+            for i, feats in zip(todo, computed):
+                results[i] = feats
+            return [r for r in results if r is not None]
+
         if models is None:
             models = load_models(config, device, sam=masks is None)
         check_models_match(config, models, need_sam=masks is None)
