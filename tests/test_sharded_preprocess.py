@@ -152,6 +152,18 @@ def test_fault_hook_modes(monkeypatch):
     sharded_preprocess._fault_hook(1)(0)
 
 
+def test_too_small_shared_memory_fails_first(monkeypatch):
+    import os
+    import shutil
+    from types import SimpleNamespace
+
+    monkeypatch.setattr(os.path, "isdir", lambda path: True)
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: SimpleNamespace(total=64 << 20, used=0, free=64 << 20))
+    with pytest.raises(RuntimeError, match="needs 100 MiB there but only 64 MiB is free.*--shm-size"):
+        sharded_preprocess._check_shared_memory(100 << 20)
+    sharded_preprocess._check_shared_memory(10 << 20)
+
+
 def test_one_worker_stays_in_process(tmp_path, monkeypatch):
     def no_sharding(*args, **kwargs):
         raise AssertionError("one worker must take the in-process path")

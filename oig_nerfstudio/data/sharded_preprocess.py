@@ -10,7 +10,10 @@ How it works (:func:`run_sharded`):
 - W worker processes are started with ``torch.multiprocessing.get_context("spawn")`` (spawn, so CUDA
   works in the workers and nothing of the parent's state is forked). Worker r computes the to-do
   images r, r + W, r + 2W, ... (round-robin), on ``cuda:{r % torch.cuda.device_count()}`` when the
-  device is CUDA, else on the CPU with the CPU threads split between the workers.
+  device is CUDA, else on the CPU; the CPU threads are split between the workers (each runs torch
+  on ``max(1, cpus // W)`` threads, cpus from the affinity mask).
+- Spawned workers import the parent's main module again (not as ``__main__``): a script that calls
+  this must keep its work under ``if __name__ == "__main__":`` (console scripts such as ns-train do).
 - The images go to the workers as torch uint8 tensors (one flat tensor per worker), which torch's
   multiprocessing reductions share through shared memory (``/dev/shm``) instead of copying them
   through a pipe; a clear error is raised first when ``/dev/shm`` is too small for them.
