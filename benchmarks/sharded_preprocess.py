@@ -19,7 +19,7 @@ On a machine with several GPUs, N workers use ``cuda:0 .. cuda:N-1`` round-robin
 no crop layers, so one SAM encoder pass per image):
 
     python benchmarks/sharded_preprocess.py --images <fox>/images --num 2 --workers 1 2 \\
-        --out /tmp/bench --sam-model vit_b --points-per-side 4 --crop-n-layers 0
+        --out bench_out --sam-model vit_b --points-per-side 4 --crop-n-layers 0
 """
 
 from __future__ import annotations
