@@ -16,6 +16,10 @@ Images already in the cache with the same pixels and settings are not recomputed
 are built only if some image misses the cache. The fusion weight alpha is applied afterwards
 (:meth:`ImageFeatures.fused`), so it is not part of the cache key.
 
+With several GPUs (``PreprocessConfig.num_workers``, default one worker per visible GPU) the cache
+misses are computed by worker processes, one per GPU, all saving into the same cache
+(:mod:`oig_nerfstudio.data.sharded_preprocess`); with one worker (CPU, one GPU), in this process.
+
 Heavy libraries (torch models, segment_anything, open_clip, rich) are imported inside functions:
 importing this module is cheap.
 """
@@ -81,9 +85,11 @@ class PreprocessConfig:
     """Random SAM and CLIP weights (seeded) instead of pretrained ones: for tests and benchmarks only."""
     device: Optional[str] = None
     """Device of the models (cuda if available when None); preprocess_images' device argument overrides it."""
+    num_workers: int = 0
+    """Preprocessing worker processes: 0 = one per visible GPU (one in-process worker on CPU or a single GPU); >1 shards the images over that many processes (GPUs round-robin, or CPU threads split)."""
 
 
-NOT_KEYED = ("clip_batch_size", "compute_local", "compute_context", "device")
+NOT_KEYED = ("clip_batch_size", "compute_local", "compute_context", "device", "num_workers")
 """PreprocessConfig fields that are not part of the cache key: they do not change any cached value
 (compute_local/compute_context decide which values exist; an entry lacking a needed one is recomputed)."""
 NOT_KEYED_SAM = ("points_per_batch",)
@@ -369,6 +375,46 @@ def compute_image_features(
     return id_map.cpu().numpy().astype(np.int32), numpy(local), numpy(context), numpy(scores)
 
 
+def compute_entry(
+    image: np.ndarray,
+    config: PreprocessConfig,
+    models: PreprocessModels,
+    settings: Dict[str, Any],
+    start: float,
+    mask_map: Optional[np.ndarray] = None,
+) -> CacheEntry:
+    """Compute one image (:func:`compute_image_features`, no autograd) and build the
+    :class:`CacheEntry` that is saved for it.
+
+    The in-process loop of :func:`preprocess_images` and the sharded workers
+    (:mod:`oig_nerfstudio.data.sharded_preprocess`) both call this, so their entries cannot drift.
+
+    Args:
+        image: [H, W, 3] uint8 RGB, original resolution.
+        config: the settings.
+        models: built models.
+        settings: :func:`cache_settings` (plus ``mask_source``), stored in the entry's meta.
+        start: ``time.perf_counter()`` at the start of the run; ``meta["elapsed_s"]`` is measured from it.
+        mask_map: given [H, W] int32 masks, or None for SAM's.
+    """
+    import torch
+
+    with torch.no_grad():
+        mask_map, local, context, scores = compute_image_features(image, config, models, mask_map)
+    return CacheEntry(
+        mask_map=mask_map,
+        local=local,
+        context=context,
+        scores=scores,
+        meta={
+            "settings": settings,
+            "image_size": list(image.shape[:2]),
+            "preprocess_size": list(mask_map.shape),
+            "elapsed_s": round(time.perf_counter() - start, 3),
+        },
+    )
+
+
 def _features_from_entry(name: str, entry: CacheEntry, image_size: Tuple[int, int], from_cache: bool) -> ImageFeatures:
     import torch
     import torch.nn.functional as F
@@ -430,9 +476,12 @@ def preprocess_images(
         images: [H, W, 3] uint8 RGB images (numpy or torch; [H, W, 4] and float in [0, 1] accepted).
         names: one stable, unique name per image (e.g. the image file name): the cache entry's name.
         config: the settings.
-        cache_dir: cache folder (e.g. ``<data>/oig_cache``); None disables caching.
+        cache_dir: cache folder (e.g. ``<data>/oig_cache``); None disables caching (and sharding).
         device: device of the models (overrides ``config.device``); ignored when ``models`` is given.
-        models: prebuilt models; None builds them, only if some image misses the cache.
+            With several workers on CUDA, every visible GPU is used (``CUDA_VISIBLE_DEVICES`` limits them).
+        models: prebuilt models; None builds them, only if some image misses the cache. Prebuilt
+            models run in this process: ``config.num_workers=0`` then means one worker, and an
+            explicit ``num_workers > 1`` is a ValueError.
         progress: show a rich progress bar (images done, images/s).
         masks: optional given mask maps instead of SAM's, one [H, W] int array per image (-1 = none,
             same frame and resolution as its image), e.g. ground-truth instances. SAM is then neither
@@ -441,6 +490,10 @@ def preprocess_images(
     Returns:
         one :class:`ImageFeatures` per image, in order (tensors on the CPU; the mask map at
         preprocessing resolution, :meth:`ImageFeatures.mask_map_at` resizes it).
+
+    Raises:
+        RuntimeError: with several workers, when a worker died or failed; the entries finished by
+            then are kept, so calling again computes only the missing images.
     """
     images = list(images)
     names = list(names)
@@ -480,7 +533,20 @@ def preprocess_images(
         warnings.warn(f"{len(unusable)} feature cache entries are recomputed: {shown}", CacheWarning, stacklevel=2)
 
     if todo:
-        import torch
+        from oig_nerfstudio.data.sharded_preprocess import plan_workers
+
+        workers = plan_workers(config, device, len(todo), has_cache=cache is not None, has_models=models is not None)
+        if workers > 1:
+            from oig_nerfstudio.data.sharded_preprocess import run_sharded
+
+            assert cache is not None  # plan_workers never shards without a cache folder
+            computed = run_sharded(
+                [prepared[i] for i in todo], [names[i] for i in todo], config, settings, cache, device, workers,
+                progress=progress, given_masks=masks is not None,
+            )
+            for i, feats in zip(todo, computed):
+                results[i] = feats
+            return [r for r in results if r is not None]
 
         if models is None:
             models = load_models(config, device, sam=masks is None)
@@ -493,28 +559,15 @@ def preprocess_images(
         try:
             for i in todo:
                 arr, key, given = prepared[i]
-                with torch.no_grad():
-                    mask_map, local, context, scores = compute_image_features(arr, config, models, given)
-                entry = CacheEntry(
-                    mask_map=mask_map,
-                    local=local,
-                    context=context,
-                    scores=scores,
-                    meta={
-                        "settings": settings,
-                        "image_size": list(arr.shape[:2]),
-                        "preprocess_size": list(mask_map.shape),
-                        "elapsed_s": round(time.perf_counter() - start, 3),
-                    },
-                )
+                entry = compute_entry(arr, config, models, settings, start, given)
                 if cache is not None:
                     cache.save(names[i], key, entry)
                 # Same float16 rounding as a cache hit, so a first run and a re-run agree exactly.
                 stored = CacheEntry(
-                    mask_map=mask_map,
-                    local=None if local is None else local.astype(np.float16).astype(np.float32),
-                    context=None if context is None else context.astype(np.float16).astype(np.float32),
-                    scores=scores,
+                    mask_map=entry.mask_map,
+                    local=None if entry.local is None else entry.local.astype(np.float16).astype(np.float32),
+                    context=None if entry.context is None else entry.context.astype(np.float16).astype(np.float32),
+                    scores=entry.scores,
                 )
                 results[i] = _features_from_entry(names[i], stored, arr.shape[:2], from_cache=False)
                 if bar is not None:
@@ -534,6 +587,7 @@ __all__ = [
     "PreprocessModels",
     "cache_settings",
     "check_models_match",
+    "compute_entry",
     "compute_image_features",
     "downscale_image",
     "load_models",
