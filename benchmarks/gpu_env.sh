@@ -17,9 +17,12 @@ fi
 set +e
 
 # Time-boxed steps for the device calls: `step MAX_SECONDS command ...` runs the command under a timeout
-# that never goes past LIMIT seconds of the call, and skips it (noted in $OUT/skipped.txt) when too
+# that never goes past LIMIT seconds of the call, and skips it (noted in $R/skipped.txt) when too
 # little time is left, so partial results still come back.
+# $OUT brings back at most 8 files: results go to $R and are packed into $OUT/results.tgz after every step.
+export R=/tmp/res; mkdir -p $R
+pack() { tar -czf $OUT/results_tmp.tgz -C $R . 2>/dev/null && mv $OUT/results_tmp.tgz $OUT/results.tgz; }
 SECONDS=0
 budget() { local want=$1; local left=$(( ${LIMIT:-470} - SECONDS )); [ $left -lt $want ] && echo $left || echo $want; }
-step() { local t=$(budget $1); shift; if [ $t -lt 10 ]; then echo "SKIPPED (time): $*" | tee -a $OUT/skipped.txt; return 1; fi
-         echo "== [$SECONDS s] $*"; timeout $t "$@"; }
+step() { local t=$(budget $1); shift; if [ $t -lt 10 ]; then echo "SKIPPED (time): $*" | tee -a $R/skipped.txt; return 1; fi
+         echo "== [$SECONDS s] $*"; timeout $t "$@"; local rc=$?; pack; return $rc; }
