@@ -29,7 +29,7 @@ def main() -> None:
     ap.add_argument("--objects", type=int, default=4)
     ap.add_argument("--device", default="cpu", help="device for the scene generation")
     ap.add_argument("--rgb", type=int, default=200)
-    ap.add_argument("--instance", type=int, default=120)
+    ap.add_argument("--instance", type=int, default=200)
     ap.add_argument("--coarse", type=int, default=60)
     ap.add_argument("--fine", type=int, default=80)
     ap.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more ns-train arguments")

@@ -13,8 +13,13 @@ from pathlib import Path
 from typing import List
 
 
-def short_schedule(rgb: int = 200, instance: int = 120, coarse: int = 60, fine: int = 80, every: int = 40) -> List[str]:
-    """``ns-train`` arguments for a compressed schedule of the given stage lengths."""
+def short_schedule(rgb: int = 200, instance: int = 200, coarse: int = 60, fine: int = 80, every: int = 40) -> List[str]:
+    """``ns-train`` arguments for a compressed schedule of the given stage lengths.
+
+    The instance stage gets 200 steps: with 120, a leaf of floor Gaussians next to an object kept
+    that object's instance features on the tiny test scene on some CPUs (float rounding differs
+    between hosts), so the object's query pulled that floor leaf in through the neighbour expansion.
+    """
     e1, e2, e3, e4 = rgb, rgb + instance, rgb + instance + coarse, rgb + instance + coarse + fine
     return [
         "--max-num-iterations", str(e4),
