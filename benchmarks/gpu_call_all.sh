@@ -33,8 +33,8 @@ while [ ! -f /tmp/gsplat_done ] && [ $SECONDS -lt 400 ]; do sleep 2; done; cat /
 d=$(python3 -c "import torch.utils.cpp_extension as c; print(c._get_build_directory('gsplat_cuda', False))")
 [ -f .gsplat_build/gsplat_build.tgz ] || (cd $d && tar -czf $OUT/gsplat_build.tgz . && ls -la $OUT/gsplat_build.tgz)
 step 60 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -1
-# 3.3% of the default schedule (70k steps): RGB 1500, instance 300, coarse 200, fine 300
-S="--pipeline.model.rgb-end-step 1500 --pipeline.model.instance-end-step 1800 --pipeline.model.coarse-end-step 2000 --pipeline.model.fine-end-step 2300 --max-num-iterations 2300 --pipeline.model.codebook-update-every 100 --optimizers.means.scheduler.max-steps 1500 --pipeline.model.stop-split-at 1500"
+# 2.6% of the default schedule (70k steps): RGB 1000, instance 300, coarse 200, fine 300
+S="--pipeline.model.rgb-end-step 1000 --pipeline.model.instance-end-step 1300 --pipeline.model.coarse-end-step 1500 --pipeline.model.fine-end-step 1800 --max-num-iterations 1800 --pipeline.model.codebook-update-every 100 --optimizers.means.scheduler.max-steps 1000 --pipeline.model.stop-split-at 1000"
 t0=$SECONDS
 step 150 ns-train openinsgaussian --data /tmp/real --output-dir /tmp/runs --vis tensorboard --steps-per-eval-image 100000 \
   --steps-per-save 100000 --pipeline.model.background-color white $S > /tmp/train.log 2>&1
@@ -45,7 +45,7 @@ cp $(dirname "$cfg")/stage_stats.json $R/ 2>/dev/null; cat $R/stage_stats.json 2
 [ -n "$cfg" ] && step 40 $B viewer --out $R --config $cfg --text "red ball" 2>&1 | tail -1
 t0=$SECONDS
 step 60 python3 benchmarks/stock_splatfacto.py --data /tmp/real --output-dir /tmp/sf --vis tensorboard \
-  --max-num-iterations 1500 --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.model.background-color white \
+  --max-num-iterations 1000 --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.model.background-color white \
   colmap --colmap-path sparse/0 --downscale-factor 1 > /tmp/sf.log 2>&1
 echo "splatfacto exit $? in $(( SECONDS - t0 )) s" | tee -a $R/e2e.txt
 grep -E "train_iteration|get_train_loss" /tmp/sf.log | tail -3 >> $R/e2e.txt; tail -c 1500 /tmp/sf.log > $R/sf_tail.log
