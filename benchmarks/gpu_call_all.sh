@@ -18,7 +18,7 @@ source benchmarks/gpu_env.sh  # (also defines step / budget)
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee $R/device.txt
 python3 -c "import torch; print('torch', torch.__version__)" | tee -a $R/device.txt
 ( t0=$SECONDS; MAX_JOBS=10 python3 -c "from gsplat.cuda._backend import _C; print('gsplat ext', _C is not None)" > /tmp/gsplat_build.log 2>&1
-  echo "gsplat ready after $(( SECONDS - t0 )) s (built in the background)" >> $R/device.txt; touch /tmp/gsplat_done ) &
+  echo "gsplat ready after $(( SECONDS - t0 )) s (built in the background)" >> $R/device.txt; touch /tmp/gsplat_done ) > /dev/null 2>&1 &  # detached from stdout, so `| tee` does not wait for it
 B="python3 benchmarks/bench.py"
 step 40 $B kmeans --out $R 2>&1 | tail -1
 step 30 $B query --out $R 2>&1 | tail -1

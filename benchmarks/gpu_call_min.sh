@@ -11,7 +11,7 @@ LIMIT=${LIMIT:-300}
 source benchmarks/gpu_env.sh  # (also defines step / budget / pack, results in $R)
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee $R/device.txt
 ( t0=$SECONDS; MAX_JOBS=10 python3 -c "from gsplat.cuda._backend import _C; print('gsplat ext', _C is not None)" > /tmp/gsplat_build.log 2>&1
-  echo "gsplat ready after $(( SECONDS - t0 )) s (built in the background)" >> $R/device.txt; touch /tmp/gsplat_done ) &
+  echo "gsplat ready after $(( SECONDS - t0 )) s (built in the background)" >> $R/device.txt; touch /tmp/gsplat_done ) > /dev/null 2>&1 &  # detached from stdout, so `| tee` does not wait for it
 B="python3 benchmarks/bench.py"
 step 30 $B kmeans --out $R 2>&1 | tail -1
 step 20 $B query --out $R 2>&1 | tail -1
@@ -36,4 +36,4 @@ step 45 python3 benchmarks/stock_splatfacto.py --data /tmp/real --output-dir /tm
   --max-num-iterations 500 --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.model.background-color white \
   colmap --colmap-path sparse/0 --downscale-factor 1 > /tmp/sf.log 2>&1
 echo "splatfacto exit $? in $(( SECONDS - t0 )) s" | tee -a $R/e2e.txt; grep -E "train_iteration" /tmp/sf.log | tail -2 >> $R/e2e.txt
-pack; echo "total $SECONDS s"
+pack; echo "total $SECONDS s"; kill %1 2>/dev/null
