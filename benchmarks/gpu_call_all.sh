@@ -17,21 +17,14 @@ LIMIT=${LIMIT:-560}
 source benchmarks/gpu_env.sh  # (also defines step / budget)
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee $R/device.txt
 python3 -c "import torch; print('torch', torch.__version__)" | tee -a $R/device.txt
-( t0=$SECONDS; MAX_JOBS=10 python3 -c "from gsplat.cuda._backend import _C; print('gsplat ext', _C is not None)" > /tmp/gsplat_build.log 2>&1
-  echo "gsplat ready after $(( SECONDS - t0 )) s (built in the background)" >> $R/device.txt; touch /tmp/gsplat_done ) > /dev/null 2>&1 &  # detached from stdout, so `| tee` does not wait for it
-B="python3 benchmarks/bench.py"
-step 40 $B kmeans --out $R 2>&1 | tail -1
-step 30 $B query --out $R 2>&1 | tail -1
-step 50 $B nms --out $R --masks 200 2>&1 | tail -1
-step 80 $B preprocess --out $R --images .fox/images --num 4 --masks 100 2>&1 | tail -1
+gsplat_build_bg
+benches_without_gsplat 4
 t0=$SECONDS
 step 150 oig-synthetic --output /tmp/real --num-views 200 --width 1920 --height 1080 --num-points 200000 \
   --num-objects 8 --layout colmap --image-format jpg --device cuda --embedding-dim 640 --corrupt-fraction 0.1 \
   --no-progress > /tmp/gen.log 2>&1
 echo "generate exit $? in $(( SECONDS - t0 )) s" | tee $R/e2e.txt; du -sh /tmp/real | tee -a $R/e2e.txt
-while [ ! -f /tmp/gsplat_done ] && [ $SECONDS -lt 400 ]; do sleep 2; done; cat /tmp/gsplat_build.log | tail -2
-d=$(python3 -c "import torch.utils.cpp_extension as c; print(c._get_build_directory('gsplat_cuda', False))")
-[ -f .gsplat_build/gsplat_build.tgz ] || (cd $d && tar -czf $OUT/gsplat_build.tgz . && ls -la $OUT/gsplat_build.tgz)
+gsplat_wait 400; gsplat_save
 step 60 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -1
 # 2.6% of the default schedule (70k steps): RGB 1000, instance 300, coarse 200, fine 300
 S="--pipeline.model.rgb-end-step 1000 --pipeline.model.instance-end-step 1300 --pipeline.model.coarse-end-step 1500 --pipeline.model.fine-end-step 1800 --max-num-iterations 1800 --pipeline.model.codebook-update-every 100 --optimizers.means.scheduler.max-steps 1000 --pipeline.model.stop-split-at 1000"

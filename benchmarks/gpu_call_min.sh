@@ -10,19 +10,14 @@ set -o pipefail
 LIMIT=${LIMIT:-300}
 source benchmarks/gpu_env.sh  # (also defines step / budget / pack, results in $R)
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee $R/device.txt
-( t0=$SECONDS; MAX_JOBS=10 python3 -c "from gsplat.cuda._backend import _C; print('gsplat ext', _C is not None)" > /tmp/gsplat_build.log 2>&1
-  echo "gsplat ready after $(( SECONDS - t0 )) s (built in the background)" >> $R/device.txt; touch /tmp/gsplat_done ) > /dev/null 2>&1 &  # detached from stdout, so `| tee` does not wait for it
-B="python3 benchmarks/bench.py"
-step 30 $B kmeans --out $R 2>&1 | tail -1
-step 20 $B query --out $R 2>&1 | tail -1
-step 40 $B nms --out $R --masks 200 2>&1 | tail -1
-step 70 $B preprocess --out $R --images .fox/images --num 3 --masks 100 2>&1 | tail -1
+gsplat_build_bg
+benches_without_gsplat 3
 t0=$SECONDS
 step 60 oig-synthetic --output /tmp/real --num-views 200 --width 960 --height 540 --num-points 100000 \
   --num-objects 8 --layout colmap --image-format jpg --device cuda --embedding-dim 640 --corrupt-fraction 0.1 \
   --no-progress > /tmp/gen.log 2>&1
 echo "generate exit $? in $(( SECONDS - t0 )) s" | tee $R/gen.txt
-while [ ! -f /tmp/gsplat_done ] && [ $SECONDS -lt $(( LIMIT - 30 )) ]; do sleep 2; done; tail -2 /tmp/gsplat_build.log
+gsplat_wait $(( LIMIT - 30 ))
 step 45 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 1 --reference-leaves 6 2>&1 | tail -1
 S="--pipeline.model.rgb-end-step 500 --pipeline.model.instance-end-step 700 --pipeline.model.coarse-end-step 800 --pipeline.model.fine-end-step 1000 --max-num-iterations 1000 --pipeline.model.codebook-update-every 100 --optimizers.means.scheduler.max-steps 500 --pipeline.model.stop-split-at 500"
 t0=$SECONDS
@@ -36,4 +31,4 @@ step 45 python3 benchmarks/stock_splatfacto.py --data /tmp/real --output-dir /tm
   --max-num-iterations 500 --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.model.background-color white \
   colmap --colmap-path sparse/0 --downscale-factor 1 > /tmp/sf.log 2>&1
 echo "splatfacto exit $? in $(( SECONDS - t0 )) s" | tee -a $R/e2e.txt; grep -E "train_iteration" /tmp/sf.log | tail -2 >> $R/e2e.txt
-pack; echo "total $SECONDS s"; kill %1 2>/dev/null
+pack; echo "total $SECONDS s"; kill $GSPLAT_PID 2>/dev/null

@@ -5,7 +5,6 @@
 # candidate passing the filters (the post-processing's worst case).
 set -o pipefail
 [ -n "$R" ] || { LIMIT=${LIMIT:-560}; source benchmarks/gpu_env.sh; nvidia-smi --query-gpu=name --format=csv,noheader | tee $R/device_rest.txt; }
-B="python3 benchmarks/bench.py"
 step 120 python3 benchmarks/sharded_preprocess.py --images .fox/images --num 12 --workers 1 2 --out $R 2>&1 | tail -3
 t0=$SECONDS
 step 80 ns-train openinsgaussian --data .fox --output-dir /tmp/fox --vis tensorboard --max-num-iterations 3000 \

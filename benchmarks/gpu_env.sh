@@ -28,3 +28,28 @@ SECONDS=0
 budget() { local want=$1; local left=$(( ${LIMIT:-470} - SECONDS )); [ $left -lt $want ] && echo $left || echo $want; }
 step() { local t=$(budget $1); shift; if [ $t -lt 10 ]; then echo "SKIPPED (time): $*" | tee -a $R/skipped.txt; return 1; fi
          echo "== [$SECONDS s] $*"; timeout $t "$@"; local rc=$?; pack; return $rc; }
+
+# gsplat's CUDA build in the background while the steps that need no gsplat run (detached from
+# stdout, so a `| tee` of the call ends with the script); gsplat_wait SECONDS waits for it until that
+# point of the call; gsplat_save puts the build in $OUT (carry it as .gsplat_build/ next time).
+gsplat_build_bg() {
+  ( t0=$SECONDS; MAX_JOBS=10 python3 -c "from gsplat.cuda._backend import _C; print('gsplat ext', _C is not None)" > /tmp/gsplat_build.log 2>&1
+    echo "gsplat ready after $(( SECONDS - t0 )) s (built in the background)" >> $R/device.txt; touch /tmp/gsplat_done ) > /dev/null 2>&1 &
+  GSPLAT_PID=$!
+}
+gsplat_wait() { while [ ! -f /tmp/gsplat_done ] && [ $SECONDS -lt $1 ]; do sleep 2; done; tail -2 /tmp/gsplat_build.log; }
+gsplat_save() {
+  [ -f .gsplat_build/gsplat_build.tgz ] && return
+  local d=$(python3 -c "import torch.utils.cpp_extension as c; print(c._get_build_directory('gsplat_cuda', False))")
+  (cd $d && tar -czf $OUT/gsplat_build.tgz . && ls -la $OUT/gsplat_build.tgz)
+}
+
+# The benchmarks that need no gsplat: k-means at 10^6, query latency (600 leaves, 10^6 Gaussians),
+# mask-NMS speed-up, preprocessing s/image on N fox photographs (SAM ViT-H + ConvNeXt CLIP, random weights).
+B="python3 benchmarks/bench.py"
+benches_without_gsplat() {
+  step 40 $B kmeans --out $R 2>&1 | tail -1
+  step 30 $B query --out $R 2>&1 | tail -1
+  step 50 $B nms --out $R --masks 200 2>&1 | tail -1
+  step 80 $B preprocess --out $R --images .fox/images --num $1 --masks 100 2>&1 | tail -1
+}
