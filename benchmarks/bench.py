@@ -122,26 +122,29 @@ def bench_preprocess(a):
 
     Stage 1 (SAM) runs the real generator with the paper's settings on every photograph: image
     encoder on the image and its 4 crops, decoder on all 5 x 32 x 32 prompts, every per-candidate
-    filter. Random weights let (almost) no candidate through, so stage 2 (small-region cleaning,
-    mask NMS, id map, CLIP crops + context pooling) runs on ``--masks`` fixed SAM-like masks per
-    image. ``--all-pass`` sets the filter thresholds to 0 so that every candidate goes through the
-    per-candidate post-processing (upsampling, stability, boxes, box NMS): its worst case.
+    filter, once per ``--variants`` entry (``PRECISION:POINTS_PER_BATCH``: SAM encoder precision and
+    decoder batch; the models are built once). Random weights let (almost) no candidate through,
+    so stage 2 (small-region cleaning, mask NMS, id map, CLIP crops + context pooling) runs on
+    ``--masks`` fixed SAM-like masks per image, each part timed on its own (the cleaning also with
+    the whole-image reference). ``--all-pass`` sets the filter thresholds to 0 so that every
+    candidate goes through the per-candidate post-processing (upsampling, stability, boxes, box
+    NMS): its worst case. The total per image is the first variant's SAM time plus stage 2, and
+    also the fastest variant's.
     """
+    import dataclasses
+    from concurrent.futures import ThreadPoolExecutor
+
     import numpy as np
     from PIL import Image
 
     from oig_nerfstudio.data import preprocess as P
     from oig_nerfstudio.data.clip_features import context_features, local_features
     from oig_nerfstudio.data.mask_nms import mask_nms
-    from concurrent.futures import ThreadPoolExecutor
-
-    from oig_nerfstudio.data.sam_masks import _clean_mask, masks_to_id_map
+    from oig_nerfstudio.data.sam_masks import SamMaskConfig, SamMaskGenerator, _clean_mask, _clean_mask_reference, masks_to_id_map
 
     dev = "cuda" if torch.cuda.is_available() else "cpu"
     paths = sorted(Path(a.images).glob("*.jpg"))[: a.num]
     images = [P.downscale_image(np.asarray(Image.open(p).convert("RGB")), 1080) for p in paths]
-    from oig_nerfstudio.data.sam_masks import SamMaskConfig
-
     sam_cfg = SamMaskConfig(points_per_side=a.points_per_side)
     if a.all_pass:  # every candidate passes the per-mask filters: the post-processing's worst case
         sam_cfg = SamMaskConfig(points_per_side=a.points_per_side, pred_iou_thresh=0.0, stability_score_thresh=0.0)
@@ -151,38 +154,62 @@ def bench_preprocess(a):
     sync()
     result = {"images": len(images), "preprocess_size": list(images[0].shape[:2]), "model_load_s": time.perf_counter() - t0,
               "sam": f"{a.sam_model} random weights", "points_per_side": a.points_per_side,
-              "crop_n_layers": sam_cfg.crop_n_layers, "all_candidates_pass_filters": a.all_pass, "clip": f"{cfg.clip_model} random weights", "fixed_masks": a.masks}
-    sam_t, rest_t, survivors = [], [], []
-    for i, img in enumerate(images):
+              "crop_n_layers": sam_cfg.crop_n_layers, "all_candidates_pass_filters": a.all_pass,
+              "clip": f"{cfg.clip_model} random weights", "fixed_masks": a.masks, "variants": {}}
+
+    def median_after_first(ts):  # the first image pays cuDNN / allocator warm-up
+        return statistics.median(ts[1:] or ts)
+
+    for variant in a.variants.split(","):
+        precision, batch = variant.split(":")
+        gen = SamMaskGenerator(models.sam.model, dataclasses.replace(sam_cfg, encoder_precision=precision,
+                                                                        points_per_batch=int(batch)))
+        times, survivors = [], []
+        for img in images:
+            sync()
+            t = time.perf_counter()
+            out = gen.masks_for_level(img, "whole")
+            sync()
+            times.append(time.perf_counter() - t)
+            survivors.append(len(out))
+        result["variants"][variant] = {"sam_s_per_image": median_after_first(times), "first_image_s": times[0],
+                                       "sam_survivors_random_weights": survivors,
+                                       "encoder_precision": gen.encoder_precision}
+        print(variant, result["variants"][variant], flush=True)
+
+    parts = {k: [] for k in ("clean", "clean_reference", "nms", "id_map", "clip_local", "clip_context")}
+
+    def timed(name, fn):
         sync()
         t = time.perf_counter()
-        out = models.sam.masks_for_level(img, "whole")
+        out = fn()
         sync()
-        sam_t.append(time.perf_counter() - t)
-        survivors.append(len(out))
+        parts[name].append(time.perf_counter() - t)
+        return out
+
+    area = sam_cfg.min_mask_region_area
+    for i, img in enumerate(images):
         h, w = img.shape[:2]
         masks = _fixed_masks(h, w, a.masks, dev, seed=i)
         scores = torch.rand(a.masks, device=dev) * 0.3 + 0.7
-        sync()
-        t = time.perf_counter()
-        # small-region cleaning of every survivor (SAM's min_mask_region_area step, threads as the generator)
-        arrays = list(masks.cpu().numpy())
+        # small-region cleaning of every candidate (SAM's min_mask_region_area step, threads as the generator)
         with ThreadPoolExecutor(models.sam.num_threads) as pool:
-            list(pool.map(lambda m: _clean_mask(m, sam_cfg.min_mask_region_area), arrays))
-        keep = mask_nms(masks, scores)
+            timed("clean", lambda: list(pool.map(lambda m: _clean_mask(m, area), list(masks.cpu().numpy()))))
+            timed("clean_reference", lambda: list(pool.map(lambda m: _clean_mask_reference(m, area), list(masks.cpu().numpy()))))
+        keep = timed("nms", lambda: mask_nms(masks, scores))
         m = masks[keep]
-        id_map = masks_to_id_map(m)
-        _ = local_features(img, m, models.clip, batch_size=cfg.clip_batch_size)
-        _ = context_features(img, id_map, models.clip, num_masks=m.shape[0])
-        sync()
-        rest_t.append(time.perf_counter() - t)
-    # the first image pays cuDNN / allocator warm-up: report the median of the others
-    s = sam_t[1:] or sam_t
-    r = rest_t[1:] or rest_t
+        id_map = timed("id_map", lambda: masks_to_id_map(m))
+        timed("clip_local", lambda: local_features(img, m, models.clip, batch_size=cfg.clip_batch_size))
+        timed("clip_context", lambda: context_features(img, id_map, models.clip, num_masks=m.shape[0]))
+    stage2 = {k: median_after_first(v) for k, v in parts.items()}
+    rest = sum(v for k, v in stage2.items() if k != "clean_reference")
+    first = next(iter(result["variants"].values()))["sam_s_per_image"]
+    best_name, best = min(result["variants"].items(), key=lambda kv: kv[1]["sam_s_per_image"])
     result.update({
-        "sam_s_per_image": statistics.median(s), "clean_nms_idmap_clip_s_per_image": statistics.median(r),
-        "total_s_per_image": statistics.median(s) + statistics.median(r), "masks_after_nms_example": int(keep.numel()),
-        "sam_survivors_random_weights": survivors, "first_image_s": sam_t[0] + rest_t[0]})
+        "stage2_s_per_image": stage2, "clean_nms_idmap_clip_s_per_image": rest,
+        "masks_after_nms_example": int(keep.numel()),
+        "total_s_per_image_first_variant": first + rest,
+        "fastest_variant": best_name, "total_s_per_image_fastest_variant": best["sam_s_per_image"] + rest})
     save(a.out, "preprocess_all_pass" if a.all_pass else "preprocess", result)
 
 
@@ -339,6 +366,8 @@ def main():
             p.add_argument("--masks", type=int, default=100)
             p.add_argument("--sam-model", default="vit_h")
             p.add_argument("--points-per-side", type=int, default=32)
+            p.add_argument("--variants", default="float32:64,bfloat16:64,bfloat16:256",
+                           help="SAM runs to time, each PRECISION:POINTS_PER_BATCH (models built once)")
             p.add_argument("--all-pass", action="store_true",
                            help="thresholds 0: every SAM candidate reaches the box NMS and mask post-processing")
         if name in ("association", "viewer"):

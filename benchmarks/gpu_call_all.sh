@@ -18,7 +18,7 @@ source benchmarks/gpu_env.sh  # (also defines step / budget)
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee $R/device.txt
 python3 -c "import torch; print('torch', torch.__version__)" | tee -a $R/device.txt
 gsplat_build_bg
-benches_without_gsplat 4
+benches_without_gsplat 3
 t0=$SECONDS
 step 150 oig-synthetic --output /tmp/real --num-views 200 --width 1920 --height 1080 --num-points 200000 \
   --num-objects 8 --layout colmap --image-format jpg --device cuda --embedding-dim 640 --corrupt-fraction 0.1 \

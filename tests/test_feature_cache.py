@@ -87,7 +87,10 @@ def _variants():
         if f.name in NOT_KEYED_SAM:
             continue
         value = getattr(BASE.sam, f.name)
-        new = value + 1 if isinstance(value, int) else value * 0.9
+        if isinstance(value, str):  # encoder_precision: auto is float32 on the CPU
+            new = "bfloat16"
+        else:
+            new = value + 1 if isinstance(value, int) else value * 0.9
         out.append((f"sam.{f.name}", dataclasses.replace(BASE, sam=dataclasses.replace(BASE.sam, **{f.name: new}))))
     return out
 
@@ -142,6 +145,18 @@ def test_unkeyed_settings_keep_the_key():
     import torch
 
     assert image_digest(torch.from_numpy(IMAGE)) == image_digest(IMAGE)
+
+
+def test_encoder_precision_is_keyed_as_resolved_on_the_device():
+    def key(precision, device):
+        cfg = dataclasses.replace(BASE, sam=dataclasses.replace(BASE.sam, encoder_precision=precision))
+        return make_key("x", cache_settings(cfg, device))
+
+    assert key("auto", "cpu") == key("float32", "cpu") == key("float32", "cuda") == key("auto", None)
+    assert key("auto", "cuda") == key("bfloat16", "cuda") == key("bfloat16", "cpu")
+    assert key("auto", "cuda") != key("auto", "cpu")
+    with pytest.raises(ValueError, match="unknown SAM encoder precision"):
+        key("half", "cpu")
 
 
 def test_recovery_from_truncated_and_garbage_entries(tmp_path):

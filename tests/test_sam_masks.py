@@ -28,6 +28,7 @@ from oig_nerfstudio.data.sam_masks import (
     masks_to_id_map,
     masks_to_id_map_reference,
 )
+from oig_nerfstudio.data.sam_masks import _clean_mask, _clean_mask_reference
 from oig_nerfstudio.data.weights import WeightsNotFoundError
 
 
@@ -213,3 +214,57 @@ def test_build_sam_random_and_missing_checkpoint(tmp_path, monkeypatch):
     assert not any(p.requires_grad for p in a.parameters())
     pa, pb = next(a.mask_decoder.parameters()), next(b.mask_decoder.parameters())
     assert torch.equal(pa, pb)  # seeded: the same random model every time (cache keys rely on it)
+
+
+def test_bbox_small_region_cleaning_equals_the_whole_image_reference():
+    """The bounding-box small-region step against SAM's own remove_small_regions on the whole image:
+    random masks, boxes touching the borders, boxes spanning the image, tiny boxes, empty masks,
+    and images smaller than the area threshold (which fall back to the whole image)."""
+    from segment_anything.utils.amg import remove_small_regions
+
+    rng = np.random.default_rng(0)
+    in_box = 0
+    for trial in range(1500):
+        h, w = int(rng.integers(3, 50)), int(rng.integers(3, 50))
+        area = int(rng.integers(1, 40))
+        mask = np.zeros((h, w), dtype=bool)
+        kind = trial % 5
+        if kind == 0:
+            mask = rng.random((h, w)) < rng.uniform(0.05, 0.95)
+        elif kind < 4:
+            y0, x0 = int(rng.integers(0, h)), int(rng.integers(0, w))
+            y1, x1 = int(rng.integers(y0, h + 1)), int(rng.integers(x0, w + 1))
+            if kind == 3:
+                x0, x1 = 0, w  # the box spans the image: the outside is two strips
+            mask[y0:y1, x0:x1] = rng.random((y1 - y0, x1 - x0)) < rng.uniform(0.3, 0.99)
+        stock, _ = remove_small_regions(mask, area, "holes")
+        stock, _ = remove_small_regions(stock, area, "islands")
+        fast, fast_changed = _clean_mask(mask, area)
+        ref, ref_changed = _clean_mask_reference(mask, area)
+        assert np.array_equal(fast, ref) and fast_changed == ref_changed, f"trial {trial}"
+        assert np.array_equal(fast, stock), f"trial {trial}"
+        in_box += int(mask.any() and min(h, w) >= area)
+    assert in_box > 400  # a third of the trials went through the bounding-box path
+
+
+def test_bfloat16_encoder_gives_float32_features_close_to_float32(sam):
+    image = make_image()
+    ref = SamMaskGenerator(sam, SamMaskConfig(**{**TINY, "encoder_precision": "float32"}))
+    bf = SamMaskGenerator(sam, SamMaskConfig(**{**TINY, "encoder_precision": "bfloat16"}))
+    auto = SamMaskGenerator(sam, SamMaskConfig(**TINY))
+    assert (ref.encoder_precision, bf.encoder_precision, auto.encoder_precision) == ("float32", "bfloat16", "float32")
+    feats = {}
+    for name, gen in (("ref", ref), ("bf", bf)):
+        set_image = gen.predictor.set_image
+
+        def spy(*args, _set=set_image, _name=name, _gen=gen, **kwargs):
+            out = _set(*args, **kwargs)
+            feats.setdefault(_name, _gen.predictor.features)
+            return out
+
+        gen.predictor.set_image = spy
+        levels = gen.generate(image, ("l",))
+        assert len(levels["l"]) > 0
+    assert feats["bf"].dtype == torch.float32
+    rel = (feats["bf"] - feats["ref"]).norm() / feats["ref"].norm()
+    assert 0 < rel < 0.05, rel

@@ -96,12 +96,16 @@ NOT_KEYED_SAM = ("points_per_batch",)
 """SamMaskConfig fields that are not part of the cache key (memory only)."""
 
 
-def cache_settings(config: PreprocessConfig) -> Dict[str, Any]:
+def cache_settings(config: PreprocessConfig, device: Optional[Union[str, "torch.device"]] = None) -> Dict[str, Any]:
     """Every setting that changes a cached result, for :func:`~oig_nerfstudio.data.feature_cache.make_key`.
 
     Weights are identified by their official file name (SAM default), the open_clip tag, or
-    ``name:size`` of an explicit checkpoint file; random weights by ``random``.
+    ``name:size`` of an explicit checkpoint file; random weights by ``random``. The SAM encoder
+    precision is keyed as resolved on ``device`` (None: cpu), so ``auto`` on CUDA and on the CPU
+    give different keys.
     """
+    from oig_nerfstudio.data.sam_masks import resolve_encoder_precision
+
     from oig_nerfstudio.data.weights import SAM_CHECKPOINTS, file_identity
 
     if config.level not in LEVEL_KEYS:
@@ -118,6 +122,7 @@ def cache_settings(config: PreprocessConfig) -> Dict[str, Any]:
         )
         clip_weights = file_identity(config.clip_checkpoint) if config.clip_checkpoint is not None else config.clip_pretrained
     sam = {k: v for k, v in config.sam.as_dict().items() if k not in NOT_KEYED_SAM}
+    sam["encoder_precision"] = resolve_encoder_precision(config.sam.encoder_precision, device or "cpu")
     return {
         "code_version": CODE_VERSION,
         "level": config.level,
@@ -504,7 +509,8 @@ def preprocess_images(
         raise ValueError(f"image names must be unique (they name cache entries); repeated: {dup}")
     if masks is not None and len(masks) != len(images):
         raise ValueError(f"got {len(images)} images but {len(masks)} given mask maps: give one per image")
-    settings = cache_settings(config)
+    sam_device = models.sam.device if models is not None and models.sam is not None else resolve_device(device, config)
+    settings = cache_settings(config, sam_device)
     settings["mask_source"] = "sam" if masks is None else "given"
     cache = FeatureCache(cache_dir) if cache_dir is not None else None
 

@@ -55,6 +55,16 @@ LANGSPLAT_LEVELS: Tuple[str, ...] = ("default", "s", "m", "l")
 _LEVEL_SLOTS: Dict[str, Tuple[int, ...]] = {"default": (0, 1, 2), "s": (0,), "m": (1,), "l": (2,)}
 
 PaintOrder = Literal["area_desc", "given"]
+EncoderPrecision = Literal["auto", "float32", "bfloat16"]
+
+
+def resolve_encoder_precision(precision: str, device: Union[str, torch.device]) -> str:
+    """``float32`` or ``bfloat16``: what ``auto`` means on ``device`` (bfloat16 on CUDA, else float32)."""
+    if precision not in ("auto", "float32", "bfloat16"):
+        raise ValueError(f"unknown SAM encoder precision {precision!r}: use auto, float32 or bfloat16")
+    if precision == "auto":
+        return "bfloat16" if torch.device(device).type == "cuda" else "float32"
+    return precision
 
 
 def level_key(level: str) -> str:
@@ -76,6 +86,8 @@ class SamMaskConfig:
     """Point prompts per side of the grid on the whole image (crop layer n: divided by the downscale factor**n)."""
     points_per_batch: int = 64
     """Point prompts decoded at once (memory and speed; it changes results by float rounding at most)."""
+    encoder_precision: EncoderPrecision = "auto"
+    """SAM image encoder precision: auto = bfloat16 autocast on CUDA and float32 elsewhere; float32 is the reference's."""
     pred_iou_thresh: float = 0.7
     """Drop masks whose predicted IoU is not above this (0 disables)."""
     stability_score_thresh: float = 0.85
@@ -216,7 +228,7 @@ def _remove_small_regions(mask: np.ndarray, area_thresh: float, mode: str) -> Tu
 
     Same result as SAM's function (connected components with 8-connectivity; holes mode fills
     small background components, islands mode removes small foreground components, keeping the
-    largest when all are small).
+    largest when all are small). This is the full-image reference of :func:`_clean_mask`.
     """
     import cv2
 
@@ -237,10 +249,58 @@ def _remove_small_regions(mask: np.ndarray, area_thresh: float, mode: str) -> Tu
     return fill[regions], True
 
 
-def _clean_mask(mask: np.ndarray, area: int) -> Tuple[np.ndarray, bool]:
+def _clean_mask_reference(mask: np.ndarray, area: int) -> Tuple[np.ndarray, bool]:
+    """SAM's small-region step (holes, then islands) on the whole image: the reference of :func:`_clean_mask`."""
     mask, changed_holes = _remove_small_regions(mask, area, "holes")
     mask, changed_islands = _remove_small_regions(mask, area, "islands")
     return mask, changed_holes or changed_islands
+
+
+def _clean_mask(mask: np.ndarray, area: int) -> Tuple[np.ndarray, bool]:
+    """SAM's small-region step computed on the mask's bounding box only: the same result as
+    :func:`_clean_mask_reference` (tested), with about (image area / box area) times less work.
+
+    Why it is exact: every foreground component lies inside the box, so the islands step sees the
+    same components. For the holes step the box is padded by one background pixel on each side
+    that does not touch the image border; the padding stands for the background outside the box.
+    A background component of the box that reaches the padding is, in the image, part of a piece
+    of the background outside the box, and each such piece has at least min(H, W) pixels (it
+    holds a whole row or column of the image): such components are never small when
+    min(H, W) >= area, so they are never filled. Every other background component of the box is
+    the same component in the image. Tiny images (min(H, W) < area) and empty masks use the
+    whole-image reference.
+    """
+    import cv2
+
+    h, w = mask.shape
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0 or min(h, w) < area:
+        return _clean_mask_reference(mask, area)
+    cols = np.flatnonzero(mask.any(axis=0))
+    y0, y1, x0, x1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    py0, px0 = int(y0 > 0), int(x0 > 0)
+    bh, bw = y1 - y0, x1 - x0
+    box = np.zeros((bh + py0 + int(y1 < h), bw + px0 + int(x1 < w)), dtype=bool)
+    inner = (slice(py0, py0 + bh), slice(px0, px0 + bw))
+    box[inner] = mask[y0:y1, x0:x1]
+
+    # holes: small background components of the box that do not reach the padding
+    n_labels, regions, stats, _ = cv2.connectedComponentsWithStats((~box).astype(np.uint8), 8)
+    small = np.zeros(n_labels, dtype=bool)
+    small[1:] = stats[1:, -1] < area
+    padding = np.ones(box.shape, dtype=bool)
+    padding[inner] = False
+    small[np.unique(regions[padding])] = False
+    changed_holes = bool(small.any())
+    if changed_holes:
+        box = box | small[regions]
+    # islands: foreground components, all inside the box
+    box, changed_islands = _remove_small_regions(box, area, "islands")
+    if not (changed_holes or changed_islands):
+        return mask, False
+    out = np.zeros_like(mask)
+    out[y0:y1, x0:x1] = box[inner]
+    return out, True
 
 
 class SamMaskGenerator:
@@ -250,6 +310,9 @@ class SamMaskGenerator:
         sam: a SAM model (:func:`build_sam`).
         config: generation and NMS settings.
         num_threads: threads of the small-region step (OpenCV releases the GIL); None: up to 8.
+
+    ``config.encoder_precision`` is resolved for the model's device when the generator is made
+    (``encoder_precision`` attribute); build a new generator after moving the model.
 
     Example:
         >>> gen = SamMaskGenerator(build_sam("vit_b", random_weights=True))
@@ -273,6 +336,7 @@ class SamMaskGenerator:
             c.points_per_side, c.crop_n_layers, c.crop_n_points_downscale_factor
         )
         self.num_threads = num_threads or max(1, min(8, os.cpu_count() or 1))
+        self.encoder_precision = resolve_encoder_precision(c.encoder_precision, sam.device)
 
     @property
     def device(self) -> torch.device:
@@ -395,7 +459,12 @@ class SamMaskGenerator:
         orig_h, orig_w = image.shape[:2]
         cropped = image[y0:y1, x0:x1, :]
         crop_size = cropped.shape[:2]
-        self.predictor.set_image(cropped)
+        if self.encoder_precision == "bfloat16":
+            with torch.autocast(device_type=device.type, dtype=torch.bfloat16):
+                self.predictor.set_image(cropped)
+            self.predictor.features = self.predictor.features.float()  # the decoder runs in float32
+        else:
+            self.predictor.set_image(cropped)
         input_size, original_size = self.predictor.input_size, self.predictor.original_size
         points_for_image = self.point_grids[layer_idx] * np.array(crop_size)[None, ::-1]
         slot_ids = torch.tensor(list(slots), device=device)
