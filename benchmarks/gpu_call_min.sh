@@ -4,7 +4,8 @@
 # (these need no gsplat build, which runs in the background meanwhile), a SYNTHETIC 200-view scene
 # at 960x540 (the association resolution of a 1080p capture at association_downscale 2), the
 # association fast path vs the per-leaf reference on its ground-truth leaves, then a short
-# openinsgaussian run on that scene (stage step times, peak memory) and stock splatfacto on it.
+# openinsgaussian run on that scene (stage step times, peak memory), stock splatfacto on it, and the
+# viewer's frame time with a query.
 # Carry .whl and .fox.
 set -o pipefail
 LIMIT=${LIMIT:-300}
@@ -31,4 +32,5 @@ step 45 python3 benchmarks/stock_splatfacto.py --data /tmp/real --output-dir /tm
   --max-num-iterations 500 --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.model.background-color white \
   colmap --colmap-path sparse/0 --downscale-factor 1 > /tmp/sf.log 2>&1
 echo "splatfacto exit $? in $(( SECONDS - t0 )) s" | tee -a $R/e2e.txt; grep -E "train_iteration" /tmp/sf.log | tail -2 >> $R/e2e.txt
+[ -n "$cfg" ] && step 30 $B viewer --out $R --config $cfg --text "red ball" 2>&1 | tail -1
 pack; echo "total $SECONDS s"; kill $GSPLAT_PID 2>/dev/null
