@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# The shortest useful device call (about 2.5 minutes, no gsplat build): preprocessing seconds per image
+# on 4 fox photographs on a quiet host (SAM ViT-H + ConvNeXt CLIP, random weights; SAM variants
+# float32:64, bfloat16:64, bfloat16:256; each stage-2 part timed on 100 fixed masks).
+# Carry .whl and .fox.   usage on the device:  LIMIT=170 bash benchmarks/gpu_call_preprocess.sh
+set -o pipefail
+LIMIT=${LIMIT:-170}
+source benchmarks/gpu_env.sh
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee $R/device.txt
+step 150 $B preprocess --out $R --images .fox/images --num 4 --masks 100 2>&1 | tail -6
+pack; echo "total $SECONDS s"
