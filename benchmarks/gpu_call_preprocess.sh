@@ -6,6 +6,6 @@
 set -o pipefail
 LIMIT=${LIMIT:-170}
 source benchmarks/gpu_env.sh
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee $R/device.txt
+device_info
 step 150 $B preprocess --out $R --images .fox/images --num 4 --masks 100 2>&1 | tail -6
 pack; echo "total $SECONDS s"

@@ -54,3 +54,38 @@ benches_without_gsplat() {
   step 50 $B nms --out $R --masks 200 2>&1 | tail -1
   step 110 $B preprocess --out $R --images .fox/images --num $1 --masks 100 2>&1 | tail -4
 }
+
+# The steps gpu_call_all.sh and gpu_call_min.sh share, each sized by its arguments.
+device_info() {  # card, memory, driver and torch version -> $R/device.txt
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee $R/device.txt
+  python3 -c "import torch; print('torch', torch.__version__)" | tee -a $R/device.txt
+}
+# gen_scene MAX_SECONDS WIDTH HEIGHT POINTS: the realistic SYNTHETIC scene in /tmp/real (200 views,
+# 8 objects, COLMAP layout, 640-D stand-in embeddings, 10% corrupted views) -> $R/gen.txt
+gen_scene() {
+  local t0=$SECONDS
+  step $1 oig-synthetic --output /tmp/real --num-views 200 --width $2 --height $3 --num-points $4 \
+    --num-objects 8 --layout colmap --image-format jpg --device cuda --embedding-dim 640 --corrupt-fraction 0.1 \
+    --no-progress > /tmp/gen.log 2>&1
+  echo "generate ${2}x${3} exit $? in $(( SECONDS - t0 )) s" | tee $R/gen.txt; du -sh /tmp/real | tee -a $R/gen.txt
+}
+# train_oig MAX_SECONDS SCHEDULE_ARGS...: openinsgaussian on /tmp/real -> $R/e2e.txt, train_tail.log,
+# stage_stats.json (stage step times, peak memory); sets cfg to the run's config.yml
+train_oig() {
+  local max=$1; shift; local t0=$SECONDS
+  step $max ns-train openinsgaussian --data /tmp/real --output-dir /tmp/runs --vis tensorboard --steps-per-eval-image 100000 \
+    --steps-per-save 100000 --pipeline.model.background-color white "$@" > /tmp/train.log 2>&1
+  echo "openinsgaussian exit $? in $(( SECONDS - t0 )) s" | tee -a $R/e2e.txt
+  grep -E "Language bound|Masks ready|ssociation|train_iteration" /tmp/train.log | tail -6 >> $R/e2e.txt; tail -c 3000 /tmp/train.log > $R/train_tail.log
+  cfg=$(find /tmp/runs -name config.yml | head -1)
+  [ -n "$cfg" ] && cp $(dirname "$cfg")/stage_stats.json $R/ 2>/dev/null; cat $R/stage_stats.json 2>/dev/null
+}
+# train_splatfacto MAX_SECONDS STEPS: stock splatfacto on /tmp/real, same background -> $R/e2e.txt, sf_tail.log
+train_splatfacto() {
+  local t0=$SECONDS
+  step $1 python3 benchmarks/stock_splatfacto.py --data /tmp/real --output-dir /tmp/sf --vis tensorboard \
+    --max-num-iterations $2 --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.model.background-color white \
+    colmap --colmap-path sparse/0 --downscale-factor 1 > /tmp/sf.log 2>&1
+  echo "splatfacto exit $? in $(( SECONDS - t0 )) s" | tee -a $R/e2e.txt
+  grep -E "train_iteration|get_train_loss" /tmp/sf.log | tail -3 >> $R/e2e.txt; tail -c 1500 /tmp/sf.log > $R/sf_tail.log
+}
