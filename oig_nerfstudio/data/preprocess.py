@@ -41,7 +41,14 @@ from oig_nerfstudio.data.feature_cache import (
     image_digest,
     make_key,
 )
-from oig_nerfstudio.data.sam_masks import LEVEL_KEYS, MaskLevel, PaintOrder, SamMaskConfig, SamModelType
+from oig_nerfstudio.data.sam_masks import (
+    LEVEL_KEYS,
+    MaskLevel,
+    PaintOrder,
+    SamMaskConfig,
+    SamModelType,
+    resolve_encoder_precision,
+)
 
 if TYPE_CHECKING:
     import torch
@@ -104,8 +111,6 @@ def cache_settings(config: PreprocessConfig, device: Optional[Union[str, "torch.
     precision is keyed as resolved on ``device`` (None: cpu), so ``auto`` on CUDA and on the CPU
     give different keys.
     """
-    from oig_nerfstudio.data.sam_masks import resolve_encoder_precision
-
     from oig_nerfstudio.data.weights import SAM_CHECKPOINTS, file_identity
 
     if config.level not in LEVEL_KEYS:
