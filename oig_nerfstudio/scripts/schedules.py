@@ -38,8 +38,16 @@ def short_schedule(rgb: int = 200, instance: int = 200, coarse: int = 60, fine: 
     ]
 
 
-def synthetic_args(data: Path, output: Path, method: str = "openinsgaussian", **schedule) -> List[str]:
-    """Arguments of a short ``ns-train <method>`` run on a synthetic scene."""
+def synthetic_args(data: Path, output: Path, method: str = "openinsgaussian", min_views: int = 3,
+                   **schedule) -> List[str]:
+    """Arguments of a short ``ns-train <method>`` run on a synthetic scene.
+
+    ``min_views``: leaves matched in fewer views get no language embedding. The paper's LeRF value
+    is 5 for scenes of 100-200 views; the demo's scene has 24. With 2, two leaves of floor Gaussians
+    under the orange capsule, each matched to the capsule's mask in 2 of the 24 views (frames where
+    the capsule hides them), were bound to the capsule's language and its query returned mostly floor
+    (demo on 2026-12-15: 3 of 4 queries right, mIoU 0.628); with 3 the same run gets 4 of 4, mIoU 0.671.
+    """
     return [
         method,
         "--data", str(data),
@@ -50,7 +58,7 @@ def synthetic_args(data: Path, output: Path, method: str = "openinsgaussian", **
         "--pipeline.model.background-color", "white",
         "--pipeline.model.coarse-clusters", "16",
         "--pipeline.model.fine-clusters", "3",
-        "--pipeline.model.min-views", "2",
+        "--pipeline.model.min-views", str(min_views),
         "--pipeline.model.association-downscale", "1",
         *short_schedule(**schedule),
     ]
