@@ -44,9 +44,9 @@ def synthetic_args(data: Path, output: Path, method: str = "openinsgaussian", mi
 
     ``min_views``: leaves matched in fewer views get no language embedding. The paper's LeRF value
     is 5 for scenes of 100-200 views; the demo's scene has 24. With 2, two leaves of floor Gaussians
-    under the orange capsule, each matched to the capsule's mask in 2 of the 24 views (frames where
-    the capsule hides them), were bound to the capsule's language and its query returned mostly floor
-    (demo on 2026-12-15: 3 of 4 queries right, mIoU 0.628); with 3 the same run gets 4 of 4, mIoU 0.671.
+    under the orange capsule, each matched to the capsule's mask in 2 of the 24 views, were bound to
+    the capsule's language and its query returned 268 Gaussians, 225 of them floor; with 3 it
+    returns the capsule's own leaf (42 of its 48 Gaussians, plus about 40 floor ones beneath).
     """
     return [
         method,
