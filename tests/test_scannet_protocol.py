@@ -20,8 +20,9 @@ def test_scannet_protocol_resume_and_point_metrics(tmp_path, cli):
     from oig_nerfstudio.data.dataparser import read_ply_points
     from oig_nerfstudio.scripts.schedules import synthetic_args
 
-    # (the tiny scene is 64x48 already: the protocol's half resolution is switched off here)
-    args = synthetic_args(tiny_scene, tmp_path / "runs", method="openinsgaussian-scannet") + [
+    # (the tiny scene is 64x48 already: the protocol's half resolution is switched off here;
+    # leaves seen in 2 views are kept, as the protocol's config says)
+    args = synthetic_args(tiny_scene, tmp_path / "runs", method="openinsgaussian-scannet", min_views=2) + [
         "--pipeline.datamanager.camera-res-scale-factor", "1.0"]
     total = int(args[args.index("--max-num-iterations") + 1])
     coarse_end = int(args[args.index("--pipeline.model.coarse-end-step") + 1])
