@@ -134,7 +134,7 @@ def intra_mask_smoothing_loss(feat: Tensor, mask_map: Tensor, form: SmoothingFor
     if stats.pixel_mask.numel() == 0:
         return feat.sum() * 0.0
     # ||M^f_p - mbar_i||^2 for every masked pixel p of mask i
-    squared = (stats.pixel_feats - stats.means[stats.pixel_mask]).square().sum(-1)  # [P]
+    squared = (stats.pixel_feats - stats.means.index_select(0, stats.pixel_mask)).square().sum(-1)  # [P]
     if form == "mean_squared":
         return squared.sum() / squared.shape[0]
     dist = _safe_norm(squared)  # [P]

@@ -243,6 +243,16 @@ def fully_fused_projection(
     return radii, means2d, z, conics, compensations
 
 
+def take_rows(x: Tensor, index: Tensor) -> Tensor:
+    """``x[index]`` for an integer ``index`` of any shape, with a bit-reproducible backward on CPU.
+
+    Advanced indexing differentiates through ``index_put_(accumulate=True)``, whose multi-threaded
+    CPU kernel sums repeated indices in a run-dependent order; ``index_select``'s backward
+    (``index_add_``) sums them in index order.
+    """
+    return x.index_select(0, index.reshape(-1)).reshape(*index.shape, *x.shape[1:])
+
+
 def _tile_ranges(means2d: Tensor, radii: Tensor, tile_size: int, tile_width: int, tile_height: int):
     """Inclusive-min / exclusive-max tile ranges of each Gaussian, as gsplat's ``isect_tiles``."""
     r = radii.to(means2d.dtype) / tile_size
@@ -343,23 +353,23 @@ def _composite_one_camera(
             idx_safe = idx.clamp_min(0)
             origin = torch.stack([tiles % tile_width, tiles // tile_width], dim=-1).to(dtype) * tile_size
             pix = origin[:, None, :] + local_xy[None]  # [t, P, 2]
-            m2 = means2d[idx_safe]  # [t, K, 2]
+            m2 = take_rows(means2d, idx_safe)  # [t, K, 2]
             # separate x / y differences keep every [t, P, K] tensor contiguous
             dx = m2[:, None, :, 0] - pix[:, :, None, 0]  # [t, P, K]
             dy = m2[:, None, :, 1] - pix[:, :, None, 1]
             if absgrad_buffer is not None and dx.requires_grad:
                 dx.register_hook(_absgrad_hook(absgrad_buffer, idx_safe, pad, 0))
                 dy.register_hook(_absgrad_hook(absgrad_buffer, idx_safe, pad, 1))
-            con = conics[idx_safe][:, None]  # [t, 1, K, 3]
+            con = take_rows(conics, idx_safe)[:, None]  # [t, 1, K, 3]
             sigma = 0.5 * (con[..., 0] * dx * dx + con[..., 2] * dy * dy) + con[..., 1] * dx * dy
-            alpha = torch.clamp_max(opacities[idx_safe][:, None, :] * torch.exp(-sigma), ALPHA_MAX)
+            alpha = torch.clamp_max(take_rows(opacities, idx_safe)[:, None, :] * torch.exp(-sigma), ALPHA_MAX)
             skip = pad[:, None, :] | (sigma < 0) | (alpha < ALPHA_THRESHOLD)
             alpha = alpha.masked_fill(skip, 0.0)  # [t, P, K]
             T_incl = torch.cumprod(1.0 - alpha, dim=-1)
             T_excl = torch.cat([torch.ones_like(T_incl[..., :1]), T_incl[..., :-1]], dim=-1)
             # gsplat stops a pixel before the Gaussian that would bring T to 1e-4 (a prefix mask)
             weights = (alpha * T_excl).masked_fill(T_incl <= TRANSMITTANCE_MIN, 0.0)
-            new_color.append(torch.bmm(weights, colors[idx_safe]))  # [t, P, D]
+            new_color.append(torch.bmm(weights, take_rows(colors, idx_safe)))  # [t, P, D]
             # transmittance left after the composited prefix: 1 - sum of weights (telescoping)
             new_T.append(1.0 - weights.sum(-1))
         out_color = out_color.index_put((active,), torch.cat(new_color))
