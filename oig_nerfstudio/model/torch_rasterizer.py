@@ -248,7 +248,7 @@ def take_rows(x: Tensor, index: Tensor) -> Tensor:
 
     Advanced indexing differentiates through ``index_put_(accumulate=True)``, whose multi-threaded
     CPU kernel sums repeated indices in a run-dependent order; ``index_select``'s backward
-    (``index_add_``) sums them in index order.
+    (``index_add_``) gives the same bits every run (``test_backward_is_bit_reproducible_with_threads``).
     """
     return x.index_select(0, index.reshape(-1)).reshape(*index.shape, *x.shape[1:])
 
