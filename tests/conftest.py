@@ -33,6 +33,17 @@ def one_torch_thread():
     torch.set_num_threads(before)
 
 
+@pytest.fixture
+def several_torch_threads():
+    """torch on at least two threads for one test, for checks of thread-order effects."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(max(2, before))
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="session")
 def tiny_scene(tmp_path_factory):
     """A SYNTHETIC scene (4 objects on a floor, 24 views at 64x48, stand-in embeddings)."""

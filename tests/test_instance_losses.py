@@ -196,22 +196,17 @@ def test_bad_inputs_raise():
     assert math.isfinite(inter_mask_contrastive_loss(torch.rand(4, 6)).item())
 
 
-def test_smoothing_loss_backward_is_bit_reproducible_with_threads():
+def test_smoothing_loss_backward_is_bit_reproducible_with_threads(several_torch_threads):
     """The per-pixel gather of each mask's mean is an ``index_select``: on a multi-threaded CPU,
     advanced indexing's backward (``index_put_`` accumulate) adds the ~50k pixels of a mask in a
     run-dependent order, so repeated backward passes differed in their last bits."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(max(2, threads))
-    try:
-        g = torch.Generator().manual_seed(0)
-        feat = torch.rand(480, 640, 6, generator=g).requires_grad_(True)
-        mask_map = torch.randint(-1, 6, (480, 640), generator=g)
-        grads = []
-        for _ in range(4):
-            feat.grad = None
-            intra_mask_smoothing_loss(feat, mask_map).backward()
-            grads.append(feat.grad.clone())
-        for later in grads[1:]:
-            assert torch.equal(grads[0], later)
-    finally:
-        torch.set_num_threads(threads)
+    g = torch.Generator().manual_seed(0)
+    feat = torch.rand(480, 640, 6, generator=g).requires_grad_(True)
+    mask_map = torch.randint(-1, 6, (480, 640), generator=g)
+    grads = []
+    for _ in range(4):
+        feat.grad = None
+        intra_mask_smoothing_loss(feat, mask_map).backward()
+        grads.append(feat.grad.clone())
+    for later in grads[1:]:
+        assert torch.equal(grads[0], later)

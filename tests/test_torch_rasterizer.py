@@ -227,7 +227,7 @@ def test_unknown_options_are_rejected():
         tr.rasterization(means, quats, scales, opac, torch.rand(5, 3), vm, K, 40, 32, camera_model="fisheye")
 
 
-def test_backward_is_bit_reproducible_with_threads():
+def test_backward_is_bit_reproducible_with_threads(several_torch_threads):
     """Two backward passes give bit-identical gradients on a multi-threaded CPU.
 
     The compositing gathers per-tile Gaussian rows with repeated indices; gathered by advanced
@@ -235,23 +235,18 @@ def test_backward_is_bit_reproducible_with_threads():
     thread-dependent order (about 1e-7 relative noise that the instance stage then amplifies
     into different instances from run to run). ``index_select``'s backward does not.
     """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(max(2, threads))
-    try:
-        means, quats, scales, opac = random_gaussians(3000, seed=3, spread=0.8)
-        scales = scales * 3
-        colors = torch.rand(3000, 6, generator=torch.Generator().manual_seed(4))
-        vm, K = camera(128, 96, 100.0)
-        leaves = [t.clone().requires_grad_(True) for t in (means, scales, opac, colors)]
-        grads = []
-        for _ in range(3):
-            for t in leaves:
-                t.grad = None
-            img, alpha, _ = tr.rasterization(leaves[0], quats, leaves[1], leaves[2], leaves[3], vm, K, 128, 96)
-            (img.square().sum() + alpha.sum()).backward()
-            grads.append([t.grad.clone() for t in leaves])
-        for later in grads[1:]:
-            for g0, g in zip(grads[0], later):
-                assert torch.equal(g0, g)
-    finally:
-        torch.set_num_threads(threads)
+    means, quats, scales, opac = random_gaussians(3000, seed=3, spread=0.8)
+    scales = scales * 3
+    colors = torch.rand(3000, 6, generator=torch.Generator().manual_seed(4))
+    vm, K = camera(128, 96, 100.0)
+    leaves = [t.clone().requires_grad_(True) for t in (means, scales, opac, colors)]
+    grads = []
+    for _ in range(3):
+        for t in leaves:
+            t.grad = None
+        img, alpha, _ = tr.rasterization(leaves[0], quats, leaves[1], leaves[2], leaves[3], vm, K, 128, 96)
+        (img.square().sum() + alpha.sum()).backward()
+        grads.append([t.grad.clone() for t in leaves])
+    for later in grads[1:]:
+        for g0, g in zip(grads[0], later):
+            assert torch.equal(g0, g)
