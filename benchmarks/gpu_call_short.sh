@@ -2,7 +2,7 @@
 # A short device call (~6 min) for the two figures still missing that fit in one: preprocessing
 # s/image on the fox photographs (#3; needs no gsplat, so it runs while gsplat's CUDA build runs in
 # the background), then the association fast path vs the per-leaf reference on a SYNTHETIC 200-view
-# scene at 960x540 (#4), then k-means / query / NMS again if time is left.
+# scene at 960x540 (#4), then k-means and query latency again if time is left.
 # Carry .whl and .fox.
 set -o pipefail
 LIMIT=${LIMIT:-370}
