@@ -55,9 +55,10 @@ def test_scannet_protocol_resume_and_point_metrics(tmp_path, cli):
     torch.testing.assert_close(model.means.detach().cpu(), out.metadata["points3D_xyz"])  # frozen, same order
     metrics = pipe.open_vocab_metrics()
     print({k: v for k, v in metrics.items() if k.startswith("scannet")})
-    # Thresholds sit below the measured spread, well above chance (~0.2 for 5 classes): over six
-    # trainings on a 2-core CPU (machine seeds 42, 1-4, and this resumed run), mIoU 0.486-0.613 and
-    # mAcc 0.673-0.798; the value moves with float rounding, so CPUs differ. The spread is
+    # Thresholds sit below the measured spread, well above chance (uniform random labels: mIoU
+    # ~0.1; all "floor": 0.11): over six trainings on one 2-core CPU host (machine seeds 42, 1-4,
+    # and this resumed run), mIoU 0.486-0.613 and mAcc 0.673-0.798; this very run gave 0.574 on an
+    # earlier host and 0.495 on a later one (same code and torch). The spread is
     # bimodal (one object keeps or loses part of its language) and the ceiling is about 0.63: the
     # floor (56% of the points) is split into many small leaves whose IoU with the whole-floor
     # masks stays under the association threshold, so they bind no language, and the protocol's
