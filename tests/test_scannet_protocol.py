@@ -57,8 +57,8 @@ def test_scannet_protocol_resume_and_point_metrics(tmp_path, cli):
     print({k: v for k, v in metrics.items() if k.startswith("scannet")})
     # Thresholds sit below the measured spread, well above chance (uniform random labels: mIoU
     # ~0.1; all "floor": 0.11): over six trainings on one 2-core CPU host (machine seeds 42, 1-4,
-    # and this resumed run), mIoU 0.486-0.613 and mAcc 0.673-0.798; this very run gave 0.574 on an
-    # earlier host and 0.495 on a later one (same code and torch). The spread is
+    # and this resumed run), mIoU 0.486-0.613 and mAcc 0.673-0.798; this test passed the old 0.5 bar on
+    # the earlier sessions' host and gave 0.495 on a later one (same code and torch). The spread is
     # bimodal (one object keeps or loses part of its language) and the ceiling is about 0.63: the
     # floor (56% of the points) is split into many small leaves whose IoU with the whole-floor
     # masks stays under the association threshold, so they bind no language, and the protocol's
