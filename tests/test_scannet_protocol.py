@@ -55,14 +55,9 @@ def test_scannet_protocol_resume_and_point_metrics(tmp_path, cli):
     torch.testing.assert_close(model.means.detach().cpu(), out.metadata["points3D_xyz"])  # frozen, same order
     metrics = pipe.open_vocab_metrics()
     print({k: v for k, v in metrics.items() if k.startswith("scannet")})
-    # Thresholds sit below the measured spread, well above chance (uniform random labels: mIoU
-    # ~0.1; all "floor": 0.11): over six trainings on one 2-core CPU host (machine seeds 42, 1-4,
-    # and this resumed run), mIoU 0.486-0.613 and mAcc 0.673-0.798; this test passed the old 0.5 bar on
-    # the earlier sessions' host and gave 0.495 on a later one (same code and torch). The spread is
-    # bimodal (one object keeps or loses part of its language) and the ceiling is about 0.63: the
-    # floor (56% of the points) is split into many small leaves whose IoU with the whole-floor
-    # masks stays under the association threshold, so they bind no language, and the protocol's
-    # argmax over their tied scores gives the first class text (floor IoU 0).
+    # Bars below the measured spread (six trainings on one CPU host: mIoU 0.486-0.613, mAcc
+    # 0.673-0.798; values differ between hosts) and far above chance (uniform random labels: mIoU
+    # ~0.1). Why the ceiling is ~0.63: benchmarks/RESULTS.md, row "ScanNet protocol".
     assert metrics["scannetscene_miou"] >= 0.4
     assert metrics["scannetscene_macc"] >= 0.55
     # ns-eval on the COLMAP layout: LeRF-OVS and ScanNet metrics in one JSON
