@@ -201,3 +201,30 @@ def test_evaluate_point_labels_lists_and_prediction_forms():
         evaluate_point_labels(scores[:5], gt)
     with pytest.raises(ValueError, match="score_texts"):
         evaluate_point_labels(scores[:, :10], gt)
+
+
+def test_tied_scores_first_text_or_no_prediction():
+    """A Gaussian whose leaf bound no language scores -1 for every text: the reference's argmax
+    labels it with the list's first text (a false positive there); tied="none" makes it a miss."""
+    # 4 points. GT: wall, floor, floor, chair. Points 1 and 2 (floor) are unbound: all texts -1.
+    gt = np.array(["wall", "floor", "floor", "chair"])
+    texts = ("wall", "floor", "chair")
+    scores = np.array([[0.9, 0.1, 0.2], [-1.0, -1.0, -1.0], [-1.0, -1.0, -1.0], [0.1, 0.2, 0.8]])
+    lists = {"three": texts}
+    first = evaluate_point_labels(scores, gt, lists, score_texts=texts)["three"]
+    # first: wall TP 1, FP 2 -> IoU 1/3; floor IoU 0; chair 1.   mIoU = (1/3 + 0 + 1) / 3
+    assert first["per_class_iou"] == pytest.approx({"wall": 1 / 3, "floor": 0.0, "chair": 1.0})
+    assert first["miou"] == pytest.approx(4 / 9) and first["macc"] == pytest.approx(2 / 3)
+    none = evaluate_point_labels(scores, gt, lists, score_texts=texts, tied="none")["three"]
+    # none: the floor points are misses only: wall IoU 1, floor 0, chair 1.
+    assert none["per_class_iou"] == pytest.approx({"wall": 1.0, "floor": 0.0, "chair": 1.0})
+    assert none["miou"] == pytest.approx(2 / 3) and none["macc"] == pytest.approx(2 / 3)
+    # The callable form follows the same rule; a tie that is not total is still an argmax.
+    assert evaluate_point_labels(lambda cl: scores, gt, lists, tied="none")["three"] == none
+    partial = scores.copy()
+    partial[1] = [0.5, 0.5, 0.1]  # wall and floor tie, chair lower: argmax picks wall either way
+    assert evaluate_point_labels(partial, gt, lists, score_texts=texts, tied="none")["three"]["per_class_iou"][
+        "wall"
+    ] == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="tied must be"):
+        evaluate_point_labels(scores, gt, lists, score_texts=texts, tied="skip")

@@ -60,6 +60,14 @@ def test_scannet_protocol_resume_and_point_metrics(tmp_path, cli):
     # ~0.1). Why the ceiling is ~0.63: benchmarks/RESULTS.md, row "ScanNet protocol".
     assert metrics["scannetscene_miou"] >= 0.4
     assert metrics["scannetscene_macc"] >= 0.55
+    # Unbound leaves scored as no prediction: the first text loses its false positives and its
+    # lucky true positives, so no class gains a true positive (mAcc cannot rise); same bars.
+    pipe.config.open_vocab_eval.scannet_tied_scores = "none"
+    untied = pipe.open_vocab_metrics()
+    print("tied=none", {k: v for k, v in untied.items() if k.startswith("scannet")})
+    assert untied["scannetscene_macc"] <= metrics["scannetscene_macc"] + 1e-12
+    assert untied["scannetscene_miou"] >= 0.4 and untied["scannetscene_macc"] >= 0.55
+    pipe.config.open_vocab_eval.scannet_tied_scores = "first"
     # ns-eval on the COLMAP layout: LeRF-OVS and ScanNet metrics in one JSON
     cli(["ns-eval", "--load-config", config, "--output-path", tmp_path / "eval.json"])
     results = json.loads((tmp_path / "eval.json").read_text())["results"]

@@ -37,6 +37,8 @@ class OpenVocabEvalConfig:
     """Per-point labels (.npy, with labels.json or instances.json beside it); default: <data>/points3D_labels.npy."""
     scannet_class_lists: Literal["auto", "scannet", "scene"] = "auto"
     """Class lists: ScanNet's 19/15/10 lists, the scene's own class names (synthetic), or auto (scannet if its names are ScanNet classes)."""
+    scannet_tied_scores: Literal["first", "none"] = "first"
+    """A Gaussian whose leaf bound no language (all texts tie): the list's first text, as the reference's argmax (first), or no prediction (none)."""
 
 
 @dataclass
@@ -201,7 +203,9 @@ def evaluate_scannet(pipeline, config: OpenVocabEvalConfig) -> EvalOutcome:
         lists = {"scene": sorted(set(names.values()))}
     texts = sorted({t for lst in lists.values() for t in lst})
     scores = session.label_points(texts).cpu().numpy()
-    results = S.evaluate_point_labels(scores, gt, class_lists=lists, score_texts=texts)
+    results = S.evaluate_point_labels(
+        scores, gt, class_lists=lists, score_texts=texts, tied=config.scannet_tied_scores
+    )
     for key, r in results.items():
         out.metrics[f"scannet{key}_miou"] = float(r["miou"])
         out.metrics[f"scannet{key}_macc"] = float(r["macc"])

@@ -314,8 +314,24 @@ def _column_indices(score_texts: Sequence[str], class_list: Sequence[str]) -> np
     return np.asarray([where[normalize_class_name(c)] for c in class_list], dtype=np.int64)
 
 
+TiedScores = str  # "first" | "none"
+
+
+def _argmax(scores: np.ndarray, tied: TiedScores) -> np.ndarray:
+    """Row-wise argmax; with ``tied="none"`` a row whose scores are all equal gets -1 (no prediction)."""
+    if tied not in ("first", "none"):
+        raise ValueError(f"evaluate_point_labels: tied must be 'first' or 'none', got {tied!r}")
+    idx = np.argmax(scores, axis=1).astype(np.int64)
+    if tied == "none" and scores.shape[1] > 0:
+        idx[scores.max(axis=1) == scores.min(axis=1)] = -1
+    return idx
+
+
 def _predict_for_list(
-    pred: PointPrediction, class_list: Tuple[str, ...], score_texts: Optional[Sequence[str]]
+    pred: PointPrediction,
+    class_list: Tuple[str, ...],
+    score_texts: Optional[Sequence[str]],
+    tied: TiedScores = "first",
 ) -> np.ndarray:
     """-> int64 [N] indices into class_list, -1 = none of them."""
     if callable(pred):
@@ -326,7 +342,7 @@ def _predict_for_list(
                     f"evaluate_point_labels: the callable returned scores {out.shape} for "
                     f"{len(class_list)} classes"
                 )
-            return np.argmax(out, axis=1).astype(np.int64)
+            return _argmax(out, tied)
         if out.ndim == 1 and np.issubdtype(out.dtype, np.integer):
             if (out >= len(class_list)).any():
                 raise ValueError(
@@ -351,7 +367,7 @@ def _predict_for_list(
             texts = SCANNET19
         if len(texts) != values.shape[1]:
             raise ValueError(f"evaluate_point_labels: {len(texts)} score_texts for {values.shape[1]} score columns")
-        return np.argmax(values[:, _column_indices(texts, class_list)], axis=1).astype(np.int64)
+        return _argmax(values[:, _column_indices(texts, class_list)], tied)
     if values.ndim == 1 and values.dtype.kind in "USO":
         return map_labels_to_list(values, class_list)
     if values.ndim == 1 and np.issubdtype(values.dtype, np.integer):
@@ -375,6 +391,7 @@ def evaluate_point_labels(
     *,
     score_texts: Optional[Sequence[str]] = None,
     gt_label_names: Optional[Mapping[int, str]] = None,
+    tied: TiedScores = "first",
 ) -> Dict[str, Dict[str, Any]]:
     """The ScanNet numbers for each class list.
 
@@ -393,6 +410,11 @@ def evaluate_point_labels(
         class_lists: list key -> class names; default ``SCANNET_CLASS_LISTS`` (19, 15, 10).
         score_texts: the names of the score columns / prediction ids (see ``pred``).
         gt_label_names: label id -> class name for integer ``gt``.
+        tied: for score predictions, a point whose scores over a list are all equal (its leaf
+            bound no language, so every text scores -1): ``"first"`` labels it with the list's
+            first text, as the reference's argmax does (comparable with published numbers);
+            ``"none"`` makes it no prediction, a miss for its class that adds no false positive
+            to the first class.
 
     Returns:
         list key -> ``{"miou", "macc", "oacc", "num_points", "present": [names], "per_class_iou":
@@ -416,7 +438,7 @@ def evaluate_point_labels(
     for key, class_list in lists.items():
         class_tuple = tuple(class_list)
         gt_idx = map_labels_to_list(gt_values, class_tuple, label_names=names)
-        pred_idx = _predict_for_list(pred, class_tuple, score_texts)
+        pred_idx = _predict_for_list(pred, class_tuple, score_texts, tied)
         check_point_count(gt_idx.shape[0], pred_idx.shape[0], what="ground-truth points")
         m = point_level_metrics(pred_idx, gt_idx, len(class_tuple), ignore_index=-1)
         present = [c for c, p in zip(class_tuple, m["present"]) if p]
