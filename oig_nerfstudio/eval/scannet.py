@@ -28,7 +28,7 @@ import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, Literal, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -314,13 +314,11 @@ def _column_indices(score_texts: Sequence[str], class_list: Sequence[str]) -> np
     return np.asarray([where[normalize_class_name(c)] for c in class_list], dtype=np.int64)
 
 
-TiedScores = str  # "first" | "none"
+TiedScores = Literal["first", "none"]
 
 
 def _argmax(scores: np.ndarray, tied: TiedScores) -> np.ndarray:
     """Row-wise argmax; with ``tied="none"`` a row whose scores are all equal gets -1 (no prediction)."""
-    if tied not in ("first", "none"):
-        raise ValueError(f"evaluate_point_labels: tied must be 'first' or 'none', got {tied!r}")
     idx = np.argmax(scores, axis=1).astype(np.int64)
     if tied == "none" and scores.shape[1] > 0:
         idx[scores.max(axis=1) == scores.min(axis=1)] = -1
@@ -426,6 +424,8 @@ def evaluate_point_labels(
         ValueError: the prediction and the ground truth disagree in length (``POINT_ORDER_HINT``),
             or malformed inputs.
     """
+    if tied not in ("first", "none"):
+        raise ValueError(f"evaluate_point_labels: tied must be 'first' or 'none', got {tied!r}")
     lists = SCANNET_CLASS_LISTS if class_lists is None else class_lists
     if isinstance(gt, ScanNetGT):
         gt_values, names = gt.labels, gt.names
