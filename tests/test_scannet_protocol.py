@@ -3,6 +3,7 @@ LeRF-OVS scenes come): Gaussian i stays initial point i, point-level metrics, ns
 without conversion, and a run interrupted mid-schedule that resumes from its checkpoint."""
 
 import json
+from dataclasses import replace
 
 import pytest
 import torch
@@ -13,6 +14,7 @@ def test_scannet_protocol_resume_and_point_metrics(tmp_path, cli):
     from nerfstudio.utils.eval_utils import eval_setup
 
     from oig_nerfstudio.data.synthetic import SyntheticSceneConfig, make_synthetic_scene
+    from oig_nerfstudio.eval.open_vocab import evaluate_scannet
 
     tiny_scene = make_synthetic_scene(SyntheticSceneConfig(output=tmp_path / "scene", layout="colmap",
                                                            image_format="jpg", progress=False))
@@ -62,12 +64,11 @@ def test_scannet_protocol_resume_and_point_metrics(tmp_path, cli):
     assert metrics["scannetscene_macc"] >= 0.55
     # Unbound leaves scored as no prediction: the first text loses its false positives and its
     # lucky true positives, so no class gains a true positive (mAcc cannot rise); same bars.
-    pipe.config.open_vocab_eval.scannet_tied_scores = "none"
-    untied = pipe.open_vocab_metrics()
-    print("tied=none", {k: v for k, v in untied.items() if k.startswith("scannet")})
+    # (the ScanNet part alone: the LeRF-OVS renders above are not redone)
+    untied = evaluate_scannet(pipe, replace(pipe.config.open_vocab_eval, scannet_tied_scores="none")).metrics
+    print("tied=none", untied)
     assert untied["scannetscene_macc"] <= metrics["scannetscene_macc"] + 1e-12
     assert untied["scannetscene_miou"] >= 0.4 and untied["scannetscene_macc"] >= 0.55
-    pipe.config.open_vocab_eval.scannet_tied_scores = "first"
     # ns-eval on the COLMAP layout: LeRF-OVS and ScanNet metrics in one JSON
     cli(["ns-eval", "--load-config", config, "--output-path", tmp_path / "eval.json"])
     results = json.loads((tmp_path / "eval.json").read_text())["results"]

@@ -320,7 +320,7 @@ TiedScores = Literal["first", "none"]
 def _argmax(scores: np.ndarray, tied: TiedScores) -> np.ndarray:
     """Row-wise argmax; with ``tied="none"`` a row whose scores are all equal gets -1 (no prediction)."""
     idx = np.argmax(scores, axis=1).astype(np.int64)
-    if tied == "none" and scores.shape[1] > 0:
+    if tied == "none":
         idx[scores.max(axis=1) == scores.min(axis=1)] = -1
     return idx
 
