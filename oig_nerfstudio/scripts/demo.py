@@ -2,7 +2,9 @@
 
 1. ``oig-synthetic`` makes a scene: 4 objects on a floor, 24 posed views, a seed point cloud,
    ground-truth masks, LeRF-OVS-format labels and LangSplat-layout stand-in embeddings (one vector
-   per class with noise; they are not CLIP features, so the numbers say nothing about real data);
+   per class with noise; they are not CLIP features, so the numbers say nothing about real data),
+   at 96x72 by default (at 64x48 a floor Gaussian next to a 48-Gaussian object blends into enough of
+   the object's few mask pixels to take its instance feature, so that object's leaf can be half floor);
 2. ``ns-train openinsgaussian`` trains RGB, instance features, the two-level codebook, then binds
    language by attention (a compressed schedule, see :mod:`oig_nerfstudio.scripts.schedules`);
 3. every object's name is asked as a text query; the selection is drawn to ``<output>/queries/``;
@@ -27,9 +29,9 @@ class DemoCommand:
 
     output: Path = Path("demo_data")
     """Folder for the scene, the training run, the query images and the metrics."""
-    width: int = 64
-    """Image width of the synthetic views."""
-    height: int = 48
+    width: int = 96
+    """Image width of the synthetic views (at 64, edge blending mixes floor into small objects' leaves)."""
+    height: int = 72
     """Image height of the synthetic views."""
     views: int = 24
     """Number of synthetic views."""
