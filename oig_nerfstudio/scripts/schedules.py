@@ -43,10 +43,11 @@ def synthetic_args(data: Path, output: Path, method: str = "openinsgaussian", mi
     """Arguments of a short ``ns-train <method>`` run on a synthetic scene.
 
     ``min_views``: leaves matched in fewer views get no language embedding. The paper's LeRF value
-    is 5 for scenes of 100-200 views; the demo's scene has 24. With 2, two leaves of floor Gaussians
-    under the orange capsule, each matched to the capsule's mask in 2 of the 24 views, were bound to
-    the capsule's language and its query returned 268 Gaussians, 225 of them floor; with 3 it
-    returns the capsule's own leaf (42 of its 48 Gaussians, plus about 40 floor ones beneath).
+    is 5 for scenes of 100-200 views; the demo's scene has 24. In its 64x48 version, with 2, two
+    leaves of floor Gaussians under the orange capsule, each matched to the capsule's mask in 2 of
+    the 24 views, were bound to the capsule's language and its query returned 268 Gaussians, 225 of
+    them floor; with 3 it returns the capsule's own leaf (42 of its 48 Gaussians, plus about 40
+    floor ones beneath). The demo now renders 96x72, where the query is 96% capsule (see ``oig-demo``).
     """
     return [
         method,
