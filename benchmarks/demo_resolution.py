@@ -26,7 +26,7 @@ def run_one(out: Path, width: int, height: int, seed: int, views: int, extra: li
     from nerfstudio.utils.eval_utils import eval_setup
 
     from oig_nerfstudio.data.synthetic import SyntheticSceneConfig, make_synthetic_scene
-    from oig_nerfstudio.eval.synthetic_gt import gaussian_labels, instance_names
+    from oig_nerfstudio.eval.synthetic_gt import gaussian_labels, instance_names, selection_majority
     from oig_nerfstudio.query.session import QuerySession
     from oig_nerfstudio.scripts.schedules import synthetic_args
 
@@ -49,14 +49,15 @@ def run_one(out: Path, width: int, height: int, seed: int, views: int, extra: li
     for inst, name in instance_names(scene).items():
         if inst == 0:
             continue  # the floor: not an object, not in the LeRF-OVS labels
-        got = labels[session.query(name).selected.to(labels.device)]
-        hit = int((got == inst).sum())
-        queries[name] = {"share": round(hit / max(got.numel(), 1), 3),
+        selected = session.query(name).selected.to(labels.device)
+        hit = int((labels[selected] == inst).sum())
+        queries[name] = {"correct": selection_majority(labels, selected)[0] == inst,  # as oig-demo judges
+                         "share": round(hit / max(int(selected.sum()), 1), 3),
                          "coverage": round(hit / int((labels == inst).sum()), 3)}
     metrics = pipeline.open_vocab_metrics()
     return {
         "size": f"{width}x{height}", "seed": seed, "train_s": round(train_s, 1), "gaussians": model.num_points,
-        "queries": queries, "correct": sum(q["share"] > 0.5 for q in queries.values()),
+        "queries": queries, "correct": sum(q["correct"] for q in queries.values()),
         "min_share": min(q["share"] for q in queries.values()),
         **{k: round(float(v), 3) for k, v in metrics.items() if k in ("lerf_ovs_miou", "lerf_ovs_macc@0.25", "lerf_ovs_macc@0.5")},
     }
@@ -75,7 +76,7 @@ def main() -> None:
         try:
             w, h = (int(x) for x in s.lower().split("x"))
         except ValueError:
-            raise SystemExit(f"--sizes takes WIDTHxHEIGHT, e.g. 96x72; got {s!r}")
+            ap.error(f"--sizes takes WIDTHxHEIGHT, e.g. 96x72; got {s!r}")
         sizes.append((w, h))
     a.out.mkdir(parents=True, exist_ok=True)
     for w, h in sizes:

@@ -227,4 +227,6 @@ def test_tied_scores_first_text_or_no_prediction():
         "wall"
     ] == pytest.approx(0.5)
     with pytest.raises(ValueError, match="tied must be"):
+        evaluate_point_labels(scores, gt, lists, score_texts=texts, tied="skip")
+    with pytest.raises(ValueError, match="tied must be"):
         evaluate_point_labels(gt, gt, lists, tied="skip")  # checked for every prediction form
