@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -28,19 +26,14 @@ def run_one(out: Path, width: int, height: int, seed: int, views: int, extra: li
     from oig_nerfstudio.data.synthetic import SyntheticSceneConfig, make_synthetic_scene
     from oig_nerfstudio.eval.synthetic_gt import gaussian_labels, instance_names, selection_majority
     from oig_nerfstudio.query.session import QuerySession
-    from oig_nerfstudio.scripts.schedules import synthetic_args
+    from oig_nerfstudio.scripts.schedules import run_ns_train, synthetic_args
 
     folder = out / f"{width}x{height}_seed{seed}"
     scene = make_synthetic_scene(SyntheticSceneConfig(output=folder / "scene", width=width, height=height,
                                                       num_views=views, seed=seed, overwrite=True))
     t = time.perf_counter()
-    proc = subprocess.run([str(Path(sys.executable).parent / "ns-train"), *synthetic_args(scene, folder / "runs"), *extra],
-                          capture_output=True, text=True)
-    if proc.returncode != 0:
-        sys.stderr.write(proc.stdout[-3000:] + proc.stderr[-6000:])
-        raise SystemExit(f"training failed (exit {proc.returncode}) for {folder}")
+    config = run_ns_train([*synthetic_args(scene, folder / "runs"), *extra], folder / "runs")
     train_s = time.perf_counter() - t
-    config = sorted((folder / "runs").glob("**/config.yml"), key=lambda p: p.stat().st_mtime)[-1]
     _, pipeline, _, _ = eval_setup(config, test_mode="test")
     model, outs = pipeline.model, pipeline.datamanager.train_dataparser_outputs
     labels = gaussian_labels(model.means.detach(), scene, outs.dataparser_transform, outs.dataparser_scale)

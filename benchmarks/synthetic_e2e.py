@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -36,7 +34,7 @@ def main() -> None:
     a = ap.parse_args()
 
     from oig_nerfstudio.data.synthetic import SyntheticSceneConfig, make_synthetic_scene
-    from oig_nerfstudio.scripts.schedules import synthetic_args
+    from oig_nerfstudio.scripts.schedules import run_ns_train, synthetic_args
 
     a.out.mkdir(parents=True, exist_ok=True)
     result = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()}}
@@ -47,21 +45,15 @@ def main() -> None:
     result["generate_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    cmd = ["ns-train", *synthetic_args(scene, a.out / "runs", rgb=a.rgb, instance=a.instance, coarse=a.coarse,
-                                       fine=a.fine), *a.extra]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    config = run_ns_train([*synthetic_args(scene, a.out / "runs", rgb=a.rgb, instance=a.instance, coarse=a.coarse,
+                                           fine=a.fine), *a.extra], a.out / "runs", log=a.out / "train.log")
     result["train_s"] = time.perf_counter() - t
-    (a.out / "train.log").write_text(proc.stdout[-20000:] + "\n" + proc.stderr[-20000:])
-    if proc.returncode != 0:
-        print(proc.stderr[-5000:], file=sys.stderr)
-        raise SystemExit(f"ns-train failed (exit {proc.returncode}); log in {a.out / 'train.log'}")
 
     from nerfstudio.utils.eval_utils import eval_setup
 
     from oig_nerfstudio.eval.synthetic_gt import cluster_quality, gaussian_labels, instance_names, selection_majority
     from oig_nerfstudio.query.session import QuerySession
 
-    config = sorted((a.out / "runs").glob("**/config.yml"))[-1]
     _, pipe, _, _ = eval_setup(config, test_mode="test")
     m, dm = pipe.model, pipe.datamanager
     out = dm.train_dataparser_outputs

@@ -83,3 +83,18 @@ def test_checkpoints_hold_no_numpy_scalars():
         sched.step()
     assert type(opt.param_groups[0]["lr"]) is float
     assert all(type(x) is float for x in sched.state_dict()["_last_lr"])
+
+
+def test_run_ns_train_reports_a_failed_run_and_a_run_without_config(tmp_path, capsys):
+    """The demo's and the benchmarks' ns-train wrapper: a failing run exits naming the exit code and
+    keeps the whole output in the log; a run that writes no config.yml is an error, not an IndexError."""
+    from oig_nerfstudio.scripts.schedules import run_ns_train
+
+    log = tmp_path / "train.log"
+    with pytest.raises(SystemExit, match=r"ns-train failed \(exit [1-9]") as err:
+        run_ns_train(["openinsgaussian", "--no-such-option"], tmp_path / "runs", log=log)
+    assert str(log) in str(err.value)
+    assert "no-such-option" in log.read_text()
+    assert "no-such-option" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="wrote no config.yml"):
+        run_ns_train(["--help"], tmp_path / "runs")

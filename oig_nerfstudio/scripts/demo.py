@@ -45,7 +45,7 @@ def _bin(name: str) -> str:
 
 def run(cmd: DemoCommand) -> dict:
     from oig_nerfstudio.data.synthetic import SyntheticSceneConfig, make_synthetic_scene
-    from oig_nerfstudio.scripts.schedules import synthetic_args
+    from oig_nerfstudio.scripts.schedules import run_ns_train, synthetic_args
 
     t_all = time.perf_counter()
     out = cmd.output.resolve()
@@ -55,11 +55,7 @@ def run(cmd: DemoCommand) -> dict:
     print("[2/4] ns-train openinsgaussian (RGB -> instance features -> codebook -> language binding)", flush=True)
     t = time.perf_counter()
     runs = out / "runs"
-    proc = subprocess.run([_bin("ns-train"), *synthetic_args(scene, runs)], capture_output=True, text=True)
-    if proc.returncode != 0:
-        sys.stderr.write(proc.stdout[-3000:] + proc.stderr[-6000:])
-        raise SystemExit(f"training failed (exit {proc.returncode})")
-    config = sorted(runs.glob("**/config.yml"), key=lambda p: p.stat().st_mtime)[-1]
+    config = run_ns_train(synthetic_args(scene, runs), runs)
     print(f"      trained in {time.perf_counter() - t:.0f} s: {config}", flush=True)
 
     print("[3/4] text queries", flush=True)

@@ -9,8 +9,10 @@ association at full resolution.
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
-from typing import List
+from typing import List, Optional, Sequence
 
 
 def short_schedule(rgb: int = 200, instance: int = 200, coarse: int = 60, fine: int = 80, every: int = 40) -> List[str]:
@@ -63,3 +65,24 @@ def synthetic_args(data: Path, output: Path, method: str = "openinsgaussian", mi
         "--pipeline.model.association-downscale", "1",
         *short_schedule(**schedule),
     ]
+
+
+def run_ns_train(args: Sequence[str], output: Path, log: Optional[Path] = None) -> Path:
+    """Run ``ns-train`` (the one beside this Python) with ``args`` and return the new run's config.yml.
+
+    ``output`` is the ``--output-dir`` in ``args``. On failure the end of the run's output goes to
+    stderr and the process exits naming the exit code (and ``log``, where the whole output is kept).
+    """
+    binary = Path(sys.executable).parent / "ns-train"
+    proc = subprocess.run([str(binary if binary.exists() else "ns-train"), *args], capture_output=True, text=True)
+    if log is not None:
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.write_text(proc.stdout + "\n" + proc.stderr)
+    if proc.returncode != 0:
+        sys.stderr.write(proc.stdout[-3000:] + proc.stderr[-6000:])
+        where = f"; log in {log}" if log is not None else ""
+        raise SystemExit(f"ns-train failed (exit {proc.returncode}) for {output}{where}")
+    configs = sorted(Path(output).glob("**/config.yml"), key=lambda p: p.stat().st_mtime)
+    if not configs:
+        raise SystemExit(f"ns-train finished but wrote no config.yml under {output}")
+    return configs[-1]
