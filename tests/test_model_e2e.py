@@ -4,6 +4,8 @@ The scene has known ground truth and stand-in embeddings (one vector per class p
 tests check that every stage does its job; the figures are not results on real data.
 Floors (measured on the tiny scene at the time of writing): leaf purity ~0.95, object coverage
 ~0.7, held-out PSNR ~19 dB against ~13 dB untrained, every object query selects its object.
+Margins on 2026-12-17 (2-core AMD EPYC host): purity 0.97 (floor 0.85), mean object coverage 0.73
+(floor 0.5), each object query's selection 0.88-0.98 its object (floor 0.6).
 """
 
 import json
