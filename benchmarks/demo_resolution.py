@@ -24,7 +24,7 @@ def run_one(out: Path, width: int, height: int, seed: int, views: int, extra: li
     from nerfstudio.utils.eval_utils import eval_setup
 
     from oig_nerfstudio.data.synthetic import SyntheticSceneConfig, make_synthetic_scene
-    from oig_nerfstudio.eval.synthetic_gt import gaussian_labels, instance_names, selection_majority
+    from oig_nerfstudio.eval.synthetic_gt import instance_names, pipeline_gaussian_labels, selection_majority
     from oig_nerfstudio.query.session import QuerySession
     from oig_nerfstudio.scripts.schedules import run_ns_train, synthetic_args
 
@@ -35,8 +35,8 @@ def run_one(out: Path, width: int, height: int, seed: int, views: int, extra: li
     config = run_ns_train([*synthetic_args(scene, folder / "runs"), *extra], folder / "runs")
     train_s = time.perf_counter() - t
     _, pipeline, _, _ = eval_setup(config, test_mode="test")
-    model, outs = pipeline.model, pipeline.datamanager.train_dataparser_outputs
-    labels = gaussian_labels(model.means.detach(), scene, outs.dataparser_transform, outs.dataparser_scale)
+    model = pipeline.model
+    labels = pipeline_gaussian_labels(pipeline, scene)
     session = QuerySession.for_model(model)
     queries = {}
     for inst, name in instance_names(scene).items():

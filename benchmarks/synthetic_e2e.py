@@ -51,13 +51,12 @@ def main() -> None:
 
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from oig_nerfstudio.eval.synthetic_gt import cluster_quality, gaussian_labels, instance_names, selection_majority
+    from oig_nerfstudio.eval.synthetic_gt import cluster_quality, instance_names, pipeline_gaussian_labels, selection_majority
     from oig_nerfstudio.query.session import QuerySession
 
     _, pipe, _, _ = eval_setup(config, test_mode="test")
-    m, dm = pipe.model, pipe.datamanager
-    out = dm.train_dataparser_outputs
-    labels = gaussian_labels(m.means.detach(), scene, out.dataparser_transform, out.dataparser_scale)
+    m = pipe.model
+    labels = pipeline_gaussian_labels(pipe, scene)
     book = m.codebook
     result["num_gaussians"] = int(m.num_points)
     result["coarse"] = vars(cluster_quality(book.coarse_ids, labels))

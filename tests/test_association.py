@@ -33,13 +33,12 @@ def test_fast_path_matches_reference(trained_pipeline):
 
 def test_association_recovers_ground_truth_matches(trained_pipeline, tiny_scene):
     """Matched masks belong to the leaf's own ground-truth instance (synthetic GT)."""
-    from oig_nerfstudio.eval.synthetic_gt import gaussian_labels, mask_instances
+    from oig_nerfstudio.eval.synthetic_gt import mask_instances, pipeline_gaussian_labels
 
     model, dm = trained_pipeline.model, trained_pipeline.datamanager
     inputs = A.build_inputs(model, dm)
     res = A.associate_fast(model.backend, inputs)
-    out = dm.train_dataparser_outputs
-    labels = gaussian_labels(model.means.detach(), tiny_scene, out.dataparser_transform, out.dataparser_scale)
+    labels = pipeline_gaussian_labels(trained_pipeline, tiny_scene)
     L = model.codebook.num_leaves
     conf = torch.zeros(L, int(labels.max()) + 1)
     conf.index_put_((model.codebook.leaf_ids.cpu(), labels.cpu()), torch.ones(labels.numel()), accumulate=True)

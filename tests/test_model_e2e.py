@@ -13,15 +13,18 @@ import json
 import numpy as np
 import pytest
 
-from oig_nerfstudio.eval.synthetic_gt import cluster_quality, gaussian_labels, instance_names, selection_majority
+from oig_nerfstudio.eval.synthetic_gt import (
+    cluster_quality,
+    instance_names,
+    pipeline_gaussian_labels,
+    selection_majority,
+)
 from oig_test_helpers import eval_psnr
 
 
 @pytest.fixture(scope="module")
 def labels(trained_pipeline, tiny_scene):
-    m, dm = trained_pipeline.model, trained_pipeline.datamanager
-    out = dm.train_dataparser_outputs
-    return gaussian_labels(m.means.detach(), tiny_scene, out.dataparser_transform, out.dataparser_scale)
+    return pipeline_gaussian_labels(trained_pipeline, tiny_scene)
 
 
 def test_rgb_training_learns(trained_run, trained_pipeline):

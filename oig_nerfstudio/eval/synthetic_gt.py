@@ -48,6 +48,12 @@ def gaussian_labels(means: Tensor, data_dir: Path, transform: Tensor, scale: flo
     return labels.to(means.device)[nearest]
 
 
+def pipeline_gaussian_labels(pipeline, data_dir: Path) -> Tensor:
+    """:func:`gaussian_labels` of a trained pipeline's Gaussians, in its dataparser frame. [N] int64"""
+    outs = pipeline.datamanager.train_dataparser_outputs
+    return gaussian_labels(pipeline.model.means.detach(), data_dir, outs.dataparser_transform, outs.dataparser_scale)
+
+
 def cluster_quality(cluster_ids: Tensor, labels: Tensor) -> ClusterQuality:
     """Purity and coverage of a clustering against instance labels (see :class:`ClusterQuality`)."""
     cluster_ids, labels = cluster_ids.long().cpu(), labels.long().cpu()

@@ -81,13 +81,12 @@ def _queries(config: Path, scene: Path, folder: Path) -> list:
     from nerfstudio.utils.eval_utils import eval_setup
     from PIL import Image
 
-    from oig_nerfstudio.eval.synthetic_gt import gaussian_labels, instance_names, selection_majority
+    from oig_nerfstudio.eval.synthetic_gt import instance_names, pipeline_gaussian_labels, selection_majority
     from oig_nerfstudio.query.session import QuerySession
 
     _, pipeline, _, _ = eval_setup(config, test_mode="test")
     model, dm = pipeline.model, pipeline.datamanager
-    outs = dm.train_dataparser_outputs
-    labels = gaussian_labels(model.means.detach(), scene, outs.dataparser_transform, outs.dataparser_scale)
+    labels = pipeline_gaussian_labels(pipeline, scene)
     session = QuerySession.for_model(model)
     dm.cached_train
     cam = dm.train_dataset.cameras[0:1].to(model.device)
