@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -20,6 +22,7 @@ from oig_nerfstudio.data.clip_features import (
     local_features,
     local_features_reference,
     mask_box,
+    mask_boxes,
     mask_crop_square,
     square_pad_geometry,
 )
@@ -146,3 +149,52 @@ def test_bad_inputs(clip):
         local_features(img.astype(np.float32), torch.ones(1, 32, 32, dtype=torch.bool), clip)
     with pytest.raises(ValueError, match="ids must lie"):
         context_features(img, torch.full((32, 32), 3, dtype=torch.int32), clip, num_masks=2)
+
+
+def test_batched_boxes_equal_the_per_mask_search():
+    g = torch.Generator().manual_seed(3)
+    masks = torch.rand(40, 23, 31, generator=g) < torch.rand(40, 1, 1, generator=g) * 0.02
+    masks[0] = True  # the whole image
+    masks[1] = False
+    masks[1, 22, 30] = True  # the last pixel only
+    masks[2] = False
+    masks[2, 0, 0] = True  # the first pixel only
+    masks[3] = False
+    masks[3, :, 17] = True  # one full column
+    masks[masks.flatten(1).sum(1) == 0, 11, 5] = True  # no mask empty
+    boxes = mask_boxes(masks)
+    assert boxes.dtype == torch.int64 and boxes.device.type == "cpu"
+    assert [tuple(b) for b in boxes.tolist()] == [mask_box(m) for m in masks]
+    assert tuple(boxes[3].tolist()) == (17, 0, 18, 23)
+    assert mask_boxes(masks[:0]).shape == (0, 4)
+    masks[7] = False
+    with pytest.raises(ValueError, match="mask 7 .* no pixel"):
+        mask_boxes(masks)
+
+
+def test_bfloat16_encoder_gives_float32_features_close_to_float32(clip):
+    """CLIP under bfloat16 autocast (the CUDA default): float32, unit-norm outputs close to the
+    float32 reference's, and differing from them (so the autocast really ran)."""
+    from oig_nerfstudio.data.precision import resolve_precision
+
+    assert clip.precision == "float32" == resolve_precision("auto", "cpu")
+    assert resolve_precision("auto", "cuda") == "bfloat16"
+    bf = dataclasses.replace(clip, precision="bfloat16")  # the same weights
+    img = _image(64, 96, seed=4)
+    masks = torch.zeros(3, 64, 96, dtype=torch.bool)
+    masks[0, 5:40, 10:50] = True
+    masks[1, 30:64, :] = True
+    masks[2, 3:9, 70:90] = True
+    mask_map = -torch.ones(64, 96, dtype=torch.int32)
+    for i in range(3):
+        mask_map[masks[i]] = i
+    # One crop only: bfloat16 convolutions are slow on CPUs without bfloat16 units (~15x float32).
+    for fn, arg in ((local_features, masks[1:2]), (context_features, mask_map)):
+        ref, low = fn(img, arg, clip), fn(img, arg, bf)
+        n = arg.shape[0] if arg.dim() == 3 else 3
+        assert low.dtype == torch.float32 and low.shape == ref.shape == (n, 640)
+        torch.testing.assert_close(low.norm(dim=1), torch.ones(n), atol=1e-5, rtol=0)
+        cos = (low * ref).sum(1)
+        assert (cos > 0.999).all() and (cos < 1 - 1e-7).any(), (fn.__name__, cos)  # 0.99998 when written
+    with pytest.raises(ValueError, match="unknown CLIP precision"):
+        load_clip("convnext_base_w", device="cpu", random_weights=True, precision="half")

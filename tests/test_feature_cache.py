@@ -82,12 +82,13 @@ def _variants():
         ("clip_pretrained", dataclasses.replace(BASE, clip_pretrained="laion2b_s13b_b82k")),
         ("clip_checkpoint", "FILE:clip"),
         ("random_weights", dataclasses.replace(BASE, random_weights=True)),
+        ("clip_precision", dataclasses.replace(BASE, clip_precision="bfloat16")),  # auto is float32 on the CPU
     ]
     for f in dataclasses.fields(SamMaskConfig):
         if f.name in NOT_KEYED_SAM:
             continue
         value = getattr(BASE.sam, f.name)
-        if isinstance(value, str):  # encoder_precision: auto is float32 on the CPU
+        if isinstance(value, str):  # encoder/decoder precision: auto and float32 are float32 on the CPU
             new = "bfloat16"
         else:
             new = value + 1 if isinstance(value, int) else value * 0.9
@@ -147,15 +148,24 @@ def test_unkeyed_settings_keep_the_key():
     assert image_digest(torch.from_numpy(IMAGE)) == image_digest(IMAGE)
 
 
-def test_encoder_precision_is_keyed_as_resolved_on_the_device():
+@pytest.mark.parametrize("which", ["sam.encoder_precision", "sam.decoder_precision", "clip_precision"])
+def test_precisions_are_keyed_as_resolved_on_the_device(which):
+    # The other two precisions pinned to float32, so only the one under test resolves per device.
+    pinned = dataclasses.replace(BASE.sam, encoder_precision="float32", decoder_precision="float32")
+    base = dataclasses.replace(BASE, sam=pinned, clip_precision="float32")
+
     def key(precision, device):
-        cfg = dataclasses.replace(BASE, sam=dataclasses.replace(BASE.sam, encoder_precision=precision))
+        if which.startswith("sam."):
+            cfg = dataclasses.replace(base, sam=dataclasses.replace(pinned, **{which[4:]: precision}))
+        else:
+            cfg = dataclasses.replace(base, clip_precision=precision)
         return make_key("x", cache_settings(cfg, device))
 
     assert key("auto", "cpu") == key("float32", "cpu") == key("float32", "cuda") == key("auto", None)
     assert key("auto", "cuda") == key("bfloat16", "cuda") == key("bfloat16", "cpu")
     assert key("auto", "cuda") != key("auto", "cpu")
-    with pytest.raises(ValueError, match="unknown SAM encoder precision"):
+    what = {"sam.encoder_precision": "SAM encoder", "sam.decoder_precision": "SAM decoder", "clip_precision": "CLIP"}[which]
+    with pytest.raises(ValueError, match=f"unknown {what} precision"):
         key("half", "cpu")
 
 

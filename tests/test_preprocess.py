@@ -191,6 +191,8 @@ def test_input_validation(models):
         preprocess_images([make_image()], ["a"], _config(sam=SamMaskConfig()), None, models=models)
     with pytest.raises(ValueError, match="clip_model"):
         preprocess_images([make_image()], ["a"], _config(clip_model="convnext_base_w"), None, models=models)
+    with pytest.raises(ValueError, match="runs in float32 but config.clip_precision gives bfloat16"):
+        preprocess_images([make_image()], ["a"], _config(clip_precision="bfloat16"), None, models=models)
     floats = make_image().astype(np.float32) / 255.0  # float images in [0, 1] are accepted
     assert preprocess.to_uint8_rgb(floats).dtype == np.uint8
 

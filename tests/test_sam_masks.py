@@ -268,3 +268,42 @@ def test_bfloat16_encoder_gives_float32_features_close_to_float32(sam):
     assert feats["bf"].dtype == torch.float32
     rel = (feats["bf"] - feats["ref"]).norm() / feats["ref"].norm()
     assert 0 < rel < 0.05, rel
+
+
+def test_bfloat16_decoder_runs_under_autocast_and_gives_nearly_the_same_masks(sam, monkeypatch):
+    """The decoder option wires autocast around the prompt encoder and mask decoder only: the
+    encoder stays float32 (identical features), the decoder's logits move by bfloat16 rounding, and
+    the masks that come out are nearly the float32 ones (tiny bump SAM, so the figures are synthetic)."""
+    image = make_image()
+    inner = sam.mask_decoder.forward
+    seen = {}
+
+    def spy(**kwargs):
+        seen.setdefault(current, []).append((torch.is_autocast_enabled("cpu"), kwargs["image_embeddings"].clone()))
+        low, iou = inner(**kwargs)
+        logits.setdefault(current, []).append(low.float().clone())
+        return low, iou
+
+    logits = {}
+    monkeypatch.setattr(sam.mask_decoder, "forward", spy)
+    masks = {}
+    for current, precision in (("float32", "float32"), ("bfloat16", "bfloat16")):
+        gen = SamMaskGenerator(sam, SamMaskConfig(**{**TINY, "encoder_precision": "float32", "decoder_precision": precision}))
+        assert gen.decoder_precision == precision
+        masks[current] = gen.generate(image, ("l",))["l"].masks
+    assert all(not on for on, _ in seen["float32"]) and all(on for on, _ in seen["bfloat16"])
+    assert len(seen["float32"]) == len(seen["bfloat16"])
+    for (_, f32), (_, b16) in zip(seen["float32"], seen["bfloat16"]):
+        assert torch.equal(f32, b16)  # the same encoder features reach both decoders
+    rel = max((b - a).norm() / a.norm() for a, b in zip(logits["float32"], logits["bfloat16"]))
+    assert 0 < rel < 0.05, rel
+    a, b = masks["float32"], masks["bfloat16"]
+    assert len(a) > 0 and abs(len(a) - len(b)) <= max(1, len(a) // 10), (len(a), len(b))
+    inter = (b[:, None] & a[None]).flatten(2).sum(-1).float()
+    union = (b[:, None] | a[None]).flatten(2).sum(-1).float()
+    best = (inter / union).max(dim=1).values
+    assert best.median() > 0.95, best
+    auto = SamMaskGenerator(sam, SamMaskConfig(**{**TINY, "decoder_precision": "auto"}))
+    assert auto.decoder_precision == "float32"  # auto is bfloat16 on CUDA only
+    with pytest.raises(ValueError, match="unknown SAM decoder precision"):
+        SamMaskGenerator(sam, SamMaskConfig(**{**TINY, "decoder_precision": "half"}))

@@ -58,10 +58,18 @@ class ClipModel:
     """Per-channel normalisation std."""
     embed_dim: int
     """D, the joint embedding size (640 for convnext_base_w)."""
+    precision: str = "float32"
+    """Resolved image-encoder precision: float32, or bfloat16 (autocast; outputs cast back to float32)."""
 
     @property
     def device(self) -> torch.device:
         return next(self.model.parameters()).device
+
+    def autocast(self):
+        """The context the image encoder runs in (bfloat16 autocast, or nothing for float32)."""
+        from oig_nerfstudio.data.precision import autocast
+
+        return autocast(self.precision, self.device)
 
     def normalize(self, images: Tensor) -> Tensor:
         """[B, 3, H, W] float in [0, 1] -> normalised with the model's mean/std (same device/dtype)."""
@@ -76,6 +84,7 @@ def load_clip(
     device: Union[str, torch.device] = "cpu",
     random_weights: bool = False,
     checkpoint: Optional[Path] = None,
+    precision: str = "float32",
 ) -> ClipModel:
     """Build an open_clip model, frozen, in eval mode, on ``device``.
 
@@ -87,13 +96,18 @@ def load_clip(
         random_weights: random weights (seeded: the same every time) instead of pretrained ones.
             For tests and benchmarks only; must be asked for explicitly.
         checkpoint: a local open_clip checkpoint file to load instead of the tag's weights.
+        precision: image-encoder precision, auto / float32 / bfloat16 (auto: bfloat16 autocast on
+            CUDA); the weights stay float32.
 
     Returns:
         a :class:`ClipModel`.
     """
     import open_clip
 
+    from oig_nerfstudio.data.precision import resolve_precision
     from oig_nerfstudio.data.weights import resolve_clip_weights
+
+    resolved = resolve_precision(precision, device, "CLIP")
 
     if random_weights and checkpoint is not None:
         raise ValueError("random_weights=True builds CLIP without weights: pass checkpoint=None")
@@ -129,6 +143,7 @@ def load_clip(
         mean=tuple(float(v) for v in pp["mean"]),
         std=tuple(float(v) for v in pp["std"]),
         embed_dim=embed_dim,
+        precision=resolved,
     )
 
 
@@ -179,6 +194,35 @@ def mask_box(mask: Tensor) -> Tuple[int, int, int, int]:
     return int(xs[0]), int(ys[0]), int(xs[-1]) + 1, int(ys[-1]) + 1
 
 
+def mask_boxes(masks: Tensor) -> Tensor:
+    """Tight boxes of many masks at once, as :func:`mask_box` gives them one by one.
+
+    One pass over the masks on their device and a single transfer to the CPU, instead of two
+    nonzero searches (and GPU waits) per mask.
+
+    Args:
+        masks: [N, H, W] bool, none empty.
+
+    Returns:
+        [N, 4] int64 (x0, y0, x1, y1) on the CPU, exclusive ends.
+    """
+    n, h, w = masks.shape
+    if n == 0:
+        return torch.zeros((0, 4), dtype=torch.int64)
+    rows = masks.any(dim=2)  # [N, H]
+    cols = masks.any(dim=1)  # [N, W]
+    # argmax of a bool row gives its first True; on the flipped row, the distance of the last from the end.
+    y0 = rows.byte().argmax(dim=1)
+    y1 = h - rows.flip(1).byte().argmax(dim=1)
+    x0 = cols.byte().argmax(dim=1)
+    x1 = w - cols.flip(1).byte().argmax(dim=1)
+    boxes = torch.stack([x0, y0, x1, y1, rows.any(dim=1).long()], dim=1).cpu()
+    empty = torch.nonzero(boxes[:, 4] == 0).flatten()
+    if empty.numel():
+        raise ValueError(f"cannot crop an empty mask: mask {int(empty[0])} (of {n}) has no pixel")
+    return boxes[:, :4].long()
+
+
 def square_pad_geometry(height: int, width: int) -> Tuple[int, int, int]:
     """LangSplat's ``pad_img``: (side, top, left) placing an height x width crop in a centred square."""
     side = max(height, width)
@@ -187,7 +231,9 @@ def square_pad_geometry(height: int, width: int) -> Tuple[int, int, int]:
     return side, (width - height) // 2, 0
 
 
-def mask_crop_square(image: Tensor, mask: Tensor, size: Union[int, Tuple[int, int]]) -> Tensor:
+def mask_crop_square(
+    image: Tensor, mask: Tensor, size: Union[int, Tuple[int, int]], box: Optional[Tuple[int, int, int, int]] = None
+) -> Tensor:
     """One mask's LangSplat crop, resized to the CLIP input size.
 
     Pixels outside the mask are zeroed, the mask's box is cut out, zero-padded to a centred square
@@ -198,11 +244,12 @@ def mask_crop_square(image: Tensor, mask: Tensor, size: Union[int, Tuple[int, in
         image: [3, H, W] uint8 (or float) image.
         mask: [H, W] bool, not empty.
         size: output side, or (height, width).
+        box: the mask's (x0, y0, x1, y1) if known (:func:`mask_boxes`), else found here.
 
     Returns:
         [3, size_h, size_w] float32 in [0, 1] (for uint8 input), on the image's device.
     """
-    x0, y0, x1, y1 = mask_box(mask)
+    x0, y0, x1, y1 = mask_box(mask) if box is None else (int(v) for v in box)
     crop = image[:, y0:y1, x0:x1].float() * mask[y0:y1, x0:x1].to(image.device)
     h, w = y1 - y0, x1 - x0
     side, top, left = square_pad_geometry(h, w)
@@ -232,16 +279,26 @@ def local_features(image: ImageLike, masks: Tensor, clip: ClipModel, batch_size:
 
     Returns:
         [N, D] float32 L2-normalised, on the model's device.
+
+    The boxes of all masks are found in one pass (:func:`mask_boxes`), so building the crops never
+    waits on the GPU; the encoder runs in ``clip.precision`` (crops are built in float32).
     """
     device = clip.device
     img = _image_chw(image, device)
     masks = _check_masks(masks, img.shape[1], img.shape[2]).to(device)
     n = masks.shape[0]
+    boxes = mask_boxes(masks).tolist()
     out = torch.zeros((n, clip.embed_dim), dtype=torch.float32, device=device)
     for start in range(0, n, batch_size):
-        crops = torch.stack([mask_crop_square(img, m, clip.input_size) for m in masks[start : start + batch_size]])
-        emb = clip.model.encode_image(clip.normalize(crops)).float()
-        out[start : start + crops.shape[0]] = F.normalize(emb, dim=-1)
+        crops = torch.stack(
+            [
+                mask_crop_square(img, masks[i], clip.input_size, boxes[i])
+                for i in range(start, min(n, start + batch_size))
+            ]
+        )
+        with clip.autocast():
+            emb = clip.model.encode_image(clip.normalize(crops))
+        out[start : start + crops.shape[0]] = F.normalize(emb.float(), dim=-1)
     return out
 
 
@@ -363,7 +420,8 @@ def context_features(
     s = tower.stride
     hp, wp = -(-h // s) * s, -(-w // s) * s
     x = F.pad(x, (0, wp - w, 0, hp - h))  # zeros = the mean colour after normalisation
-    fmap = tower.trunk.forward_features(x)
+    with clip.autocast():  # the trunk in clip.precision; pooling and the head in float32
+        fmap = tower.trunk.forward_features(x)
     if fmap.dim() != 4:
         raise ContextFeaturesUnsupported(f"the trunk of {clip.model_name!r} gave features of shape {tuple(fmap.shape)}, not [B, C, H, W]")
     _, channels, fh, fw = fmap.shape
@@ -507,6 +565,7 @@ __all__ = [
     "local_features",
     "local_features_reference",
     "mask_box",
+    "mask_boxes",
     "mask_crop_square",
     "square_pad_geometry",
 ]

@@ -49,6 +49,7 @@ from oig_nerfstudio.data.sam_masks import (
     SamModelType,
     resolve_encoder_precision,
 )
+from oig_nerfstudio.data.precision import Precision, resolve_precision
 
 if TYPE_CHECKING:
     import torch
@@ -82,6 +83,8 @@ class PreprocessConfig:
     """open_clip pretrained tag, fetched from open_clip's usual (Hugging Face hub) cache."""
     clip_checkpoint: Optional[Path] = None
     """Local open_clip checkpoint file to use instead of the pretrained tag."""
+    clip_precision: Precision = "auto"
+    """CLIP image encoder precision (crops and the context trunk): auto = bfloat16 autocast on CUDA and float32 elsewhere; float32 is the reference's."""
     clip_batch_size: int = 64
     """Mask crops encoded by CLIP at once (memory only)."""
     compute_local: bool = True
@@ -128,6 +131,7 @@ def cache_settings(config: PreprocessConfig, device: Optional[Union[str, "torch.
         clip_weights = file_identity(config.clip_checkpoint) if config.clip_checkpoint is not None else config.clip_pretrained
     sam = {k: v for k, v in config.sam.as_dict().items() if k not in NOT_KEYED_SAM}
     sam["encoder_precision"] = resolve_encoder_precision(config.sam.encoder_precision, device or "cpu")
+    sam["decoder_precision"] = resolve_encoder_precision(config.sam.decoder_precision, device or "cpu", "SAM decoder")
     return {
         "code_version": CODE_VERSION,
         "level": config.level,
@@ -138,6 +142,7 @@ def cache_settings(config: PreprocessConfig, device: Optional[Union[str, "torch.
         "max_height": int(config.max_height),
         "clip_model": config.clip_model,
         "clip_weights": clip_weights,
+        "clip_precision": resolve_precision(config.clip_precision, device or "cpu", "CLIP"),
         "random_weights": bool(config.random_weights),
     }
 
@@ -236,6 +241,7 @@ def load_models(
             dev,
             random_weights=config.random_weights,
             checkpoint=config.clip_checkpoint,
+            precision=config.clip_precision,
         )
         if config.compute_context:
             dense_tower(clip)  # fail now, not after SAM ran, when the model has no dense map
@@ -299,6 +305,12 @@ def check_models_match(config: PreprocessConfig, models: PreprocessModels, need_
             raise ValueError("local/context features need a CLIP model, but PreprocessModels.clip is None")
         if models.clip.model_name != config.clip_model:
             raise ValueError(f"the CLIP model is {models.clip.model_name!r} but config.clip_model is {config.clip_model!r}")
+        wanted = resolve_precision(config.clip_precision, models.clip.device, "CLIP")
+        if models.clip.precision != wanted:
+            raise ValueError(
+                f"the CLIP model runs in {models.clip.precision} but config.clip_precision gives {wanted} on "
+                f"{models.clip.device}: build the models with load_models(config)"
+            )
         if (models.clip.pretrained == "random") != bool(config.random_weights):
             raise ValueError(
                 f"the CLIP model's weights are {models.clip.pretrained!r} but config.random_weights is "
@@ -514,8 +526,13 @@ def preprocess_images(
         raise ValueError(f"image names must be unique (they name cache entries); repeated: {dup}")
     if masks is not None and len(masks) != len(images):
         raise ValueError(f"got {len(images)} images but {len(masks)} given mask maps: give one per image")
-    sam_device = models.sam.device if models is not None and models.sam is not None else resolve_device(device, config)
-    settings = cache_settings(config, sam_device)
+    if models is not None and models.sam is not None:
+        model_device = models.sam.device
+    elif models is not None and models.clip is not None:
+        model_device = models.clip.device
+    else:
+        model_device = resolve_device(device, config)
+    settings = cache_settings(config, model_device)
     settings["mask_source"] = "sam" if masks is None else "given"
     cache = FeatureCache(cache_dir) if cache_dir is not None else None
 

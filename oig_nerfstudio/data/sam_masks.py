@@ -38,6 +38,7 @@ import torch
 from torch import Tensor
 
 from oig_nerfstudio.data.mask_nms import mask_nms, select_kept
+from oig_nerfstudio.data.precision import Precision, autocast, resolve_precision
 
 if TYPE_CHECKING:  # segment_anything is imported lazily
     from segment_anything.modeling import Sam
@@ -55,16 +56,9 @@ LANGSPLAT_LEVELS: Tuple[str, ...] = ("default", "s", "m", "l")
 _LEVEL_SLOTS: Dict[str, Tuple[int, ...]] = {"default": (0, 1, 2), "s": (0,), "m": (1,), "l": (2,)}
 
 PaintOrder = Literal["area_desc", "given"]
-EncoderPrecision = Literal["auto", "float32", "bfloat16"]
-
-
-def resolve_encoder_precision(precision: str, device: Union[str, torch.device]) -> str:
+def resolve_encoder_precision(precision: str, device: Union[str, torch.device], what: str = "SAM encoder") -> str:
     """``float32`` or ``bfloat16``: what ``auto`` means on ``device`` (bfloat16 on CUDA, else float32)."""
-    if precision not in ("auto", "float32", "bfloat16"):
-        raise ValueError(f"unknown SAM encoder precision {precision!r}: use auto, float32 or bfloat16")
-    if precision == "auto":
-        return "bfloat16" if torch.device(device).type == "cuda" else "float32"
-    return precision
+    return resolve_precision(precision, device, what)
 
 
 def level_key(level: str) -> str:
@@ -86,8 +80,10 @@ class SamMaskConfig:
     """Point prompts per side of the grid on the whole image (crop layer n: divided by the downscale factor**n)."""
     points_per_batch: int = 64
     """Point prompts decoded at once (memory and speed; it changes results by float rounding at most)."""
-    encoder_precision: EncoderPrecision = "auto"
+    encoder_precision: Precision = "auto"
     """SAM image encoder precision: auto = bfloat16 autocast on CUDA and float32 elsewhere; float32 is the reference's."""
+    decoder_precision: Precision = "float32"
+    """SAM prompt encoder + mask decoder precision (5 x 32 x 32 prompts per image): float32 (the reference's), bfloat16 autocast, or auto (bfloat16 on CUDA)."""
     pred_iou_thresh: float = 0.7
     """Drop masks whose predicted IoU is not above this (0 disables)."""
     stability_score_thresh: float = 0.85
@@ -311,8 +307,9 @@ class SamMaskGenerator:
         config: generation and NMS settings.
         num_threads: threads of the small-region step (OpenCV releases the GIL); None: up to 8.
 
-    ``config.encoder_precision`` is resolved for the model's device when the generator is made
-    (``encoder_precision`` attribute); build a new generator after moving the model.
+    ``config.encoder_precision`` and ``config.decoder_precision`` are resolved for the model's device
+    when the generator is made (``encoder_precision`` / ``decoder_precision`` attributes); build a new
+    generator after moving the model.
 
     Example:
         >>> gen = SamMaskGenerator(build_sam("vit_b", random_weights=True))
@@ -337,6 +334,7 @@ class SamMaskGenerator:
         )
         self.num_threads = num_threads or max(1, min(8, os.cpu_count() or 1))
         self.encoder_precision = resolve_encoder_precision(c.encoder_precision, sam.device)
+        self.decoder_precision = resolve_encoder_precision(c.decoder_precision, sam.device, "SAM decoder")
 
     @property
     def device(self) -> torch.device:
@@ -459,12 +457,9 @@ class SamMaskGenerator:
         orig_h, orig_w = image.shape[:2]
         cropped = image[y0:y1, x0:x1, :]
         crop_size = cropped.shape[:2]
-        if self.encoder_precision == "bfloat16":
-            with torch.autocast(device_type=device.type, dtype=torch.bfloat16):
-                self.predictor.set_image(cropped)
-            self.predictor.features = self.predictor.features.float()  # the decoder runs in float32
-        else:
+        with autocast(self.encoder_precision, device):
             self.predictor.set_image(cropped)
+        self.predictor.features = self.predictor.features.float()  # the decoder gets float32 features
         input_size, original_size = self.predictor.input_size, self.predictor.original_size
         points_for_image = self.point_grids[layer_idx] * np.array(crop_size)[None, ::-1]
         slot_ids = torch.tensor(list(slots), device=device)
@@ -476,14 +471,16 @@ class SamMaskGenerator:
             transformed = self.predictor.transform.apply_coords(points, crop_size)
             in_points = torch.as_tensor(transformed, device=device)
             in_labels = torch.ones(in_points.shape[0], dtype=torch.int, device=device)
-            sparse, dense = model.prompt_encoder(points=(in_points[:, None, :], in_labels[:, None]), boxes=None, masks=None)
-            low_res, iou_preds = model.mask_decoder(
-                image_embeddings=self.predictor.features,
-                image_pe=model.prompt_encoder.get_dense_pe(),
-                sparse_prompt_embeddings=sparse,
-                dense_prompt_embeddings=dense,
-                multimask_output=True,
-            )
+            with autocast(self.decoder_precision, device):
+                sparse, dense = model.prompt_encoder(points=(in_points[:, None, :], in_labels[:, None]), boxes=None, masks=None)
+                low_res, iou_preds = model.mask_decoder(
+                    image_embeddings=self.predictor.features,
+                    image_pe=model.prompt_encoder.get_dense_pe(),
+                    sparse_prompt_embeddings=sparse,
+                    dense_prompt_embeddings=dense,
+                    multimask_output=True,
+                )
+            low_res, iou_preds = low_res.float(), iou_preds.float()  # thresholds and scores in float32
             n_slots = low_res.shape[1]
             low_flat = low_res.flatten(0, 1)
             iou_flat = iou_preds.flatten(0, 1)
