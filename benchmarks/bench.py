@@ -122,8 +122,9 @@ def bench_preprocess(a):
 
     Stage 1 (SAM) runs the real generator with the paper's settings on every photograph: image
     encoder on the image and its 4 crops, decoder on all 5 x 32 x 32 prompts, every per-candidate
-    filter, once per ``--variants`` entry (``PRECISION:POINTS_PER_BATCH``: SAM encoder precision and
-    decoder batch; the models are built once). Random weights let (almost) no candidate through,
+    filter, once per ``--variants`` entry (``PRECISION:POINTS_PER_BATCH[:DECODER_PRECISION]``: SAM
+    encoder precision, decoder batch and decoder precision, float32 when not given; the models are
+    built once). Random weights let (almost) no candidate through,
     so stage 2 (small-region cleaning, mask NMS, id map, CLIP crops + context pooling) runs on
     ``--masks`` fixed SAM-like masks per image, each part timed on its own (the cleaning also with
     the whole-image reference). ``--all-pass`` sets the filter thresholds to 0 so that every
@@ -161,10 +162,13 @@ def bench_preprocess(a):
         return statistics.median(ts[1:] or ts)
 
     for variant in a.variants.split(","):
-        precision, batch = variant.split(":")
+        precision, batch, *decoder = variant.split(":")
         gen = SamMaskGenerator(models.sam.model, dataclasses.replace(sam_cfg, encoder_precision=precision,
-                                                                        points_per_batch=int(batch)))
+                                                                        points_per_batch=int(batch),
+                                                                        decoder_precision=(decoder or ["float32"])[0]))
         times, survivors = [], []
+        if torch.cuda.is_available():
+            torch.cuda.reset_peak_memory_stats()
         for img in images:
             sync()
             t = time.perf_counter()
@@ -174,10 +178,16 @@ def bench_preprocess(a):
             survivors.append(len(out))
         result["variants"][variant] = {"sam_s_per_image": median_after_first(times), "first_image_s": times[0],
                                        "sam_survivors_random_weights": survivors,
-                                       "encoder_precision": gen.encoder_precision}
+                                       "encoder_precision": gen.encoder_precision,
+                                       "decoder_precision": gen.decoder_precision,
+                                       "peak_gpu_memory_gb": (torch.cuda.max_memory_allocated() / 2**30
+                                                              if torch.cuda.is_available() else None)}
         print(variant, result["variants"][variant], flush=True)
 
-    parts = {k: [] for k in ("clean", "clean_reference", "nms", "id_map", "clip_local", "clip_context")}
+    clip32 = dataclasses.replace(models.clip, precision="float32")  # the same weights, the reference precision
+    result["clip_precision"] = models.clip.precision
+    parts = {k: [] for k in ("clean", "clean_reference", "nms", "id_map", "clip_local", "clip_context",
+                             "clip_local_float32", "clip_context_float32")}
 
     def timed(name, fn):
         sync()
@@ -201,8 +211,11 @@ def bench_preprocess(a):
         id_map = timed("id_map", lambda: masks_to_id_map(m))
         timed("clip_local", lambda: local_features(img, m, models.clip, batch_size=cfg.clip_batch_size))
         timed("clip_context", lambda: context_features(img, id_map, models.clip, num_masks=m.shape[0]))
-    stage2 = {k: median_after_first(v) for k, v in parts.items()}
-    rest = sum(v for k, v in stage2.items() if k != "clean_reference")
+        if clip32.precision != models.clip.precision:  # on CUDA: the float32 reference, for comparison
+            timed("clip_local_float32", lambda: local_features(img, m, clip32, batch_size=cfg.clip_batch_size))
+            timed("clip_context_float32", lambda: context_features(img, id_map, clip32, num_masks=m.shape[0]))
+    stage2 = {k: median_after_first(v) for k, v in parts.items() if v}
+    rest = sum(v for k, v in stage2.items() if k not in ("clean_reference", "clip_local_float32", "clip_context_float32"))
     first = next(iter(result["variants"].values()))["sam_s_per_image"]
     best_name, best = min(result["variants"].items(), key=lambda kv: kv[1]["sam_s_per_image"])
     result.update({
@@ -366,8 +379,8 @@ def main():
             p.add_argument("--masks", type=int, default=100)
             p.add_argument("--sam-model", default="vit_h")
             p.add_argument("--points-per-side", type=int, default=32)
-            p.add_argument("--variants", default="float32:64,bfloat16:64,bfloat16:256",
-                           help="SAM runs to time, each PRECISION:POINTS_PER_BATCH (models built once)")
+            p.add_argument("--variants", default="float32:64,bfloat16:64,bfloat16:256,bfloat16:64:bfloat16,bfloat16:256:bfloat16",
+                           help="SAM runs to time, each ENCODER_PRECISION:POINTS_PER_BATCH[:DECODER_PRECISION] (models built once)")
             p.add_argument("--all-pass", action="store_true",
                            help="thresholds 0: every SAM candidate reaches the box NMS and mask post-processing")
         if name in ("association", "viewer"):
