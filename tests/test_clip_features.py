@@ -24,6 +24,7 @@ from oig_nerfstudio.data.clip_features import (
     mask_box,
     mask_boxes,
     mask_crop_square,
+    mask_crops,
     square_pad_geometry,
 )
 
@@ -100,13 +101,14 @@ def test_crop_geometry_by_hand():
         mask_box(torch.zeros(5, 5, dtype=torch.bool))
 
 
-def test_local_features_match_reference(clip):
+@pytest.mark.parametrize("batched_crops", [False, True], ids=["per-mask", "batched"])
+def test_local_features_match_reference(clip, batched_crops):
     img = _image(48, 64, seed=2)
     masks = torch.zeros(3, 48, 64, dtype=torch.bool)
     masks[0, 5:30, 10:20] = True
     masks[1, 20:48, :] = True
     masks[2, 7, 7] = True  # one pixel
-    ours = local_features(img, masks, clip, batch_size=2)
+    ours = local_features(img, masks, clip, batch_size=2, batched_crops=batched_crops)
     ref = local_features_reference(img, masks.numpy(), clip)
     assert ours.shape == (3, 640) and ours.dtype == torch.float32
     torch.testing.assert_close(ours, ref, atol=2e-5, rtol=0)
@@ -172,6 +174,29 @@ def test_batched_boxes_equal_the_per_mask_search():
         mask_boxes(masks)
 
 
+@pytest.mark.parametrize("size", [16, (20, 12), 256])
+def test_batched_crops_equal_the_per_mask_crops(size):
+    g = torch.Generator().manual_seed(5)
+    h, w = 57, 83
+    image = (torch.rand(3, h, w, generator=g) * 255).to(torch.uint8)
+    masks = torch.zeros(24, h, w, dtype=torch.bool)
+    for i in range(24):  # random boxes (wide, tall, at the borders), holes inside
+        y0, x0 = int(torch.randint(0, h, (1,), generator=g)), int(torch.randint(0, w, (1,), generator=g))
+        y1, x1 = int(torch.randint(y0 + 1, h + 1, (1,), generator=g)), int(torch.randint(x0 + 1, w + 1, (1,), generator=g))
+        masks[i, y0:y1, x0:x1] = torch.rand(y1 - y0, x1 - x0, generator=g) < 0.7
+        masks[i, y0, x0] = True
+    masks[0] = False
+    masks[0, 3, 4] = True  # one pixel
+    masks[1] = True  # the whole image
+    masks[2] = False
+    masks[2, :, 80:83] = True  # a tall strip at the right border
+    ours = mask_crops(image, masks, mask_boxes(masks), size)
+    ref = torch.stack([mask_crop_square(image, m, size) for m in masks])
+    assert ours.shape == ref.shape and ours.dtype == torch.float32
+    torch.testing.assert_close(ours, ref, atol=1e-5, rtol=0)
+    assert mask_crops(image, masks[:0], mask_boxes(masks[:0]), size).shape[0] == 0
+
+
 def test_bfloat16_encoder_gives_float32_features_close_to_float32(clip):
     """CLIP under bfloat16 autocast (the CUDA default): float32, unit-norm outputs close to the
     float32 reference's, and differing from them (so the autocast really ran)."""
@@ -198,3 +223,16 @@ def test_bfloat16_encoder_gives_float32_features_close_to_float32(clip):
         assert (cos > 0.999).all() and (cos < 1 - 1e-7).any(), (fn.__name__, cos)  # 0.99998 when written
     with pytest.raises(ValueError, match="unknown CLIP precision"):
         load_clip("convnext_base_w", device="cpu", random_weights=True, precision="half")
+
+
+def test_local_features_encode_without_cudnn_autotuning_and_restore_it(clip, monkeypatch):
+    """ns-train turns cuDNN autotuning on; each image's last crop batch has a new size, so the
+    crops are encoded with it off, and the setting is given back afterwards."""
+    monkeypatch.setattr(torch.backends.cudnn, "benchmark", True)
+    seen = []
+    encode = clip.model.encode_image
+    monkeypatch.setattr(clip.model, "encode_image", lambda x: (seen.append(torch.backends.cudnn.benchmark), encode(x))[1])
+    masks = torch.zeros(1, 32, 32, dtype=torch.bool)
+    masks[0, 4:20, 6:12] = True
+    local_features(_image(32, 32), masks, clip)
+    assert seen == [False] and torch.backends.cudnn.benchmark is True

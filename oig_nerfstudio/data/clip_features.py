@@ -24,6 +24,7 @@ towers, which is why the paper picks ConvNeXt); for other towers :func:`context_
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Tuple, Union
@@ -259,6 +260,77 @@ def mask_crop_square(
     return resized / 255.0 if image.dtype == torch.uint8 else resized
 
 
+def _bilinear_taps(side: Tensor, out: int) -> Tuple[Tensor, Tensor, Tensor]:
+    """Source taps of ``F.interpolate(mode="bilinear", align_corners=False, antialias=False)`` along
+    one axis, per mask: resizing ``side`` pixels to ``out``.
+
+    Args:
+        side: [N] input lengths (int64).
+        out: output length.
+
+    Returns:
+        (i0 [N, out], i1 [N, out], w1 [N, out]): the two input indices and the weight of i1.
+    """
+    scale = side.float()[:, None] / out
+    src = ((torch.arange(out, device=side.device, dtype=torch.float32)[None] + 0.5) * scale - 0.5).clamp_min(0.0)
+    i0 = src.long()  # floor, src >= 0
+    i1 = torch.minimum(i0 + 1, side[:, None] - 1)
+    return i0, i1, src - i0.float()
+
+
+def mask_crops(image: Tensor, masks: Tensor, boxes: Tensor, size: Union[int, Tuple[int, int]]) -> Tensor:
+    """The LangSplat crops of many masks at once: :func:`mask_crop_square` for each, without a
+    Python loop over the masks.
+
+    Every output pixel's four bilinear taps (:func:`_bilinear_taps`) are mapped from the padded
+    square back into the image through the mask's box; a tap in the padding, or on a pixel outside
+    the mask, reads 0, exactly as the zeroed, padded square that :func:`mask_crop_square` resizes.
+
+    Args:
+        image: [3, H, W] uint8 (or float) image.
+        masks: [N, H, W] bool, none empty, on the image's device.
+        boxes: [N, 4] (x0, y0, x1, y1) of the masks (:func:`mask_boxes`).
+        size: output side, or (height, width).
+
+    Returns:
+        [N, 3, size_h, size_w] float32 (in [0, 1] for uint8 input), on the image's device.
+    """
+    out_h, out_w = (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
+    n, height, width = masks.shape
+    device = image.device
+    if n == 0:
+        return torch.zeros((0, 3, out_h, out_w), dtype=torch.float32, device=device)
+    b = boxes.to(device=device, dtype=torch.int64)
+    x0, y0 = b[:, 0], b[:, 1]
+    h, w = b[:, 3] - y0, b[:, 2] - x0
+    side = torch.maximum(h, w)
+    top = torch.where(h > w, torch.zeros_like(h), (w - h) // 2)  # square_pad_geometry
+    left = torch.where(h > w, (h - w) // 2, torch.zeros_like(w))
+
+    def to_image(i: Tensor, offset: Tensor, length: Tensor, start: Tensor, limit: int) -> Tuple[Tensor, Tensor]:
+        c = i - offset[:, None]  # square -> crop coordinate
+        inside = (c >= 0) & (c < length[:, None])
+        return (c + start[:, None]).clamp(0, limit - 1), inside
+
+    ya, yb, wy = _bilinear_taps(side, out_h)
+    xa, xb, wx = _bilinear_taps(side, out_w)
+    rows = [to_image(i, top, h, y0, height) for i in (ya, yb)]
+    cols = [to_image(i, left, w, x0, width) for i in (xa, xb)]
+    pixels = image.reshape(image.shape[0], -1).float()  # [3, H W]
+    flat_masks = masks.reshape(n, -1)
+
+    def tap(r: Tuple[Tensor, Tensor], c: Tuple[Tensor, Tensor]) -> Tensor:
+        index = (r[0][:, :, None] * width + c[0][:, None, :]).reshape(n, -1)  # [N, out_h out_w]
+        keep = flat_masks.gather(1, index) & (r[1][:, :, None] & c[1][:, None, :]).reshape(n, -1)
+        return (pixels[:, index] * keep).reshape(-1, n, out_h, out_w)  # [3, N, out_h, out_w]
+
+    wy, wx = wy[None, :, :, None], wx[None, :, None, :]
+    top_row = (1 - wx) * tap(rows[0], cols[0]) + wx * tap(rows[0], cols[1])
+    bottom_row = (1 - wx) * tap(rows[1], cols[0]) + wx * tap(rows[1], cols[1])
+    crops = ((1 - wy) * top_row + wy * bottom_row).permute(1, 0, 2, 3).contiguous()
+    return crops / 255.0 if image.dtype == torch.uint8 else crops
+
+
 def _check_masks(masks: Tensor, height: int, width: int) -> Tensor:
     if not isinstance(masks, Tensor) or masks.dim() != 3:
         raise ValueError(f"masks must be a [N, H, W] bool tensor, got {getattr(masks, 'shape', type(masks))}")
@@ -267,8 +339,26 @@ def _check_masks(masks: Tensor, height: int, width: int) -> Tensor:
     return masks if masks.dtype == torch.bool else masks != 0
 
 
+@contextlib.contextmanager
+def _without_cudnn_autotuning():
+    """cuDNN's per-shape autotuning off for a while (ns-train switches it on globally): the last
+    crop batch of every image has another size, and each new size would be autotuned again."""
+    previous = torch.backends.cudnn.benchmark
+    torch.backends.cudnn.benchmark = False
+    try:
+        yield
+    finally:
+        torch.backends.cudnn.benchmark = previous
+
+
 @torch.no_grad()
-def local_features(image: ImageLike, masks: Tensor, clip: ClipModel, batch_size: int = 64) -> Tensor:
+def local_features(
+    image: ImageLike,
+    masks: Tensor,
+    clip: ClipModel,
+    batch_size: int = 64,
+    batched_crops: Optional[bool] = None,
+) -> Tensor:
     """F_local: each mask's LangSplat crop through the full CLIP image encoder.
 
     Args:
@@ -276,29 +366,36 @@ def local_features(image: ImageLike, masks: Tensor, clip: ClipModel, batch_size:
         masks: [N, H, W] bool masks, none empty.
         clip: the CLIP model (its own input size, mean and std are used).
         batch_size: crops encoded at once.
+        batched_crops: build each batch's crops at once (:func:`mask_crops`, gathers: cheap on a
+            GPU) instead of mask by mask (:func:`mask_crop_square`, cheaper on a CPU); None: on CUDA.
+            Both give the same crops to float rounding.
 
     Returns:
         [N, D] float32 L2-normalised, on the model's device.
 
-    The boxes of all masks are found in one pass (:func:`mask_boxes`), so building the crops never
-    waits on the GPU; the encoder runs in ``clip.precision`` (crops are built in float32).
+    The boxes of all masks are found in one pass (:func:`mask_boxes`), so nothing waits on the GPU
+    per mask; the encoder runs in ``clip.precision`` (crops are built in float32), with cuDNN's
+    autotuning off (:func:`_without_cudnn_autotuning`).
     """
     device = clip.device
     img = _image_chw(image, device)
     masks = _check_masks(masks, img.shape[1], img.shape[2]).to(device)
     n = masks.shape[0]
-    boxes = mask_boxes(masks).tolist()
+    boxes = mask_boxes(masks)
+    batched = device.type == "cuda" if batched_crops is None else bool(batched_crops)
     out = torch.zeros((n, clip.embed_dim), dtype=torch.float32, device=device)
-    for start in range(0, n, batch_size):
-        crops = torch.stack(
-            [
-                mask_crop_square(img, masks[i], clip.input_size, boxes[i])
-                for i in range(start, min(n, start + batch_size))
-            ]
-        )
-        with clip.autocast():
-            emb = clip.model.encode_image(clip.normalize(crops))
-        out[start : start + crops.shape[0]] = F.normalize(emb.float(), dim=-1)
+    with _without_cudnn_autotuning():
+        for start in range(0, n, batch_size):
+            end = min(n, start + batch_size)
+            if batched:
+                crops = mask_crops(img, masks[start:end], boxes[start:end], clip.input_size)
+            else:
+                crops = torch.stack(
+                    [mask_crop_square(img, masks[i], clip.input_size, boxes[i].tolist()) for i in range(start, end)]
+                )
+            with clip.autocast():
+                emb = clip.model.encode_image(clip.normalize(crops))
+            out[start:end] = F.normalize(emb.float(), dim=-1)
     return out
 
 
@@ -566,6 +663,7 @@ __all__ = [
     "local_features_reference",
     "mask_box",
     "mask_boxes",
+    "mask_crops",
     "mask_crop_square",
     "square_pad_geometry",
 ]
