@@ -127,7 +127,8 @@ def bench_preprocess(a):
     built once). Random weights let (almost) no candidate through,
     so stage 2 (small-region cleaning, mask NMS, id map, CLIP crops + context pooling) runs on
     ``--masks`` fixed SAM-like masks per image, each part timed on its own (the cleaning also with
-    the whole-image reference). ``--all-pass`` sets the filter thresholds to 0 so that every
+    the whole-image reference; CLIP also in float32 where the default is bfloat16, and its crop
+    building alone, batched and mask by mask). ``--all-pass`` sets the filter thresholds to 0 so that every
     candidate goes through the per-candidate post-processing (upsampling, stability, boxes, box
     NMS): its worst case. The total per image is the first variant's SAM time plus stage 2, and
     also the fastest variant's.
@@ -139,7 +140,7 @@ def bench_preprocess(a):
     from PIL import Image
 
     from oig_nerfstudio.data import preprocess as P
-    from oig_nerfstudio.data.clip_features import context_features, local_features
+    from oig_nerfstudio.data.clip_features import context_features, local_features, mask_boxes, mask_crop_square, mask_crops
     from oig_nerfstudio.data.mask_nms import mask_nms
     from oig_nerfstudio.data.sam_masks import SamMaskConfig, SamMaskGenerator, _clean_mask, _clean_mask_reference, masks_to_id_map
 
@@ -187,7 +188,17 @@ def bench_preprocess(a):
     clip32 = dataclasses.replace(models.clip, precision="float32")  # the same weights, the reference precision
     result["clip_precision"] = models.clip.precision
     parts = {k: [] for k in ("clean", "clean_reference", "nms", "id_map", "clip_local", "clip_context",
-                             "clip_local_float32", "clip_context_float32")}
+                             "clip_local_float32", "clip_context_float32", "clip_crops_batched", "clip_crops_per_mask")}
+    informational = ("clean_reference", "clip_local_float32", "clip_context_float32", "clip_crops_batched",
+                     "clip_crops_per_mask")  # comparisons, or parts of clip_local: not added to the total
+
+    def crops(img, m, batched):  # the crops clip_local encodes (boxes + crop building), without the encoder
+        timg = torch.from_numpy(img).to(dev).permute(2, 0, 1)
+        boxes, size, bs = mask_boxes(m), models.clip.input_size, cfg.clip_batch_size
+        if batched:
+            return [mask_crops(timg, m[s:s + bs], boxes[s:s + bs], size) for s in range(0, m.shape[0], bs)]
+        return [torch.stack([mask_crop_square(timg, m[i], size, boxes[i].tolist()) for i in range(s, min(m.shape[0], s + bs))])
+                for s in range(0, m.shape[0], bs)]
 
     def timed(name, fn):
         sync()
@@ -211,11 +222,13 @@ def bench_preprocess(a):
         id_map = timed("id_map", lambda: masks_to_id_map(m))
         timed("clip_local", lambda: local_features(img, m, models.clip, batch_size=cfg.clip_batch_size))
         timed("clip_context", lambda: context_features(img, id_map, models.clip, num_masks=m.shape[0]))
+        timed("clip_crops_batched", lambda: crops(img, m, True))
+        timed("clip_crops_per_mask", lambda: crops(img, m, False))
         if clip32.precision != models.clip.precision:  # on CUDA: the float32 reference, for comparison
             timed("clip_local_float32", lambda: local_features(img, m, clip32, batch_size=cfg.clip_batch_size))
             timed("clip_context_float32", lambda: context_features(img, id_map, clip32, num_masks=m.shape[0]))
     stage2 = {k: median_after_first(v) for k, v in parts.items() if v}
-    rest = sum(v for k, v in stage2.items() if k not in ("clean_reference", "clip_local_float32", "clip_context_float32"))
+    rest = sum(v for k, v in stage2.items() if k not in informational)
     first = next(iter(result["variants"].values()))["sam_s_per_image"]
     best_name, best = min(result["variants"].items(), key=lambda kv: kv[1]["sam_s_per_image"])
     result.update({
