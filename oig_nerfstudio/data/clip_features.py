@@ -4,7 +4,8 @@ Feature Extraction"; METHOD.md section 1).
 - :func:`local_features` (F_local, LangSplat's crop): zero the pixels outside the mask, crop to the
   mask's box, zero-pad to a centred square, resize to the CLIP model's *own* input size (256 for
   ``convnext_base_w``), normalise with the model's mean/std, encode with the full image encoder,
-  L2-normalise. The geometry is the pure function :func:`mask_crop_square`.
+  L2-normalise. The geometry is the pure function :func:`mask_crop_square` (one mask);
+  :func:`mask_crops` builds a whole batch's crops at once (the CUDA path) and is tested against it.
 - :func:`context_features` (F_context, the paper's contribution): the image trunk runs once on the
   whole image at preprocessing resolution (aspect kept, zero-padded -- i.e. padded with the mean
   colour -- to a multiple of the trunk's stride), giving the map F_img [D', H', W']; the mask map is
