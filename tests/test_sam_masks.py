@@ -271,15 +271,17 @@ def test_bfloat16_encoder_gives_float32_features_close_to_float32(sam):
 
 
 def test_bfloat16_decoder_runs_under_autocast_and_gives_nearly_the_same_masks(sam, monkeypatch):
-    """The decoder option wires autocast around the prompt encoder and mask decoder only: the
-    encoder stays float32 (identical features), the decoder's logits move by bfloat16 rounding, and
+    """The decoder option wires autocast around the mask decoder only: the image encoder and the
+    positional encodings stay float32 (identical inputs), the decoder's logits move by bfloat16 rounding, and
     the masks that come out are nearly the float32 ones (tiny bump SAM, so the figures are synthetic)."""
     image = make_image()
     inner = sam.mask_decoder.forward
     seen = {}
 
     def spy(**kwargs):
-        seen.setdefault(current, []).append((torch.is_autocast_enabled("cpu"), kwargs["image_embeddings"].clone()))
+        inputs = torch.cat([kwargs[k].flatten() for k in ("image_embeddings", "image_pe", "sparse_prompt_embeddings")])
+        assert inputs.dtype == torch.float32
+        seen.setdefault(current, []).append((torch.is_autocast_enabled("cpu"), inputs))
         low, iou = inner(**kwargs)
         logits.setdefault(current, []).append(low.float().clone())
         return low, iou
@@ -294,7 +296,7 @@ def test_bfloat16_decoder_runs_under_autocast_and_gives_nearly_the_same_masks(sa
     assert all(not on for on, _ in seen["float32"]) and all(on for on, _ in seen["bfloat16"])
     assert len(seen["float32"]) == len(seen["bfloat16"])
     for (_, f32), (_, b16) in zip(seen["float32"], seen["bfloat16"]):
-        assert torch.equal(f32, b16)  # the same encoder features reach both decoders
+        assert torch.equal(f32, b16)  # the same features and encodings reach both decoders
     rel = max((b - a).norm() / a.norm() for a, b in zip(logits["float32"], logits["bfloat16"]))
     assert 0 < rel < 0.05, rel
     a, b = masks["float32"], masks["bfloat16"]

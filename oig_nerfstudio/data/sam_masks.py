@@ -83,7 +83,7 @@ class SamMaskConfig:
     encoder_precision: Precision = "auto"
     """SAM image encoder precision: auto = bfloat16 autocast on CUDA and float32 elsewhere; float32 is the reference's."""
     decoder_precision: Precision = "float32"
-    """SAM prompt encoder + mask decoder precision (5 x 32 x 32 prompts per image): float32 (the reference's), bfloat16 autocast, or auto (bfloat16 on CUDA)."""
+    """SAM mask decoder precision (5 x 32 x 32 prompts per image; positional encodings stay float32): float32 (the reference's), bfloat16 autocast, or auto (bfloat16 on CUDA)."""
     pred_iou_thresh: float = 0.7
     """Drop masks whose predicted IoU is not above this (0 disables)."""
     stability_score_thresh: float = 0.85
@@ -464,6 +464,7 @@ class SamMaskGenerator:
         points_for_image = self.point_grids[layer_idx] * np.array(crop_size)[None, ::-1]
         slot_ids = torch.tensor(list(slots), device=device)
         threshold = model.mask_threshold
+        image_pe = model.prompt_encoder.get_dense_pe()
 
         parts: Dict[str, List[Tensor]] = {k: [] for k in ("lowres", "iou_preds", "stability_score", "boxes", "slot", "points")}
         for start in range(0, len(points_for_image), c.points_per_batch):
@@ -471,11 +472,13 @@ class SamMaskGenerator:
             transformed = self.predictor.transform.apply_coords(points, crop_size)
             in_points = torch.as_tensor(transformed, device=device)
             in_labels = torch.ones(in_points.shape[0], dtype=torch.int, device=device)
+            # The positional encodings (random Fourier features of pixel coordinates) stay float32:
+            # in bfloat16 a prompt's encoded position would be off by a few pixels.
+            sparse, dense = model.prompt_encoder(points=(in_points[:, None, :], in_labels[:, None]), boxes=None, masks=None)
             with autocast(self.decoder_precision, device):
-                sparse, dense = model.prompt_encoder(points=(in_points[:, None, :], in_labels[:, None]), boxes=None, masks=None)
                 low_res, iou_preds = model.mask_decoder(
                     image_embeddings=self.predictor.features,
-                    image_pe=model.prompt_encoder.get_dense_pe(),
+                    image_pe=image_pe,
                     sparse_prompt_embeddings=sparse,
                     dense_prompt_embeddings=dense,
                     multimask_output=True,
