@@ -140,7 +140,7 @@ def bench_preprocess(a):
     from PIL import Image
 
     from oig_nerfstudio.data import preprocess as P
-    from oig_nerfstudio.data.clip_features import context_features, local_features, mask_boxes, mask_crop_square, mask_crops
+    from oig_nerfstudio.data.clip_features import context_features, crop_batches, local_features
     from oig_nerfstudio.data.mask_nms import mask_nms
     from oig_nerfstudio.data.sam_masks import SamMaskConfig, SamMaskGenerator, _clean_mask, _clean_mask_reference, masks_to_id_map
 
@@ -194,11 +194,7 @@ def bench_preprocess(a):
 
     def crops(img, m, batched):  # the crops clip_local encodes (boxes + crop building), without the encoder
         timg = torch.from_numpy(img).to(dev).permute(2, 0, 1)
-        boxes, size, bs = mask_boxes(m), models.clip.input_size, cfg.clip_batch_size
-        if batched:
-            return [mask_crops(timg, m[s:s + bs], boxes[s:s + bs], size) for s in range(0, m.shape[0], bs)]
-        return [torch.stack([mask_crop_square(timg, m[i], size, boxes[i].tolist()) for i in range(s, min(m.shape[0], s + bs))])
-                for s in range(0, m.shape[0], bs)]
+        return list(crop_batches(timg, m, models.clip.input_size, cfg.clip_batch_size, batched))
 
     def timed(name, fn):
         sync()

@@ -28,7 +28,7 @@ from __future__ import annotations
 import contextlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Tuple, Union
+from typing import Iterator, Optional, Tuple, Union
 
 import numpy as np
 import torch
@@ -222,7 +222,7 @@ def mask_boxes(masks: Tensor) -> Tensor:
     empty = torch.nonzero(boxes[:, 4] == 0).flatten()
     if empty.numel():
         raise ValueError(f"cannot crop an empty mask: mask {int(empty[0])} (of {n}) has no pixel")
-    return boxes[:, :4].long()
+    return boxes[:, :4]
 
 
 def square_pad_geometry(height: int, width: int) -> Tuple[int, int, int]:
@@ -340,6 +340,30 @@ def _check_masks(masks: Tensor, height: int, width: int) -> Tensor:
     return masks if masks.dtype == torch.bool else masks != 0
 
 
+def crop_batches(
+    image: Tensor, masks: Tensor, size: Union[int, Tuple[int, int]], batch_size: int, batched: bool
+) -> Iterator[Tuple[int, Tensor]]:
+    """The crops :func:`local_features` encodes, batch by batch: (first mask index, [B, 3, h, w]).
+
+    Boxes come from one pass over all masks (:func:`mask_boxes`); each batch is built at once
+    (:func:`mask_crops`) when ``batched``, else mask by mask (:func:`mask_crop_square`).
+
+    Args:
+        image: [3, H, W] uint8 image; masks: [N, H, W] bool on its device, none empty.
+        size: the crops' (height, width) or side; batch_size: masks per batch.
+        batched: build a batch's crops at once (cheap on a GPU) or one by one (cheaper on a CPU).
+    """
+    n = masks.shape[0]
+    boxes = mask_boxes(masks)
+    box_list = boxes.tolist()
+    for start in range(0, n, batch_size):
+        end = min(n, start + batch_size)
+        if batched:
+            yield start, mask_crops(image, masks[start:end], boxes[start:end], size)
+        else:
+            yield start, torch.stack([mask_crop_square(image, masks[i], size, box_list[i]) for i in range(start, end)])
+
+
 @contextlib.contextmanager
 def _without_cudnn_autotuning():
     """cuDNN's per-shape autotuning off for a while (ns-train switches it on globally): the last
@@ -374,29 +398,21 @@ def local_features(
     Returns:
         [N, D] float32 L2-normalised, on the model's device.
 
-    The boxes of all masks are found in one pass (:func:`mask_boxes`), so nothing waits on the GPU
-    per mask; the encoder runs in ``clip.precision`` (crops are built in float32), with cuDNN's
+    The crops come from :func:`crop_batches` (the boxes of all masks found in one pass, so nothing
+    waits on the GPU per mask); the encoder runs in ``clip.precision`` (crops are built in float32), with cuDNN's
     autotuning off (:func:`_without_cudnn_autotuning`).
     """
     device = clip.device
     img = _image_chw(image, device)
     masks = _check_masks(masks, img.shape[1], img.shape[2]).to(device)
     n = masks.shape[0]
-    boxes = mask_boxes(masks)
     batched = device.type == "cuda" if batched_crops is None else bool(batched_crops)
     out = torch.zeros((n, clip.embed_dim), dtype=torch.float32, device=device)
     with _without_cudnn_autotuning():
-        for start in range(0, n, batch_size):
-            end = min(n, start + batch_size)
-            if batched:
-                crops = mask_crops(img, masks[start:end], boxes[start:end], clip.input_size)
-            else:
-                crops = torch.stack(
-                    [mask_crop_square(img, masks[i], clip.input_size, boxes[i].tolist()) for i in range(start, end)]
-                )
+        for start, crops in crop_batches(img, masks, clip.input_size, batch_size, batched):
             with clip.autocast():
                 emb = clip.model.encode_image(clip.normalize(crops))
-            out[start:end] = F.normalize(emb.float(), dim=-1)
+            out[start : start + crops.shape[0]] = F.normalize(emb.float(), dim=-1)
     return out
 
 
@@ -656,6 +672,7 @@ __all__ = [
     "DenseTower",
     "context_features",
     "context_features_reference",
+    "crop_batches",
     "dense_tower",
     "fuse_features",
     "image_to_tensor",

@@ -47,7 +47,6 @@ from oig_nerfstudio.data.sam_masks import (
     PaintOrder,
     SamMaskConfig,
     SamModelType,
-    resolve_encoder_precision,
 )
 from oig_nerfstudio.data.precision import Precision, resolve_precision
 
@@ -130,8 +129,8 @@ def cache_settings(config: PreprocessConfig, device: Optional[Union[str, "torch.
         )
         clip_weights = file_identity(config.clip_checkpoint) if config.clip_checkpoint is not None else config.clip_pretrained
     sam = {k: v for k, v in config.sam.as_dict().items() if k not in NOT_KEYED_SAM}
-    sam["encoder_precision"] = resolve_encoder_precision(config.sam.encoder_precision, device or "cpu")
-    sam["decoder_precision"] = resolve_encoder_precision(config.sam.decoder_precision, device or "cpu", "SAM decoder")
+    sam["encoder_precision"] = resolve_precision(config.sam.encoder_precision, device or "cpu", "SAM encoder")
+    sam["decoder_precision"] = resolve_precision(config.sam.decoder_precision, device or "cpu", "SAM decoder")
     return {
         "code_version": CODE_VERSION,
         "level": config.level,

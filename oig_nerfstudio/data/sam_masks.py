@@ -56,9 +56,6 @@ LANGSPLAT_LEVELS: Tuple[str, ...] = ("default", "s", "m", "l")
 _LEVEL_SLOTS: Dict[str, Tuple[int, ...]] = {"default": (0, 1, 2), "s": (0,), "m": (1,), "l": (2,)}
 
 PaintOrder = Literal["area_desc", "given"]
-def resolve_encoder_precision(precision: str, device: Union[str, torch.device], what: str = "SAM encoder") -> str:
-    """``float32`` or ``bfloat16``: what ``auto`` means on ``device`` (bfloat16 on CUDA, else float32)."""
-    return resolve_precision(precision, device, what)
 
 
 def level_key(level: str) -> str:
@@ -333,8 +330,8 @@ class SamMaskGenerator:
             c.points_per_side, c.crop_n_layers, c.crop_n_points_downscale_factor
         )
         self.num_threads = num_threads or max(1, min(8, os.cpu_count() or 1))
-        self.encoder_precision = resolve_encoder_precision(c.encoder_precision, sam.device)
-        self.decoder_precision = resolve_encoder_precision(c.decoder_precision, sam.device, "SAM decoder")
+        self.encoder_precision = resolve_precision(c.encoder_precision, sam.device, "SAM encoder")
+        self.decoder_precision = resolve_precision(c.decoder_precision, sam.device, "SAM decoder")
 
     @property
     def device(self) -> torch.device:
