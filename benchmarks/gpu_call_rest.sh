@@ -7,7 +7,7 @@ set -o pipefail
 [ -n "$R" ] || { LIMIT=${LIMIT:-560}; source benchmarks/gpu_env.sh; nvidia-smi --query-gpu=name --format=csv,noheader | tee $R/device_rest.txt; }
 # preprocessing again once gsplat's build no longer loads the host (gpu_call_all's first run overlaps it)
 mkdir -p $R/quiet
-step 110 $B preprocess --out $R/quiet --images .fox/images --num 4 --masks 100 2>&1 | tail -4
+[ -n "$QUIET_DONE" ] || step 110 $B preprocess --out $R/quiet --images .fox/images --num 4 --masks 100 2>&1 | tail -4
 step 120 python3 benchmarks/sharded_preprocess.py --images .fox/images --num 12 --workers 1 2 --out $R 2>&1 | tail -3
 t0=$SECONDS
 step 80 ns-train openinsgaussian --data .fox --output-dir /tmp/fox --vis tensorboard --max-num-iterations 3000 \

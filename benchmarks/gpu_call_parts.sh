@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# The suite of gpu_call_all.sh split over three calls to one warm machine (each at most LIMIT s),
+# so that training gets a call of its own and is not cut off by the 10-minute limit. Run PART=1,
+# then PART=2, then PART=3, each straight after the last (a warm machine keeps /tmp between calls:
+# the installed wheels, the gsplat build, the scene, the results in $R, which every part packs).
+#  1: k-means, query latency, mask-NMS, preprocessing (host loaded by gsplat's build in the
+#     background), the realistic SYNTHETIC scene (200 views 1920x1080, 8 objects, 2*10^5 points),
+#     the gsplat build saved to $OUT, the association fast path vs the per-leaf reference (600 leaves);
+#  2: preprocessing on a quiet host (4 fox images), openinsgaussian end to end on 2.6% of the
+#     default schedule (stage step times, peak memory), the viewer's frame time with a query,
+#     stock splatfacto on the same scene (regenerated first if this machine is fresh);
+#  3: benchmarks/gpu_call_rest.sh without its quiet preprocessing (sharded preprocessing, fox RGB
+#     training + PSNR, the SAM post-processing's worst case).
+# Carry .whl and .fox (and .gsplat_build if saved).  usage: PART=1 LIMIT=540 bash benchmarks/gpu_call_parts.sh
+set -o pipefail
+LIMIT=${LIMIT:-540}
+source benchmarks/gpu_env.sh
+case ${PART:?set PART=1, 2 or 3} in
+1) device_info; gsplat_build_bg; benches_without_gsplat 3; gen_scene 150 1920 1080 200000
+   gsplat_wait $(( LIMIT - 100 )); gsplat_save
+   step 90 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -1 ;;
+2) mkdir -p $R/quiet; step 120 $B preprocess --out $R/quiet --images .fox/images --num 4 --masks 100 2>&1 | tail -6
+   [ -f /tmp/real/transforms.json ] || [ -d /tmp/real/sparse ] || gen_scene 150 1920 1080 200000
+   # 2.6% of the default schedule (70k steps): RGB 1000, instance 300, coarse 200, fine 300
+   train_oig 300 --pipeline.model.rgb-end-step 1000 --pipeline.model.instance-end-step 1300 --pipeline.model.coarse-end-step 1500 \
+     --pipeline.model.fine-end-step 1800 --max-num-iterations 1800 --pipeline.model.codebook-update-every 100 \
+     --optimizers.means.scheduler.max-steps 1000 --pipeline.model.stop-split-at 1000
+   [ -n "$cfg" ] && step 40 $B viewer --out $R --config $cfg --text "red ball" 2>&1 | tail -1
+   train_splatfacto 90 1000; cat $R/e2e.txt ;;
+3) QUIET_DONE=1 source benchmarks/gpu_call_rest.sh ;;
+esac
+pack; echo "part $PART done at $SECONDS s"
