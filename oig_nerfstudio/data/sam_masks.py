@@ -17,6 +17,7 @@ order; ``tests/test_sam_masks.py`` checks it against the stock generator), but:
   of candidates that pass every per-mask filter are kept, and full-resolution masks are rebuilt
   (bit-identically) only for the masks that survive the box NMS steps;
 - the small-region step runs only on those survivors, shared between levels, in a thread pool;
+- the mask decoder does not copy the image's tokens per prompt (:mod:`oig_nerfstudio.data.sam_decoder`);
 - only the requested levels are computed (``level="whole"`` decodes slot 2 only);
 - an image where nothing survives gives zero masks instead of the stock generator's IndexError.
 
@@ -39,6 +40,7 @@ from torch import Tensor
 
 from oig_nerfstudio.data.mask_nms import mask_nms, select_kept
 from oig_nerfstudio.data.precision import Precision, autocast, resolve_precision
+from oig_nerfstudio.data.sam_decoder import decode_point_prompts
 
 if TYPE_CHECKING:  # segment_anything is imported lazily
     from segment_anything.modeling import Sam
@@ -473,12 +475,13 @@ class SamMaskGenerator:
             # in bfloat16 a prompt's encoded position would be off by a few pixels.
             sparse, dense = model.prompt_encoder(points=(in_points[:, None, :], in_labels[:, None]), boxes=None, masks=None)
             with autocast(self.decoder_precision, device):
-                low_res, iou_preds = model.mask_decoder(
+                # (the stock decoder's output; the image's tokens are not copied per prompt)
+                low_res, iou_preds = decode_point_prompts(
+                    model.mask_decoder,
                     image_embeddings=self.predictor.features,
                     image_pe=image_pe,
                     sparse_prompt_embeddings=sparse,
-                    dense_prompt_embeddings=dense,
-                    multimask_output=True,
+                    dense_prompt_embedding=dense[:1],  # points only: one row, repeated
                 )
             low_res, iou_preds = low_res.float(), iou_preds.float()  # thresholds and scores in float32
             n_slots = low_res.shape[1]
