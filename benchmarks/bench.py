@@ -4,6 +4,7 @@
     python benchmarks/bench.py query --out DIR [--leaves 600 --gaussians 1000000 --dim 640]
     python benchmarks/bench.py nms --out DIR [--masks 200 --height 1080 --width 607]
     python benchmarks/bench.py preprocess --out DIR --images .fox/images [--num 8 --masks 100]
+    python benchmarks/bench.py sam_decoder --out DIR [--prompts 64 256 --precisions float32 bfloat16]
     python benchmarks/bench.py association --out DIR --config <config.yml> [--reference-leaves 16]
     python benchmarks/bench.py viewer --out DIR --config <config.yml> --text "red ball"
 
@@ -115,6 +116,51 @@ def _fixed_masks(h, w, n, device, seed=0):
     r = torch.exp(torch.rand(n, generator=g) * 3.0).to(device) * min(h, w) / 60
     ry, rx = r * (0.6 + torch.rand(n, generator=g).to(device)), r * (0.6 + torch.rand(n, generator=g).to(device))
     return ((yy[None] - cy[:, None, None]) / ry[:, None, None]) ** 2 + ((xx[None] - cx[:, None, None]) / rx[:, None, None]) ** 2 < 1
+
+
+def bench_sam_decoder(a):
+    """SAM's mask decoder on one image's point prompts: stock (the image repeated per prompt) against
+    :func:`oig_nerfstudio.data.sam_decoder.decode_point_prompts` (the first layer's image side once).
+
+    The decoder has the same architecture for vit_b / vit_l / vit_h (random weights here); the image
+    embedding is random. For each prompt count and precision: both timings and the largest
+    difference of their logits (float32 should agree to rounding).
+    """
+    from oig_nerfstudio.data.precision import autocast, resolve_precision
+    from oig_nerfstudio.data.sam_decoder import decode_point_prompts
+    from oig_nerfstudio.data.sam_masks import build_sam
+
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    sam = build_sam("vit_b", random_weights=True, device=device)
+    pe_enc, dec = sam.prompt_encoder, sam.mask_decoder
+    g = torch.Generator().manual_seed(0)
+    emb = torch.randn(1, 256, 64, 64, generator=g).to(device)
+    image_pe = pe_enc.get_dense_pe()
+    rows = []
+    for precision in a.precisions:
+        precision = resolve_precision(precision, device, "SAM decoder")
+        for n in a.prompts:
+            points = (torch.rand(n, 1, 2, generator=g) * 1024).to(device)
+            labels = torch.ones(n, 1, dtype=torch.int, device=device)
+            with torch.no_grad():
+                sparse, dense = pe_enc(points=(points, labels), boxes=None, masks=None)
+
+                def stock():
+                    with autocast(precision, device):
+                        return dec(image_embeddings=emb, image_pe=image_pe, sparse_prompt_embeddings=sparse,
+                                   dense_prompt_embeddings=dense, multimask_output=True)
+
+                def shared():
+                    with autocast(precision, device):
+                        return decode_point_prompts(dec, emb, image_pe, sparse, dense[:1])
+
+                diff = (stock()[0].float() - shared()[0].float()).abs().max().item()
+                repeat, warmup = (a.repeat, 1) if device.type == "cuda" else (1, 0)
+                t_stock, t_shared = timeit(stock, repeat, warmup), timeit(shared, repeat, warmup)
+            rows.append({"prompts": n, "precision": precision, "stock_ms": 1000 * t_stock, "shared_ms": 1000 * t_shared,
+                         "speedup": t_stock / t_shared, "max_abs_logit_difference": diff})
+            print(rows[-1], flush=True)
+    save(a.out, "sam_decoder", {"runs": rows, "threads": torch.get_num_threads()})
 
 
 def bench_preprocess(a):
@@ -369,7 +415,7 @@ def bench_viewer(a):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name in ("kmeans", "query", "nms", "preprocess", "association", "association_gt", "viewer"):
+    for name in ("kmeans", "query", "nms", "preprocess", "sam_decoder", "association", "association_gt", "viewer"):
         p = sub.add_parser(name)
         p.add_argument("--out", type=Path, required=True)
         if name == "kmeans":
@@ -392,6 +438,10 @@ def main():
                            help="SAM runs to time, each ENCODER_PRECISION:POINTS_PER_BATCH[:DECODER_PRECISION] (models built once)")
             p.add_argument("--all-pass", action="store_true",
                            help="thresholds 0: every SAM candidate reaches the box NMS and mask post-processing")
+        if name == "sam_decoder":
+            p.add_argument("--prompts", type=int, nargs="+", default=[64, 256])
+            p.add_argument("--precisions", nargs="+", default=["float32", "bfloat16"])
+            p.add_argument("--repeat", type=int, default=10, help="timed repeats on CUDA (one on the CPU)")
         if name in ("association", "viewer"):
             p.add_argument("--config", type=Path, required=True)
         if name == "association":

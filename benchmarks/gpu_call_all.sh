@@ -23,6 +23,7 @@ step 30 $B query --out $R 2>&1 | tail -1
 step 50 $B nms --out $R --masks 200 2>&1 | tail -1
 gen_scene 150 1920 1080 200000
 step 130 $B preprocess --out $R --images .fox/images --num 3 --masks 100 2>&1 | tail -6
+step 40 $B sam_decoder --out $R 2>&1 | tail -1
 gsplat_wait 400; gsplat_save
 # 2.6% of the default schedule (70k steps): RGB 1000, instance 300, coarse 200, fine 300
 train_oig 200 --pipeline.model.rgb-end-step 1000 --pipeline.model.instance-end-step 1300 --pipeline.model.coarse-end-step 1500 \

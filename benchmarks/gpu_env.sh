@@ -46,13 +46,15 @@ gsplat_save() {
 
 # The benchmarks that need no gsplat: k-means at 10^6, query latency (600 leaves, 10^6 Gaussians),
 # mask-NMS speed-up, preprocessing s/image on N fox photographs (SAM ViT-H + ConvNeXt CLIP, random weights;
-# SAM in float32 / bfloat16 encoder, decoder batches of 64 / 256).
+# SAM in float32 / bfloat16 encoder, decoder batches of 64 / 256), SAM's mask decoder stock against
+# the shared first layer (sam_decoder).
 B="python3 benchmarks/bench.py"
 benches_without_gsplat() {
   step 40 $B kmeans --out $R 2>&1 | tail -1
   step 30 $B query --out $R 2>&1 | tail -1
   step 50 $B nms --out $R --masks 200 2>&1 | tail -1
   step 110 $B preprocess --out $R --images .fox/images --num $1 --masks 100 2>&1 | tail -4
+  step 40 $B sam_decoder --out $R 2>&1 | tail -1
 }
 
 # The steps gpu_call_all.sh and gpu_call_min.sh share, each sized by its arguments.
