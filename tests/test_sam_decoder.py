@@ -126,3 +126,18 @@ def test_the_generator_gives_the_same_candidates_through_either_decoder_path(mon
     assert len(ref) > 0 and len(shared) == len(ref)
     assert torch.equal(shared.masks, ref.masks)
     torch.testing.assert_close(shared.predicted_iou, ref.predicted_iou)
+
+
+def test_equals_the_stock_decoder_under_bfloat16_autocast():
+    """The generator's bfloat16 decoder option wraps this function in autocast: same ops, same rounding."""
+    sam = small_sam()
+    emb, pe, sparse, dense = _inputs(sam, 5)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        ref = sam.mask_decoder(
+            image_embeddings=emb, image_pe=pe, sparse_prompt_embeddings=sparse, dense_prompt_embeddings=dense,
+            multimask_output=True,
+        )
+        out = decode_point_prompts(sam.mask_decoder, emb, pe, sparse, dense[:1])
+    assert out[0].dtype == ref[0].dtype == torch.bfloat16
+    for a, b in zip(out, ref):
+        torch.testing.assert_close(a.float(), b.float(), rtol=2e-2, atol=2e-2)
