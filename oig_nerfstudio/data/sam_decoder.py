@@ -1,4 +1,4 @@
-"""SAM's mask decoder for a batch of point prompts on one image, without copying the image per prompt.
+"""SAM's mask decoder for a batch of point prompts on one image, its first layer's image side computed once.
 
 Stock ``MaskDecoder.predict_masks`` repeats the image embedding and its positional encoding once per
 prompt (``repeat_interleave``) before the two-way transformer. For point prompts without a mask
@@ -9,11 +9,13 @@ here and broadcast. From the first layer's update of the image tokens on, each p
 
 :func:`decode_point_prompts` runs the decoder's own modules in the stock order; only the batch
 dimension of the image-side tensors differs (1 instead of the prompt count), which torch's
-broadcasting handles. A decoder of another class (a subclass with its own forward), or one whose
-forward was replaced or hooked, is called as it is, with the dense embedding repeated. It returns what ``mask_decoder(..., multimask_output=True)`` returns;
-``tests/test_sam_decoder.py`` checks it against the stock decoder. On the 2-core CPU host, 64 prompts
-with SAM's decoder (random weights, float32): the transformer 7.8 s instead of 10.5 s, the whole
-decoder 10.3-11.2 s instead of 13.6-15.4 s (benchmarks/RESULTS.md).
+broadcasting handles. It returns what ``mask_decoder(..., multimask_output=True)`` returns;
+``tests/test_sam_decoder.py`` checks it against the stock decoder, in float32 and under bfloat16
+autocast. A decoder of another class (a subclass with its own forward), or one whose forward was
+replaced or hooked, is called as it is, with the dense embedding repeated. On the 2-core CPU host,
+64 prompts, random weights, float32: 10.3 s instead of 13.3 s (1.3x; the transformer 7.8 s instead
+of 10.5 s, the output upscaling unchanged; benchmarks/RESULTS.md). ``bench.py sam_decoder`` times
+both, on a GPU too.
 """
 
 from __future__ import annotations

@@ -17,7 +17,8 @@ order; ``tests/test_sam_masks.py`` checks it against the stock generator), but:
   of candidates that pass every per-mask filter are kept, and full-resolution masks are rebuilt
   (bit-identically) only for the masks that survive the box NMS steps;
 - the small-region step runs only on those survivors, shared between levels, in a thread pool;
-- the mask decoder does not copy the image's tokens per prompt (:mod:`oig_nerfstudio.data.sam_decoder`);
+- the mask decoder's first layer runs its image side once for all prompts, not once per prompt
+  (:mod:`oig_nerfstudio.data.sam_decoder`);
 - only the requested levels are computed (``level="whole"`` decodes slot 2 only);
 - an image where nothing survives gives zero masks instead of the stock generator's IndexError.
 
@@ -475,7 +476,7 @@ class SamMaskGenerator:
             # in bfloat16 a prompt's encoded position would be off by a few pixels.
             sparse, dense = model.prompt_encoder(points=(in_points[:, None, :], in_labels[:, None]), boxes=None, masks=None)
             with autocast(self.decoder_precision, device):
-                # (the stock decoder's output; the image's tokens are not copied per prompt)
+                # (the stock decoder's output; its first layer's image side once for all prompts)
                 low_res, iou_preds = decode_point_prompts(
                     model.mask_decoder,
                     image_embeddings=self.predictor.features,
