@@ -16,3 +16,30 @@ def eval_psnr(pipeline) -> float:
         vals.append(model.get_image_metrics_and_images(out, batch)[0]["psnr"])
     model.train(was_training)
     return float(np.mean(vals))
+
+
+def random_sam(dim: int = 32, grid: int = 16, encoder_depth: int = 2, seed: int = 0):
+    """A small random-weight SAM (segment-anything's own modules, unpatched, frozen, eval mode).
+
+    ``dim`` channels in the prompt encoder and mask decoder (8 heads from 64 on, as SAM's 256),
+    a ``grid`` x ``grid`` image embedding (input ``16 * grid`` px), an ``encoder_depth``-block ViT.
+    """
+    from functools import partial
+
+    from segment_anything.modeling import ImageEncoderViT, MaskDecoder, PromptEncoder, Sam, TwoWayTransformer
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        encoder = ImageEncoderViT(
+            depth=encoder_depth, embed_dim=32, img_size=grid * 16, mlp_ratio=2, norm_layer=partial(torch.nn.LayerNorm, eps=1e-6),
+            num_heads=2, patch_size=16, qkv_bias=True, use_rel_pos=True, global_attn_indexes=[encoder_depth - 1],
+            window_size=4, out_chans=dim,
+        )
+        prompt = PromptEncoder(embed_dim=dim, image_embedding_size=(grid, grid), input_image_size=(grid * 16, grid * 16), mask_in_chans=8)
+        decoder = MaskDecoder(
+            num_multimask_outputs=3,
+            transformer=TwoWayTransformer(depth=2, embedding_dim=dim, mlp_dim=2 * dim, num_heads=2 if dim < 64 else 8),
+            transformer_dim=dim, iou_head_depth=3, iou_head_hidden_dim=dim,
+        )
+        sam = Sam(encoder, prompt, decoder, pixel_mean=[123.675, 116.28, 103.53], pixel_std=[58.395, 57.12, 57.375])
+    return sam.eval().requires_grad_(False)

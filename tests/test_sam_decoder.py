@@ -12,31 +12,9 @@ import torch
 
 from oig_nerfstudio.data.sam_decoder import decode_point_prompts
 from oig_nerfstudio.data.sam_masks import SamMaskConfig, SamMaskGenerator
+from oig_test_helpers import random_sam
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # (see conftest)
-
-
-def small_sam(dim: int = 32, grid: int = 16, seed: int = 0):
-    """A random-weight SAM with a real (unpatched) prompt encoder and mask decoder."""
-    from functools import partial
-
-    from segment_anything.modeling import ImageEncoderViT, MaskDecoder, PromptEncoder, Sam, TwoWayTransformer
-
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        encoder = ImageEncoderViT(
-            depth=1, embed_dim=32, img_size=grid * 16, mlp_ratio=2, norm_layer=partial(torch.nn.LayerNorm, eps=1e-6),
-            num_heads=2, patch_size=16, qkv_bias=True, use_rel_pos=True, global_attn_indexes=[0], window_size=4,
-            out_chans=dim,
-        )
-        prompt = PromptEncoder(embed_dim=dim, image_embedding_size=(grid, grid), input_image_size=(grid * 16, grid * 16), mask_in_chans=8)
-        decoder = MaskDecoder(
-            num_multimask_outputs=3,
-            transformer=TwoWayTransformer(depth=2, embedding_dim=dim, mlp_dim=2 * dim, num_heads=2 if dim < 64 else 8),
-            transformer_dim=dim, iou_head_depth=3, iou_head_hidden_dim=dim,
-        )
-        sam = Sam(encoder, prompt, decoder, pixel_mean=[123.675, 116.28, 103.53], pixel_std=[58.395, 57.12, 57.375])
-    return sam.eval().requires_grad_(False)
 
 
 def _inputs(sam, num_prompts: int, seed: int = 1):
@@ -53,7 +31,7 @@ def _inputs(sam, num_prompts: int, seed: int = 1):
 
 @pytest.mark.parametrize("num_prompts", [1, 7])
 def test_equals_the_stock_decoder(num_prompts):
-    sam = small_sam()
+    sam = random_sam()
     emb, pe, sparse, dense = _inputs(sam, num_prompts)
     with torch.no_grad():
         ref_low, ref_iou = sam.mask_decoder(
@@ -71,7 +49,7 @@ def test_equals_the_stock_decoder(num_prompts):
 
 def test_equals_the_stock_decoder_at_sam_size():
     """SAM's own decoder sizes (256 channels, 8 heads, a 64 x 64 image grid; the same for vit_b/l/h)."""
-    sam = small_sam(dim=256, grid=64)
+    sam = random_sam(dim=256, grid=64)
     emb, pe, sparse, dense = _inputs(sam, 3)
     with torch.no_grad():
         ref = sam.mask_decoder(
@@ -85,7 +63,7 @@ def test_equals_the_stock_decoder_at_sam_size():
 
 
 def test_a_replaced_forward_is_called_as_it_is():
-    sam = small_sam()
+    sam = random_sam()
     emb, pe, sparse, dense = _inputs(sam, 4)
     calls = []
 
@@ -99,7 +77,7 @@ def test_a_replaced_forward_is_called_as_it_is():
 
 
 def test_rejects_a_batch_of_images():
-    sam = small_sam()
+    sam = random_sam()
     emb, pe, sparse, dense = _inputs(sam, 2)
     with pytest.raises(ValueError, match="one image"):
         decode_point_prompts(sam.mask_decoder, emb.expand(2, -1, -1, -1), pe, sparse, dense[:1])
@@ -110,7 +88,7 @@ def test_the_generator_gives_the_same_candidates_through_either_decoder_path(mon
     equal those with the stock decoder call (filters off so random weights keep masks)."""
     import oig_nerfstudio.data.sam_masks as sam_masks
 
-    sam = small_sam()
+    sam = random_sam()
     image = (np.random.default_rng(0).random((60, 80, 3)) * 255).astype(np.uint8)
     config = SamMaskConfig(points_per_side=4, pred_iou_thresh=0.0, stability_score_thresh=0.0, crop_n_layers=0,
                            min_mask_region_area=0, box_nms_thresh=1.0)
@@ -130,7 +108,7 @@ def test_the_generator_gives_the_same_candidates_through_either_decoder_path(mon
 
 def test_equals_the_stock_decoder_under_bfloat16_autocast():
     """The generator's bfloat16 decoder option wraps this function in autocast: same ops, same rounding."""
-    sam = small_sam()
+    sam = random_sam()
     emb, pe, sparse, dense = _inputs(sam, 5)
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         ref = sam.mask_decoder(

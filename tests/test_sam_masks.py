@@ -11,7 +11,6 @@ per slot, and have holes and islands for the small-region step. The stock
 from __future__ import annotations
 
 import time
-from functools import partial
 
 import numpy as np
 import pytest
@@ -30,26 +29,13 @@ from oig_nerfstudio.data.sam_masks import (
 )
 from oig_nerfstudio.data.sam_masks import _clean_mask, _clean_mask_reference
 from oig_nerfstudio.data.weights import WeightsNotFoundError
+from oig_test_helpers import random_sam
 
 
 def tiny_bump_sam(seed: int = 0, radii=(4.0, 9.0, 18.0)):
     """A small random-weight SAM whose masks are noisy discs around the point prompts."""
-    from segment_anything.modeling import ImageEncoderViT, MaskDecoder, PromptEncoder, Sam, TwoWayTransformer
-
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        encoder = ImageEncoderViT(
-            depth=2, embed_dim=32, img_size=256, mlp_ratio=2, norm_layer=partial(torch.nn.LayerNorm, eps=1e-6),
-            num_heads=2, patch_size=16, qkv_bias=True, use_rel_pos=True, global_attn_indexes=[1], window_size=4,
-            out_chans=32,
-        )
-        prompt = PromptEncoder(embed_dim=32, image_embedding_size=(16, 16), input_image_size=(256, 256), mask_in_chans=8)
-        decoder = MaskDecoder(
-            num_multimask_outputs=3, transformer=TwoWayTransformer(depth=2, embedding_dim=32, mlp_dim=64, num_heads=2),
-            transformer_dim=32, iou_head_depth=3, iou_head_hidden_dim=32,
-        )
-        sam = Sam(encoder, prompt, decoder, pixel_mean=[123.675, 116.28, 103.53], pixel_std=[58.395, 57.12, 57.375])
-    sam.eval().requires_grad_(False)
+    sam = random_sam(dim=32, grid=16, encoder_depth=2, seed=seed)
+    prompt, decoder = sam.prompt_encoder, sam.mask_decoder
     prompt_forward, decoder_forward = prompt.forward, decoder.forward
     state = {}
 

@@ -1,4 +1,4 @@
-"""Encoder precision of the preprocessing models (SAM's image encoder and mask decoder, CLIP).
+"""Precision of the preprocessing models (SAM's image encoder and mask decoder, CLIP's image encoder).
 
 ``auto`` means bfloat16 autocast on CUDA and float32 elsewhere; the resolved value (never ``auto``)
 is what the feature cache keys, so a cache written on a GPU in bfloat16 is not mistaken for a
