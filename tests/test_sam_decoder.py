@@ -29,15 +29,20 @@ def _inputs(sam, num_prompts: int, seed: int = 1):
     return emb, sam.prompt_encoder.get_dense_pe(), sparse, dense
 
 
+def _stock(sam, emb, pe, sparse, dense):
+    """SAM's own decoder call, with the prompt encoder's dense output as it is (one row per prompt)."""
+    return sam.mask_decoder(
+        image_embeddings=emb, image_pe=pe, sparse_prompt_embeddings=sparse, dense_prompt_embeddings=dense,
+        multimask_output=True,
+    )
+
+
 @pytest.mark.parametrize("num_prompts", [1, 7])
 def test_equals_the_stock_decoder(num_prompts):
     sam = random_sam()
     emb, pe, sparse, dense = _inputs(sam, num_prompts)
     with torch.no_grad():
-        ref_low, ref_iou = sam.mask_decoder(
-            image_embeddings=emb, image_pe=pe, sparse_prompt_embeddings=sparse, dense_prompt_embeddings=dense,
-            multimask_output=True,
-        )
+        ref_low, ref_iou = _stock(sam, emb, pe, sparse, dense)
         low, iou = decode_point_prompts(sam.mask_decoder, emb, pe, sparse, dense[:1])
     assert low.shape == ref_low.shape == (num_prompts, 3, 64, 64) and iou.shape == ref_iou.shape == (num_prompts, 3)
     torch.testing.assert_close(low, ref_low, rtol=1e-5, atol=1e-5)
@@ -52,10 +57,7 @@ def test_equals_the_stock_decoder_at_sam_size():
     sam = random_sam(dim=256, grid=64)
     emb, pe, sparse, dense = _inputs(sam, 3)
     with torch.no_grad():
-        ref = sam.mask_decoder(
-            image_embeddings=emb, image_pe=pe, sparse_prompt_embeddings=sparse, dense_prompt_embeddings=dense,
-            multimask_output=True,
-        )
+        ref = _stock(sam, emb, pe, sparse, dense)
         out = decode_point_prompts(sam.mask_decoder, emb, pe, sparse, dense[:1])
     assert out[0].shape == (3, 3, 256, 256)
     for a, b in zip(out, ref):
@@ -111,10 +113,7 @@ def test_equals_the_stock_decoder_under_bfloat16_autocast():
     sam = random_sam()
     emb, pe, sparse, dense = _inputs(sam, 5)
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-        ref = sam.mask_decoder(
-            image_embeddings=emb, image_pe=pe, sparse_prompt_embeddings=sparse, dense_prompt_embeddings=dense,
-            multimask_output=True,
-        )
+        ref = _stock(sam, emb, pe, sparse, dense)
         out = decode_point_prompts(sam.mask_decoder, emb, pe, sparse, dense[:1])
     assert out[0].dtype == ref[0].dtype == torch.bfloat16
     for a, b in zip(out, ref):
