@@ -215,14 +215,22 @@ def bench_preprocess(a):
                                                                         decoder_precision=(decoder or ["float32"])[0]))
         times, survivors = [], []
         if torch.cuda.is_available():
+            torch.cuda.empty_cache()
             torch.cuda.reset_peak_memory_stats()
-        for img in images:
-            sync()
-            t = time.perf_counter()
-            out = gen.masks_for_level(img, "whole")
-            sync()
-            times.append(time.perf_counter() - t)
-            survivors.append(len(out))
+        try:
+            for img in images:
+                sync()
+                t = time.perf_counter()
+                out = gen.masks_for_level(img, "whole")
+                sync()
+                times.append(time.perf_counter() - t)
+                survivors.append(len(out))
+        except torch.cuda.OutOfMemoryError as err:  # a batch too large for the card: recorded, the others still run
+            result["variants"][variant] = {"out_of_memory": str(err).splitlines()[0]}
+            print(variant, "out of memory", flush=True)
+            del gen
+            torch.cuda.empty_cache()
+            continue
         result["variants"][variant] = {"sam_s_per_image": median_after_first(times), "first_image_s": times[0],
                                        "sam_survivors_random_weights": survivors,
                                        "encoder_precision": gen.encoder_precision,
@@ -271,8 +279,9 @@ def bench_preprocess(a):
             timed("clip_context_float32", lambda: context_features(img, id_map, clip32, num_masks=m.shape[0]))
     stage2 = {k: median_after_first(v) for k, v in parts.items() if v}
     rest = sum(v for k, v in stage2.items() if k not in informational)
-    first = next(iter(result["variants"].values()))["sam_s_per_image"]
-    best_name, best = min(result["variants"].items(), key=lambda kv: kv[1]["sam_s_per_image"])
+    timed_variants = {k: v for k, v in result["variants"].items() if "sam_s_per_image" in v}
+    first = next(iter(timed_variants.values()))["sam_s_per_image"]
+    best_name, best = min(timed_variants.items(), key=lambda kv: kv[1]["sam_s_per_image"])
     result.update({
         "stage2_s_per_image": stage2, "clean_nms_idmap_clip_s_per_image": rest,
         "masks_after_nms_example": int(keep.numel()),
@@ -434,7 +443,7 @@ def main():
             p.add_argument("--masks", type=int, default=100)
             p.add_argument("--sam-model", default="vit_h")
             p.add_argument("--points-per-side", type=int, default=32)
-            p.add_argument("--variants", default="float32:64,bfloat16:64,bfloat16:256,bfloat16:64:bfloat16,bfloat16:256:bfloat16",
+            p.add_argument("--variants", default="float32:64,bfloat16:64,bfloat16:256,bfloat16:64:bfloat16,bfloat16:256:bfloat16,bfloat16:1024:bfloat16",
                            help="SAM runs to time, each ENCODER_PRECISION:POINTS_PER_BATCH[:DECODER_PRECISION] (models built once)")
             p.add_argument("--all-pass", action="store_true",
                            help="thresholds 0: every SAM candidate reaches the box NMS and mask post-processing")
