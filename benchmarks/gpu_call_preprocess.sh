@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The shortest useful device call (about 2.5 minutes, no gsplat build): preprocessing seconds per image
 # on 4 fox photographs on a quiet host (SAM ViT-H + ConvNeXt CLIP, random weights; SAM variants
-# float32:64, bfloat16:64, bfloat16:256, then the last two with a bfloat16 decoder; each stage-2 part
-# timed on 100 fixed masks, CLIP in its CUDA default bfloat16 and in float32), then SAM's mask
-# decoder, stock against the shared first layer (bench.py sam_decoder).
+# float32:64, bfloat16:64, bfloat16:256, then the last two and 1024 prompts per batch with a bfloat16
+# decoder; each stage-2 part timed on 100 fixed masks, CLIP in its CUDA default bfloat16 and in
+# float32), then SAM's mask decoder, stock against the shared first layer (bench.py sam_decoder).
 # Carry .whl and .fox.   usage on the device:  LIMIT=170 bash benchmarks/gpu_call_preprocess.sh
 set -o pipefail
 LIMIT=${LIMIT:-170}
