@@ -170,9 +170,9 @@ def bench_preprocess(a):
     encoder on the image and its 4 crops, decoder on all 5 x 32 x 32 prompts, every per-candidate
     filter, once per ``--variants`` entry (``PRECISION:POINTS_PER_BATCH[:DECODER_PRECISION]``: SAM
     encoder precision, decoder batch and decoder precision, float32 when not given; the models are
-    built once; a variant that runs out of GPU memory is recorded as such). Random weights let (almost) no candidate through,
-    so stage 2 (small-region cleaning, mask NMS, id map, CLIP crops + context pooling) runs on
-    ``--masks`` fixed SAM-like masks per image, each part timed on its own (the cleaning also with
+    built once; a variant that runs out of GPU memory is recorded as such). Random weights let
+    (almost) no candidate through, so stage 2 (small-region cleaning, mask NMS, id map, CLIP crops +
+    context pooling) runs on ``--masks`` fixed SAM-like masks per image, each part timed on its own (the cleaning also with
     the whole-image reference; CLIP also in float32 where the default is bfloat16, and its crop
     building alone, batched and mask by mask). ``--all-pass`` sets the filter thresholds to 0 so that every
     candidate goes through the per-candidate post-processing (upsampling, stability, boxes, box
@@ -228,9 +228,7 @@ def bench_preprocess(a):
         except torch.cuda.OutOfMemoryError as err:  # a batch too large for the card: recorded, the others still run
             result["variants"][variant] = {"out_of_memory": str(err).splitlines()[0]}
             print(variant, "out of memory", flush=True)
-            del gen
-            torch.cuda.empty_cache()
-            continue
+            continue  # (the next variant empties the cache first, once this traceback is gone)
         result["variants"][variant] = {"sam_s_per_image": median_after_first(times), "first_image_s": times[0],
                                        "sam_survivors_random_weights": survivors,
                                        "encoder_precision": gen.encoder_precision,
