@@ -278,13 +278,13 @@ def bench_preprocess(a):
     stage2 = {k: median_after_first(v) for k, v in parts.items() if v}
     rest = sum(v for k, v in stage2.items() if k not in informational)
     timed_variants = {k: v for k, v in result["variants"].items() if "sam_s_per_image" in v}
-    first = next(iter(timed_variants.values()))["sam_s_per_image"]
-    best_name, best = min(timed_variants.items(), key=lambda kv: kv[1]["sam_s_per_image"])
-    result.update({
-        "stage2_s_per_image": stage2, "clean_nms_idmap_clip_s_per_image": rest,
-        "masks_after_nms_example": int(keep.numel()),
-        "total_s_per_image_first_variant": first + rest,
-        "fastest_variant": best_name, "total_s_per_image_fastest_variant": best["sam_s_per_image"] + rest})
+    result.update({"stage2_s_per_image": stage2, "clean_nms_idmap_clip_s_per_image": rest,
+                   "masks_after_nms_example": int(keep.numel())})
+    if timed_variants:  # (none when every variant ran out of memory: stage 2 is still recorded)
+        first = next(iter(timed_variants.values()))["sam_s_per_image"]
+        best_name, best = min(timed_variants.items(), key=lambda kv: kv[1]["sam_s_per_image"])
+        result.update({"total_s_per_image_first_variant": first + rest, "fastest_variant": best_name,
+                       "total_s_per_image_fastest_variant": best["sam_s_per_image"] + rest})
     save(a.out, "preprocess_all_pass" if a.all_pass else "preprocess", result)
 
 
