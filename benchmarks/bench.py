@@ -176,8 +176,8 @@ def bench_preprocess(a):
     the whole-image reference; CLIP also in float32 where the default is bfloat16, and its crop
     building alone, batched and mask by mask). ``--all-pass`` sets the filter thresholds to 0 so that every
     candidate goes through the per-candidate post-processing (upsampling, stability, boxes, box
-    NMS): its worst case. The total per image is the first variant's SAM time plus stage 2, and
-    also the fastest variant's.
+    NMS): its worst case. The total per image is the first variant's SAM time plus stage 2 (the first
+    that ran, if one ran out of memory), and also the fastest variant's; none if every variant did.
     """
     import dataclasses
     from concurrent.futures import ThreadPoolExecutor
