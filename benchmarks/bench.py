@@ -172,12 +172,13 @@ def bench_preprocess(a):
     encoder precision, decoder batch and decoder precision, float32 when not given; the models are
     built once; a variant that runs out of GPU memory is recorded as such). Random weights let
     (almost) no candidate through, so stage 2 (small-region cleaning, mask NMS, id map, CLIP crops +
-    context pooling) runs on ``--masks`` fixed SAM-like masks per image, each part timed on its own (the cleaning also with
-    the whole-image reference; CLIP also in float32 where the default is bfloat16, and its crop
-    building alone, batched and mask by mask). ``--all-pass`` sets the filter thresholds to 0 so that every
-    candidate goes through the per-candidate post-processing (upsampling, stability, boxes, box
-    NMS): its worst case. The total per image is the first variant's SAM time plus stage 2 (the first
-    that ran, if one ran out of memory), and also the fastest variant's; none if every variant did.
+    context pooling) runs on ``--masks`` fixed SAM-like masks per image, each part timed on its own
+    (the cleaning also with the whole-image reference; CLIP also in float32 where the default is
+    bfloat16, and its crop building alone, batched and mask by mask). ``--all-pass`` sets the filter
+    thresholds to 0 so that every candidate goes through the per-candidate post-processing
+    (upsampling, stability, boxes, box NMS): its worst case. The total per image is the first
+    variant's SAM time plus stage 2 (the first that ran, if one ran out of memory), and also the
+    fastest variant's; none if every variant did.
     """
     import dataclasses
     from concurrent.futures import ThreadPoolExecutor
