@@ -234,6 +234,7 @@ def bench_preprocess(a):
                                        "sam_survivors_random_weights": survivors,
                                        "encoder_precision": gen.encoder_precision,
                                        "decoder_precision": gen.decoder_precision,
+                                       "points_per_batch_used": gen.points_per_batch,  # halved on out of memory
                                        "peak_gpu_memory_gb": (torch.cuda.max_memory_allocated() / 2**30
                                                               if torch.cuda.is_available() else None)}
         print(variant, result["variants"][variant], flush=True)

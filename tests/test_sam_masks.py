@@ -295,3 +295,39 @@ def test_bfloat16_decoder_runs_under_autocast_and_gives_nearly_the_same_masks(sa
     assert auto.decoder_precision == "float32"  # auto is bfloat16 on CUDA only
     with pytest.raises(ValueError, match="unknown SAM decoder precision"):
         SamMaskGenerator(sam, SamMaskConfig(**{**TINY, "decoder_precision": "half"}))
+
+
+def test_out_of_memory_on_a_batch_retries_in_halves(sam, monkeypatch):
+    """CUDA out of memory is simulated on the CPU: the decoder raises torch's out-of-memory error on
+    any batch of more than 16 prompts. The generator warns, goes on at 32 then 16 prompts per batch,
+    keeps 16 for the next image, and gives exactly what points_per_batch=16 gives; a decoder that
+    fails on one prompt raises an error that says what to do."""
+    import oig_nerfstudio.data.sam_masks as sm
+
+    image = make_image()
+    expected = SamMaskGenerator(sam, SamMaskConfig(**{**TINY, "points_per_batch": 16})).generate(image, ("l",))["l"]
+    inner = sm.decode_point_prompts
+    limit = {"n": 16}
+    sizes = []
+
+    def small_card(decoder, **kwargs):
+        n = kwargs["sparse_prompt_embeddings"].shape[0]
+        sizes.append(n)
+        if n > limit["n"]:
+            raise torch.cuda.OutOfMemoryError(f"CUDA out of memory (simulated, {n} prompts)")
+        return inner(decoder, **kwargs)
+
+    monkeypatch.setattr(sm, "decode_point_prompts", small_card)
+    gen = SamMaskGenerator(sam, SamMaskConfig(**{**TINY, "points_per_batch": 64}))
+    with pytest.warns(ResourceWarning, match="points_per_batch=64; going on with 32"):
+        got = gen.generate(image, ("l",))["l"]
+    assert sizes[:3] == [64, 32, 16] and gen.points_per_batch == 16 and gen.config.points_per_batch == 64
+    assert len(expected) > 0 and torch.equal(got.masks, expected.masks)
+    assert torch.equal(got.predicted_iou, expected.predicted_iou)
+    sizes.clear()
+    gen.generate(image, ("l",))
+    assert set(sizes) == {16}  # the next image starts at the size that fitted
+    limit["n"] = 0
+    with pytest.raises(torch.cuda.OutOfMemoryError, match="single point prompt.*sam_model_type"):
+        with pytest.warns(ResourceWarning):
+            gen.generate(image, ("l",))

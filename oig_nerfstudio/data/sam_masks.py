@@ -30,6 +30,7 @@ Public pieces: :func:`build_sam`, :class:`SamMaskConfig`, :class:`SamMaskGenerat
 from __future__ import annotations
 
 import os
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -309,7 +310,9 @@ class SamMaskGenerator:
 
     ``config.encoder_precision`` and ``config.decoder_precision`` are resolved for the model's device
     when the generator is made (``encoder_precision`` / ``decoder_precision`` attributes); build a new
-    generator after moving the model.
+    generator after moving the model. If CUDA runs out of memory on a batch of prompts, the batch is
+    decoded again in halves, with a ``ResourceWarning``, and the ``points_per_batch`` attribute keeps
+    the smaller size for later images; out of memory on a single prompt is raised.
 
     Example:
         >>> gen = SamMaskGenerator(build_sam("vit_b", random_weights=True))
@@ -335,6 +338,7 @@ class SamMaskGenerator:
         self.num_threads = num_threads or max(1, min(8, os.cpu_count() or 1))
         self.encoder_precision = resolve_precision(c.encoder_precision, sam.device, "SAM encoder")
         self.decoder_precision = resolve_precision(c.decoder_precision, sam.device, "SAM decoder")
+        self.points_per_batch = c.points_per_batch  # halved for good if CUDA runs out of memory on a batch
 
     @property
     def device(self) -> torch.device:
@@ -444,13 +448,6 @@ class SamMaskGenerator:
         ``lowres`` [K, 256, 256] logits, ``iou_preds`` [K], ``stability_score`` [K], ``boxes``
         [K, 4] in crop pixels, ``slot`` [K], ``points`` [K, 2] (crop pixels, CPU float64).
         """
-        from segment_anything.utils.amg import (
-            batched_mask_to_box,
-            calculate_stability_score,
-            is_box_near_crop_edge,
-        )
-
-        c = self.config
         model = self.model
         device = self.device
         x0, y0, x1, y1 = crop_box
@@ -463,52 +460,23 @@ class SamMaskGenerator:
         input_size, original_size = self.predictor.input_size, self.predictor.original_size
         points_for_image = self.point_grids[layer_idx] * np.array(crop_size)[None, ::-1]
         slot_ids = torch.tensor(list(slots), device=device)
-        threshold = model.mask_threshold
         image_pe = model.prompt_encoder.get_dense_pe()
 
         parts: Dict[str, List[Tensor]] = {k: [] for k in ("lowres", "iou_preds", "stability_score", "boxes", "slot", "points")}
-        for start in range(0, len(points_for_image), c.points_per_batch):
-            points = points_for_image[start : start + c.points_per_batch]
-            transformed = self.predictor.transform.apply_coords(points, crop_size)
-            in_points = torch.as_tensor(transformed, device=device)
-            in_labels = torch.ones(in_points.shape[0], dtype=torch.int, device=device)
-            # The positional encodings (random Fourier features of pixel coordinates) stay float32:
-            # in bfloat16 a prompt's encoded position would be off by a few pixels.
-            sparse, dense = model.prompt_encoder(points=(in_points[:, None, :], in_labels[:, None]), boxes=None, masks=None)
-            with autocast(self.decoder_precision, device):
-                # (the stock decoder's output; its first layer's image side once for all prompts)
-                low_res, iou_preds = decode_point_prompts(
-                    model.mask_decoder,
-                    image_embeddings=self.predictor.features,
-                    image_pe=image_pe,
-                    sparse_prompt_embeddings=sparse,
-                    dense_prompt_embedding=dense[:1],  # points only: one row, repeated
-                )
-            low_res, iou_preds = low_res.float(), iou_preds.float()  # thresholds and scores in float32
-            n_slots = low_res.shape[1]
-            low_flat = low_res.flatten(0, 1)
-            iou_flat = iou_preds.flatten(0, 1)
-            slot_flat = torch.arange(n_slots, device=device).repeat(low_res.shape[0])
-            point_flat = torch.as_tensor(points.repeat(n_slots, axis=0))
-            select = torch.isin(slot_flat, slot_ids)
-            if c.pred_iou_thresh > 0.0:
-                select &= iou_flat > c.pred_iou_thresh
-            idx = torch.nonzero(select).flatten()
-            for chunk in torch.split(idx, 32):
-                logits = model.postprocess_masks(low_flat[chunk][:, None], input_size, original_size)[:, 0]
-                stability = calculate_stability_score(logits, threshold, c.stability_score_offset)
-                keep = torch.ones_like(stability, dtype=torch.bool)
-                if c.stability_score_thresh > 0.0:
-                    keep &= stability >= c.stability_score_thresh
-                boxes = batched_mask_to_box(logits > threshold)
-                keep &= ~is_box_near_crop_edge(boxes, crop_box, [0, 0, orig_w, orig_h])
-                chunk = chunk[keep]
-                parts["lowres"].append(low_flat[chunk])
-                parts["iou_preds"].append(iou_flat[chunk])
-                parts["stability_score"].append(stability[keep])
-                parts["boxes"].append(boxes[keep])
-                parts["slot"].append(slot_flat[chunk])
-                parts["points"].append(point_flat[chunk.cpu()])
+        start = 0
+        while start < len(points_for_image):
+            points = points_for_image[start : start + self.points_per_batch]
+            batch, out_of_memory = None, ""
+            try:
+                batch = self._decode_batch(points, crop_size, crop_box, (orig_w, orig_h), slot_ids, image_pe, input_size, original_size)
+            except torch.cuda.OutOfMemoryError as err:  # (handled below, once the failed batch's tensors are freed)
+                out_of_memory = str(err).splitlines()[0] if str(err) else "out of memory"
+            if batch is None:
+                self._halve_points_per_batch(out_of_memory)
+                continue  # the same points again, in smaller batches
+            for k, v in batch.items():
+                parts[k].extend(v)
+            start += len(points)
         self.predictor.reset_image()
 
         lowres_shape = tuple(model.prompt_encoder.mask_input_size)
@@ -523,6 +491,90 @@ class SamMaskGenerator:
         cands = {k: (torch.cat(v) if v else empty[k]) for k, v in parts.items()}
         crop = {"box": crop_box, "input_size": input_size, "original_size": original_size}
         return crop, cands
+
+    def _halve_points_per_batch(self, reason: str) -> None:
+        """After CUDA ran out of memory on a batch of prompts: halve the batch for the rest of this
+        generator's life (the results change by float rounding at most), or give up at one prompt."""
+        if self.points_per_batch == 1:
+            raise torch.cuda.OutOfMemoryError(
+                "SAM's mask decoder ran out of GPU memory on a single point prompt: free GPU memory "
+                f"(other processes) or use a smaller SAM (sam_model_type). CUDA said: {reason}"
+            )
+        old, self.points_per_batch = self.points_per_batch, max(1, self.points_per_batch // 2)
+        if torch.cuda.is_available():
+            torch.cuda.empty_cache()
+        warnings.warn(
+            f"SAM's mask decoder ran out of GPU memory at points_per_batch={old}; going on with "
+            f"{self.points_per_batch} (set points_per_batch to at most this to skip the retry)",
+            ResourceWarning,
+            stacklevel=3,
+        )
+
+    def _decode_batch(
+        self,
+        points: np.ndarray,
+        crop_size: Tuple[int, int],
+        crop_box: List[int],
+        image_wh: Tuple[int, int],
+        slot_ids: Tensor,
+        image_pe: Tensor,
+        input_size: Tuple[int, ...],
+        original_size: Tuple[int, ...],
+    ) -> Dict[str, List[Tensor]]:
+        """Decode one batch of point prompts of the current crop; its candidates passing the filters."""
+        from segment_anything.utils.amg import (
+            batched_mask_to_box,
+            calculate_stability_score,
+            is_box_near_crop_edge,
+        )
+
+        c = self.config
+        model = self.model
+        device = self.device
+        threshold = model.mask_threshold
+        orig_w, orig_h = image_wh
+        parts: Dict[str, List[Tensor]] = {k: [] for k in ("lowres", "iou_preds", "stability_score", "boxes", "slot", "points")}
+        transformed = self.predictor.transform.apply_coords(points, crop_size)
+        in_points = torch.as_tensor(transformed, device=device)
+        in_labels = torch.ones(in_points.shape[0], dtype=torch.int, device=device)
+        # The positional encodings (random Fourier features of pixel coordinates) stay float32:
+        # in bfloat16 a prompt's encoded position would be off by a few pixels.
+        sparse, dense = model.prompt_encoder(points=(in_points[:, None, :], in_labels[:, None]), boxes=None, masks=None)
+        with autocast(self.decoder_precision, device):
+            # (the stock decoder's output; its first layer's image side once for all prompts)
+            low_res, iou_preds = decode_point_prompts(
+                model.mask_decoder,
+                image_embeddings=self.predictor.features,
+                image_pe=image_pe,
+                sparse_prompt_embeddings=sparse,
+                dense_prompt_embedding=dense[:1],  # points only: one row, repeated
+            )
+        low_res, iou_preds = low_res.float(), iou_preds.float()  # thresholds and scores in float32
+        n_slots = low_res.shape[1]
+        low_flat = low_res.flatten(0, 1)
+        iou_flat = iou_preds.flatten(0, 1)
+        slot_flat = torch.arange(n_slots, device=device).repeat(low_res.shape[0])
+        point_flat = torch.as_tensor(points.repeat(n_slots, axis=0))
+        select = torch.isin(slot_flat, slot_ids)
+        if c.pred_iou_thresh > 0.0:
+            select &= iou_flat > c.pred_iou_thresh
+        idx = torch.nonzero(select).flatten()
+        for chunk in torch.split(idx, 32):
+            logits = model.postprocess_masks(low_flat[chunk][:, None], input_size, original_size)[:, 0]
+            stability = calculate_stability_score(logits, threshold, c.stability_score_offset)
+            keep = torch.ones_like(stability, dtype=torch.bool)
+            if c.stability_score_thresh > 0.0:
+                keep &= stability >= c.stability_score_thresh
+            boxes = batched_mask_to_box(logits > threshold)
+            keep &= ~is_box_near_crop_edge(boxes, crop_box, [0, 0, orig_w, orig_h])
+            chunk = chunk[keep]
+            parts["lowres"].append(low_flat[chunk])
+            parts["iou_preds"].append(iou_flat[chunk])
+            parts["stability_score"].append(stability[keep])
+            parts["boxes"].append(boxes[keep])
+            parts["slot"].append(slot_flat[chunk])
+            parts["points"].append(point_flat[chunk.cpu()])
+        return parts
 
     def _full_masks(
         self,
