@@ -319,8 +319,10 @@ def test_out_of_memory_on_a_batch_retries_in_halves(sam, monkeypatch):
 
     monkeypatch.setattr(sm, "decode_point_prompts", small_card)
     gen = SamMaskGenerator(sam, SamMaskConfig(**{**TINY, "points_per_batch": 64}))
-    with pytest.warns(ResourceWarning, match="points_per_batch=64; going on with 32"):
+    with pytest.warns(RuntimeWarning) as record:
         got = gen.generate(image, ("l",))["l"]
+    said = [str(w.message) for w in record]
+    assert len(said) == 2 and "points_per_batch=64; going on with 32" in said[0] and "=32; going on with 16" in said[1]
     assert sizes[:3] == [64, 32, 16] and gen.points_per_batch == 16 and gen.config.points_per_batch == 64
     assert len(expected) > 0 and torch.equal(got.masks, expected.masks)
     assert torch.equal(got.predicted_iou, expected.predicted_iou)
@@ -329,5 +331,5 @@ def test_out_of_memory_on_a_batch_retries_in_halves(sam, monkeypatch):
     assert set(sizes) == {16}  # the next image starts at the size that fitted
     limit["n"] = 0
     with pytest.raises(torch.cuda.OutOfMemoryError, match="single point prompt.*sam_model_type"):
-        with pytest.warns(ResourceWarning):
+        with pytest.warns(RuntimeWarning):
             gen.generate(image, ("l",))

@@ -311,7 +311,7 @@ class SamMaskGenerator:
     ``config.encoder_precision`` and ``config.decoder_precision`` are resolved for the model's device
     when the generator is made (``encoder_precision`` / ``decoder_precision`` attributes); build a new
     generator after moving the model. If CUDA runs out of memory on a batch of prompts, the batch is
-    decoded again in halves, with a ``ResourceWarning``, and the ``points_per_batch`` attribute keeps
+    decoded again in halves, with a ``RuntimeWarning``, and the ``points_per_batch`` attribute keeps
     the smaller size for later images; out of memory on a single prompt is raised.
 
     Example:
@@ -506,7 +506,7 @@ class SamMaskGenerator:
         warnings.warn(
             f"SAM's mask decoder ran out of GPU memory at points_per_batch={old}; going on with "
             f"{self.points_per_batch} (set points_per_batch to at most this to skip the retry)",
-            ResourceWarning,
+            RuntimeWarning,  # (shown by default, unlike ResourceWarning)
             stacklevel=3,
         )
 
