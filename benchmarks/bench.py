@@ -170,8 +170,9 @@ def bench_preprocess(a):
     encoder on the image and its 4 crops, decoder on all 5 x 32 x 32 prompts, every per-candidate
     filter, once per ``--variants`` entry (``PRECISION:POINTS_PER_BATCH[:DECODER_PRECISION]``: SAM
     encoder precision, decoder batch and decoder precision, float32 when not given; the models are
-    built once; a variant that runs out of GPU memory is recorded as such). Random weights let
-    (almost) no candidate through, so stage 2 (small-region cleaning, mask NMS, id map, CLIP crops +
+    built once; a decoder batch too large for the card is halved by the generator, and the size
+    used is recorded; a variant that still runs out of GPU memory is recorded as such). Random
+    weights let (almost) no candidate through, so stage 2 (small-region cleaning, mask NMS, id map, CLIP crops +
     context pooling) runs on ``--masks`` fixed SAM-like masks per image, each part timed on its own
     (the cleaning also with the whole-image reference; CLIP also in float32 where the default is
     bfloat16, and its crop building alone, batched and mask by mask). ``--all-pass`` sets the filter

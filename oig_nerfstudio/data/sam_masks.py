@@ -468,7 +468,9 @@ class SamMaskGenerator:
             points = points_for_image[start : start + self.points_per_batch]
             batch, out_of_memory = None, ""
             try:
-                batch = self._decode_batch(points, crop_size, crop_box, (orig_w, orig_h), slot_ids, image_pe, input_size, original_size)
+                batch = self._decode_batch(
+                    points, crop_size, crop_box, (orig_w, orig_h), slot_ids, image_pe, input_size, original_size
+                )
             except torch.cuda.OutOfMemoryError as err:  # (handled below, once the failed batch's tensors are freed)
                 out_of_memory = str(err).splitlines()[0] if str(err) else "out of memory"
             if batch is None:
@@ -500,7 +502,7 @@ class SamMaskGenerator:
                 "SAM's mask decoder ran out of GPU memory on a single point prompt: free GPU memory "
                 f"(other processes) or use a smaller SAM (sam_model_type). CUDA said: {reason}"
             )
-        old, self.points_per_batch = self.points_per_batch, max(1, self.points_per_batch // 2)
+        old, self.points_per_batch = self.points_per_batch, self.points_per_batch // 2  # (>= 1: 1 raised above)
         if torch.cuda.is_available():
             torch.cuda.empty_cache()
         warnings.warn(
