@@ -116,6 +116,45 @@ def test_local_features_match_reference(clip, batched_crops):
     assert local_features(img, masks[:0], clip).shape == (0, 640)
 
 
+def test_out_of_memory_on_a_crop_batch_retries_in_halves(clip, monkeypatch):
+    """CUDA out of memory is simulated on the CPU: the image encoder raises torch's out-of-memory
+    error on more than 2 crops at once. local_features warns, goes on at 4 then 2 crops per batch,
+    keeps the cap for the next call, and gives what batch_size=2 gives; an encoder that fails on one
+    crop raises an error that says what to do."""
+    img = _image(48, 64, seed=3)
+    masks = torch.zeros(9, 48, 64, dtype=torch.bool)
+    for i in range(9):
+        masks[i, 2 * i : 2 * i + 20, 3 * i : 3 * i + 30] = True
+    expected = local_features(img, masks, clip, batch_size=2)
+    inner = clip.model.encode_image
+    limit = {"n": 2}
+    sizes = []
+
+    def small_card(images, *args, **kwargs):
+        sizes.append(images.shape[0])
+        if images.shape[0] > limit["n"]:
+            raise torch.cuda.OutOfMemoryError(f"CUDA out of memory (simulated, {images.shape[0]} crops)")
+        return inner(images, *args, **kwargs)
+
+    monkeypatch.setattr(clip.model, "encode_image", small_card)
+    monkeypatch.setattr(clip, "max_crop_batch", None)
+    with pytest.warns(RuntimeWarning) as record:
+        got = local_features(img, masks, clip, batch_size=8)
+    said = [str(w.message) for w in record]
+    assert len(said) == 2 and "on 8 crops at once; going on with 4" in said[0], said
+    assert "on 4 crops at once; going on with 2" in said[1]
+    assert sizes == [8, 4, 2, 2, 2, 2, 1]
+    torch.testing.assert_close(got, expected, atol=1e-6, rtol=0)
+    assert clip.max_crop_batch == 2
+    sizes.clear()
+    local_features(img, masks, clip, batch_size=8)
+    assert sizes == [2, 2, 2, 2, 1]  # the next call starts at the size that fitted
+    limit["n"] = 0
+    with pytest.raises(torch.cuda.OutOfMemoryError, match="single crop.*clip_model"):
+        with pytest.warns(RuntimeWarning):
+            local_features(img, masks, clip, batch_size=8)
+
+
 def test_fuse_features():
     g = torch.Generator().manual_seed(0)
     local = F.normalize(torch.randn(4, 8, generator=g), dim=-1)

@@ -26,6 +26,7 @@ towers, which is why the paper picks ConvNeXt); for other towers :func:`context_
 from __future__ import annotations
 
 import contextlib
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Optional, Tuple, Union
@@ -62,6 +63,8 @@ class ClipModel:
     """D, the joint embedding size (640 for convnext_base_w)."""
     precision: str = "float32"
     """Resolved image-encoder precision: float32, or bfloat16 (autocast; outputs cast back to float32)."""
+    max_crop_batch: Optional[int] = None
+    """Cap on crops encoded at once, set when a batch ran out of GPU memory (None: no cap yet)."""
 
     @property
     def device(self) -> torch.device:
@@ -355,13 +358,19 @@ def crop_batches(
     """
     n = masks.shape[0]
     boxes = mask_boxes(masks)
-    box_list = boxes.tolist()
     for start in range(0, n, batch_size):
         end = min(n, start + batch_size)
-        if batched:
-            yield start, mask_crops(image, masks[start:end], boxes[start:end], size)
-        else:
-            yield start, torch.stack([mask_crop_square(image, masks[i], size, box_list[i]) for i in range(start, end)])
+        yield start, _crops(image, masks, boxes, start, end, size, batched)
+
+
+def _crops(
+    image: Tensor, masks: Tensor, boxes: Tensor, start: int, end: int, size: Union[int, Tuple[int, int]], batched: bool
+) -> Tensor:
+    """Crops of masks[start:end] (boxes from :func:`mask_boxes`): [end - start, 3, h, w]."""
+    if batched:
+        return mask_crops(image, masks[start:end], boxes[start:end], size)
+    box_list = boxes[start:end].tolist()
+    return torch.stack([mask_crop_square(image, masks[i], size, box_list[i - start]) for i in range(start, end)])
 
 
 @contextlib.contextmanager
@@ -398,9 +407,11 @@ def local_features(
     Returns:
         [N, D] float32 L2-normalised, on the model's device.
 
-    The crops come from :func:`crop_batches` (the boxes of all masks found in one pass, so nothing
-    waits on the GPU per mask); the encoder runs in ``clip.precision`` (crops are built in float32), with cuDNN's
-    autotuning off (:func:`_without_cudnn_autotuning`).
+    The crops are those of :func:`crop_batches` (the boxes of all masks found in one pass, so
+    nothing waits on the GPU per mask); the encoder runs in ``clip.precision`` (crops are built in
+    float32), with cuDNN's autotuning off (:func:`_without_cudnn_autotuning`). A batch that runs
+    out of GPU memory is encoded again in halves, and ``clip.max_crop_batch`` keeps the smaller
+    size for later images (a warning says so).
     """
     device = clip.device
     img = _image_chw(image, device)
@@ -408,12 +419,47 @@ def local_features(
     n = masks.shape[0]
     batched = device.type == "cuda" if batched_crops is None else bool(batched_crops)
     out = torch.zeros((n, clip.embed_dim), dtype=torch.float32, device=device)
+    if n == 0:
+        return out
+    boxes = mask_boxes(masks)
+    start = 0
     with _without_cudnn_autotuning():
-        for start, crops in crop_batches(img, masks, clip.input_size, batch_size, batched):
-            with clip.autocast():
-                emb = clip.model.encode_image(clip.normalize(crops))
-            out[start : start + crops.shape[0]] = F.normalize(emb.float(), dim=-1)
+        while start < n:
+            size = batch_size if clip.max_crop_batch is None else min(batch_size, clip.max_crop_batch)
+            end = min(n, start + size)
+            emb, out_of_memory = None, ""
+            try:
+                crops = _crops(img, masks, boxes, start, end, clip.input_size, batched)
+                with clip.autocast():
+                    emb = clip.model.encode_image(clip.normalize(crops))
+            except torch.cuda.OutOfMemoryError as err:  # (handled below, once the failed batch is freed)
+                out_of_memory = str(err).splitlines()[0] if str(err) else "out of memory"
+                crops = None
+            if emb is None:
+                _halve_crop_batch(clip, end - start, out_of_memory)
+                continue  # the same masks again, in smaller batches
+            out[start:end] = F.normalize(emb.float(), dim=-1)
+            start = end
     return out
+
+
+def _halve_crop_batch(clip: ClipModel, failed: int, reason: str) -> None:
+    """After CUDA ran out of memory on ``failed`` crops: cap the model's crop batches at half that
+    for the rest of its life (the features change by float rounding at most), or give up at one."""
+    if failed <= 1:
+        raise torch.cuda.OutOfMemoryError(
+            "CLIP's image encoder ran out of GPU memory on a single crop: free GPU memory (other "
+            f"processes) or use a smaller open_clip model (clip_model). CUDA said: {reason}"
+        )
+    clip.max_crop_batch = failed // 2
+    if torch.cuda.is_available():
+        torch.cuda.empty_cache()
+    warnings.warn(
+        f"CLIP's image encoder ran out of GPU memory on {failed} crops at once; going on with "
+        f"{clip.max_crop_batch} (set clip_batch_size to at most this to skip the retry)",
+        RuntimeWarning,
+        stacklevel=3,
+    )
 
 
 def local_features_reference(image: np.ndarray, masks: np.ndarray, clip: ClipModel) -> Tensor:
