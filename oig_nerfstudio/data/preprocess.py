@@ -85,7 +85,7 @@ class PreprocessConfig:
     clip_precision: Precision = "auto"
     """CLIP image encoder precision (crops and the context trunk): auto = bfloat16 autocast on CUDA and float32 elsewhere; float32 is the reference's."""
     clip_batch_size: int = 64
-    """Mask crops encoded by CLIP at once (memory only)."""
+    """Mask crops encoded by CLIP at once (memory only; halved, with a warning, if the GPU runs out)."""
     compute_local: bool = True
     """Compute F_local (one CLIP pass per mask). False is the paper's cheap context-only mode (alpha = 1); the cache then has no local features and alpha < 1 needs a re-run."""
     compute_context: bool = True
