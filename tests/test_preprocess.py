@@ -142,6 +142,35 @@ def test_given_masks_skip_sam(models, tmp_path):
         preprocess_images([make_image()], ["a"], _config(), None, models=clip_only, masks=[given[:10]])
 
 
+def test_out_of_memory_names_the_image_and_keeps_the_finished_ones(models, tmp_path, monkeypatch):
+    """CUDA out of memory is simulated on the CPU in the context features of the second image:
+    preprocessing stops with an error that names that image and the settings that use less
+    memory; the first image is cached, and a re-run (memory back) resumes with the second."""
+    from oig_nerfstudio.data import clip_features  # (preprocess imports it where it is used)
+
+    real = clip_features.context_features
+    calls = []
+
+    def small_card(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise torch.cuda.OutOfMemoryError("CUDA out of memory (simulated)")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(clip_features, "context_features", small_card)
+    images, names = [make_image(), make_image()[:, ::-1].copy()], ["first.jpg", "second.jpg"]
+    with pytest.raises(torch.cuda.OutOfMemoryError) as caught:
+        preprocess_images(images, names, _config(), tmp_path, models=models, progress=False)
+    said = str(caught.value)
+    assert "'second.jpg'" in said and "re-run resumes" in said and "max_height (now 1080)" in said
+    assert "sam_model_type (now vit_b)" in said and "CUDA said: CUDA out of memory (simulated)" in said
+    with pytest.raises(torch.cuda.OutOfMemoryError, match="nothing is cached"):
+        calls.clear()
+        preprocess_images(images, names, _config(), None, models=models, progress=False)
+    first, second = preprocess_images(images, names, _config(), tmp_path, models=models, progress=False)
+    assert first.from_cache and not second.from_cache
+
+
 def test_downscaling_and_resizing_back(models, tmp_path):
     (feats,) = preprocess_images([make_image()], ["a"], _config(max_height=45), None, models=models)
     assert feats.image_size == (90, 120) and feats.preprocess_size == (45, 60)

@@ -138,6 +138,19 @@ def test_a_worker_that_raises_reports_its_error(tmp_path):
     assert not list(tmp_path.glob("*.npz"))
 
 
+def test_a_worker_out_of_gpu_memory_names_its_image(tmp_path, monkeypatch):
+    """Worker 1 runs out of GPU memory (simulated on the CPU) on its second image: the error names
+    that image and the settings that use less memory; what the workers finished is cached."""
+    monkeypatch.setenv(FAULT_ENV, "1:1:oom")  # worker 1 has images 1 and 3: 3 fails
+    with pytest.raises(RuntimeError) as err:
+        _run(tmp_path, 2, images=IMAGES[:4], names=NAMES[:4], masks=MASKS[:4])
+    message = str(err.value)
+    assert "3 of the 4 images to compute are done and cached, 1 missing" in message
+    assert "preprocessing image 'frame_00003.jpg' ran out of GPU memory" in message
+    assert "max_height" in message and "worker 0" not in message
+    assert sorted(_entries(tmp_path)) == [NAMES[i] for i in (0, 1, 2)]
+
+
 def test_fault_hook_modes(monkeypatch):
     monkeypatch.setenv(FAULT_ENV, "1:2:raise")
     sharded_preprocess._fault_hook(0)(2)  # other rank: nothing
@@ -145,11 +158,18 @@ def test_fault_hook_modes(monkeypatch):
     hook(1)  # not yet
     with pytest.raises(RuntimeError, match="worker 1 raises after 2 images"):
         hook(2)
+    hook(2, computing=True)  # only the oom mode fires while an image is computed
+    monkeypatch.setenv(FAULT_ENV, "1:2:oom")
+    hook = sharded_preprocess._fault_hook(1)
+    hook(2)
+    with pytest.raises(torch.cuda.OutOfMemoryError, match="simulated in worker 1"):
+        hook(2, computing=True)
     monkeypatch.setenv(FAULT_ENV, "one:2")
     with pytest.raises(ValueError, match="RANK:N"):
         sharded_preprocess._fault_hook(1)
     monkeypatch.delenv(FAULT_ENV)
     sharded_preprocess._fault_hook(1)(0)
+    sharded_preprocess._fault_hook(1)(0, computing=True)
 
 
 def test_too_small_shared_memory_fails_first(monkeypatch):

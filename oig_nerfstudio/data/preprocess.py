@@ -396,6 +396,24 @@ def compute_image_features(
     return id_map.cpu().numpy().astype(np.int32), numpy(local), numpy(context), numpy(scores)
 
 
+def out_of_memory_error(name: str, config: PreprocessConfig, err: BaseException, cached: bool) -> BaseException:
+    """The error preprocessing raises when an image runs the GPU out of memory beyond what the
+    SAM decoder's and CLIP's own retries (smaller batches) could absorb: which image, what is kept,
+    and the settings that use less memory."""
+    import torch
+
+    said = str(err).splitlines()[0] if str(err) else "out of memory"
+    kept = "the images finished before it are cached, so a re-run resumes here" if cached else "nothing is cached (no cache folder)"
+    return torch.cuda.OutOfMemoryError(
+        f"preprocessing image {name!r} ran out of GPU memory ({kept}). To use less GPU memory: "
+        f"free the GPU of other processes, lower preprocess.max_height (now {config.max_height}), use "
+        f"a smaller preprocess.sam_model_type (now {config.sam_model_type}), or bfloat16 for "
+        f"preprocess.clip_precision, preprocess.sam.encoder_precision and decoder_precision (now "
+        f"{config.clip_precision}, {config.sam.encoder_precision}, {config.sam.decoder_precision}). "
+        f"CUDA said: {said}"
+    )
+
+
 def compute_entry(
     image: np.ndarray,
     config: PreprocessConfig,
@@ -575,6 +593,8 @@ def preprocess_images(
                 results[i] = feats
             return [r for r in results if r is not None]
 
+        import torch
+
         if models is None:
             models = load_models(config, device, sam=masks is None)
         check_models_match(config, models, need_sam=masks is None)
@@ -586,7 +606,10 @@ def preprocess_images(
         try:
             for i in todo:
                 arr, key, given = prepared[i]
-                entry = compute_entry(arr, config, models, settings, start, given)
+                try:
+                    entry = compute_entry(arr, config, models, settings, start, given)
+                except torch.cuda.OutOfMemoryError as err:
+                    raise out_of_memory_error(names[i], config, err, cached=cache is not None) from err
                 if cache is not None:
                     cache.save(names[i], key, entry)
                 # Same float16 rounding as a cache hit, so a first run and a re-run agree exactly.
@@ -618,6 +641,7 @@ __all__ = [
     "compute_image_features",
     "downscale_image",
     "load_models",
+    "out_of_memory_error",
     "preprocess_images",
     "resolve_device",
     "to_mask_map",

@@ -67,6 +67,7 @@ from oig_nerfstudio.data.preprocess import (
     _progress,
     compute_entry,
     load_models,
+    out_of_memory_error,
     resolve_device,
 )
 
@@ -74,7 +75,8 @@ if TYPE_CHECKING:
     import torch
 
 FAULT_ENV = "OIG_TEST_KILL_WORKER"
-"""Test-only fault hook: ``RANK:N`` (SIGKILL) or ``RANK:N:raise`` after worker RANK saved N images."""
+"""Test-only fault hook: ``RANK:N`` (SIGKILL) or ``RANK:N:raise`` after worker RANK saved N images,
+or ``RANK:N:oom`` (CUDA out of memory, simulated) while it computes the image after those N."""
 
 _MAX_ERROR_BYTES = 3000
 """Error texts are cut to this many bytes, so one message stays below PIPE_BUF (4096) and its
@@ -195,19 +197,23 @@ def _unpack(flat: "torch.Tensor", shapes: Sequence[Tuple[int, ...]]) -> List[np.
 
 def _fault_hook(rank: int) -> Callable[[int], None]:
     """The test-only fault of :data:`FAULT_ENV` for worker ``rank``: call it with the number of
-    images saved so far."""
+    images saved so far (``computing``: while computing the next one; only ``oom`` fires then)."""
     spec = os.environ.get(FAULT_ENV, "").strip()
     if not spec:
-        return lambda saved: None
+        return lambda saved, computing=False: None
     parts = spec.split(":")
     mode = parts[2] if len(parts) == 3 else "kill"
-    if len(parts) not in (2, 3) or not parts[0].isdigit() or not parts[1].isdigit() or mode not in ("kill", "raise"):
-        raise ValueError(f"{FAULT_ENV} must be RANK:N, RANK:N:kill or RANK:N:raise, got {spec!r}")
+    if len(parts) not in (2, 3) or not parts[0].isdigit() or not parts[1].isdigit() or mode not in ("kill", "raise", "oom"):
+        raise ValueError(f"{FAULT_ENV} must be RANK:N, RANK:N:kill, RANK:N:raise or RANK:N:oom, got {spec!r}")
     target, after = int(parts[0]), int(parts[1])
 
-    def check(saved: int) -> None:
-        if rank != target or saved != after:
+    def check(saved: int, computing: bool = False) -> None:
+        if rank != target or saved != after or computing != (mode == "oom"):
             return
+        if mode == "oom":
+            import torch
+
+            raise torch.cuda.OutOfMemoryError(f"CUDA out of memory ({FAULT_ENV}: simulated in worker {rank})")
         if mode == "raise":
             raise RuntimeError(f"{FAULT_ENV}: worker {rank} raises after {saved} images (test hook)")
         os.kill(os.getpid(), signal.SIGKILL)
@@ -232,7 +238,11 @@ def _worker(shard: _Shard, conn: Any) -> None:
         given = _unpack(shard.masks, shard.mask_shapes) if shard.masks is not None else [None] * len(images)
         start = time.perf_counter()
         for j, (name, key) in enumerate(zip(shard.names, shard.keys)):
-            entry = compute_entry(images[j], shard.config, models, shard.settings, start, given[j])
+            try:
+                fault(j, computing=True)
+                entry = compute_entry(images[j], shard.config, models, shard.settings, start, given[j])
+            except torch.cuda.OutOfMemoryError as err:
+                raise out_of_memory_error(name, shard.config, err, cached=True) from err
             cache.save(name, key, entry)
             conn.send(("done", shard.rank, name))
             fault(j + 1)
