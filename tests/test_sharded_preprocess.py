@@ -147,7 +147,7 @@ def test_a_worker_out_of_gpu_memory_names_its_image(tmp_path, monkeypatch):
     message = str(err.value)
     assert "3 of the 4 images to compute are done and cached, 1 missing" in message
     assert "preprocessing image 'frame_00003.jpg' ran out of GPU memory" in message
-    assert "max_height" in message and "worker 0" not in message
+    assert "max-height (now 1080)" in message and "worker 0" not in message
     assert sorted(_entries(tmp_path)) == [NAMES[i] for i in (0, 1, 2)]
 
 

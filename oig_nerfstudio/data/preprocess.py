@@ -405,12 +405,12 @@ def out_of_memory_error(name: str, config: PreprocessConfig, err: BaseException,
     said = str(err).splitlines()[0] if str(err) else "out of memory"
     kept = "the images finished before it are cached, so a re-run resumes here" if cached else "nothing is cached (no cache folder)"
     return torch.cuda.OutOfMemoryError(
-        f"preprocessing image {name!r} ran out of GPU memory ({kept}). To use less GPU memory: "
-        f"free the GPU of other processes, lower preprocess.max_height (now {config.max_height}), use "
-        f"a smaller preprocess.sam_model_type (now {config.sam_model_type}), or bfloat16 for "
-        f"preprocess.clip_precision, preprocess.sam.encoder_precision and decoder_precision (now "
-        f"{config.clip_precision}, {config.sam.encoder_precision}, {config.sam.decoder_precision}). "
-        f"CUDA said: {said}"
+        f"preprocessing image {name!r} ran out of GPU memory ({kept}). To use less GPU memory, free "
+        f"the GPU of other processes or change these ns-train options, each prefixed with "
+        f"--pipeline.datamanager.preprocess.: lower max-height (now {config.max_height}), pick a "
+        f"smaller sam-model-type (now {config.sam_model_type}), or set bfloat16 for clip-precision, "
+        f"sam.encoder-precision and sam.decoder-precision (now {config.clip_precision}, "
+        f"{config.sam.encoder_precision}, {config.sam.decoder_precision}). CUDA said: {said}"
     )
 
 
