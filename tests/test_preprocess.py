@@ -162,10 +162,11 @@ def test_out_of_memory_names_the_image_and_keeps_the_finished_ones(models, tmp_p
     with pytest.raises(torch.cuda.OutOfMemoryError) as caught:
         preprocess_images(images, names, _config(), tmp_path, models=models, progress=False)
     said = str(caught.value)
-    assert "'second.jpg'" in said and "re-run resumes" in said and "--pipeline.datamanager.preprocess.: lower max-height (now 1080)" in said
+    assert "'second.jpg'" in said and "re-run resumes" in said
+    assert "--pipeline.datamanager.preprocess.: lower max-height (now 1080)" in said
     assert "sam-model-type (now vit_b)" in said and "CUDA said: CUDA out of memory (simulated)" in said
+    calls.clear()
     with pytest.raises(torch.cuda.OutOfMemoryError, match="nothing is cached"):
-        calls.clear()
         preprocess_images(images, names, _config(), None, models=models, progress=False)
     first, second = preprocess_images(images, names, _config(), tmp_path, models=models, progress=False)
     assert first.from_cache and not second.from_cache

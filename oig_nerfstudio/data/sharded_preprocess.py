@@ -195,7 +195,7 @@ def _unpack(flat: "torch.Tensor", shapes: Sequence[Tuple[int, ...]]) -> List[np.
     return out
 
 
-def _fault_hook(rank: int) -> Callable[[int], None]:
+def _fault_hook(rank: int) -> Callable[..., None]:
     """The test-only fault of :data:`FAULT_ENV` for worker ``rank``: call it with the number of
     images saved so far (``computing``: while computing the next one; only ``oom`` fires then)."""
     spec = os.environ.get(FAULT_ENV, "").strip()
