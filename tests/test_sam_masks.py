@@ -322,7 +322,8 @@ def test_out_of_memory_on_a_batch_retries_in_halves(sam, monkeypatch):
     with pytest.warns(RuntimeWarning) as record:
         got = gen.generate(image, ("l",))["l"]
     said = [str(w.message) for w in record]
-    assert len(said) == 2 and "points_per_batch=64; going on with 32" in said[0] and "=32; going on with 16" in said[1]
+    assert len(said) == 2 and "on 64 point prompts at once; going on with 32" in said[0]
+    assert "on 32 point prompts at once; going on with 16 (set points_per_batch" in said[1]
     assert sizes[:3] == [64, 32, 16] and gen.points_per_batch == 16 and gen.config.points_per_batch == 64
     assert len(expected) > 0 and torch.equal(got.masks, expected.masks)
     assert torch.equal(got.predicted_iou, expected.predicted_iou)

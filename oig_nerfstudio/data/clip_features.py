@@ -26,7 +26,6 @@ towers, which is why the paper picks ConvNeXt); for other towers :func:`context_
 from __future__ import annotations
 
 import contextlib
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Optional, Tuple, Union
@@ -35,6 +34,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from oig_nerfstudio.data.gpu_memory import cuda_said, halve_batch
 
 ImageLike = Union[np.ndarray, Tensor]
 
@@ -433,33 +434,17 @@ def local_features(
                 with clip.autocast():
                     emb = clip.model.encode_image(clip.normalize(crops))
             except torch.cuda.OutOfMemoryError as err:  # (handled below, once the failed batch is freed)
-                out_of_memory = str(err).splitlines()[0] if str(err) else "out of memory"
+                out_of_memory = cuda_said(err)
                 crops = None
-            if emb is None:
-                _halve_crop_batch(clip, end - start, out_of_memory)
+            if emb is None:  # capped for the model's life: the features change by float rounding at most
+                clip.max_crop_batch = halve_batch(
+                    end - start, "CLIP's image encoder", "crop", "clip_batch_size",
+                    "free GPU memory (other processes) or use a smaller open_clip model (clip_model)", out_of_memory,
+                )
                 continue  # the same masks again, in smaller batches
             out[start:end] = F.normalize(emb.float(), dim=-1)
             start = end
     return out
-
-
-def _halve_crop_batch(clip: ClipModel, failed: int, reason: str) -> None:
-    """After CUDA ran out of memory on ``failed`` crops: cap the model's crop batches at half that
-    for the rest of its life (the features change by float rounding at most), or give up at one."""
-    if failed <= 1:
-        raise torch.cuda.OutOfMemoryError(
-            "CLIP's image encoder ran out of GPU memory on a single crop: free GPU memory (other "
-            f"processes) or use a smaller open_clip model (clip_model). CUDA said: {reason}"
-        )
-    clip.max_crop_batch = failed // 2
-    if torch.cuda.is_available():
-        torch.cuda.empty_cache()
-    warnings.warn(
-        f"CLIP's image encoder ran out of GPU memory on {failed} crops at once; going on with "
-        f"{clip.max_crop_batch} (set clip_batch_size to at most this to skip the retry)",
-        RuntimeWarning,
-        stacklevel=3,
-    )
 
 
 def local_features_reference(image: np.ndarray, masks: np.ndarray, clip: ClipModel) -> Tensor:

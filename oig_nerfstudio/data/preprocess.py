@@ -402,7 +402,9 @@ def out_of_memory_error(name: str, config: PreprocessConfig, err: BaseException,
     and the settings that use less memory."""
     import torch
 
-    said = str(err).splitlines()[0] if str(err) else "out of memory"
+    from oig_nerfstudio.data.gpu_memory import cuda_said
+
+    said = cuda_said(err)
     kept = "the images finished before it are cached, so a re-run resumes here" if cached else "nothing is cached (no cache folder)"
     return torch.cuda.OutOfMemoryError(
         f"preprocessing image {name!r} ran out of GPU memory ({kept}). To use less GPU memory, free "

@@ -30,7 +30,6 @@ Public pieces: :func:`build_sam`, :class:`SamMaskConfig`, :class:`SamMaskGenerat
 from __future__ import annotations
 
 import os
-import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -40,6 +39,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from oig_nerfstudio.data.gpu_memory import cuda_said, halve_batch
 from oig_nerfstudio.data.mask_nms import mask_nms, select_kept
 from oig_nerfstudio.data.precision import Precision, autocast, resolve_precision
 from oig_nerfstudio.data.sam_decoder import decode_point_prompts
@@ -472,9 +472,12 @@ class SamMaskGenerator:
                     points, crop_size, crop_box, (orig_w, orig_h), slot_ids, image_pe, input_size, original_size
                 )
             except torch.cuda.OutOfMemoryError as err:  # (handled below, once the failed batch's tensors are freed)
-                out_of_memory = str(err).splitlines()[0] if str(err) else "out of memory"
-            if batch is None:
-                self._halve_points_per_batch(out_of_memory)
+                out_of_memory = cuda_said(err)
+            if batch is None:  # halved for good: the results change by float rounding at most
+                self.points_per_batch = halve_batch(
+                    self.points_per_batch, "SAM's mask decoder", "point prompt", "points_per_batch",
+                    "free GPU memory (other processes) or use a smaller SAM (sam_model_type)", out_of_memory,
+                )
                 continue  # the same points again, in smaller batches
             for k, v in batch.items():
                 parts[k].extend(v)
@@ -493,24 +496,6 @@ class SamMaskGenerator:
         cands = {k: (torch.cat(v) if v else empty[k]) for k, v in parts.items()}
         crop = {"box": crop_box, "input_size": input_size, "original_size": original_size}
         return crop, cands
-
-    def _halve_points_per_batch(self, reason: str) -> None:
-        """After CUDA ran out of memory on a batch of prompts: halve the batch for the rest of this
-        generator's life (the results change by float rounding at most), or give up at one prompt."""
-        if self.points_per_batch == 1:
-            raise torch.cuda.OutOfMemoryError(
-                "SAM's mask decoder ran out of GPU memory on a single point prompt: free GPU memory "
-                f"(other processes) or use a smaller SAM (sam_model_type). CUDA said: {reason}"
-            )
-        old, self.points_per_batch = self.points_per_batch, self.points_per_batch // 2  # (>= 1: 1 raised above)
-        if torch.cuda.is_available():
-            torch.cuda.empty_cache()
-        warnings.warn(
-            f"SAM's mask decoder ran out of GPU memory at points_per_batch={old}; going on with "
-            f"{self.points_per_batch} (set points_per_batch to at most this to skip the retry)",
-            RuntimeWarning,  # (shown by default, unlike ResourceWarning)
-            stacklevel=3,
-        )
 
     def _decode_batch(
         self,
