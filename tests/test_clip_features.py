@@ -143,6 +143,7 @@ def test_out_of_memory_on_a_crop_batch_retries_in_halves(clip, monkeypatch):
     said = [str(w.message) for w in record]
     assert len(said) == 2 and "on 8 crops at once; going on with 4" in said[0], said
     assert "on 4 crops at once; going on with 2" in said[1]
+    assert {w.filename for w in record} == {__file__}  # the warning points at the call of local_features
     assert sizes == [8, 4, 2, 2, 2, 2, 1]
     torch.testing.assert_close(got, expected, atol=1e-6, rtol=0)
     assert clip.max_crop_batch == 2

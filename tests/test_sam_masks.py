@@ -324,6 +324,7 @@ def test_out_of_memory_on_a_batch_retries_in_halves(sam, monkeypatch):
     said = [str(w.message) for w in record]
     assert len(said) == 2 and "on 64 point prompts at once; going on with 32" in said[0]
     assert "on 32 point prompts at once; going on with 16 (set points_per_batch" in said[1]
+    assert {w.filename for w in record} == {__file__}  # the warning points at the call of generate
     assert sizes[:3] == [64, 32, 16] and gen.points_per_batch == 16 and gen.config.points_per_batch == 64
     assert len(expected) > 0 and torch.equal(got.masks, expected.masks)
     assert torch.equal(got.predicted_iou, expected.predicted_iou)

@@ -440,6 +440,7 @@ def local_features(
                 clip.max_crop_batch = halve_batch(
                     end - start, "CLIP's image encoder", "crop", "clip_batch_size",
                     "free GPU memory (other processes) or use a smaller open_clip model (clip_model)", out_of_memory,
+                    stacklevel=3,  # the caller of local_features (past its no_grad wrapper)
                 )
                 continue  # the same masks again, in smaller batches
             out[start:end] = F.normalize(emb.float(), dim=-1)

@@ -18,7 +18,9 @@ def cuda_said(err: BaseException) -> str:
     return text.splitlines()[0] if text else "out of memory"
 
 
-def halve_batch(failed: int, what: str, unit: str, option: str, advice: str, reason: str) -> int:
+def halve_batch(
+    failed: int, what: str, unit: str, option: str, advice: str, reason: str, stacklevel: int = 2
+) -> int:
     """The batch size to go on with after ``failed`` items at once ran ``what`` out of GPU memory.
 
     Half of ``failed``, with a ``RuntimeWarning`` naming ``option`` (shown by default, unlike
@@ -29,6 +31,10 @@ def halve_batch(failed: int, what: str, unit: str, option: str, advice: str, rea
         failed: items in the batch that did not fit. what: the model part, e.g. "SAM's mask decoder".
         unit: one item, e.g. "point prompt" (plural: + "s"). option: the setting to lower.
         advice: what to do when one item does not fit. reason: :func:`cuda_said` of the error.
+        stacklevel: the warning's frame, counted as ``warnings.warn`` would count it in the function
+            that calls this (2: that function's caller; one more for each frame in between, such as
+            a private method or a ``@torch.no_grad()`` wrapper), so it points at the user's call of
+            the public function.
     """
     if failed <= 1:
         raise torch.cuda.OutOfMemoryError(
@@ -41,7 +47,7 @@ def halve_batch(failed: int, what: str, unit: str, option: str, advice: str, rea
         f"{what} ran out of GPU memory on {failed} {unit}s at once; going on with {size} "
         f"(set {option} to at most this to skip the retry)",
         RuntimeWarning,
-        stacklevel=4,
+        stacklevel=stacklevel + 1,
     )
     return size
 

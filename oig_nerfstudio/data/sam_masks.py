@@ -477,6 +477,7 @@ class SamMaskGenerator:
                 self.points_per_batch = halve_batch(
                     self.points_per_batch, "SAM's mask decoder", "point prompt", "points_per_batch",
                     "free GPU memory (other processes) or use a smaller SAM (sam_model_type)", out_of_memory,
+                    stacklevel=4,  # the caller of generate (past generate and its no_grad wrapper)
                 )
                 continue  # the same points again, in smaller batches
             for k, v in batch.items():
