@@ -215,7 +215,7 @@ def bench_preprocess(a):
         gen = SamMaskGenerator(models.sam.model, dataclasses.replace(sam_cfg, encoder_precision=precision,
                                                                         points_per_batch=int(batch),
                                                                         decoder_precision=(decoder or ["float32"])[0]))
-        times, survivors, out = [], [], None  # the previous variant's last masks are freed before its peak is reset
+        times, survivors, out = [], [], None  # frees the previous variant's last masks, so this variant's peak is its own
         if torch.cuda.is_available():
             torch.cuda.empty_cache()
             torch.cuda.reset_peak_memory_stats()
