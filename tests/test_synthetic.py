@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import sys
 import time
 from pathlib import Path
@@ -304,6 +305,9 @@ def test_colmap_layout_loads_in_nerfstudio(colmap_scene):
 
     cfg = load_scene_config(colmap_scene)
     assert not (colmap_scene / "transforms.json").exists()
+    # plain float literals (numpy 2 writes repr(np.float64) as "np.float64(...)", which COLMAP readers reject)
+    line = [l for l in (colmap_scene / "sparse/0/cameras.txt").read_text().splitlines() if not l.startswith("#")][0]
+    assert all(re.fullmatch(r"-?\d+(\.\d+)?(e[-+]?\d+)?", tok) for tok in line.split()[4:]), line
     parser = ColmapDataParserConfig(
         data=colmap_scene, colmap_path=Path("sparse/0"), downscale_factor=1, eval_mode="all", load_3D_points=True
     ).setup()

@@ -248,7 +248,7 @@ def write_colmap_text(
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "cameras.txt").write_text(
         "# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
-        f"# Number of cameras: 1\n1 PINHOLE {width} {height} {K[0, 0]!r} {K[1, 1]!r} {K[0, 2]!r} {K[1, 2]!r}\n"
+        f"# Number of cameras: 1\n1 PINHOLE {width} {height} {float(K[0, 0])!r} {float(K[1, 1])!r} {float(K[0, 2])!r} {float(K[1, 2])!r}\n"
     )
     w2c = np.linalg.inv(opengl_to_opencv(torch.from_numpy(c2w_gl)).numpy())
     lines = [
