@@ -69,3 +69,34 @@ def test_score_threshold_and_empty_silhouettes():
     assert abs(float(score[1]) - 2 / 3) < 1e-6
     # pair 2: IoU 1 / 19 ~ 0.053 < 0.2 -> no match
     assert abs(float(score[2]) - 1 / 19) < 1e-6
+
+
+def _keep_language(model):
+    """The model's language state, to put back after a test rebinds it (the pipeline is session-wide)."""
+    names = ("leaf_embeddings", "leaf_num_views", "leaf_valid", "language_info")
+    return {n: getattr(model, n) for n in names}
+
+
+def test_binding_nothing_warns_and_leaves_no_language(trained_pipeline, monkeypatch):
+    """No leaf-mask match at all (under-trained instance features): a warning that says what to change,
+    and a graceful result (no leaf valid, finite embeddings); too few views per leaf: the other warning."""
+    import pytest
+
+    model, dm = trained_pipeline.model, trained_pipeline.datamanager
+    kept = _keep_language(model)
+    empty = torch.zeros(0, dtype=torch.long)
+    try:
+        monkeypatch.setattr(A, "associate_leaves", lambda *a, **k: A.AssociationResult(
+            empty, empty, empty, torch.zeros(0), seconds=0.0))
+        with pytest.warns(RuntimeWarning, match="no leaf matched any mask.*ins-feat.optimizer.lr"):
+            info = model.bind_language(dm)
+        assert info["num_matches"] == 0 and info["num_bound_leaves"] == 0
+        assert not bool(model.leaf_valid.any()) and bool(torch.isfinite(model.leaf_embeddings).all())
+        monkeypatch.undo()
+        monkeypatch.setattr(model.config, "min_views", 10**6)
+        with pytest.warns(RuntimeWarning, match="no leaf was matched in >= min_views=1000000"):
+            info = model.bind_language(dm)
+        assert info["num_matches"] > 0 and info["num_bound_leaves"] == 0
+    finally:
+        for n, v in kept.items():
+            setattr(model, n, v)

@@ -865,7 +865,32 @@ class OpenInsGaussianModel(SplatfactoModel):
             f"seen in >= {self.config.min_views} views, {assoc.leaf_index.numel()} leaf-mask matches, "
             f"association {assoc.seconds:.2f} s"
         )
+        self._warn_if_nothing_bound(int(assoc.leaf_index.numel()), int(res.valid.sum()))
         return self.language_info
+
+    def _warn_if_nothing_bound(self, num_matches: int, num_bound: int) -> None:
+        """A warning, saying what to change, when no leaf got a language embedding (queries then find nothing)."""
+        import warnings
+
+        cfg = self.config
+        if num_matches == 0:
+            warnings.warn(
+                f"no leaf matched any mask in any training view (score IoU x (1 - L1 feature distance) under "
+                f"association_threshold={cfg.association_threshold}), so no leaf has language and text queries will "
+                "find nothing. The instance features are probably under-trained: a shortened schedule needs a larger "
+                "instance-feature learning rate (--optimizers.ins-feat.optimizer.lr 0.02, as oig-demo uses) or a "
+                "longer instance stage (--pipeline.model.instance-end-step)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        elif num_bound == 0:
+            warnings.warn(
+                f"{num_matches} leaf-mask matches, but no leaf was matched in >= min_views={cfg.min_views} views, so no "
+                "leaf has language and text queries will find nothing: lower --pipeline.model.min-views for a scene "
+                "with few views",
+                RuntimeWarning,
+                stacklevel=2,
+            )
 
     # ------------------------------------------------------------------------------------------
     # checkpoints
