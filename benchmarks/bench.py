@@ -243,9 +243,10 @@ def bench_preprocess(a):
     clip32 = dataclasses.replace(models.clip, precision="float32")  # the same weights, the reference precision
     result["clip_precision"] = models.clip.precision
     parts = {k: [] for k in ("clean", "clean_reference", "nms", "id_map", "clip_local", "clip_context",
-                             "clip_local_float32", "clip_context_float32", "clip_crops_batched", "clip_crops_per_mask")}
+                             "clip_local_float32", "clip_context_float32", "clip_crops_batched", "clip_crops_per_mask",
+                             "clip_local_unpadded")}
     informational = ("clean_reference", "clip_local_float32", "clip_context_float32", "clip_crops_batched",
-                     "clip_crops_per_mask")  # comparisons, or parts of clip_local: not added to the total
+                     "clip_crops_per_mask", "clip_local_unpadded")  # comparisons, or parts of clip_local: not in the total
 
     def crops(img, m, batched):  # the crops clip_local encodes (boxes + crop building), without the encoder
         timg = torch.from_numpy(img).to(dev).permute(2, 0, 1)
@@ -275,6 +276,9 @@ def bench_preprocess(a):
         timed("clip_context", lambda: context_features(img, id_map, models.clip, num_masks=m.shape[0]))
         timed("clip_crops_batched", lambda: crops(img, m, True))
         timed("clip_crops_per_mask", lambda: crops(img, m, False))
+        # crop batches not padded to crop_bucket's sizes (before 2026-12-19): each image's mask count is a new shape
+        timed("clip_local_unpadded", lambda: local_features(img, m, models.clip, batch_size=cfg.clip_batch_size,
+                                                            pad_batches=False))
         if clip32.precision != models.clip.precision:  # on CUDA: the float32 reference, for comparison
             timed("clip_local_float32", lambda: local_features(img, m, clip32, batch_size=cfg.clip_batch_size))
             timed("clip_context_float32", lambda: context_features(img, id_map, clip32, num_masks=m.shape[0]))

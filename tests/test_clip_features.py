@@ -15,6 +15,7 @@ from oig_nerfstudio.data.clip_features import (
     ContextFeaturesUnsupported,
     context_features,
     context_features_reference,
+    crop_bucket,
     dense_tower,
     fuse_features,
     image_to_tensor,
@@ -154,6 +155,37 @@ def test_out_of_memory_on_a_crop_batch_retries_in_halves(clip, monkeypatch):
     with pytest.raises(torch.cuda.OutOfMemoryError, match="single crop.*clip_model"):
         with pytest.warns(RuntimeWarning):
             local_features(img, masks, clip, batch_size=8)
+
+
+def test_crop_bucket():
+    assert [crop_bucket(n, 64) for n in (1, 2, 3, 5, 33, 64)] == [1, 2, 4, 8, 64, 64]
+    assert crop_bucket(20, 48) == 32 and crop_bucket(40, 48) == 48  # a batch size that is not a power of two
+    with pytest.raises(ValueError, match="count >= 1"):
+        crop_bucket(0, 64)
+
+
+def test_padded_crop_batches_give_the_same_features(clip, monkeypatch):
+    """Padding each batch with blank crops to crop_bucket's size (the default on CUDA) changes only the
+    shapes the encoder sees: 7 masks in batches of 4 go in as 4 + (3 and one blank), and the features
+    equal the unpadded ones."""
+    img = _image(48, 64, seed=4)
+    masks = torch.zeros(7, 48, 64, dtype=torch.bool)
+    for i in range(7):
+        masks[i, 3 * i : 3 * i + 18, 4 * i : 4 * i + 25] = True
+    plain = local_features(img, masks, clip, batch_size=4, pad_batches=False)
+    inner, sizes = clip.model.encode_image, []
+
+    def counting(images, *args, **kwargs):
+        sizes.append(images.shape[0])
+        return inner(images, *args, **kwargs)
+
+    monkeypatch.setattr(clip.model, "encode_image", counting)
+    padded = local_features(img, masks, clip, batch_size=4, pad_batches=True)
+    assert sizes == [4, 4]
+    torch.testing.assert_close(padded, plain, atol=1e-5, rtol=0)
+    sizes.clear()
+    local_features(img, masks, clip, batch_size=4)  # on the CPU the default is not to pad
+    assert sizes == [4, 3]
 
 
 def test_fuse_features():

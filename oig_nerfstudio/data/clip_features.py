@@ -386,6 +386,20 @@ def _without_cudnn_autotuning():
         torch.backends.cudnn.benchmark = previous
 
 
+def crop_bucket(count: int, limit: int) -> int:
+    """The batch size a batch of ``count`` crops is padded to: the next power of two, at most ``limit``.
+
+    The number of masks changes from image to image, so unpadded batches give the encoder a new shape
+    almost every image, and each new shape is thought to cost cuDNN new plans for all of the
+    encoder's convolutions: on the H200 (2026-12-19, benchmarks/RESULTS.md) 22-35 crops took
+    0.6-0.9 s, where 64 crops of a repeated shape took 23 ms (STACK.md). Padded to these buckets, a
+    process meets at most log2(limit) + 2 shapes and wastes under half of each last batch.
+    """
+    if count < 1 or limit < 1:
+        raise ValueError(f"crop_bucket needs count >= 1 and limit >= 1, got {count}, {limit}")
+    return min(1 << (count - 1).bit_length(), max(limit, count))
+
+
 @torch.no_grad()
 def local_features(
     image: ImageLike,
@@ -393,6 +407,7 @@ def local_features(
     clip: ClipModel,
     batch_size: int = 64,
     batched_crops: Optional[bool] = None,
+    pad_batches: Optional[bool] = None,
 ) -> Tensor:
     """F_local: each mask's LangSplat crop through the full CLIP image encoder.
 
@@ -404,6 +419,9 @@ def local_features(
         batched_crops: build each batch's crops at once (:func:`mask_crops`, gathers: cheap on a
             GPU) instead of mask by mask (:func:`mask_crop_square`, cheaper on a CPU); None: on CUDA.
             Both give the same crops to float rounding.
+        pad_batches: pad each batch with blank crops to :func:`crop_bucket`'s size, so that the encoder
+            sees few distinct shapes (each new one costs cuDNN its plans); None: on CUDA. The
+            features are the same to float rounding (the encoder treats crops independently).
 
     Returns:
         [N, D] float32 L2-normalised, on the model's device.
@@ -419,6 +437,7 @@ def local_features(
     masks = _check_masks(masks, img.shape[1], img.shape[2]).to(device)
     n = masks.shape[0]
     batched = device.type == "cuda" if batched_crops is None else bool(batched_crops)
+    pad = device.type == "cuda" if pad_batches is None else bool(pad_batches)
     out = torch.zeros((n, clip.embed_dim), dtype=torch.float32, device=device)
     if n == 0:
         return out
@@ -430,9 +449,12 @@ def local_features(
             end = min(n, start + size)
             emb, out_of_memory = None, ""
             try:
-                crops = _crops(img, masks, boxes, start, end, clip.input_size, batched)
+                crops = clip.normalize(_crops(img, masks, boxes, start, end, clip.input_size, batched))
+                bucket = crop_bucket(end - start, size) if pad else end - start
+                if bucket > end - start:  # blank crops: the encoder sees one of few shapes
+                    crops = torch.cat([crops, crops.new_zeros((bucket - (end - start), *crops.shape[1:]))])
                 with clip.autocast():
-                    emb = clip.model.encode_image(clip.normalize(crops))
+                    emb = clip.model.encode_image(crops)[: end - start]
             except torch.cuda.OutOfMemoryError as err:  # (handled below, once the failed batch is freed)
                 out_of_memory = cuda_said(err)
                 crops = None
