@@ -28,7 +28,8 @@ gsplat_wait 400; gsplat_save
 # 2.6% of the default schedule (70k steps): RGB 1000, instance 300, coarse 200, fine 300
 train_oig 200 --pipeline.model.rgb-end-step 1000 --pipeline.model.instance-end-step 1300 --pipeline.model.coarse-end-step 1500 \
   --pipeline.model.fine-end-step 1800 --max-num-iterations 1800 --pipeline.model.codebook-update-every 100 \
-  --optimizers.means.scheduler.max-steps 1000 --pipeline.model.stop-split-at 1000
+  --optimizers.means.scheduler.max-steps 1000 --pipeline.model.stop-split-at 1000 \
+  --optimizers.ins-feat.optimizer.lr 0.02
 [ -n "$cfg" ] && step 40 $B viewer --out $R --config $cfg --text "red ball" 2>&1 | tail -1
 step 60 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -1
 train_splatfacto 60 1000

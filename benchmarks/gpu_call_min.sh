@@ -18,7 +18,8 @@ gsplat_wait $(( LIMIT - 30 ))
 step 45 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 1 --reference-leaves 6 2>&1 | tail -1
 train_oig 90 --pipeline.model.rgb-end-step 500 --pipeline.model.instance-end-step 700 --pipeline.model.coarse-end-step 800 \
   --pipeline.model.fine-end-step 1000 --max-num-iterations 1000 --pipeline.model.codebook-update-every 100 \
-  --optimizers.means.scheduler.max-steps 500 --pipeline.model.stop-split-at 500
+  --optimizers.means.scheduler.max-steps 500 --pipeline.model.stop-split-at 500 \
+  --optimizers.ins-feat.optimizer.lr 0.02
 train_splatfacto 45 500
 [ -n "$cfg" ] && step 30 $B viewer --out $R --config $cfg --text "red ball" 2>&1 | tail -1
 pack; echo "total $SECONDS s"; kill $GSPLAT_PID 2>/dev/null || true

@@ -7,14 +7,22 @@
 #   usage on the device:  source benchmarks/gpu_env.sh
 set -e
 export PYTHONUNBUFFERED=1 HF_HUB_OFFLINE=1
+# (a warm machine keeps /tmp/site, and pip --target skips what is already there: remove this package
+# first, so the call runs the tree it carried, not the one of an earlier call)
+rm -rf /tmp/site/oig_nerfstudio /tmp/site/oig_nerfstudio-*.dist-info
 python3 -m pip install -q --no-index --no-deps --no-build-isolation --no-compile --no-cache-dir --target /tmp/site \
   .whl/*.whl . 2>&1 | grep -v "^\s*$" | tail -3 || true
 export PYTHONPATH=/tmp/site
 export PATH=/tmp/site/bin:$PATH
 ext=$(python3 -c "import torch.utils.cpp_extension as c; print(c._get_build_directory('gsplat_cuda', False))" 2>/dev/null || true)
-if [ -n "$ext" ] && [ -f .gsplat_build/gsplat_build.tgz ]; then
-  mkdir -p "$ext" && tar -xzf .gsplat_build/gsplat_build.tgz -C "$ext" && find "$ext" -type f -exec touch {} + && echo "restored gsplat build into $ext"
-  # (outputs touched after the sources were installed, so ninja sees nothing to rebuild)
+if [ -n "$ext" ] && [ -f .gsplat_build/gsplat_build.tgz ] && [ ! -f "$ext/gsplat_cuda.so" ]; then
+  # tar keeps the build's mtimes; gsplat's sources, just installed, are dated back before them, so ninja
+  # finds every output newer than its inputs. (Touching the outputs instead, as this did until
+  # 2026-12-19, makes them newer than ninja's deps log, which then counts as out of date: a full
+  # rebuild, about 250 s on the H200, that the training waited for.) A warm machine keeps its build.
+  gs=$(python3 -c "import importlib.util as u; print(u.find_spec('gsplat').submodule_search_locations[0])")
+  mkdir -p "$ext" && tar -xzf .gsplat_build/gsplat_build.tgz -C "$ext" && find "$gs" -type f -exec touch -d 2000-01-01 {} + \
+    && echo "restored gsplat build into $ext"
 fi
 set +e
 
@@ -27,12 +35,14 @@ pack() { tar -czf $OUT/results_tmp.tgz -C $R . 2>/dev/null && mv $OUT/results_tm
 SECONDS=0
 budget() { local want=$1; local left=$(( ${LIMIT:-470} - SECONDS )); [ $left -lt $want ] && echo $left || echo $want; }
 step() { local t=$(budget $1); shift; if [ $t -lt 10 ]; then echo "SKIPPED (time): $*" | tee -a $R/skipped.txt; return 1; fi
-         echo "== [$SECONDS s] $*"; timeout $t "$@"; local rc=$?; pack; return $rc; }
+         echo "== [$SECONDS s] $*" | tee -a $R/steps.log; timeout $t "$@" 2>&1 | tee -a $R/steps.log; local rc=${PIPESTATUS[0]}
+         pack; return $rc; }  # (every step's whole output is kept in $R/steps.log)
 
 # gsplat's CUDA build in the background while the steps that need no gsplat run (detached from
 # stdout, so a `| tee` of the call ends with the script); gsplat_wait SECONDS waits for it until that
 # point of the call; gsplat_save puts the build in $OUT (carry it as .gsplat_build/ next time).
 gsplat_build_bg() {
+  rm -f /tmp/gsplat_done  # (a warm machine keeps the last call's)
   ( t0=$SECONDS; MAX_JOBS=10 python3 -c "from gsplat.cuda._backend import _C; print('gsplat ext', _C is not None)" > /tmp/gsplat_build.log 2>&1
     echo "gsplat ready after $(( SECONDS - t0 )) s (built in the background)" >> $R/device.txt; touch /tmp/gsplat_done ) > /dev/null 2>&1 &
   GSPLAT_PID=$!
@@ -68,7 +78,7 @@ gen_scene() {
   local t0=$SECONDS
   step $1 oig-synthetic --output /tmp/real --num-views 200 --width $2 --height $3 --num-points $4 \
     --num-objects 8 --layout colmap --image-format jpg --device cuda --embedding-dim 640 --corrupt-fraction 0.1 \
-    --no-progress > /tmp/gen.log 2>&1
+    --overwrite --no-progress > /tmp/gen.log 2>&1
   echo "generate ${2}x${3} exit $? in $(( SECONDS - t0 )) s" | tee $R/gen.txt; du -sh /tmp/real | tee -a $R/gen.txt
 }
 # train_oig MAX_SECONDS SCHEDULE_ARGS...: openinsgaussian on /tmp/real -> $R/e2e.txt, train_tail.log,
