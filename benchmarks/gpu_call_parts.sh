@@ -9,37 +9,37 @@
 #  2: preprocessing on a quiet host (4 fox images), openinsgaussian end to end on 2.6% of the
 #     default schedule (stage step times, peak memory), the viewer's frame time with a query,
 #     stock splatfacto on the same scene (regenerated first if this machine is fresh);
-#  4: (a fresh machine, with .gsplat_build carried) part 1's scene and association, then part 2's training;
 #  3: benchmarks/gpu_call_rest.sh without its quiet preprocessing (sharded preprocessing, fox RGB
 #     training + PSNR, the SAM post-processing's worst case).
+#  4: (a fresh machine, with .gsplat_build carried) part 1's scene and association, then part 2's
+#     training, viewer and splatfacto.
 # Carry .whl and .fox (and .gsplat_build if saved).  usage: PART=1 LIMIT=540 bash benchmarks/gpu_call_parts.sh
 set -o pipefail
 LIMIT=${LIMIT:-540}
 source benchmarks/gpu_env.sh
-case ${PART:?set PART=1, 2 or 3} in
+# openinsgaussian end to end on /tmp/real, 2.6% of the default schedule (70k steps): RGB 1000, instance
+# 300, coarse 200, fine 300 (instance-feature lr 0.02, as the compressed schedules use: with the default
+# 0.001, 300 instance steps leave the features near their random start and no leaf matches a mask, as
+# on 2026-12-19); then the viewer's frame time with a query, and stock splatfacto on the same scene
+train_e2e() {
+  train_oig 240 --pipeline.model.rgb-end-step 1000 --pipeline.model.instance-end-step 1300 --pipeline.model.coarse-end-step 1500 \
+    --pipeline.model.fine-end-step 1800 --max-num-iterations 1800 --pipeline.model.codebook-update-every 100 \
+    --optimizers.means.scheduler.max-steps 1000 --pipeline.model.stop-split-at 1000 \
+    --optimizers.ins-feat.optimizer.lr 0.02
+  [ -n "$cfg" ] && step 90 $B viewer --out $R --config $cfg --text "red ball" 2>&1 | tail -1
+  train_splatfacto 90 1000; cat $R/e2e.txt
+}
+case ${PART:?set PART=1, 2, 3 or 4} in
 1) device_info; gsplat_build_bg; benches_without_gsplat 3; gen_scene 150 1920 1080 200000
    gsplat_wait $(( LIMIT - 100 )); gsplat_save
    step 90 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -1 ;;
 2) mkdir -p $R/quiet; step 120 $B preprocess --out $R/quiet --images .fox/images --num 4 --masks 100 2>&1 | tail -6
    [ -f /tmp/real/transforms.json ] || [ -d /tmp/real/sparse ] || gen_scene 150 1920 1080 200000
-   # 2.6% of the default schedule (70k steps): RGB 1000, instance 300, coarse 200, fine 300
-   # (instance-feature lr 0.02, as the compressed schedules use: with the default 0.001, 300 instance
-   # steps leave the features near their random start and no leaf matches a mask, as on 2026-12-19)
-   train_oig 240 --pipeline.model.rgb-end-step 1000 --pipeline.model.instance-end-step 1300 --pipeline.model.coarse-end-step 1500 \
-     --pipeline.model.fine-end-step 1800 --max-num-iterations 1800 --pipeline.model.codebook-update-every 100 \
-     --optimizers.means.scheduler.max-steps 1000 --pipeline.model.stop-split-at 1000 \
-     --optimizers.ins-feat.optimizer.lr 0.02
-   [ -n "$cfg" ] && step 90 $B viewer --out $R --config $cfg --text "red ball" 2>&1 | tail -1
-   train_splatfacto 90 1000; cat $R/e2e.txt ;;
+   train_e2e ;;
 3) QUIET_DONE=1 source benchmarks/gpu_call_rest.sh ;;
 4) device_info; gsplat_build_bg; gen_scene 150 1920 1080 200000
    gsplat_wait $(( LIMIT - 100 ))
    step 80 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -1
-   train_oig 240 --pipeline.model.rgb-end-step 1000 --pipeline.model.instance-end-step 1300 --pipeline.model.coarse-end-step 1500 \
-     --pipeline.model.fine-end-step 1800 --max-num-iterations 1800 --pipeline.model.codebook-update-every 100 \
-     --optimizers.means.scheduler.max-steps 1000 --pipeline.model.stop-split-at 1000 \
-     --optimizers.ins-feat.optimizer.lr 0.02
-   [ -n "$cfg" ] && step 90 $B viewer --out $R --config $cfg --text "red ball" 2>&1 | tail -1
-   train_splatfacto 90 1000; cat $R/e2e.txt ;;
+   train_e2e ;;
 esac
 pack; echo "part $PART done at $SECONDS s"
