@@ -1,6 +1,7 @@
 """3D-2D association: the batched fast path against the per-leaf, per-view reference, and against
 ground truth, on a trained SYNTHETIC scene (stand-in embeddings; masks are the GT instance masks)."""
 
+import pytest
 import torch
 
 from oig_nerfstudio.model import association as A
@@ -80,8 +81,6 @@ def _keep_language(model):
 def test_binding_nothing_warns_and_leaves_no_language(trained_pipeline, monkeypatch):
     """No leaf-mask match at all (under-trained instance features): a warning that says what to change,
     and a graceful result (no leaf valid, finite embeddings); too few views per leaf: the other warning."""
-    import pytest
-
     model, dm = trained_pipeline.model, trained_pipeline.datamanager
     kept = _keep_language(model)
     empty = torch.zeros(0, dtype=torch.long)
