@@ -655,7 +655,8 @@ class OpenInsGaussianModel(SplatfactoModel):
             self._step_start = time.perf_counter()
 
     def stats_cb(self, step: int) -> None:
-        """Accumulates the step's wall time (forward, backward, optimiser, callbacks) and peak memory per stage."""
+        """Accumulates the step's wall time (forward, backward, optimiser, callbacks) and peak memory per stage
+        (``first_step_ms``: the stage's first step; ``ms_per_step``: the mean of the others)."""
         if not self.config.record_stage_stats or self._step_start is None:
             return
         cuda = self.device.type == "cuda"
@@ -665,7 +666,11 @@ class OpenInsGaussianModel(SplatfactoModel):
         st = self.stage_stats.setdefault(self._stats_stage, {"steps": 0, "seconds": 0.0, "peak_memory_gb": 0.0})
         st["steps"] += 1
         st["seconds"] += dt
-        st["ms_per_step"] = 1000.0 * st["seconds"] / st["steps"]
+        # the stage's first step apart (lazy loads, e.g. gsplat's CUDA extension in the RGB stage's first
+        # step, or a one-off wait): ms_per_step is the mean of the steps after it
+        first = st.setdefault("first_step_ms", 1000.0 * dt)
+        later = st["steps"] - 1
+        st["ms_per_step"] = (1000.0 * st["seconds"] - first) / later if later else first
         if cuda:
             st["peak_memory_gb"] = max(st["peak_memory_gb"], torch.cuda.max_memory_allocated(self.device) / 2**30)
         st["num_gaussians"] = int(self.num_points)
