@@ -82,7 +82,7 @@ def test_language_binding_is_in_the_checkpoint(trained_pipeline):
     assert set(m.stage_stats) == {"rgb", "instance", "coarse", "fine"}
     for st in m.stage_stats.values():  # the first step apart, the mean of the others, the total
         assert st["steps"] > 1 and st["first_step_ms"] > 0 and st["ms_per_step"] > 0
-        assert abs(st["first_step_ms"] + (st["steps"] - 1) * st["ms_per_step"] - 1000 * st["seconds"]) < 1e-6 * 1000 * st["seconds"] + 1e-6
+        assert st["first_step_ms"] + (st["steps"] - 1) * st["ms_per_step"] == pytest.approx(1000 * st["seconds"], rel=1e-6)
 
 
 def test_point_labelling_gives_each_gaussian_a_text(trained_pipeline, tiny_scene, labels):
