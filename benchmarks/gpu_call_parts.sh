@@ -13,6 +13,8 @@
 #     training + PSNR, the SAM post-processing's worst case).
 #  4: (a fresh machine, with .gsplat_build carried) part 1's scene and association, then part 2's
 #     training, viewer and splatfacto.
+#  5: part 4 with part 2's quiet-host preprocessing first (once the restored gsplat build has loaded,
+#     or after 40 s; steps.log says which), for a session with budget for two calls: then PART=3.
 # Carry .whl and .fox (and .gsplat_build if saved).  usage: PART=1 LIMIT=540 bash benchmarks/gpu_call_parts.sh
 set -o pipefail
 LIMIT=${LIMIT:-540}
@@ -29,7 +31,7 @@ train_e2e() {
   [ -n "$cfg" ] && step 90 $B viewer --out $R --config $cfg --text "red ball" 2>&1 | tail -1
   train_splatfacto 90 1000; cat $R/e2e.txt
 }
-case ${PART:?set PART=1, 2, 3 or 4} in
+case ${PART:?set PART=1, 2, 3, 4 or 5} in
 1) device_info; gsplat_build_bg; benches_without_gsplat 3; gen_scene 150 1920 1080 200000
    gsplat_wait $(( LIMIT - 100 )); gsplat_save
    step 90 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -1 ;;
@@ -39,6 +41,13 @@ case ${PART:?set PART=1, 2, 3 or 4} in
 3) QUIET_DONE=1 source benchmarks/gpu_call_rest.sh ;;
 4) device_info; gsplat_build_bg; gen_scene 150 1920 1080 200000
    gsplat_wait $(( LIMIT - 100 ))
+   step 80 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -1
+   train_e2e ;;
+5) device_info; gsplat_build_bg; gsplat_wait 40
+   [ -f /tmp/gsplat_done ] && echo "gsplat ready before the quiet preprocessing" | tee -a $R/steps.log \
+     || echo "gsplat still building during the quiet preprocessing" | tee -a $R/steps.log
+   mkdir -p $R/quiet; step 110 $B preprocess --out $R/quiet --images .fox/images --num 4 --masks 100 2>&1 | tail -6
+   gen_scene 150 1920 1080 200000; gsplat_wait $(( LIMIT - 100 ))
    step 80 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -1
    train_e2e ;;
 esac
