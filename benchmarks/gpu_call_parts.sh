@@ -31,24 +31,26 @@ train_e2e() {
   [ -n "$cfg" ] && step 90 $B viewer --out $R --config $cfg --text "red ball" 2>&1 | tail -1
   train_splatfacto 90 1000; cat $R/e2e.txt
 }
+# preprocessing s/image on 4 fox photographs, once gsplat's build no longer loads the host
+quiet_preprocess() { mkdir -p $R/quiet; step $1 $B preprocess --out $R/quiet --images .fox/images --num 4 --masks 100 2>&1 | tail -6; }
+# parts 4 and 5 on a fresh machine: the realistic scene, the association speed-up once gsplat is ready, train_e2e
+scene_association_training() {
+  gen_scene 150 1920 1080 200000; gsplat_wait $(( LIMIT - 100 ))
+  step 80 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -1
+  train_e2e
+}
 case ${PART:?set PART=1, 2, 3, 4 or 5} in
 1) device_info; gsplat_build_bg; benches_without_gsplat 3; gen_scene 150 1920 1080 200000
    gsplat_wait $(( LIMIT - 100 )); gsplat_save
    step 90 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -1 ;;
-2) mkdir -p $R/quiet; step 120 $B preprocess --out $R/quiet --images .fox/images --num 4 --masks 100 2>&1 | tail -6
+2) quiet_preprocess 120
    [ -f /tmp/real/transforms.json ] || [ -d /tmp/real/sparse ] || gen_scene 150 1920 1080 200000
    train_e2e ;;
 3) QUIET_DONE=1 source benchmarks/gpu_call_rest.sh ;;
-4) device_info; gsplat_build_bg; gen_scene 150 1920 1080 200000
-   gsplat_wait $(( LIMIT - 100 ))
-   step 80 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -1
-   train_e2e ;;
+4) device_info; gsplat_build_bg; scene_association_training ;;
 5) device_info; gsplat_build_bg; gsplat_wait 40
    [ -f /tmp/gsplat_done ] && echo "gsplat ready before the quiet preprocessing" | tee -a $R/steps.log \
      || echo "gsplat still building during the quiet preprocessing" | tee -a $R/steps.log
-   mkdir -p $R/quiet; step 110 $B preprocess --out $R/quiet --images .fox/images --num 4 --masks 100 2>&1 | tail -6
-   gen_scene 150 1920 1080 200000; gsplat_wait $(( LIMIT - 100 ))
-   step 80 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -1
-   train_e2e ;;
+   quiet_preprocess 110; scene_association_training ;;
 esac
 pack; echo "part $PART done at $SECONDS s"
