@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple, Type, Union
@@ -875,8 +876,6 @@ class OpenInsGaussianModel(SplatfactoModel):
 
     def _warn_if_nothing_bound(self, num_matches: int, num_bound: int) -> None:
         """A warning, saying what to change, when no leaf got a language embedding (queries then find nothing)."""
-        import warnings
-
         cfg = self.config
         if num_matches == 0:
             warnings.warn(
