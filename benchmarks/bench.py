@@ -341,6 +341,7 @@ def bench_association_gt(a):
     import numpy as np
 
     from oig_nerfstudio.data.dataparser import OIGDataParserConfig, read_ply_points
+    from oig_nerfstudio.data.synthetic import read_gt_masks
     from oig_nerfstudio.model import association as A
     from oig_nerfstudio.model.kmeans import segmented_kmeans
     from oig_nerfstudio.model.openinsgaussian import get_viewmat
@@ -371,14 +372,15 @@ def bench_association_gt(a):
     W, H = int(cams.width[0]) // d, int(cams.height[0]) // d
     Ks = cams.get_intrinsics_matrices().to(dev)
     Ks[:, :2] /= d
-    z = np.load(scene / "gt_masks.npz")
-    gt = {Path(str(n)).stem: i for i, n in enumerate(z["names"])}
+    t0 = time.perf_counter()
+    gt = read_gt_masks(scene / "gt_masks.npz")
     maps = []
     for p in outs.image_filenames:
-        m = torch.from_numpy(z["masks"][gt[Path(p).stem]].astype(np.int64))[d // 2 :: d, d // 2 :: d][:H, :W]
+        m = torch.from_numpy(gt[Path(p).stem].astype(np.int64))[d // 2 :: d, d // 2 :: d][:H, :W]
         m[m == 255] = -1
         maps.append(m)
     mask_maps = torch.stack(maps).to(dev)
+    print(f"association_gt: {V} mask maps of {H}x{W} read in {time.perf_counter() - t0:.1f} s", flush=True)
     M = K
     flat = (torch.arange(V, device=dev)[:, None, None] * M + mask_maps.clamp_min(0))[mask_maps >= 0]
     areas = torch.bincount(flat, minlength=V * M).reshape(V, M)
@@ -392,6 +394,7 @@ def bench_association_gt(a):
     backend = "gsplat" if dev == "cuda" else "torch"
     A.associate_fast(backend, inputs, batch_pixels=a.batch_pixels)  # warm-up
     fast = A.associate_fast(backend, inputs, batch_pixels=a.batch_pixels)
+    print(f"association_gt: fast path {fast.seconds:.2f} s ({fast.num_calls} calls, {L} leaves)", flush=True)
     sub = A.AssociationInputs(**{**vars(inputs)})
     sub.leaf_ids = torch.where(leaf_ids < a.reference_leaves, leaf_ids, torch.full_like(leaf_ids, 10**9))
     sub.num_leaves = a.reference_leaves

@@ -15,6 +15,8 @@
 #     training, viewer and splatfacto.
 #  5: part 4 with part 2's quiet-host preprocessing first (once the restored gsplat build has loaded,
 #     or after 40 s; steps.log says which), for a session with budget for two calls: then PART=3.
+#  6: (a fresh machine) the scene and the association speed-up alone, with 240 s for it (on 2026-12-20 part 5's
+#     80 s went reading the masks: gt_masks.npz was decompressed once per view, since fixed).
 # Carry .whl and .fox (and .gsplat_build if saved).  usage: PART=1 LIMIT=540 bash benchmarks/gpu_call_parts.sh
 set -o pipefail
 LIMIT=${LIMIT:-540}
@@ -36,13 +38,13 @@ quiet_preprocess() { mkdir -p $R/quiet; step $1 $B preprocess --out $R/quiet --i
 # parts 4 and 5 on a fresh machine: the realistic scene, the association speed-up once gsplat is ready, train_e2e
 scene_association_training() {
   gen_scene 150 1920 1080 200000; gsplat_wait $(( LIMIT - 100 ))
-  step 80 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -1
+  step 80 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -3
   train_e2e
 }
-case ${PART:?set PART=1, 2, 3, 4 or 5} in
+case ${PART:?set PART=1 to 6} in
 1) device_info; gsplat_build_bg; benches_without_gsplat 3; gen_scene 150 1920 1080 200000
    gsplat_wait $(( LIMIT - 100 )); gsplat_save
-   step 90 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -1 ;;
+   step 90 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -3 ;;
 2) quiet_preprocess 120
    [ -f /tmp/real/transforms.json ] || [ -d /tmp/real/sparse ] || gen_scene 150 1920 1080 200000
    train_e2e ;;
@@ -52,5 +54,7 @@ case ${PART:?set PART=1, 2, 3, 4 or 5} in
    [ -f /tmp/gsplat_done ] && echo "gsplat ready before the quiet preprocessing" | tee -a $R/steps.log \
      || echo "gsplat still building during the quiet preprocessing" | tee -a $R/steps.log
    quiet_preprocess 110; scene_association_training ;;
+6) device_info; gsplat_build_bg; gen_scene 150 1920 1080 200000; gsplat_wait $(( LIMIT - 100 ))
+   step 240 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -3 ;;
 esac
 pack; echo "part $PART done at $SECONDS s"

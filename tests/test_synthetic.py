@@ -25,6 +25,7 @@ from oig_nerfstudio.data.synthetic import (
     SyntheticSceneConfig,
     load_scene_config,
     make_synthetic_scene,
+    read_gt_masks,
     rotmat_to_qvec,
 )
 from oig_nerfstudio.data.synthetic_render import (
@@ -154,6 +155,25 @@ def test_objects_distinct_non_overlapping_and_visible(ns_scene):
     cfg = load_scene_config(ns_scene)
     area = np.stack([(masks == k).reshape(len(masks), -1).sum(1) for k in range(1, cfg.num_objects + 1)])
     assert ((area >= 20).mean(1) >= 0.9).all(), area
+
+
+def test_read_gt_masks_decompresses_once(ns_scene, tmp_path, monkeypatch):
+    """read_gt_masks maps every image stem to its frame and reads the stacked array once (not once per frame,
+    which made the association benchmark spend minutes in zlib at 200 views); a malformed file is an error."""
+    z = np.load(ns_scene / "gt_masks.npz")
+    masks, names = z["masks"], z["names"]
+    reads = []
+    getitem = np.lib.npyio.NpzFile.__getitem__
+    monkeypatch.setattr(np.lib.npyio.NpzFile, "__getitem__", lambda self, key: reads.append(key) or getitem(self, key))
+    gt = read_gt_masks(ns_scene / "gt_masks.npz")
+    assert reads.count("masks") == 1 and len(masks) > 1
+    assert list(gt) == [Path(str(n)).stem for n in names]
+    for i, n in enumerate(names):
+        np.testing.assert_array_equal(gt[Path(str(n)).stem], masks[i])
+    bad = tmp_path / "gt_masks.npz"
+    np.savez_compressed(bad, masks=masks[0], names=names[:1])
+    with pytest.raises(ValueError, match="regenerate the scene"):
+        read_gt_masks(bad)
 
 
 def test_rerender_from_transforms_reproduces_masks(ns_scene):

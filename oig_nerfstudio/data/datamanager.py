@@ -245,8 +245,9 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
             path = data / "gt_masks.npz"
             if not path.exists():
                 raise FileNotFoundError(f"mask_source 'gt' needs {path} (written by oig-synthetic)")
-            z = np.load(path)
-            self._gt_cache = {Path(str(n)).stem: z["masks"][i] for i, n in enumerate(z["names"])}
+            from oig_nerfstudio.data.synthetic import read_gt_masks
+
+            self._gt_cache = read_gt_masks(path)
         if name not in self._gt_cache:
             raise KeyError(f"{data / 'gt_masks.npz'} has no mask for image {name}")
         m = self._gt_cache[name].astype(np.int32)

@@ -89,6 +89,21 @@ FLOOR_COLOR_MEAN = tuple(int(round((a + b) / 2)) for a, b in zip(*FLOOR_COLORS))
 """Mean albedo of the floor checker, recorded as the floor's colour in instances.json."""
 
 
+def read_gt_masks(path: Path) -> Dict[str, np.ndarray]:
+    """``gt_masks.npz`` as image stem -> uint8 [H, W] instance map (``MASK_BACKGROUND`` = no surface).
+
+    The stacked array is decompressed once: indexing ``np.load(...)["masks"]`` per frame would decompress
+    the whole [V, H, W] array again for every frame (about a second each at 200 views of 1080p).
+    """
+    with np.load(path, allow_pickle=False) as z:
+        masks, names = z["masks"], z["names"]
+    if masks.ndim != 3 or len(names) != len(masks):
+        raise ValueError(f"{path}: expected masks [V, H, W] and V names, got {masks.shape} and {len(names)} names; "
+                         "regenerate the scene with oig-synthetic")
+    return {Path(str(n)).stem: masks[i] for i, n in enumerate(names)}
+
+
+
 @dataclass
 class SyntheticSceneConfig:
     """Generate a synthetic scene with known ground truth (stand-in embeddings, not CLIP features)."""

@@ -91,9 +91,10 @@ def instance_names(data_dir: Path) -> Dict[int, str]:
 
 def mask_instances(data_dir: Path, image_names: List[str], mask_maps: List[Tensor]) -> List[Tensor]:
     """For every view, the GT instance of each mask id (its majority instance). List of [M_v] int64."""
-    z = np.load(Path(data_dir) / "gt_masks.npz")
-    gt = {Path(str(n)).stem: z["masks"][i] for i, n in enumerate(z["names"])}
     from oig_nerfstudio.data.datamanager import resize_label_map
+    from oig_nerfstudio.data.synthetic import read_gt_masks
+
+    gt = read_gt_masks(Path(data_dir) / "gt_masks.npz")
 
     out = []
     for name, m in zip(image_names, mask_maps):
