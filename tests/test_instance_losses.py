@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from oig_nerfstudio.model.instance_losses import (
+    instance_stage_losses,
     inter_mask_contrastive_loss,
     intra_mask_smoothing_loss,
     mask_mean_features,
@@ -179,6 +180,33 @@ def test_contrastive_gradient_pushes_means_apart():
     assert means.grad[0, 0] > 0 and means.grad[1, 0] < 0
 
 
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("smooth_form", ["mean_l2", "mean_squared"])
+@pytest.mark.parametrize("contrast_form", ["inverse_square_plus_one", "inverse_square"])
+def test_one_pass_losses_match_the_separate_functions(device, smooth_form, contrast_form):
+    """instance_stage_losses (one pass, what training uses) gives the values and the gradient of the two
+    separate losses (the reference), on a map with gaps in its ids and unmasked pixels."""
+    g = torch.Generator().manual_seed(3)
+    feat = torch.rand(60, 80, 6, generator=g).to(device)
+    mask_map = torch.randint(-1, 9, (60, 80), generator=g)
+    mask_map[mask_map == 4] = 7  # a gap: id 4 owns no pixel
+    mask_map = mask_map.to(device)
+    ref_feat = feat.clone().requires_grad_(True)
+    ref_s = intra_mask_smoothing_loss(ref_feat, mask_map, form=smooth_form)
+    ref_c = inter_mask_contrastive_loss(mask_mean_features(ref_feat, mask_map)[0], form=contrast_form)
+    (0.1 * ref_s + ref_c).backward()
+    one_feat = feat.clone().requires_grad_(True)
+    ls, lc = instance_stage_losses(one_feat, mask_map, smooth_form=smooth_form, contrast_form=contrast_form)
+    (0.1 * ls + lc).backward()
+    torch.testing.assert_close(ls, ref_s)
+    torch.testing.assert_close(lc, ref_c)
+    torch.testing.assert_close(one_feat.grad, ref_feat.grad)
+    assert one_feat.grad.abs().sum() > 0
+    # no masked pixel: two differentiable zeros
+    ls, lc = instance_stage_losses(one_feat, torch.full_like(mask_map, -1))
+    assert ls.item() == 0.0 and lc.item() == 0.0 and ls.requires_grad and lc.requires_grad
+
+
 def test_bad_inputs_raise():
     feat, mask = map_2x3()
     with pytest.raises(ValueError, match=r"\[H, W\]"):
@@ -189,6 +217,8 @@ def test_bad_inputs_raise():
         mask_mean_features(feat[0], mask)
     with pytest.raises(ValueError, match="form"):
         intra_mask_smoothing_loss(feat, mask, form="l1")
+    with pytest.raises(ValueError, match="form"):
+        instance_stage_losses(feat, mask, smooth_form="l1")
     with pytest.raises(ValueError, match="form"):
         inter_mask_contrastive_loss(torch.rand(3, 6), form="cosine")
     with pytest.raises(ValueError, match=r"\[M, C\]"):

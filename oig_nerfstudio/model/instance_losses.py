@@ -8,6 +8,7 @@ different between masks:
   ``B_i . M^f / sum B_i``) with one scatter, no loop over masks;
 - :func:`intra_mask_smoothing_loss` is the intra-mask smoothing loss ``L_s``;
 - :func:`inter_mask_contrastive_loss` is the inter-mask contrastive loss ``L_c``.
+- :func:`instance_stage_losses` gives both from one pass over the masked pixels (what training uses).
 
 Conventions: a rendered feature map is ``[H, W, C]`` float (C = 6 in the method; any C works),
 a mask map is ``[H, W]`` int64 holding mask ids ``>= 0`` and ``-1`` where no mask covers the
@@ -128,9 +129,16 @@ def intra_mask_smoothing_loss(feat: Tensor, mask_map: Tensor, form: SmoothingFor
 
         loss = 0.1 * intra_mask_smoothing_loss(feat_map, mask_map)
     """
+    _check_smoothing_form(form)
+    return _smoothing_from_stats(feat, _mask_stats(feat, mask_map), form)
+
+
+def _check_smoothing_form(form: str) -> None:
     if form not in ("mean_l2", "mean_squared"):
         raise ValueError(f"form must be 'mean_l2' or 'mean_squared', got {form!r}")
-    stats = _mask_stats(feat, mask_map)
+
+
+def _smoothing_from_stats(feat: Tensor, stats: _MaskStats, form: SmoothingForm) -> Tensor:
     if stats.pixel_mask.numel() == 0:
         return feat.sum() * 0.0
     # ||M^f_p - mbar_i||^2 for every masked pixel p of mask i
@@ -205,3 +213,27 @@ def inter_mask_contrastive_loss(
             weight = 0.1 + 0.9 * rank / (m - 1)
         kernel = kernel * weight
     return kernel.sum() / (m * (m + 1))  # 1 / (m (m + 1)) sum_{i != j}
+
+
+def instance_stage_losses(
+    feat: Tensor,
+    mask_map: Tensor,
+    smooth_form: SmoothingForm = "mean_l2",
+    contrast_form: ContrastiveForm = "inverse_square_plus_one",
+) -> Tuple[Tensor, Tensor]:
+    """``(L_s, L_c)`` of one view from a single pass over its masked pixels.
+
+    The same values and gradients as ``intra_mask_smoothing_loss(feat, mask_map, smooth_form)`` and
+    ``inter_mask_contrastive_loss(mask_mean_features(feat, mask_map)[0], contrast_form)`` (the
+    reference, compared in the tests), but the per-mask statistics (the masked-pixel gather, the sort
+    of the ids, the scatter of the sums) are computed once instead of twice: at 1920x1080 they are
+    most of the instance stage's cost beyond rendering (``bench.py instance_losses``).
+
+    Example::
+
+        ls, lc = instance_stage_losses(feat_map, mask_map)
+        loss = 0.1 * ls + lc
+    """
+    _check_smoothing_form(smooth_form)
+    stats = _mask_stats(feat, mask_map)
+    return _smoothing_from_stats(feat, stats, smooth_form), inter_mask_contrastive_loss(stats.means, contrast_form)
