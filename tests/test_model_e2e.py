@@ -85,6 +85,22 @@ def test_language_binding_is_in_the_checkpoint(trained_pipeline):
         assert st["first_step_ms"] + (st["steps"] - 1) * st["ms_per_step"] == pytest.approx(1000 * st["seconds"], rel=1e-6)
 
 
+def test_stage_stats_written_when_training_stops_before_the_codebook(tmp_path):
+    """A run cut short before the codebook stage (e.g. RGB and instance stages only, for timing) binds no
+    language but still writes stage_stats.json at its last step."""
+    from types import SimpleNamespace
+
+    from oig_nerfstudio.model.openinsgaussian import OpenInsGaussianModel
+
+    stats = {"rgb": {"steps": 3, "seconds": 0.3}, "instance": {"steps": 3, "seconds": 0.4}}
+    model = SimpleNamespace(_final_step=5, codebook=None, datamanager=None, _run_dir=tmp_path / "run",
+                            stage_stats=stats, language_info={})
+    OpenInsGaussianModel.final_step_cb(model, 4)
+    assert not (tmp_path / "run" / "stage_stats.json").exists()  # not the last step yet
+    OpenInsGaussianModel.final_step_cb(model, 5)
+    assert json.loads((tmp_path / "run" / "stage_stats.json").read_text()) == {"stages": stats, "language": {}}
+
+
 def test_point_labelling_gives_each_gaussian_a_text(trained_pipeline, tiny_scene, labels):
     from oig_nerfstudio.query.session import QuerySession
 

@@ -590,9 +590,9 @@ class OpenInsGaussianModel(SplatfactoModel):
             )
         zero = feat.sum() * 0.0  # keeps a graph even for a view without masks
         if stage == "instance":
-            ls = il.intra_mask_smoothing_loss(feat, mask, form=self.config.smooth_loss_form)
-            means, _, _ = il.mask_mean_features(feat, mask)
-            lc = il.inter_mask_contrastive_loss(means, form=self.config.contrast_loss_form)
+            ls, lc = il.instance_stage_losses(
+                feat, mask, smooth_form=self.config.smooth_loss_form, contrast_form=self.config.contrast_loss_form
+            )
             return {
                 "smooth_loss": self.config.smooth_loss_weight * ls + zero,
                 "contrast_loss": self.config.contrast_loss_weight * lc + zero,
@@ -720,11 +720,11 @@ class OpenInsGaussianModel(SplatfactoModel):
             return
         if self.codebook is None:
             CONSOLE.log("[yellow]Training ended before the codebook stage: no instances, no language binding")
-            return
-        if self.datamanager is None:
+        elif self.datamanager is None:
             CONSOLE.log("[yellow]No datamanager to bind language from")
-            return
-        self.bind_language(self.datamanager)
+        else:
+            self.bind_language(self.datamanager)
+        # the stage timings are written however far the schedule got
         if self._run_dir is not None and self.stage_stats:
             self._run_dir.mkdir(parents=True, exist_ok=True)
             (self._run_dir / "stage_stats.json").write_text(json.dumps(
