@@ -413,6 +413,45 @@ def bench_association_gt(a):
         "matches": int(fast.leaf_index.numel()), "matches_to_own_instance": correct})
 
 
+def bench_instance_losses(a):
+    """The instance stage's losses on one view, forward + backward: the two separate functions (the
+    reference, each gathering the masked pixels) against ``instance_stage_losses`` (one pass). SYNTHETIC
+    mask map: ``--masks`` random rectangles painted largest first, about 70% of the pixels covered."""
+    from oig_nerfstudio.model import instance_losses as il
+
+    dev = "cuda" if torch.cuda.is_available() else "cpu"
+    g = torch.Generator().manual_seed(0)
+    H, W = a.height, a.width
+    mask_map = torch.full((H, W), -1, dtype=torch.long)
+    sizes = torch.rand(a.masks, 2, generator=g).sort(0, descending=True).values * 0.5 + 0.05
+    for i, (h, w) in enumerate(sizes.tolist()):
+        y, x = int(torch.randint(0, max(1, int(H * (1 - h))), (1,), generator=g)), int(
+            torch.randint(0, max(1, int(W * (1 - w))), (1,), generator=g))
+        mask_map[y : y + int(H * h), x : x + int(W * w)] = i
+    mask_map = mask_map.to(dev)
+    feat = torch.rand(H, W, 6, generator=g).to(dev).requires_grad_(True)
+
+    def separate():
+        feat.grad = None
+        ls = il.intra_mask_smoothing_loss(feat, mask_map)
+        lc = il.inter_mask_contrastive_loss(il.mask_mean_features(feat, mask_map)[0])
+        (0.1 * ls + lc).backward()
+
+    def one_pass():
+        feat.grad = None
+        ls, lc = il.instance_stage_losses(feat, mask_map)
+        (0.1 * ls + lc).backward()
+
+    t_sep, t_one = timeit(separate, repeat=a.repeat), timeit(one_pass, repeat=a.repeat)
+    separate()
+    g_sep = feat.grad.clone()
+    one_pass()
+    save(a.out, "instance_losses", {
+        "resolution": [H, W], "masks": a.masks, "masked_fraction": float((mask_map >= 0).float().mean()),
+        "separate_ms": 1000 * t_sep, "one_pass_ms": 1000 * t_one, "speedup": t_sep / t_one,
+        "max_abs_grad_difference": float((feat.grad - g_sep).abs().max())})
+
+
 def bench_viewer(a):
     from oig_nerfstudio.query.session import QuerySession
 
@@ -432,7 +471,8 @@ def bench_viewer(a):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name in ("kmeans", "query", "nms", "preprocess", "sam_decoder", "association", "association_gt", "viewer"):
+    for name in ("kmeans", "query", "nms", "preprocess", "sam_decoder", "association", "association_gt", "viewer",
+                 "instance_losses"):
         p = sub.add_parser(name)
         p.add_argument("--out", type=Path, required=True)
         if name == "kmeans":
@@ -465,6 +505,11 @@ def main():
             p.add_argument("--reference-leaves", type=int, default=16)
         if name == "viewer":
             p.add_argument("--text", default="red ball")
+        if name == "instance_losses":
+            p.add_argument("--height", type=int, default=1080)
+            p.add_argument("--width", type=int, default=1920)
+            p.add_argument("--masks", type=int, default=30)
+            p.add_argument("--repeat", type=int, default=20)
         if name == "association_gt":
             p.add_argument("--scene", type=Path, required=True)
             p.add_argument("--leaves", type=int, default=600)

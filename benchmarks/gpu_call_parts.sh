@@ -15,8 +15,9 @@
 #     training, viewer and splatfacto.
 #  5: part 4 with part 2's quiet-host preprocessing first (once the restored gsplat build has loaded,
 #     or after 40 s; steps.log says which), for a session with budget for two calls: then PART=3.
-#  6: (a fresh machine) the scene and the association speed-up alone, with 240 s for it (on 2026-12-20 part 5's
-#     80 s went reading the masks: gt_masks.npz was decompressed once per view, since fixed).
+#  6: (a fresh machine) the instance losses one-pass vs separate, the scene, the association speed-up (on
+#     2026-12-20 part 5's 80 s for it went reading the masks: gt_masks.npz was decompressed once per view, since
+#     fixed), then the RGB and instance stages at full resolution, and stock splatfacto at full resolution.
 # Carry .whl and .fox (and .gsplat_build if saved).  usage: PART=1 LIMIT=540 bash benchmarks/gpu_call_parts.sh
 set -o pipefail
 LIMIT=${LIMIT:-540}
@@ -54,7 +55,13 @@ case ${PART:?set PART=1 to 6} in
    [ -f /tmp/gsplat_done ] && echo "gsplat ready before the quiet preprocessing" | tee -a $R/steps.log \
      || echo "gsplat still building during the quiet preprocessing" | tee -a $R/steps.log
    quiet_preprocess 110; scene_association_training ;;
-6) device_info; gsplat_build_bg; gen_scene 150 1920 1080 200000; gsplat_wait $(( LIMIT - 100 ))
-   step 240 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -3 ;;
+6) device_info; gsplat_build_bg; step 40 $B instance_losses --out $R 2>&1 | tail -1
+   gen_scene 150 1920 1080 200000; gsplat_wait $(( LIMIT - 100 ))
+   step 150 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -3
+   # the RGB and instance stages both at full resolution (no coarse-to-fine schedule), 300 steps each,
+   # and stock splatfacto at full resolution: the step-time comparison at the same pixel count
+   train_oig 150 --pipeline.model.num-downscales 0 --pipeline.model.rgb-end-step 300 --pipeline.model.instance-end-step 600 \
+     --max-num-iterations 600 --optimizers.ins-feat.optimizer.lr 0.02
+   train_splatfacto 80 300 --pipeline.model.num-downscales 0; cat $R/e2e.txt ;;
 esac
 pack; echo "part $PART done at $SECONDS s"

@@ -92,12 +92,13 @@ train_oig() {
   cfg=$(find /tmp/runs -name config.yml | head -1)
   [ -n "$cfg" ] && cp $(dirname "$cfg")/stage_stats.json $R/ 2>/dev/null; cat $R/stage_stats.json 2>/dev/null
 }
-# train_splatfacto MAX_SECONDS STEPS: stock splatfacto on /tmp/real, same background -> $R/e2e.txt, sf_tail.log
+# train_splatfacto MAX_SECONDS STEPS [MODEL_ARGS...]: stock splatfacto on /tmp/real, same background -> $R/e2e.txt,
+# sf_tail.log
 train_splatfacto() {
-  local t0=$SECONDS
-  step $1 python3 benchmarks/stock_splatfacto.py --data /tmp/real --output-dir /tmp/sf --vis tensorboard \
-    --max-num-iterations $2 --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.model.background-color white \
-    colmap --colmap-path sparse/0 --downscale-factor 1 > /tmp/sf.log 2>&1
+  local max=$1 steps=$2; shift 2; local t0=$SECONDS
+  step $max python3 benchmarks/stock_splatfacto.py --data /tmp/real --output-dir /tmp/sf --vis tensorboard \
+    --max-num-iterations $steps --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.model.background-color white \
+    "$@" colmap --colmap-path sparse/0 --downscale-factor 1 > /tmp/sf.log 2>&1
   echo "splatfacto exit $? in $(( SECONDS - t0 )) s" | tee -a $R/e2e.txt
   grep -E "train_iteration|get_train_loss" /tmp/sf.log | tail -3 >> $R/e2e.txt; tail -c 1500 /tmp/sf.log > $R/sf_tail.log
 }
