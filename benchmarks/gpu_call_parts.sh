@@ -17,7 +17,8 @@
 #     or after 40 s; steps.log says which), for a session with budget for two calls: then PART=3.
 #  6: (a fresh machine) the instance losses one-pass vs separate, the scene, the association speed-up (on
 #     2026-12-20 part 5's 80 s for it went reading the masks: gt_masks.npz was decompressed once per view, since
-#     fixed), then the RGB and instance stages at full resolution, and stock splatfacto at full resolution.
+#     fixed), then the RGB and instance stages at full resolution, and stock splatfacto at full resolution; on an
+#     H100 first the quiet-host preprocessing with the default SAM settings and 256 prompts per batch.
 # Carry .whl and .fox (and .gsplat_build if saved).  usage: PART=1 LIMIT=540 bash benchmarks/gpu_call_parts.sh
 set -o pipefail
 LIMIT=${LIMIT:-540}
@@ -56,6 +57,10 @@ case ${PART:?set PART=1 to 6} in
      || echo "gsplat still building during the quiet preprocessing" | tee -a $R/steps.log
    quiet_preprocess 110; scene_association_training ;;
 6) device_info; gsplat_build_bg; step 40 $B instance_losses --out $R 2>&1 | tail -1
+   if grep -q H100 $R/device.txt; then  # issue #3's target is for an H100: its defaults and 256 per batch
+     gsplat_wait 60; mkdir -p $R/quiet
+     step 90 $B preprocess --out $R/quiet --images .fox/images --num 3 --masks 100 --variants bfloat16:64,bfloat16:256 2>&1 | tail -3
+   fi
    gen_scene 150 1920 1080 200000; gsplat_wait $(( LIMIT - 100 ))
    step 150 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -3
    # the RGB and instance stages both at full resolution (no coarse-to-fine schedule), 300 steps each,
