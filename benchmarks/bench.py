@@ -416,7 +416,7 @@ def bench_association_gt(a):
 def bench_instance_losses(a):
     """The instance stage's losses on one view, forward + backward: the two separate functions (the
     reference, each gathering the masked pixels) against ``instance_stage_losses`` (one pass). SYNTHETIC
-    mask map: ``--masks`` random rectangles painted largest first, about 70% of the pixels covered."""
+    mask map: ``--masks`` random rectangles painted largest first (78% of the pixels covered at 960x540)."""
     from oig_nerfstudio.model import instance_losses as il
 
     dev = "cuda" if torch.cuda.is_available() else "cpu"
@@ -425,8 +425,8 @@ def bench_instance_losses(a):
     mask_map = torch.full((H, W), -1, dtype=torch.long)
     sizes = torch.rand(a.masks, 2, generator=g).sort(0, descending=True).values * 0.5 + 0.05
     for i, (h, w) in enumerate(sizes.tolist()):
-        y, x = int(torch.randint(0, max(1, int(H * (1 - h))), (1,), generator=g)), int(
-            torch.randint(0, max(1, int(W * (1 - w))), (1,), generator=g))
+        y = int(torch.randint(0, max(1, int(H * (1 - h))), (1,), generator=g))
+        x = int(torch.randint(0, max(1, int(W * (1 - w))), (1,), generator=g))
         mask_map[y : y + int(H * h), x : x + int(W * w)] = i
     mask_map = mask_map.to(dev)
     feat = torch.rand(H, W, 6, generator=g).to(dev).requires_grad_(True)

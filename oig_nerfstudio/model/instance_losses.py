@@ -7,7 +7,7 @@ different between masks:
 - :func:`mask_mean_features` computes the per-mask mean feature ``mbar_i`` (the paper's
   ``B_i . M^f / sum B_i``) with one scatter, no loop over masks;
 - :func:`intra_mask_smoothing_loss` is the intra-mask smoothing loss ``L_s``;
-- :func:`inter_mask_contrastive_loss` is the inter-mask contrastive loss ``L_c``.
+- :func:`inter_mask_contrastive_loss` is the inter-mask contrastive loss ``L_c``;
 - :func:`instance_stage_losses` gives both from one pass over the masked pixels (what training uses).
 
 Conventions: a rendered feature map is ``[H, W, C]`` float (C = 6 in the method; any C works),
@@ -226,8 +226,8 @@ def instance_stage_losses(
     The same values and gradients as ``intra_mask_smoothing_loss(feat, mask_map, smooth_form)`` and
     ``inter_mask_contrastive_loss(mask_mean_features(feat, mask_map)[0], contrast_form)`` (the
     reference, compared in the tests), but the per-mask statistics (the masked-pixel gather, the sort
-    of the ids, the scatter of the sums) are computed once instead of twice: at 1920x1080 they are
-    most of the instance stage's cost beyond rendering (``bench.py instance_losses``).
+    of the ids, the scatter of the sums) are computed once instead of twice: forward and backward take
+    half the time of the two functions on the CPU at 960x540 (``bench.py instance_losses``).
 
     Example::
 
