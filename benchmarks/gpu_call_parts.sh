@@ -37,16 +37,18 @@ train_e2e() {
 }
 # preprocessing s/image on 4 fox photographs, once gsplat's build no longer loads the host
 quiet_preprocess() { mkdir -p $R/quiet; step $1 $B preprocess --out $R/quiet --images .fox/images --num 4 --masks 100 2>&1 | tail -6; }
+# association_gt_step MAX_SECONDS: the fast path against the per-leaf reference on /tmp/real (600 leaves, 8 measured)
+association_gt_step() { step $1 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -3; }
 # parts 4 and 5 on a fresh machine: the realistic scene, the association speed-up once gsplat is ready, train_e2e
 scene_association_training() {
   gen_scene 150 1920 1080 200000; gsplat_wait $(( LIMIT - 100 ))
-  step 80 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -3
+  association_gt_step 80
   train_e2e
 }
 case ${PART:?set PART=1 to 6} in
 1) device_info; gsplat_build_bg; benches_without_gsplat 3; gen_scene 150 1920 1080 200000
    gsplat_wait $(( LIMIT - 100 )); gsplat_save
-   step 90 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -3 ;;
+   association_gt_step 90 ;;
 2) quiet_preprocess 120
    [ -f /tmp/real/transforms.json ] || [ -d /tmp/real/sparse ] || gen_scene 150 1920 1080 200000
    train_e2e ;;
@@ -62,7 +64,7 @@ case ${PART:?set PART=1 to 6} in
      step 90 $B preprocess --out $R/quiet --images .fox/images --num 3 --masks 100 --variants bfloat16:64,bfloat16:256 2>&1 | tail -3
    fi
    gen_scene 150 1920 1080 200000; gsplat_wait $(( LIMIT - 100 ))
-   step 150 $B association_gt --out $R --scene /tmp/real --leaves 600 --downscale 2 --reference-leaves 8 2>&1 | tail -3
+   association_gt_step 150
    # the RGB and instance stages both at full resolution (no coarse-to-fine schedule), 300 steps each,
    # and stock splatfacto at full resolution: the step-time comparison at the same pixel count
    train_oig 150 --pipeline.model.num-downscales 0 --pipeline.model.rgb-end-step 300 --pipeline.model.instance-end-step 600 \
