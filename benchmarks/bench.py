@@ -357,7 +357,9 @@ def bench_association_gt(a):
     N = means.shape[0]
     K = int(labels.max()) + 1
     counts = torch.bincount(labels, minlength=K)
-    k_per = torch.clamp((counts.float() / N * a.leaves).round().long(), 1, 64)
+    # leaves in proportion to the instance's points, so about --leaves in all (the floor, most of the points,
+    # gets most of them; a cap of 64 per instance gave 290 of 600 on 2026-12-20)
+    k_per = torch.clamp((counts.float() / N * a.leaves).round().long(), 1, a.leaves)
     res = segmented_kmeans(means, labels, k_per, int(k_per.max()), iters=5, seed=0)
     pair = labels * int(k_per.max()) + res.labels
     _, leaf_ids = torch.unique(pair, return_inverse=True)

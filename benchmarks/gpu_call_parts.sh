@@ -19,6 +19,11 @@
 #     2026-12-20 part 5's 80 s for it went reading the masks: gt_masks.npz was decompressed once per view, since
 #     fixed), then the RGB and instance stages at full resolution, and stock splatfacto at full resolution; on an
 #     H100 first the quiet-host preprocessing with the default SAM settings and 256 prompts per batch.
+#  7: (a fresh machine) part 6's H100 preprocessing, the association speed-up at about 600 leaves (part 6 on
+#     2026-12-20 had 290: a cap of 64 leaves per instance), then all four stages at full resolution in one run
+#     and stock splatfacto at full resolution, the console's step times of both kept (console_*.txt).
+#  8: (straight after 7, warm) peak memory at a densified Gaussian count: the RGB stage to step 10000 (densification's
+#     default end) on the default coarse-to-fine resolutions, then 300 instance, 200 coarse and 200 fine steps.
 # Carry .whl and .fox (and .gsplat_build if saved).  usage: PART=1 LIMIT=540 bash benchmarks/gpu_call_parts.sh
 set -o pipefail
 LIMIT=${LIMIT:-540}
@@ -45,7 +50,9 @@ scene_association_training() {
   association_gt_step 80
   train_e2e
 }
-case ${PART:?set PART=1 to 6} in
+# console_steps LOG NAME: nerfstudio's console rows (step, mean step time over its window) -> $R/console_NAME.txt
+console_steps() { grep -aoE "^[0-9]+ \([0-9.]+%\) +[0-9.]+ ms" $1 | sort -un > $R/console_$2.txt; }
+case ${PART:?set PART=1 to 8} in
 1) device_info; gsplat_build_bg; benches_without_gsplat 3; gen_scene 150 1920 1080 200000
    gsplat_wait $(( LIMIT - 100 )); gsplat_save
    association_gt_step 90 ;;
@@ -70,5 +77,22 @@ case ${PART:?set PART=1 to 6} in
    train_oig 150 --pipeline.model.num-downscales 0 --pipeline.model.rgb-end-step 300 --pipeline.model.instance-end-step 600 \
      --max-num-iterations 600 --optimizers.ins-feat.optimizer.lr 0.02
    train_splatfacto 80 300 --pipeline.model.num-downscales 0; cat $R/e2e.txt ;;
+7) device_info; gsplat_build_bg
+   if grep -q H100 $R/device.txt; then
+     gsplat_wait 60; mkdir -p $R/quiet
+     step 100 $B preprocess --out $R/quiet --images .fox/images --num 3 --masks 100 --variants bfloat16:64,bfloat16:256 2>&1 | tail -3
+   fi
+   gen_scene 150 1920 1080 200000; gsplat_wait $(( LIMIT - 100 ))
+   association_gt_step 120
+   train_oig 170 --pipeline.model.num-downscales 0 --pipeline.model.rgb-end-step 300 --pipeline.model.instance-end-step 600 \
+     --pipeline.model.coarse-end-step 800 --pipeline.model.fine-end-step 1000 --max-num-iterations 1000 \
+     --pipeline.model.codebook-update-every 100 --optimizers.ins-feat.optimizer.lr 0.02
+   console_steps /tmp/train.log oig
+   train_splatfacto 80 300 --pipeline.model.num-downscales 0; console_steps /tmp/sf.log splatfacto; cat $R/e2e.txt ;;
+8) [ -f $R/stage_stats.json ] && mv $R/stage_stats.json $R/stage_stats_part7.json; rm -rf /tmp/runs
+   train_oig $(( LIMIT - 20 )) --pipeline.model.rgb-end-step 10000 --pipeline.model.instance-end-step 10300 \
+     --pipeline.model.coarse-end-step 10500 --pipeline.model.fine-end-step 10700 --max-num-iterations 10700 \
+     --pipeline.model.codebook-update-every 100 --optimizers.ins-feat.optimizer.lr 0.02
+   console_steps /tmp/train.log oig_densified ;;
 esac
 pack; echo "part $PART done at $SECONDS s"
