@@ -417,7 +417,8 @@ def bench_association_gt(a):
 
 def bench_instance_losses(a):
     """The instance stage's losses on one view, forward + backward: the two separate functions (the
-    reference, each gathering the masked pixels) against ``instance_stage_losses`` (one pass). SYNTHETIC
+    reference) against ``instance_stage_losses`` (one pass), and that one pass as it was before its
+    statistics went sort-free (``sorted_one_pass``: masked pixels gathered, ids numbered by a sort). SYNTHETIC
     mask map: ``--masks`` random rectangles painted largest first (78% of the pixels covered at 960x540)."""
     from oig_nerfstudio.model import instance_losses as il
 
@@ -444,14 +445,31 @@ def bench_instance_losses(a):
         ls, lc = il.instance_stage_losses(feat, mask_map)
         (0.1 * ls + lc).backward()
 
+    def sorted_one_pass():
+        """The one pass as it was until 2026-12-20: masked pixels gathered, ids numbered by torch.unique."""
+        feat.grad = None
+        flat, ids = feat.reshape(-1, 6), mask_map.reshape(-1)
+        masked = ids >= 0
+        pix = flat[masked]
+        _, row, counts = torch.unique(ids[masked], sorted=True, return_inverse=True, return_counts=True)
+        means = pix.new_zeros(counts.shape[0], 6).index_add_(0, row, pix) / counts[:, None]
+        dist = (pix - means.index_select(0, row)).square().sum(-1).clamp_min(1e-30).sqrt()
+        ls = (dist.new_zeros(counts.shape[0]).index_add_(0, row, dist) / counts).mean()
+        (0.1 * ls + il.inter_mask_contrastive_loss(means)).backward()
+
     t_sep, t_one = timeit(separate, repeat=a.repeat), timeit(one_pass, repeat=a.repeat)
+    t_sorted = timeit(sorted_one_pass, repeat=a.repeat)
     separate()
     g_sep = feat.grad.clone()
+    sorted_one_pass()
+    g_sorted = feat.grad.clone()
     one_pass()
     save(a.out, "instance_losses", {
         "resolution": [H, W], "masks": a.masks, "masked_fraction": float((mask_map >= 0).float().mean()),
         "separate_ms": 1000 * t_sep, "one_pass_ms": 1000 * t_one, "speedup": t_sep / t_one,
-        "max_abs_grad_difference": float((feat.grad - g_sep).abs().max())})
+        "sorted_one_pass_ms": 1000 * t_sorted, "speedup_over_sorted": t_sorted / t_one,
+        "max_abs_grad_difference": float((feat.grad - g_sep).abs().max()),
+        "max_abs_grad_difference_sorted": float((feat.grad - g_sorted).abs().max())})
 
 
 def bench_viewer(a):

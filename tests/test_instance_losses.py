@@ -240,3 +240,53 @@ def test_smoothing_loss_backward_is_bit_reproducible_with_threads(several_torch_
         grads.append(feat.grad.clone())
     for later in grads[1:]:
         assert torch.equal(grads[0], later)
+
+
+def _loop_reference_losses(feat, mask_map, smooth_form, contrast_form):
+    """The losses written the obvious way, one mask at a time (the slow reference)."""
+    means, smooth_terms, squared_sum, pixels = [], [], 0.0, 0
+    for i in sorted(set(mask_map[mask_map >= 0].tolist())):
+        pix = feat[mask_map == i]  # [n_i, C]
+        mean = pix.mean(0)
+        means.append(mean)
+        sq = (pix - mean).square().sum(-1)
+        smooth_terms.append(torch.sqrt(sq + 1e-30).mean())
+        squared_sum, pixels = squared_sum + sq.sum(), pixels + pix.shape[0]
+    ls = squared_sum / pixels if smooth_form == "mean_squared" else torch.stack(smooth_terms).mean()
+    m = len(means)
+    lc = 0.0
+    for a in range(m):
+        for b in range(m):
+            if a != b:
+                d2 = (means[a] - means[b]).square().sum()
+                lc = lc + (1.0 / (d2 + 1.0) if contrast_form == "inverse_square_plus_one" else 1.0 / d2.clamp_min(1e-2))
+    return ls, lc / (m * (m + 1))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("smooth_form", ["mean_l2", "mean_squared"])
+@pytest.mark.parametrize("ids", ["dense_with_gaps", "sparse"])
+def test_one_pass_losses_match_a_loop_over_masks(device, smooth_form, ids):
+    """The slot-based statistics (no sort, no gather) against a per-mask loop: values and gradients, on
+    a map with id gaps and unmasked pixels, and with ids far sparser than the pixels (10**9: the
+    statistics number them densely first)."""
+    g = torch.Generator().manual_seed(5)
+    feat = torch.rand(30, 40, 6, generator=g, dtype=torch.float64)
+    mask_map = torch.randint(-1, 7, (30, 40), generator=g)
+    mask_map[mask_map == 2] = 5
+    if ids == "sparse":
+        mask_map = torch.where(mask_map >= 0, mask_map * 10**9 + 3, -1)
+    for form in ("inverse_square_plus_one", "inverse_square"):
+        ref_feat = feat.clone().requires_grad_(True)
+        ref_s, ref_c = _loop_reference_losses(ref_feat, mask_map, smooth_form, form)
+        (0.1 * ref_s + ref_c).backward()
+        one_feat = feat.clone().to(device).requires_grad_(True)
+        ls, lc = instance_stage_losses(one_feat, mask_map.to(device), smooth_form=smooth_form, contrast_form=form)
+        (0.1 * ls + lc).backward()
+        torch.testing.assert_close(ls.cpu(), ref_s)
+        torch.testing.assert_close(lc.cpu(), ref_c)
+        torch.testing.assert_close(one_feat.grad.cpu(), ref_feat.grad)
+        assert one_feat.grad[mask_map < 0].abs().max() == 0
+    means, counts, got_ids = mask_mean_features(feat, mask_map)
+    assert got_ids.tolist() == sorted(set(mask_map[mask_map >= 0].tolist()))
+    assert counts.tolist() == [int((mask_map == i).sum()) for i in got_ids.tolist()]

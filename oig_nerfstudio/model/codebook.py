@@ -416,8 +416,8 @@ def pseudo_gt_feature_map(feat_map: Tensor, mask_map: Tensor) -> Tuple[Tensor, T
     with torch.no_grad():
         stats = _mask_stats(feat_map.detach(), mask_map)
         valid = mask_map >= 0
-        pseudo = torch.zeros_like(feat_map, dtype=feat_map.dtype).detach()
-        pseudo[valid] = stats.means[stats.pixel_mask]  # boolean indexing visits pixels in row-major order
+        # the unmasked pixels' slot holds 0
+        pseudo = stats.slot_means.index_select(0, stats.slot).reshape(feat_map.shape)
     return pseudo, valid
 
 

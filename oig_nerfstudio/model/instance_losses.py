@@ -5,7 +5,7 @@ per Gaussian so that the rendered feature map ``M^f`` is constant inside every S
 different between masks:
 
 - :func:`mask_mean_features` computes the per-mask mean feature ``mbar_i`` (the paper's
-  ``B_i . M^f / sum B_i``) with one scatter, no loop over masks;
+  ``B_i . M^f / sum B_i``) with one scatter, no loop over masks and no sort;
 - :func:`intra_mask_smoothing_loss` is the intra-mask smoothing loss ``L_s``;
 - :func:`inter_mask_contrastive_loss` is the inter-mask contrastive loss ``L_c``;
 - :func:`instance_stage_losses` gives both from one pass over the masked pixels (what training uses).
@@ -34,13 +34,20 @@ ContrastiveForm = Literal["inverse_square_plus_one", "inverse_square"]
 
 
 class _MaskStats(NamedTuple):
-    """Per-mask statistics shared by the losses (internal)."""
+    """Per-mask statistics shared by the losses (internal).
 
-    means: Tensor  # [M, C] mean feature of every mask
+    Pixels are addressed by *slot*: a mask's slot is its (dense) id, and every unmasked pixel goes to
+    one extra slot ``S`` whose sums are computed and thrown away, so nothing is gathered, sorted or
+    compacted per pixel (on a GPU the sort of ``torch.unique`` and the sorted backward of boolean
+    indexing were most of the losses' time)."""
+
+    means: Tensor  # [M, C] mean feature of every mask that owns a pixel, ids ascending
     counts: Tensor  # [M] int64 pixels of every mask
     ids: Tensor  # [M] int64 mask id of every row, ascending
-    pixel_feats: Tensor  # [P, C] features of the P masked pixels
-    pixel_mask: Tensor  # [P] int64 row (0..M-1) of each masked pixel
+    flat_feat: Tensor  # [HW, C] the feature map, flattened
+    slot: Tensor  # [HW] int64 slot of every pixel: its mask's dense id, S where no mask covers it
+    slot_means: Tensor  # [S + 1, C] mean feature per slot (0 for slots without pixels and for slot S)
+    rows: Tensor  # [M] int64 slot of every row of ``means``
 
 
 def _check_feature_and_mask_maps(feat: Tensor, mask_map: Tensor) -> None:
@@ -64,12 +71,27 @@ def _mask_stats(feat: Tensor, mask_map: Tensor) -> _MaskStats:
     flat_feat = feat.reshape(-1, channels)
     flat_mask = mask_map.reshape(-1).long()
     masked = flat_mask >= 0
-    pixel_feats = flat_feat[masked]
-    ids, pixel_mask, counts = torch.unique(flat_mask[masked], sorted=True, return_inverse=True, return_counts=True)
-    sums = flat_feat.new_zeros(ids.shape[0], channels).index_add_(0, pixel_mask, pixel_feats)
-    # mbar_i = (B_i . M^f) / sum(B_i); every row owns >= 1 pixel, so no division by zero.
-    means = sums / counts.unsqueeze(-1).to(sums.dtype)
-    return _MaskStats(means, counts, ids, pixel_feats, pixel_mask)
+    id_of_slot = None
+    num_slots = int(flat_mask.max()) + 1 if flat_mask.numel() else 0  # (one host sync)
+    if num_slots > max(flat_mask.numel(), 1 << 16):
+        # ids far sparser than the pixels (e.g. 10**9): number the ids present densely first
+        present_ids, inverse = torch.unique(torch.where(masked, flat_mask, -1), sorted=True, return_inverse=True)
+        has_unmasked = int(present_ids[0] < 0)
+        id_of_slot = present_ids[has_unmasked:]
+        flat_mask = inverse - has_unmasked
+        num_slots = id_of_slot.shape[0]
+    num_slots = max(num_slots, 0)
+    slot = torch.where(masked, flat_mask, num_slots)  # slot num_slots: the unmasked pixels
+    counts_all = torch.zeros(num_slots + 1, dtype=torch.long, device=feat.device).index_add_(
+        0, slot, torch.ones_like(slot))
+    sums = flat_feat.new_zeros(num_slots + 1, channels).index_add_(0, slot, flat_feat)
+    # mbar_i = (B_i . M^f) / sum(B_i); slots without pixels stay 0; the unmasked slot is set to 0
+    keep = torch.arange(num_slots + 1, device=feat.device) < num_slots
+    slot_means = torch.where(keep[:, None], sums / counts_all.clamp_min(1).unsqueeze(-1).to(sums.dtype), 0.0)
+    rows = torch.nonzero(counts_all[:num_slots] > 0).squeeze(1)  # (one host sync, M rows)
+    ids = rows if id_of_slot is None else id_of_slot[rows]
+    return _MaskStats(slot_means.index_select(0, rows), counts_all.index_select(0, rows), ids, flat_feat, slot,
+                      slot_means, rows)
 
 
 def mask_mean_features(feat: Tensor, mask_map: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
@@ -139,15 +161,17 @@ def _check_smoothing_form(form: str) -> None:
 
 
 def _smoothing_from_stats(feat: Tensor, stats: _MaskStats, form: SmoothingForm) -> Tensor:
-    if stats.pixel_mask.numel() == 0:
+    if stats.rows.numel() == 0:
         return feat.sum() * 0.0
-    # ||M^f_p - mbar_i||^2 for every masked pixel p of mask i
-    squared = (stats.pixel_feats - stats.means.index_select(0, stats.pixel_mask)).square().sum(-1)  # [P]
+    num_slots = stats.slot_means.shape[0]
+    # ||M^f_p - mbar_i||^2 for every pixel p (of mask i); the unmasked pixels' slot is dropped below
+    squared = (stats.flat_feat - stats.slot_means.index_select(0, stats.slot)).square().sum(-1)  # [HW]
     if form == "mean_squared":
-        return squared.sum() / squared.shape[0]
-    dist = _safe_norm(squared)  # [P]
-    per_mask = dist.new_zeros(stats.ids.shape[0]).index_add_(0, stats.pixel_mask, dist) / stats.counts.to(dist.dtype)
-    return per_mask.mean()
+        per_slot = squared.new_zeros(num_slots).index_add_(0, stats.slot, squared)
+        return per_slot.index_select(0, stats.rows).sum() / stats.counts.sum().to(squared.dtype)
+    dist = _safe_norm(squared)  # [HW]
+    per_slot = dist.new_zeros(num_slots).index_add_(0, stats.slot, dist)
+    return (per_slot.index_select(0, stats.rows) / stats.counts.to(dist.dtype)).mean()
 
 
 def inter_mask_contrastive_loss(
