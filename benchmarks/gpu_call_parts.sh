@@ -19,7 +19,7 @@
 #     2026-12-20 part 5's 80 s for it went reading the masks: gt_masks.npz was decompressed once per view, since
 #     fixed), then the RGB and instance stages at full resolution, and stock splatfacto at full resolution; on an
 #     H100 first the quiet-host preprocessing with the default SAM settings and 256 prompts per batch.
-#  7: (a fresh machine) part 6's H100 preprocessing, the association speed-up at about 600 leaves (part 6 on
+#  7: (a fresh machine) the instance losses (sort-free against sorted), part 6's H100 preprocessing, the association speed-up at about 600 leaves (part 6 on
 #     2026-12-20 had 290: a cap of 64 leaves per instance), then all four stages at full resolution in one run
 #     and stock splatfacto at full resolution, the console's step times of both kept (console_*.txt).
 #  8: (straight after 7, warm) peak memory at a densified Gaussian count: the RGB stage to step 10000 (densification's
@@ -77,7 +77,7 @@ case ${PART:?set PART=1 to 8} in
    train_oig 150 --pipeline.model.num-downscales 0 --pipeline.model.rgb-end-step 300 --pipeline.model.instance-end-step 600 \
      --max-num-iterations 600 --optimizers.ins-feat.optimizer.lr 0.02
    train_splatfacto 80 300 --pipeline.model.num-downscales 0; cat $R/e2e.txt ;;
-7) device_info; gsplat_build_bg
+7) device_info; gsplat_build_bg; step 40 $B instance_losses --out $R 2>&1 | tail -1
    if grep -q H100 $R/device.txt; then
      gsplat_wait 60; mkdir -p $R/quiet
      step 100 $B preprocess --out $R/quiet --images .fox/images --num 3 --masks 100 --variants bfloat16:64,bfloat16:256 2>&1 | tail -3
