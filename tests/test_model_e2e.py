@@ -12,6 +12,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from oig_nerfstudio.eval.synthetic_gt import (
     cluster_quality,
@@ -99,6 +100,26 @@ def test_stage_stats_written_when_training_stops_before_the_codebook(tmp_path):
     assert not (tmp_path / "run" / "stage_stats.json").exists()  # not the last step yet
     OpenInsGaussianModel.final_step_cb(model, 5)
     assert json.loads((tmp_path / "run" / "stage_stats.json").read_text()) == {"stages": stats, "language": {}}
+
+
+def test_stage_stats_written_when_a_stage_ends(tmp_path):
+    """Each completed stage's figures reach stage_stats.json at the next stage's first step, so a run cut
+    short (e.g. by a time limit) keeps them."""
+    from types import SimpleNamespace
+
+    from oig_nerfstudio.model.openinsgaussian import OpenInsGaussianModel
+
+    model = SimpleNamespace(config=SimpleNamespace(record_stage_stats=True), device=torch.device("cpu"),
+                            stage_at=lambda step: "rgb" if step < 3 else "instance", _stats_stage=None,
+                            stage_stats={}, _run_dir=tmp_path / "run", language_info={}, num_points=7)
+    path = tmp_path / "run" / "stage_stats.json"
+    for step in range(3):
+        OpenInsGaussianModel.step_cb(model, SimpleNamespace(optimizers={}), step)
+        OpenInsGaussianModel.stats_cb(model, step)
+    assert not path.exists()  # the RGB stage is still running
+    OpenInsGaussianModel.step_cb(model, SimpleNamespace(optimizers={}), 3)
+    written = json.loads(path.read_text())["stages"]
+    assert list(written) == ["rgb"] and written["rgb"]["steps"] == 3
 
 
 def test_point_labelling_gives_each_gaussian_a_text(trained_pipeline, tiny_scene, labels):

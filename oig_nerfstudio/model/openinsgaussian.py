@@ -167,6 +167,15 @@ def _lpips_weights_available() -> bool:
         return False
 
 
+def write_stage_stats(run_dir: Optional[Path], stage_stats: Dict[str, Dict[str, float]], language_info: Dict) -> None:
+    """Writes ``stage_stats.json`` (per stage: steps, seconds, first step, ms per step, peak memory, Gaussians;
+    and the language binding's summary) into the run directory; nothing without a run directory or figures."""
+    if run_dir is None or not stage_stats:
+        return
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "stage_stats.json").write_text(json.dumps({"stages": stage_stats, "language": language_info}, indent=1))
+
+
 class OpenInsGaussianModel(SplatfactoModel):
     """Splatfacto-derived model carrying per-Gaussian instance features (see module docstring)."""
 
@@ -652,6 +661,9 @@ class OpenInsGaussianModel(SplatfactoModel):
                 torch.cuda.synchronize(self.device)
                 if stage != self._stats_stage:
                     torch.cuda.reset_peak_memory_stats(self.device)
+            if stage != self._stats_stage and self.stage_stats:
+                # a stage is complete: its figures are on disk even if the run is cut short later
+                write_stage_stats(self._run_dir, self.stage_stats, self.language_info)
             self._stats_stage = stage
             self._step_start = time.perf_counter()
 
@@ -725,10 +737,7 @@ class OpenInsGaussianModel(SplatfactoModel):
         else:
             self.bind_language(self.datamanager)
         # the stage timings are written however far the schedule got
-        if self._run_dir is not None and self.stage_stats:
-            self._run_dir.mkdir(parents=True, exist_ok=True)
-            (self._run_dir / "stage_stats.json").write_text(json.dumps(
-                {"stages": self.stage_stats, "language": self.language_info}, indent=1))
+        write_stage_stats(self._run_dir, self.stage_stats, self.language_info)
 
     # ------------------------------------------------------------------------------------------
     # codebook (stage 2)
