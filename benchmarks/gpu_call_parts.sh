@@ -22,6 +22,7 @@
 #  7: (a fresh machine) the instance losses (sort-free against sorted), part 6's H100 preprocessing, the association speed-up at about 600 leaves (part 6 on
 #     2026-12-20 had 290: a cap of 64 leaves per instance), then all four stages at full resolution in one run
 #     and stock splatfacto at full resolution, the console's step times of both kept (console_*.txt).
+#  9: part 7 for a short budget (~250 s): no preprocessing, no splatfacto, the four stages 200/200/150/150 steps.
 #  8: (straight after 7, warm) peak memory at a densified Gaussian count: the RGB stage to step 10000 (densification's
 #     default end) on the default coarse-to-fine resolutions, then 300 instance, 200 coarse and 200 fine steps.
 # Carry .whl and .fox (and .gsplat_build if saved).  usage: PART=1 LIMIT=540 bash benchmarks/gpu_call_parts.sh
@@ -52,7 +53,7 @@ scene_association_training() {
 }
 # console_steps LOG NAME: nerfstudio's console rows (step, mean step time over its window) -> $R/console_NAME.txt
 console_steps() { grep -aoE "^[0-9]+ \([0-9.]+%\) +[0-9.]+ ms" $1 | sort -un > $R/console_$2.txt; }
-case ${PART:?set PART=1 to 8} in
+case ${PART:?set PART=1 to 9} in
 1) device_info; gsplat_build_bg; benches_without_gsplat 3; gen_scene 150 1920 1080 200000
    gsplat_wait $(( LIMIT - 100 )); gsplat_save
    association_gt_step 90 ;;
@@ -89,6 +90,13 @@ case ${PART:?set PART=1 to 8} in
      --pipeline.model.codebook-update-every 100 --optimizers.ins-feat.optimizer.lr 0.02
    console_steps /tmp/train.log oig
    train_splatfacto 80 300 --pipeline.model.num-downscales 0; console_steps /tmp/sf.log splatfacto; cat $R/e2e.txt ;;
+9) device_info; gsplat_build_bg; step 30 $B instance_losses --out $R 2>&1 | tail -1
+   gen_scene 60 1920 1080 200000; gsplat_wait $(( LIMIT - 100 ))
+   association_gt_step 80
+   train_oig $(( LIMIT - SECONDS - 5 )) --pipeline.model.num-downscales 0 --pipeline.model.rgb-end-step 200 \
+     --pipeline.model.instance-end-step 400 --pipeline.model.coarse-end-step 550 --pipeline.model.fine-end-step 700 \
+     --max-num-iterations 700 --pipeline.model.codebook-update-every 100 --optimizers.ins-feat.optimizer.lr 0.02
+   console_steps /tmp/train.log oig ;;
 8) [ -f $R/stage_stats.json ] && mv $R/stage_stats.json $R/stage_stats_part7.json; rm -rf /tmp/runs
    train_oig $(( LIMIT - 20 )) --pipeline.model.rgb-end-step 10000 --pipeline.model.instance-end-step 10300 \
      --pipeline.model.coarse-end-step 10500 --pipeline.model.fine-end-step 10700 --max-num-iterations 10700 \
