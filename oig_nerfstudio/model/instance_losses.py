@@ -80,7 +80,7 @@ def _mask_stats(feat: Tensor, mask_map: Tensor) -> _MaskStats:
         id_of_slot = present_ids[has_unmasked:]
         flat_mask = inverse - has_unmasked
         num_slots = id_of_slot.shape[0]
-    num_slots = max(num_slots, 0)
+    num_slots = max(num_slots, 0)  # every id negative (e.g. only -1 or -2): no mask
     slot = torch.where(masked, flat_mask, num_slots)  # slot num_slots: the unmasked pixels
     counts_all = torch.zeros(num_slots + 1, dtype=torch.long, device=feat.device).index_add_(
         0, slot, torch.ones_like(slot))
@@ -249,9 +249,9 @@ def instance_stage_losses(
 
     The same values and gradients as ``intra_mask_smoothing_loss(feat, mask_map, smooth_form)`` and
     ``inter_mask_contrastive_loss(mask_mean_features(feat, mask_map)[0], contrast_form)`` (the
-    reference, compared in the tests), but the per-mask statistics (the masked-pixel gather, the sort
-    of the ids, the scatter of the sums) are computed once instead of twice: forward and backward take
-    half the time of the two functions on the CPU at 960x540 (``bench.py instance_losses``).
+    reference, compared in the tests), but the per-mask statistics (every pixel's slot, the scatter of
+    the sums and counts) are computed once instead of twice: forward and backward take half the time of
+    the two functions on the CPU at 960x540 (``bench.py instance_losses``).
 
     Example::
 
