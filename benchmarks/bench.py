@@ -341,7 +341,7 @@ def bench_association_gt(a):
     import numpy as np
 
     from oig_nerfstudio.data.dataparser import OIGDataParserConfig, read_ply_points
-    from oig_nerfstudio.data.synthetic import read_gt_masks
+    from oig_nerfstudio.data.synthetic import MASK_BACKGROUND, read_gt_masks
     from oig_nerfstudio.model import association as A
     from oig_nerfstudio.model.kmeans import segmented_kmeans
     from oig_nerfstudio.model.openinsgaussian import get_viewmat
@@ -379,7 +379,7 @@ def bench_association_gt(a):
     maps = []
     for p in outs.image_filenames:
         m = torch.from_numpy(gt[Path(p).stem].astype(np.int64))[d // 2 :: d, d // 2 :: d][:H, :W]
-        m[m == 255] = -1
+        m[m == MASK_BACKGROUND] = -1
         maps.append(m)
     mask_maps = torch.stack(maps).to(dev)
     print(f"association_gt: {V} mask maps of {H}x{W} read in {time.perf_counter() - t0:.1f} s", flush=True)

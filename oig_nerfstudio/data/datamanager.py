@@ -241,17 +241,17 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
 
     def _gt_mask(self, data: Path, name: str) -> np.ndarray:
         """Ground-truth instance map of a synthetic scene (255 = background -> -1), distorted frame."""
+        from oig_nerfstudio.data.synthetic import MASK_BACKGROUND, read_gt_masks
+
         if not hasattr(self, "_gt_cache"):
             path = data / "gt_masks.npz"
             if not path.exists():
                 raise FileNotFoundError(f"mask_source 'gt' needs {path} (written by oig-synthetic)")
-            from oig_nerfstudio.data.synthetic import read_gt_masks
-
             self._gt_cache = read_gt_masks(path)
         if name not in self._gt_cache:
             raise KeyError(f"{data / 'gt_masks.npz'} has no mask for image {name}")
         m = self._gt_cache[name].astype(np.int32)
-        m[m == 255] = -1
+        m[m == MASK_BACKGROUND] = -1
         return m
 
     def _to_training_frame(self, mask_map: np.ndarray, index: int, size: Tuple[int, int]) -> Tensor:

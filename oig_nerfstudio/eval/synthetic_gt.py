@@ -92,14 +92,14 @@ def instance_names(data_dir: Path) -> Dict[int, str]:
 def mask_instances(data_dir: Path, image_names: List[str], mask_maps: List[Tensor]) -> List[Tensor]:
     """For every view, the GT instance of each mask id (its majority instance). List of [M_v] int64."""
     from oig_nerfstudio.data.datamanager import resize_label_map
-    from oig_nerfstudio.data.synthetic import read_gt_masks
+    from oig_nerfstudio.data.synthetic import MASK_BACKGROUND, read_gt_masks
 
     gt = read_gt_masks(Path(data_dir) / "gt_masks.npz")
 
     out = []
     for name, m in zip(image_names, mask_maps):
         g = torch.from_numpy(gt[Path(name).stem].astype(np.int64))
-        g[g == 255] = -1
+        g[g == MASK_BACKGROUND] = -1
         m = m.long()
         if g.shape != m.shape:
             g = resize_label_map(g, tuple(m.shape)).long()

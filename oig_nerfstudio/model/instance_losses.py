@@ -85,9 +85,9 @@ def _mask_stats(feat: Tensor, mask_map: Tensor) -> _MaskStats:
     counts_all = torch.zeros(num_slots + 1, dtype=torch.long, device=feat.device).index_add_(
         0, slot, torch.ones_like(slot))
     sums = flat_feat.new_zeros(num_slots + 1, channels).index_add_(0, slot, flat_feat)
-    # mbar_i = (B_i . M^f) / sum(B_i); slots without pixels stay 0; the unmasked slot is set to 0
-    keep = torch.arange(num_slots + 1, device=feat.device) < num_slots
-    slot_means = torch.where(keep[:, None], sums / counts_all.clamp_min(1).unsqueeze(-1).to(sums.dtype), 0.0)
+    # mbar_i = (B_i . M^f) / sum(B_i); slots without pixels stay 0; the unmasked pixels' slot gets 0
+    means_all = sums[:num_slots] / counts_all[:num_slots].clamp_min(1).unsqueeze(-1).to(sums.dtype)
+    slot_means = torch.cat([means_all, means_all.new_zeros(1, channels)])
     rows = torch.nonzero(counts_all[:num_slots] > 0).squeeze(1)  # (one host sync, M rows)
     ids = rows if id_of_slot is None else id_of_slot[rows]
     return _MaskStats(slot_means.index_select(0, rows), counts_all.index_select(0, rows), ids, flat_feat, slot,
