@@ -9,6 +9,7 @@ Margins on 2026-12-17 (2-core AMD EPYC host): purity 0.97 (floor 0.85), mean obj
 """
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -89,37 +90,67 @@ def test_language_binding_is_in_the_checkpoint(trained_pipeline):
 def test_stage_stats_written_when_training_stops_before_the_codebook(tmp_path):
     """A run cut short before the codebook stage (e.g. RGB and instance stages only, for timing) binds no
     language but still writes stage_stats.json at its last step."""
-    from types import SimpleNamespace
-
     from oig_nerfstudio.model.openinsgaussian import OpenInsGaussianModel
 
     stats = {"rgb": {"steps": 3, "seconds": 0.3}, "instance": {"steps": 3, "seconds": 0.4}}
     model = SimpleNamespace(_final_step=5, codebook=None, datamanager=None, _run_dir=tmp_path / "run",
-                            stage_stats=stats, language_info={})
+                            stage_stats=stats, language_info={}, config=SimpleNamespace(record_stage_stats=False))
     OpenInsGaussianModel.final_step_cb(model, 4)
     assert not (tmp_path / "run" / "stage_stats.json").exists()  # not the last step yet
     OpenInsGaussianModel.final_step_cb(model, 5)
     assert json.loads((tmp_path / "run" / "stage_stats.json").read_text()) == {"stages": stats, "language": {}}
 
 
+def _stats_stub(tmp_path, stage_at):
+    """The stage-statistics methods of the model on a stand-in holding only what they use (CPU: no
+    synchronisation to wait for; the calls that would synchronise are counted)."""
+    from oig_nerfstudio.model.openinsgaussian import OpenInsGaussianModel
+
+    class Stub:
+        step_cb = OpenInsGaussianModel.step_cb
+        stats_cb = OpenInsGaussianModel.stats_cb
+        _close_stats_window = OpenInsGaussianModel._close_stats_window
+        syncs = 0
+
+        def _stats_sync_now(self):
+            self.syncs += 1
+            return OpenInsGaussianModel._stats_sync_now(self)
+
+    stub = Stub()
+    stub.__dict__.update(config=SimpleNamespace(record_stage_stats=True), device=torch.device("cpu"), stage_at=stage_at,
+                         _stats_stage=None, _step_start=None, _stats_first_pending=False, _stats_window_steps=0,
+                         stage_stats={}, _run_dir=tmp_path / "run", language_info={}, num_points=7)
+    return stub
+
+
 def test_stage_stats_written_when_a_stage_ends(tmp_path):
     """Each completed stage's figures reach stage_stats.json at the next stage's first step, so a run cut
     short (e.g. by a time limit) keeps them."""
-    from types import SimpleNamespace
-
-    from oig_nerfstudio.model.openinsgaussian import OpenInsGaussianModel
-
-    model = SimpleNamespace(config=SimpleNamespace(record_stage_stats=True), device=torch.device("cpu"),
-                            stage_at=lambda step: "rgb" if step < 3 else "instance", _stats_stage=None,
-                            stage_stats={}, _run_dir=tmp_path / "run", language_info={}, num_points=7)
+    model = _stats_stub(tmp_path, lambda step: "rgb" if step < 3 else "instance")
     path = tmp_path / "run" / "stage_stats.json"
     for step in range(3):
-        OpenInsGaussianModel.step_cb(model, SimpleNamespace(optimizers={}), step)
-        OpenInsGaussianModel.stats_cb(model, step)
+        model.step_cb(SimpleNamespace(optimizers={}), step)
+        model.stats_cb(step)
     assert not path.exists()  # the RGB stage is still running
-    OpenInsGaussianModel.step_cb(model, SimpleNamespace(optimizers={}), 3)
+    model.step_cb(SimpleNamespace(optimizers={}), 3)
     written = json.loads(path.read_text())["stages"]
     assert list(written) == ["rgb"] and written["rgb"]["steps"] == 3
+
+
+def test_stage_stats_synchronise_per_window_not_per_step(tmp_path):
+    """The step times are taken from one synchronisation to the next: after a stage's first step, every
+    STATS_WINDOW steps and when the stage ends; every step is counted once and the figures add up."""
+    from oig_nerfstudio.model.openinsgaussian import STATS_WINDOW
+
+    n = 2 * STATS_WINDOW + 50  # the first step, two full windows and a last, shorter one
+    model = _stats_stub(tmp_path, lambda step: "rgb" if step < n else "instance")
+    for step in range(n + 1):
+        model.step_cb(SimpleNamespace(optimizers={}), step)
+        model.stats_cb(step)
+    rgb = model.stage_stats["rgb"]
+    assert rgb["steps"] == n and model.syncs == 1 + 2 + 1 + 1  # rgb: first, two windows, end; instance: first
+    assert rgb["first_step_ms"] + (n - 1) * rgb["ms_per_step"] == pytest.approx(1000 * rgb["seconds"], rel=1e-9)
+    assert model.stage_stats["instance"]["steps"] == 1
 
 
 def test_point_labelling_gives_each_gaussian_a_text(trained_pipeline, tiny_scene, labels):

@@ -121,7 +121,7 @@ class OpenInsGaussianModelConfig(SplatfactoModelConfig):
     text_embeddings: Optional[Path] = None
     """JSON table (text -> embedding) for queries; default: <data>/text_embeddings.json if present, else the CLIP text tower."""
     record_stage_stats: bool = True
-    """Record wall time per step and peak GPU memory per stage (synchronises CUDA once per step); saved as stage_stats.json."""
+    """Record wall time per step and peak GPU memory per stage (synchronises CUDA every 100 steps); saved as stage_stats.json."""
 
 
 def get_viewmat(camera_to_world: Tensor) -> Tensor:
@@ -165,6 +165,18 @@ def _lpips_weights_available() -> bool:
         return (Path(torch.hub.get_dir()) / "checkpoints" / name).exists()
     except Exception:
         return False
+
+
+STATS_WINDOW = 100
+"""Steps timed together between two CUDA synchronisations by the stage statistics (``record_stage_stats``)."""
+
+
+def _add_timed_steps(st: Dict[str, float], steps: int, seconds: float) -> None:
+    """Adds timed steps to a stage's figures; ``ms_per_step`` is the mean of the steps after the first."""
+    st["steps"] += steps
+    st["seconds"] += seconds
+    later = st["steps"] - 1
+    st["ms_per_step"] = (1000.0 * st["seconds"] - st["first_step_ms"]) / later if later else st["first_step_ms"]
 
 
 def write_stage_stats(run_dir: Optional[Path], stage_stats: Dict[str, Dict[str, float]], language_info: Dict) -> None:
@@ -262,6 +274,8 @@ class OpenInsGaussianModel(SplatfactoModel):
         self.stage_stats: Dict[str, Dict[str, float]] = {}
         self._step_start: Optional[float] = None
         self._stats_stage: Optional[str] = None
+        self._stats_first_pending = False
+        self._stats_window_steps = 0
         self._run_dir: Optional[Path] = None
 
     def _initial_gaussians(self) -> Dict[str, Tensor]:
@@ -656,35 +670,58 @@ class OpenInsGaussianModel(SplatfactoModel):
         self.optimizers = optimizers.optimizers
         if self.config.record_stage_stats:
             stage = self.stage_at(step)
-            cuda = self.device.type == "cuda"
-            if cuda:
-                torch.cuda.synchronize(self.device)
-                if stage != self._stats_stage:
+            if stage != self._stats_stage:
+                # a stage is complete: its last window is timed and its figures are on disk even if the run is
+                # cut short later; CUDA is synchronised here, after the stage's first step and every
+                # STATS_WINDOW steps, not at every step (a per-step wait keeps the host from queueing ahead)
+                self._close_stats_window()
+                if self.stage_stats:
+                    write_stage_stats(self._run_dir, self.stage_stats, self.language_info)
+                if self.device.type == "cuda":
                     torch.cuda.reset_peak_memory_stats(self.device)
-            if stage != self._stats_stage and self.stage_stats:
-                # a stage is complete: its figures are on disk even if the run is cut short later
-                write_stage_stats(self._run_dir, self.stage_stats, self.language_info)
-            self._stats_stage = stage
-            self._step_start = time.perf_counter()
+                self._stats_stage = stage
+                self._stats_first_pending = True
+                self._stats_window_steps = 0
+                self._step_start = time.perf_counter()
+
+    def _stats_sync_now(self) -> float:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return time.perf_counter()
+
+    def _close_stats_window(self) -> None:
+        """Adds the steps since the last synchronisation to the current stage's timed steps."""
+        if self._step_start is None or self._stats_stage is None or not self._stats_window_steps:
+            return
+        now = self._stats_sync_now()
+        _add_timed_steps(self.stage_stats[self._stats_stage], self._stats_window_steps, now - self._step_start)
+        self._stats_window_steps = 0
+        self._step_start = now
 
     def stats_cb(self, step: int) -> None:
-        """Accumulates the step's wall time (forward, backward, optimiser, callbacks) and peak memory per stage
-        (``first_step_ms``: the stage's first step; ``ms_per_step``: the mean of the others)."""
+        """Accumulates wall time (forward, backward, optimiser, callbacks) and peak memory per stage.
+
+        ``first_step_ms`` is the stage's first step (lazy loads, e.g. gsplat's CUDA extension in the RGB stage's
+        first step, or a one-off wait), timed alone; ``ms_per_step`` is the mean of the steps after it, timed in
+        windows of STATS_WINDOW steps (and the stage's last, shorter window) from one synchronisation to the next,
+        so the trainer's work between steps counts too, as in nerfstudio's console times; ``steps`` and
+        ``seconds`` cover the timed steps, the first included."""
         if not self.config.record_stage_stats or self._step_start is None:
             return
-        cuda = self.device.type == "cuda"
-        if cuda:
-            torch.cuda.synchronize(self.device)
-        dt = time.perf_counter() - self._step_start
         st = self.stage_stats.setdefault(self._stats_stage, {"steps": 0, "seconds": 0.0, "peak_memory_gb": 0.0})
-        st["steps"] += 1
-        st["seconds"] += dt
-        # the stage's first step apart (lazy loads, e.g. gsplat's CUDA extension in the RGB stage's first
-        # step, or a one-off wait): ms_per_step is the mean of the steps after it
-        first = st.setdefault("first_step_ms", 1000.0 * dt)
-        later = st["steps"] - 1
-        st["ms_per_step"] = (1000.0 * st["seconds"] - first) / later if later else first
-        if cuda:
+        if self._stats_first_pending:
+            now = self._stats_sync_now()
+            dt = now - self._step_start
+            self._stats_first_pending = False
+            self._step_start = now
+            # a stage resumed from a checkpoint keeps the figure of its real first step: this one is a later step
+            st.setdefault("first_step_ms", 1000.0 * dt)
+            _add_timed_steps(st, 1, dt)
+        else:
+            self._stats_window_steps += 1
+            if self._stats_window_steps >= STATS_WINDOW:
+                self._close_stats_window()
+        if self.device.type == "cuda":  # the allocator's host-side counter: no synchronisation
             st["peak_memory_gb"] = max(st["peak_memory_gb"], torch.cuda.max_memory_allocated(self.device) / 2**30)
         st["num_gaussians"] = int(self.num_points)
 
@@ -730,6 +767,8 @@ class OpenInsGaussianModel(SplatfactoModel):
         """At the last training step, bind language to the leaves (association + aggregation)."""
         if self._final_step is None or step != self._final_step:
             return
+        if self.config.record_stage_stats:  # the last stage's last window, without the binding's time
+            self._close_stats_window()
         if self.codebook is None:
             CONSOLE.log("[yellow]Training ended before the codebook stage: no instances, no language binding")
         elif self.datamanager is None:
@@ -918,6 +957,8 @@ class OpenInsGaussianModel(SplatfactoModel):
                 state[name] = value.detach().cpu()
         state["language_info"] = dict(self.language_info)
         state["last_fit_step"] = dict(self._last_fit_step)
+        if self.config.record_stage_stats:  # a checkpoint holds every step timed so far
+            self._close_stats_window()
         state["stage_stats"] = {k: dict(v) for k, v in self.stage_stats.items()}
         return state
 
