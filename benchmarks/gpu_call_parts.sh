@@ -69,7 +69,7 @@ case ${PART:?set PART=1 to 9} in
 6) device_info; gsplat_build_bg; step 40 $B instance_losses --out $R 2>&1 | tail -1
    if grep -q H100 $R/device.txt; then  # issue #3's target is for an H100: its defaults and 256 per batch
      gsplat_wait 60; mkdir -p $R/quiet
-     step 90 $B preprocess --out $R/quiet --images .fox/images --num 3 --masks 100 --variants bfloat16:64,bfloat16:256 2>&1 | tail -3
+     step 90 $B preprocess --out $R/quiet --images .fox/images --num 3 --masks 100 --variants bfloat16:256,bfloat16:64 2>&1 | tail -3
    fi
    gen_scene 150 1920 1080 200000; gsplat_wait $(( LIMIT - 100 ))
    association_gt_step 150
@@ -81,7 +81,7 @@ case ${PART:?set PART=1 to 9} in
 7) device_info; gsplat_build_bg; step 40 $B instance_losses --out $R 2>&1 | tail -1
    if grep -q H100 $R/device.txt; then
      gsplat_wait 60; mkdir -p $R/quiet
-     step 100 $B preprocess --out $R/quiet --images .fox/images --num 3 --masks 100 --variants bfloat16:64,bfloat16:256 2>&1 | tail -3
+     step 100 $B preprocess --out $R/quiet --images .fox/images --num 3 --masks 100 --variants bfloat16:256,bfloat16:64 2>&1 | tail -3
    fi
    gen_scene 150 1920 1080 200000; gsplat_wait $(( LIMIT - 100 ))
    association_gt_step 120

@@ -297,6 +297,19 @@ def test_bfloat16_decoder_runs_under_autocast_and_gives_nearly_the_same_masks(sa
         SamMaskGenerator(sam, SamMaskConfig(**{**TINY, "decoder_precision": "half"}))
 
 
+def test_points_per_batch_default_depends_on_the_device(sam):
+    """Unset, the decoder batch is 256 prompts on CUDA and SAM's 64 elsewhere; a set value is kept and a
+    value below 1 is refused."""
+    from oig_nerfstudio.data.sam_masks import default_points_per_batch
+
+    assert SamMaskConfig().points_per_batch is None
+    assert default_points_per_batch("cuda:0") == 256 and default_points_per_batch(torch.device("cpu")) == 64
+    assert SamMaskGenerator(sam, SamMaskConfig(**TINY)).points_per_batch == default_points_per_batch(sam.device)
+    assert SamMaskGenerator(sam, SamMaskConfig(**{**TINY, "points_per_batch": 7})).points_per_batch == 7
+    with pytest.raises(ValueError, match="points_per_batch must be >= 1"):
+        SamMaskGenerator(sam, SamMaskConfig(**{**TINY, "points_per_batch": 0}))
+
+
 def test_out_of_memory_on_a_batch_retries_in_halves(sam, monkeypatch):
     """CUDA out of memory is simulated on the CPU: the decoder raises torch's out-of-memory error on
     any batch of more than 16 prompts. The generator warns, goes on at 32 then 16 prompts per batch,

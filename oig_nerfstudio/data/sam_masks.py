@@ -79,8 +79,8 @@ class SamMaskConfig:
 
     points_per_side: int = 32
     """Point prompts per side of the grid on the whole image (crop layer n: divided by the downscale factor**n)."""
-    points_per_batch: int = 64
-    """Point prompts decoded at once (memory and speed; it changes results by float rounding at most)."""
+    points_per_batch: Optional[int] = None
+    """Point prompts decoded at once (speed and memory; results alike up to float rounding): None = 256 on CUDA (halved if it runs out of memory), SAM's 64 elsewhere."""
     encoder_precision: Precision = "auto"
     """SAM image encoder precision: auto = bfloat16 autocast on CUDA and float32 elsewhere; float32 is the reference's."""
     decoder_precision: Precision = "float32"
@@ -300,6 +300,13 @@ def _clean_mask(mask: np.ndarray, area: int) -> Tuple[np.ndarray, bool]:
     return out, True
 
 
+def default_points_per_batch(device: Union[str, torch.device]) -> int:
+    """Prompts per decoder batch when none is set: 256 on CUDA (an H100 of 2026-12-17 took 1.78 s per fox image
+    instead of 2.04 s at 64, with 8.2 GB of GPU memory instead of 5.7 GB on an H200), SAM's 64 on the CPU (each
+    prompt's three full-resolution masks are held at once: about 2 GB at 256 for a 1080x607 image)."""
+    return 256 if torch.device(device).type == "cuda" else 64
+
+
 class SamMaskGenerator:
     """LangSplat's level-splitting SAM automatic mask generator, batched on the model's device.
 
@@ -326,7 +333,7 @@ class SamMaskGenerator:
 
         self.config = config or SamMaskConfig()
         c = self.config
-        if c.points_per_side < 1 or c.points_per_batch < 1:
+        if c.points_per_side < 1 or (c.points_per_batch is not None and c.points_per_batch < 1):
             raise ValueError("points_per_side and points_per_batch must be >= 1")
         if c.crop_n_layers < 0:
             raise ValueError("crop_n_layers must be >= 0")
@@ -338,7 +345,8 @@ class SamMaskGenerator:
         self.num_threads = num_threads or max(1, min(8, os.cpu_count() or 1))
         self.encoder_precision = resolve_precision(c.encoder_precision, sam.device, "SAM encoder")
         self.decoder_precision = resolve_precision(c.decoder_precision, sam.device, "SAM decoder")
-        self.points_per_batch = c.points_per_batch  # halved for good if CUDA runs out of memory on a batch
+        # halved for good if CUDA runs out of memory on a batch
+        self.points_per_batch = c.points_per_batch or default_points_per_batch(sam.device)
 
     @property
     def device(self) -> torch.device:
