@@ -148,7 +148,8 @@ def test_stage_stats_synchronise_per_window_not_per_step(tmp_path):
         model.step_cb(SimpleNamespace(optimizers={}), step)
         model.stats_cb(step)
     rgb = model.stage_stats["rgb"]
-    assert rgb["steps"] == n and model.syncs == 1 + 2 + 1 + 1  # rgb: first, two windows, end; instance: first
+    # rgb: start, first step, two windows, end; instance: start, first step
+    assert rgb["steps"] == n and model.syncs == 1 + 1 + 2 + 1 + 1 + 1
     assert rgb["first_step_ms"] + (n - 1) * rgb["ms_per_step"] == pytest.approx(1000 * rgb["seconds"], rel=1e-9)
     assert model.stage_stats["instance"]["steps"] == 1
 

@@ -682,9 +682,10 @@ class OpenInsGaussianModel(SplatfactoModel):
                 self._stats_stage = stage
                 self._stats_first_pending = True
                 self._stats_window_steps = 0
-                self._step_start = time.perf_counter()
+                self._step_start = self._stats_sync_now()  # nothing queued before (start-up, a resume) is counted
 
     def _stats_sync_now(self) -> float:
+        """The wall clock once the GPU has finished the work queued so far (no wait on the CPU)."""
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         return time.perf_counter()
