@@ -84,7 +84,7 @@ def bench_query(a):
 
 
 def bench_nms(a):
-    from oig_nerfstudio.data.mask_nms import mask_nms, mask_nms_reference
+    from oig_nerfstudio.preprocess.mask_nms import mask_nms, mask_nms_reference
 
     dev = "cuda" if torch.cuda.is_available() else "cpu"
     g = torch.Generator().manual_seed(0)
@@ -120,15 +120,15 @@ def _fixed_masks(h, w, n, device, seed=0):
 
 def bench_sam_decoder(a):
     """SAM's mask decoder on one image's point prompts: stock (the image repeated per prompt) against
-    :func:`oig_nerfstudio.data.sam_decoder.decode_point_prompts` (the first layer's image side once).
+    :func:`oig_nerfstudio.preprocess.sam_decoder.decode_point_prompts` (the first layer's image side once).
 
     The decoder has the same architecture for vit_b / vit_l / vit_h (random weights here); the image
     embedding is random. For each prompt count and precision: both timings and the largest
     difference of their logits (float32 should agree to rounding).
     """
-    from oig_nerfstudio.data.precision import autocast, resolve_precision
-    from oig_nerfstudio.data.sam_decoder import decode_point_prompts
-    from oig_nerfstudio.data.sam_masks import build_sam
+    from oig_nerfstudio.preprocess.precision import autocast, resolve_precision
+    from oig_nerfstudio.preprocess.sam_decoder import decode_point_prompts
+    from oig_nerfstudio.preprocess.sam_masks import build_sam
 
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     sam = build_sam("vit_b", random_weights=True, device=device)
@@ -187,10 +187,10 @@ def bench_preprocess(a):
     import numpy as np
     from PIL import Image
 
-    from oig_nerfstudio.data import preprocess as P
-    from oig_nerfstudio.data.clip_features import context_features, crop_batches, local_features
-    from oig_nerfstudio.data.mask_nms import mask_nms
-    from oig_nerfstudio.data.sam_masks import SamMaskConfig, SamMaskGenerator, _clean_mask, _clean_mask_reference, masks_to_id_map
+    from oig_nerfstudio.preprocess import per_image as P
+    from oig_nerfstudio.preprocess.clip_features import context_features, crop_batches, local_features
+    from oig_nerfstudio.preprocess.mask_nms import mask_nms
+    from oig_nerfstudio.preprocess.sam_masks import SamMaskConfig, SamMaskGenerator, _clean_mask, _clean_mask_reference, masks_to_id_map
 
     dev = "cuda" if torch.cuda.is_available() else "cpu"
     paths = sorted(Path(a.images).glob("*.jpg"))[: a.num]
@@ -276,7 +276,7 @@ def bench_preprocess(a):
         timed("clip_context", lambda: context_features(img, id_map, models.clip, num_masks=m.shape[0]))
         timed("clip_crops_batched", lambda: crops(img, m, True))
         timed("clip_crops_per_mask", lambda: crops(img, m, False))
-        # crop batches not padded to crop_bucket's sizes (before 2026-12-19): each image's mask count is a new shape
+        # crop batches not padded to crop_bucket's sizes (the earlier behaviour): each image's mask count is a new shape
         timed("clip_local_unpadded", lambda: local_features(img, m, models.clip, batch_size=cfg.clip_batch_size,
                                                             pad_batches=False))
         if clip32.precision != models.clip.precision:  # on CUDA: the float32 reference, for comparison
@@ -341,10 +341,10 @@ def bench_association_gt(a):
     import numpy as np
 
     from oig_nerfstudio.data.dataparser import OIGDataParserConfig, read_ply_points
-    from oig_nerfstudio.data.synthetic import MASK_BACKGROUND, read_gt_masks
+    from oig_nerfstudio.data.gt_masks import MASK_BACKGROUND, read_gt_masks
     from oig_nerfstudio.model import association as A
     from oig_nerfstudio.model.kmeans import segmented_kmeans
-    from oig_nerfstudio.model.openinsgaussian import get_viewmat
+    from oig_nerfstudio.model.rendering import get_viewmat
 
     dev = "cuda" if torch.cuda.is_available() else "cpu"
     scene = Path(a.scene)
@@ -358,7 +358,7 @@ def bench_association_gt(a):
     K = int(labels.max()) + 1
     counts = torch.bincount(labels, minlength=K)
     # leaves in proportion to the instance's points, so about --leaves in all (the floor, most of the points,
-    # gets most of them; a cap of 64 per instance gave 290 of 600 on 2026-12-20)
+    # gets most of them; a cap of 64 per instance gave about half of --leaves)
     k_per = torch.clamp((counts.float() / N * a.leaves).round().long(), 1, a.leaves)
     res = segmented_kmeans(means, labels, k_per, int(k_per.max()), iters=5, seed=0)
     pair = labels * int(k_per.max()) + res.labels
@@ -446,7 +446,7 @@ def bench_instance_losses(a):
         (0.1 * ls + lc).backward()
 
     def sorted_one_pass():
-        """The one pass as it was until 2026-12-20: masked pixels gathered, ids numbered by torch.unique."""
+        """The earlier one pass: masked pixels gathered, ids numbered by torch.unique (the baseline)."""
         feat.grad = None
         flat, ids = feat.reshape(-1, 6), mask_map.reshape(-1)
         masked = ids >= 0

@@ -23,8 +23,8 @@ from pathlib import Path
 def run_one(out: Path, width: int, height: int, seed: int, views: int, extra: list) -> dict:
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from oig_nerfstudio.data.synthetic import SyntheticSceneConfig, make_synthetic_scene
-    from oig_nerfstudio.eval.synthetic_gt import instance_names, pipeline_gaussian_labels, selection_majority
+    from oig_nerfstudio.synthetic.scene import SyntheticSceneConfig, make_synthetic_scene
+    from oig_nerfstudio.synthetic.ground_truth import instance_names, pipeline_gaussian_labels, selection_majority
     from oig_nerfstudio.query.session import QuerySession
     from oig_nerfstudio.scripts.schedules import run_ns_train, synthetic_args
 
@@ -37,7 +37,7 @@ def run_one(out: Path, width: int, height: int, seed: int, views: int, extra: li
     _, pipeline, _, _ = eval_setup(config, test_mode="test")
     model = pipeline.model
     labels = pipeline_gaussian_labels(pipeline, scene)
-    session = QuerySession.for_model(model)
+    session = QuerySession.for_pipeline(pipeline)
     queries = {}
     for inst, name in instance_names(scene).items():
         if inst == 0:

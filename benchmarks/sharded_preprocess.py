@@ -62,8 +62,9 @@ def main() -> None:
     import torch
     from PIL import Image
 
-    from oig_nerfstudio.data.preprocess import PreprocessConfig, downscale_image, preprocess_images
-    from oig_nerfstudio.data.sam_masks import SamMaskConfig
+    from oig_nerfstudio.preprocess.per_image import PreprocessConfig, downscale_image
+    from oig_nerfstudio.preprocess.run import preprocess_images
+    from oig_nerfstudio.preprocess.sam_masks import SamMaskConfig
 
     paths = sorted(a.images.glob("*.jpg"))[: a.num]
     if not paths:

@@ -33,7 +33,7 @@ def main() -> None:
     ap.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more ns-train arguments")
     a = ap.parse_args()
 
-    from oig_nerfstudio.data.synthetic import SyntheticSceneConfig, make_synthetic_scene
+    from oig_nerfstudio.synthetic.scene import SyntheticSceneConfig, make_synthetic_scene
     from oig_nerfstudio.scripts.schedules import run_ns_train, synthetic_args
 
     a.out.mkdir(parents=True, exist_ok=True)
@@ -51,7 +51,7 @@ def main() -> None:
 
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from oig_nerfstudio.eval.synthetic_gt import cluster_quality, instance_names, pipeline_gaussian_labels, selection_majority
+    from oig_nerfstudio.synthetic.ground_truth import cluster_quality, instance_names, pipeline_gaussian_labels, selection_majority
     from oig_nerfstudio.query.session import QuerySession
 
     _, pipe, _, _ = eval_setup(config, test_mode="test")

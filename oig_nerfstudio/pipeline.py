@@ -1,4 +1,16 @@
-"""The pipeline: nerfstudio's VanillaPipeline, plus the open-vocabulary metrics in ``ns-eval``.
+"""The pipeline: nerfstudio's VanillaPipeline, plus the training steps that need both the model and
+the data, and the open-vocabulary metrics in ``ns-eval``.
+
+Training callbacks added here (the model's own are in
+:meth:`~oig_nerfstudio.model.openinsgaussian.OpenInsGaussianModel.get_training_callbacks`):
+
+- the codebook stages: the coarse and fine k-means fits, with k2 per root from the training masks
+  (:mod:`oig_nerfstudio.model.adaptive_k2`);
+- the language binding, once, at the schedule's last step (:mod:`oig_nerfstudio.model.language`);
+- resume: ``--load-dir`` continues to the configured end (``--max-num-iterations`` is the last step
+  of the schedule, an absolute step, not a number of further steps);
+- interrupts: SIGINT (Ctrl-C) and SIGTERM (``timeout``, Slurm, ``docker stop``) save a checkpoint at
+  the current step and exit with a line naming it; resuming from it gives the uninterrupted run.
 
 ``ns-eval --load-config .../config.yml`` reports, next to nerfstudio's RGB metrics (PSNR, SSIM,
 LPIPS where its weights exist), the LeRF-OVS metrics ``lerf_ovs_miou``, ``lerf_ovs_macc@0.25``,
@@ -11,34 +23,190 @@ embedding) are printed and listed under ``open_vocab_problems``; the rest still 
 
 from __future__ import annotations
 
+import signal
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Type
+from typing import List, Optional, Type, Union
 
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
+from nerfstudio.utils import writer
 from nerfstudio.utils.rich_utils import CONSOLE
+from torch import Tensor
 
-from oig_nerfstudio.eval.open_vocab import OpenVocabEvalConfig
+from oig_nerfstudio.eval.open_vocab import OpenVocabEvalConfig, evaluate_lerf_ovs, evaluate_scannet
+from oig_nerfstudio.model.adaptive_k2 import fine_k_per_root
+from oig_nerfstudio.model.language import bind_language
+
+EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
+"""Exit status after an interrupt saved a checkpoint (128 + the signal's number, as shells report it)."""
 
 
 @dataclass
 class OIGPipelineConfig(VanillaPipelineConfig):
-    """VanillaPipeline whose eval also reports the open-vocabulary metrics."""
+    """VanillaPipeline whose training binds language and whose eval also reports the open-vocabulary metrics."""
 
     _target: Type = field(default_factory=lambda: OIGPipeline)
     open_vocab_eval: OpenVocabEvalConfig = field(default_factory=OpenVocabEvalConfig)
     """LeRF-OVS and ScanNet metrics reported by ns-eval."""
+    save_on_interrupt: bool = True
+    """On SIGINT or SIGTERM during training, save a checkpoint at the current step, then exit."""
 
 
 class OIGPipeline(VanillaPipeline):
-    """VanillaPipeline whose eval also reports the open-vocabulary metrics (see module docstring)."""
+    """VanillaPipeline with the codebook, binding, resume and interrupt callbacks (see module docstring)."""
 
     config: OIGPipelineConfig
 
     def __init__(self, config: OIGPipelineConfig, *args, **kwargs):
         super().__init__(config, *args, **kwargs)
-        self.model.set_datamanager(self.datamanager)  # masks, embeddings, data folder (viewer, queries, eval)
+        dm = self.datamanager
+        self.model.query_controls.set_text_source(
+            data_dir=Path(dm.config.dataparser.data), preprocess=getattr(dm.config, "preprocess", None)
+        )
+        self._trainer = None
+        self._final_step: Optional[int] = None
+        self._total_steps: Optional[int] = None
+        self._pending_signal: Optional[int] = None
 
+    # ------------------------------------------------------------------------------------------
+    # training
+    # ------------------------------------------------------------------------------------------
+    def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
+        attrs = training_callback_attributes
+        callbacks = super().get_training_callbacks(attrs)
+        trainer = attrs.trainer
+        if attrs.optimizers is not None:
+            self._repoint_optimizers(attrs.optimizers)
+        if trainer is not None:
+            self._trainer = trainer
+            self._plan_steps(trainer)
+            if self.config.save_on_interrupt:
+                self._install_signal_handlers()
+        callbacks += [
+            TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], self.codebook_cb),
+            TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self.final_step_cb),
+            TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self.interrupt_cb),
+        ]
+        return callbacks
+
+    def _repoint_optimizers(self, optimizers) -> None:
+        """After a checkpoint load, the per-Gaussian parameters are new tensors (resized to the checkpoint's
+        Gaussian count) while the optimisers, built before the load, still hold the old ones: point each
+        optimiser at the model's parameter and move its loaded state (Adam moments) along."""
+        for name, param in self.model.gauss_params.items():
+            opt = optimizers.optimizers.get(name)
+            if opt is None:
+                continue
+            group = opt.param_groups[0]
+            old = group["params"][0]
+            if old is param:
+                continue
+            state = opt.state.pop(old, None)
+            group["params"] = [param]
+            if state:
+                opt.state[param] = state
+
+    def _plan_steps(self, trainer) -> None:
+        """The last step is ``max_num_iterations - 1`` whether the run starts fresh or resumes: the trainer
+        is told to run only the steps that remain (and its progress bar keeps the whole schedule)."""
+        total = int(trainer.config.max_num_iterations)
+        start = int(trainer._start_step)
+        schedule_end = self.model.schedule.total_steps
+        self._total_steps = total
+        self._final_step = total - 1
+        if start > 0:
+            if start >= total:
+                CONSOLE.log(
+                    f"[yellow]The checkpoint is at step {start - 1}, already at or past the configured end "
+                    f"(--max-num-iterations {total}): nothing left to train. Pass a larger --max-num-iterations "
+                    "to train on."
+                )
+            else:
+                CONSOLE.log(f"Resuming at step {start}: {total - start} steps left to step {total - 1}")
+            trainer.config.max_num_iterations = max(0, total - start)
+        if total < schedule_end:
+            CONSOLE.log(
+                f"[yellow]Training stops at step {total}, before the schedule's end ({schedule_end}): "
+                "stages after that are cut short"
+            )
+
+    def codebook_cb(self, step: int) -> None:
+        """Before a step: the codebook stages' fits (the model decides when), with the adaptive k2."""
+        if self._trainer is not None and self._total_steps is not None and step == self._trainer._start_step:
+            # the progress bar and ETA count absolute steps against the whole schedule
+            writer.GLOBAL_BUFFER["max_iter"] = self._total_steps
+            self._trainer.config.max_num_iterations = self._total_steps
+        self.model.stage_cb(step, fine_k=self.fine_k_per_root)
+
+    def fine_k_per_root(self) -> Union[int, Tensor]:
+        """k2 per root for the fine fit: adaptive from the training masks, or the configured k2."""
+        model, dm = self.model, self.datamanager
+        k2 = model.config.fine_clusters
+        maps = getattr(dm, "train_mask_maps", None)
+        if not model.config.adaptive_fine_clusters or not maps:
+            return k2
+        return fine_k_per_root(model.means.detach(), model.codebook, dm.train_dataset.cameras, maps, k2)
+
+    def final_step_cb(self, step: int) -> None:
+        """At the schedule's last step: bind language to the leaves, write the stage timings."""
+        if self._final_step is None or step != self._final_step:
+            return
+        model = self.model
+        model.stats.close_window()  # the last stage's last window, without the binding's time
+        if model.codebook is None:
+            CONSOLE.log("[yellow]Training ended before the codebook stage: no instances, no language binding")
+        else:
+            self.bind_language()
+        model.stats.write(model.language_info)
+
+    def bind_language(self, aggregation: Optional[str] = None, fast: bool = True) -> dict:
+        """Associate leaves with masks and aggregate their embeddings (:func:`oig_nerfstudio.model.language.bind_language`)."""
+        return bind_language(self.model, self.datamanager, aggregation=aggregation, fast=fast)
+
+    def _install_signal_handlers(self) -> None:
+        """SIGINT / SIGTERM set a flag; the step in progress finishes, then :meth:`interrupt_cb` saves and exits."""
+        if sys.platform == "win32":
+            return
+
+        def handler(signum, _frame):
+            if self._pending_signal is not None:  # a second Ctrl-C: stop at once
+                raise KeyboardInterrupt
+            self._pending_signal = signum
+            CONSOLE.log(f"[yellow]{signal.Signals(signum).name}: saving a checkpoint after this step")
+
+        try:
+            self._default_handlers = {sig: signal.signal(sig, handler) for sig in EXIT_CODES}
+        except ValueError:  # not the main thread (e.g. a multi-GPU launch): keep the default behaviour
+            pass
+
+    def _restore_signal_handlers(self) -> None:
+        """Back to the handlers from before training (e.g. Ctrl-C ends the viewer kept open after training)."""
+        for sig, old in getattr(self, "_default_handlers", {}).items():
+            signal.signal(sig, old)
+        self._default_handlers = {}
+
+    def interrupt_cb(self, step: int) -> None:
+        """After a step: if an interrupt arrived, save a checkpoint at this step and exit."""
+        if self._pending_signal is None or self._trainer is None:
+            if step == self._final_step:
+                self._restore_signal_handlers()
+            return
+        trainer = self._trainer
+        trainer.save_checkpoint(step)
+        path = trainer.checkpoint_dir / f"step-{step:09d}.ckpt"
+        code = EXIT_CODES.get(self._pending_signal, 1)
+        CONSOLE.print(
+            f"Interrupted at step {step}: checkpoint saved to {path}; resume with the same command and "
+            f"--load-dir {trainer.checkpoint_dir}"
+        )
+        writer.write_out_storage()
+        sys.exit(code)
+
+    # ------------------------------------------------------------------------------------------
+    # evaluation
+    # ------------------------------------------------------------------------------------------
     def get_average_eval_image_metrics(self, step: Optional[int] = None, output_path: Optional[Path] = None,
                                        get_std: bool = False):
         metrics = {}
@@ -51,8 +219,6 @@ class OIGPipeline(VanillaPipeline):
 
     def open_vocab_metrics(self, output_path: Optional[Path] = None) -> dict:
         """LeRF-OVS and ScanNet metrics (whichever this scene has ground truth for)."""
-        from oig_nerfstudio.eval.open_vocab import evaluate_lerf_ovs, evaluate_scannet
-
         cfg = self.config.open_vocab_eval
         metrics, problems = {}, []
         if cfg.lerf_ovs:

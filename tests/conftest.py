@@ -47,7 +47,7 @@ def several_torch_threads():
 @pytest.fixture(scope="session")
 def tiny_scene(tmp_path_factory):
     """A SYNTHETIC scene (4 objects on a floor, 24 views at 64x48, stand-in embeddings)."""
-    from oig_nerfstudio.data.synthetic import SyntheticSceneConfig, make_synthetic_scene
+    from oig_nerfstudio.synthetic.scene import SyntheticSceneConfig, make_synthetic_scene
 
     out = tmp_path_factory.mktemp("tiny_scene") / "scene"
     return make_synthetic_scene(SyntheticSceneConfig(output=out, width=64, height=48, num_views=24, num_points=2000,
@@ -77,3 +77,15 @@ def trained_pipeline(trained_run):
 def cli():
     """Run a console command of this environment: cli(["ns-train", ...], check=False)."""
     return run_cli
+
+
+TRAINING_FIXTURES = {"trained_run", "trained_pipeline", "fox_scene"}
+"""Fixtures that train a model or run structure-from-motion: every test using one is in the slow lane."""
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests that train (through a fixture or ns-train itself) are marked slow: `-m "not slow"` is the
+    quick lane (`./scripts/test.sh --quick`)."""
+    for item in items:
+        if TRAINING_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)

@@ -1,5 +1,7 @@
 """3D-2D association: the batched fast path against the per-leaf, per-view reference, and against
-ground truth, on a trained SYNTHETIC scene (stand-in embeddings; masks are the GT instance masks)."""
+ground truth, on a trained SYNTHETIC scene (stand-in embeddings; masks are the GT instance masks); the
+official code's rules (silhouette alpha > 0.8, premultiplied leaf feature, mask variance filter, leaves
+with fewer than 10 visible Gaussians skipped) on small hand-made cases."""
 
 import pytest
 import torch
@@ -9,10 +11,12 @@ from oig_nerfstudio.model import association as A
 
 def test_fast_path_matches_reference(trained_pipeline):
     model, dm = trained_pipeline.model, trained_pipeline.datamanager
-    inputs = A.build_inputs(model, dm)
-    ref = A.associate_reference(model.backend, inputs)
-    fast = A.associate_fast(model.backend, inputs, views_per_group=7, batch_pixels=1 << 14, keep_renders=True)
+    inputs = A.build_inputs(model, dm, progress=False)
+    ref = A.associate_reference(model.backend, inputs, progress=False)
+    fast = A.associate_fast(model.backend, inputs, views_per_group=7, batch_pixels=1 << 14, keep_renders=True,
+                            progress=False)
     assert ref.leaf_index.numel() > 20
+    assert fast.num_pairs_rendered == ref.num_pairs_rendered  # the same pairs skipped (< 10 visible Gaussians)
     assert torch.equal(fast.leaf_index, ref.leaf_index)
     assert torch.equal(fast.view_index, ref.view_index)
     assert torch.equal(fast.mask_index, ref.mask_index)
@@ -34,7 +38,7 @@ def test_fast_path_matches_reference(trained_pipeline):
 
 def test_association_recovers_ground_truth_matches(trained_pipeline, tiny_scene):
     """Matched masks belong to the leaf's own ground-truth instance (synthetic GT)."""
-    from oig_nerfstudio.eval.synthetic_gt import mask_instances, pipeline_gaussian_labels
+    from oig_nerfstudio.synthetic.ground_truth import mask_instances, pipeline_gaussian_labels
 
     model, dm = trained_pipeline.model, trained_pipeline.datamanager
     inputs = A.build_inputs(model, dm)
@@ -59,7 +63,7 @@ def test_score_threshold_and_empty_silhouettes():
         leaf_ids=torch.zeros(1, dtype=torch.long), leaf_features=torch.zeros(1, 2), viewmats=torch.zeros(1, 4, 4),
         Ks=torch.zeros(1, 3, 3), sizes=torch.tensor([[4, 4]]), mask_maps=torch.zeros(1, 4, 4, dtype=torch.long),
         mask_areas=torch.tensor([[10, 6]]), mask_features=torch.tensor([[[0.5, 0.5], [0.0, 0.0]]]), num_leaves=1,
-        silhouette_threshold=0.5, score_threshold=0.2)
+        silhouette_threshold=0.8, score_threshold=0.2)
     views = torch.tensor([0, 0, 0])
     inter = torch.tensor([[0.0, 0.0], [8.0, 0.0], [1.0, 0.0]])
     sil = torch.tensor([0, 10, 10])
@@ -72,30 +76,187 @@ def test_score_threshold_and_empty_silhouettes():
     assert abs(float(score[2]) - 1 / 19) < 1e-6
 
 
-def _keep_language(model):
-    """The model's language state, to put back after a test rebinds it (the pipeline is session-wide)."""
-    names = ("leaf_embeddings", "leaf_num_views", "leaf_valid", "language_info")
-    return {n: getattr(model, n) for n in names}
+# ----------------------------------------------------------------------------------------------
+# the reference's rules on small hand-made cases
+# ----------------------------------------------------------------------------------------------
+def _inputs(**kw):
+    """AssociationInputs for scoring tests (no rendering): one 4x4 view, two masks, C = 2."""
+    base = dict(
+        means=torch.zeros(1, 3), quats=torch.zeros(1, 4), scales=torch.zeros(1, 3), opacities=torch.zeros(1),
+        leaf_ids=torch.zeros(1, dtype=torch.long), leaf_features=torch.zeros(1, 2), viewmats=torch.zeros(1, 4, 4),
+        Ks=torch.zeros(1, 3, 3), sizes=torch.tensor([[4, 4]]), mask_maps=torch.zeros(1, 4, 4, dtype=torch.long),
+        mask_areas=torch.tensor([[10, 6]]), mask_features=torch.tensor([[[0.5, 0.5], [0.0, 0.0]]]), num_leaves=1,
+        silhouette_threshold=0.8, score_threshold=0.2)
+    base.update(kw)
+    return A.AssociationInputs(**base)
 
 
-def test_binding_nothing_warns_and_leaves_no_language(trained_pipeline, monkeypatch):
-    """No leaf-mask match at all (under-trained instance features): a warning that says what to change,
-    and a graceful result (no leaf valid, finite embeddings); too few views per leaf: the other warning."""
+def test_defaults_follow_the_reference():
+    from oig_nerfstudio.model.openinsgaussian import OpenInsGaussianModelConfig
+
+    cfg = OpenInsGaussianModelConfig()
+    assert cfg.silhouette_threshold == 0.8 and cfg.association_downscale == 1
+    assert cfg.association_min_visible == 10 and cfg.association_mask_variance == 0.006
+    assert cfg.association_leaf_feature == "continuous" and cfg.association_mask_feature == "final"
+    assert cfg.association_unpremultiply is False and cfg.association_threshold == 0.2
+    assert A.LARGE_MASK_RATIO == 0.8
+
+
+def test_silhouette_threshold_and_premultiplied_leaf_feature():
+    """Silhouette: alpha > 0.8, so a pixel at 0.85 is in and one at 0.75 out. The leaf's feature is the
+    premultiplied render summed over the silhouette and divided by its pixel count (no division by alpha).
+
+    One row of 4 pixels, C = 1, every Gaussian with feature 0.5 except the third pixel's (1.0):
+        alpha     0.85   0.9    0.75   0.0
+        render    0.425  0.45   0.75   0.0      (premultiplied: alpha x feature)
+        mask id   0      0      0      1
+    silhouette = pixels 0, 1 (2 pixels); intersection with mask 0 = 2, with mask 1 = 0;
+    leaf feature = (0.425 + 0.45) / 2 = 0.4375; un-premultiplied (the option) = 0.875 / 1.75 = 0.5.
+    """
+    alpha = torch.tensor([[[0.85, 0.9, 0.75, 0.0]]])
+    feat = torch.tensor([[[[0.425], [0.45], [0.75], [0.0]]]])
+    ids = torch.tensor([[[0, 0, 0, 1]]])
+    valid = torch.ones_like(ids, dtype=torch.bool)
+    inter, sil, leaf = A._pair_stats(alpha, feat, ids, valid, 0.8, 2)
+    assert sil.tolist() == [2] and inter.tolist() == [[2.0, 0.0]]
+    assert float(leaf[0, 0]) == pytest.approx(0.4375)
+    _, _, leaf_u = A._pair_stats(alpha, feat, ids, valid, 0.8, 2, unpremultiply=True)
+    assert float(leaf_u[0, 0]) == pytest.approx(0.5)
+    # at the old threshold 0.5 the 0.75 pixel was in
+    _, sil_old, _ = A._pair_stats(alpha, feat, ids, valid, 0.5, 2)
+    assert sil_old.tolist() == [3]
+
+
+def test_mask_variance_is_the_channel_mean_and_filters_masks():
+    """The reference's mask variance: per channel over the mask's pixels (population), then the MEAN over
+    channels; masks above 0.006 are dropped unless larger than 0.8 x the view's largest mask.
+
+    C = 2, a 1 x 12 row:
+        mask 0, 2 px: ch0 {0.0, 0.2}, ch1 {0.5, 0.5}: variances 0.01 and 0 -> mean 0.005 <= 0.006: kept
+                      (the SUM over channels, 0.01, would have dropped it)
+        mask 1, 2 px: ch0 {0.0, 0.2}, ch1 {0.0, 0.2}: 0.01 and 0.01 -> 0.01 > 0.006: dropped
+        mask 2, 8 px: ch0 four 0.0 and four 0.4 (variance 0.04), ch1 0.3 -> 0.02 > 0.006, but 8 px is the
+                      largest mask (8 > 0.8 x 8 = 6.4): kept
+        mask 3, no pixel: never kept
+    """
+    ch0 = [0.0, 0.2, 0.0, 0.2] + [0.0] * 4 + [0.4] * 4
+    ch1 = [0.5, 0.5, 0.0, 0.2] + [0.3] * 8
+    feat = torch.tensor([ch0, ch1]).T.reshape(1, 12, 2)
+    mask = torch.tensor([[0, 0, 1, 1] + [2] * 8])
+    means, var, counts = A.mask_feature_statistics(feat, mask, 4)
+    torch.testing.assert_close(means, torch.tensor([[0.1, 0.5], [0.1, 0.1], [0.2, 0.3], [0.0, 0.0]]))
+    torch.testing.assert_close(var, torch.tensor([0.005, 0.01, 0.02, 0.0]))
+    assert counts.tolist() == [2, 2, 8, 0]
+    assert A.keep_masks(var, counts).tolist() == [True, False, True, False]
+    # mask 2 is no longer large when a 11-pixel mask exists (8 < 0.8 x 11 = 8.8): dropped too
+    assert A.keep_masks(var, torch.tensor([2, 2, 8, 11])).tolist() == [True, False, False, True]
+    assert A.keep_masks(var, counts, max_variance=float("inf")).tolist() == [True, True, True, False]
+
+
+def test_dropped_masks_are_never_matched():
+    """A perfect match with a dropped (high-variance) mask does not count; the next best mask may.
+
+    Masks: 0 (10 px, P = [0.5, 0.5]), 1 (6 px, P = [0.4, 0.5]).
+    pair 0: silhouette 10 px = mask 0, feature [0.5, 0.5]: S_0 = 1 x (1 - 0) = 1, S_1 = 0 (no overlap).
+    pair 1: silhouette 16 px covering both masks, feature [0.45, 0.5] (L1 distance 0.05 to both):
+            S_0 = 10/16 x 0.95 = 0.59375, S_1 = 6/16 x 0.95 = 0.35625.
+    """
+    inputs = _inputs(mask_features=torch.tensor([[[0.5, 0.5], [0.4, 0.5]]]))
+    views = torch.tensor([0, 0])
+    inter = torch.tensor([[10.0, 0.0], [10.0, 6.0]])
+    sil = torch.tensor([10, 16])
+    feat = torch.tensor([[0.5, 0.5], [0.45, 0.5]])
+    best, score = A.score_pairs(inputs, views, inter, sil, feat)
+    assert best.tolist() == [0, 0]
+    torch.testing.assert_close(score, torch.tensor([1.0, 0.59375]))
+    inputs.mask_keep = torch.tensor([[False, True]])  # mask 0 dropped by the variance filter
+    best, score = A.score_pairs(inputs, views, inter, sil, feat)
+    assert best.tolist() == [-1, 1]
+    torch.testing.assert_close(score, torch.tensor([0.0, 0.35625]))
+
+
+def _hand_scene(min_visible: int = A.MIN_VISIBLE) -> A.AssociationInputs:
+    """A 32 x 32 view from the origin along +z (OpenCV axes) and three leaves of stacked Gaussians:
+
+    - leaf 0: 10 Gaussians at (-0.25, -0.25, 2), one of them moved behind the camera: 9 visible;
+    - leaf 1: 10 Gaussians at (0.25, -0.25, 2): 10 visible;
+    - leaf 2: 11 Gaussians at (0, 0.3, 2), one of them behind the camera: 10 visible.
+
+    Each leaf's mask is its own silhouette (alpha > 0.8 of the leaf rendered alone) and features are 0,
+    so a leaf that is not skipped matches its mask with IoU 1 and score exactly 1.
+    """
+    centres = {0: (-0.25, -0.25, 2.0), 1: (0.25, -0.25, 2.0), 2: (0.0, 0.3, 2.0)}
+    sizes = {0: 10, 1: 10, 2: 11}
+    means, leaf_ids = [], []
+    for leaf, n in sizes.items():
+        pts = torch.tensor(centres[leaf]).repeat(n, 1)
+        if leaf in (0, 2):
+            pts[0] = torch.tensor([0.0, 0.0, -2.0])  # behind the camera: radius 0
+        means.append(pts)
+        leaf_ids += [leaf] * n
+    means = torch.cat(means)
+    N = means.shape[0]
+    K = torch.tensor([[[32.0, 0.0, 16.0], [0.0, 32.0, 16.0], [0.0, 0.0, 1.0]]])
+    inputs = A.AssociationInputs(
+        means=means, quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]]).repeat(N, 1), scales=torch.full((N, 3), 0.05),
+        opacities=torch.full((N,), 0.9), leaf_ids=torch.tensor(leaf_ids), leaf_features=torch.zeros(N, 2),
+        viewmats=torch.eye(4)[None], Ks=K, sizes=torch.tensor([[32, 32]]),
+        mask_maps=torch.full((1, 32, 32), -1, dtype=torch.long), mask_areas=torch.zeros(1, 3, dtype=torch.long),
+        mask_features=torch.zeros(1, 3, 2), num_leaves=3, silhouette_threshold=0.8, score_threshold=0.2,
+        min_visible=min_visible)
+    for leaf in range(3):
+        alpha, _ = A.render_leaf_reference("torch", inputs, leaf, 0)
+        assert int((inputs.mask_maps[0][alpha > 0.8] >= 0).sum()) == 0  # silhouettes do not overlap
+        inputs.mask_maps[0][alpha > 0.8] = leaf
+    inputs.mask_areas = torch.bincount(inputs.mask_maps[0][inputs.mask_maps[0] >= 0], minlength=3)[None]
+    assert bool((inputs.mask_areas > 0).all())
+    return inputs
+
+
+@pytest.mark.parametrize("path", ["reference", "fast"])
+def test_leaves_with_fewer_than_10_visible_gaussians_are_skipped(path):
+    """Leaf 0 has 9 visible Gaussians (of 10): skipped although its mask fits it exactly; leaves 1 and 2
+    have 10 visible (leaf 2 of 11): matched to their masks with score 1. With min_visible 9 leaf 0 matches."""
+    def run(inputs):
+        if path == "reference":
+            return A.associate_reference("torch", inputs, progress=False)
+        return A.associate_fast("torch", inputs, progress=False)
+
+    res = run(_hand_scene())
+    assert res.leaf_index.tolist() == [1, 2] and res.mask_index.tolist() == [1, 2]
+    torch.testing.assert_close(res.score, torch.ones(2))
+    assert res.num_pairs_rendered == 2
+    res = run(_hand_scene(min_visible=9))
+    assert res.leaf_index.tolist() == [0, 1, 2] and res.mask_index.tolist() == [0, 1, 2]
+
+
+def test_visible_gaussians_is_radius_above_zero():
+    inputs = _hand_scene()
+    visible = A.visible_gaussians("torch", inputs, 0)
+    per_leaf = torch.bincount(inputs.leaf_ids[visible], minlength=3)
+    assert per_leaf.tolist() == [9, 10, 10]
+
+
+def test_build_inputs_reads_the_continuous_features_and_their_final_render(trained_pipeline):
+    """Leaves are rendered with the continuous features (normalize(f) + 1) / 2, not the codebook centres; P^j
+    and the variance filter come from the end-of-training render of the same features."""
     model, dm = trained_pipeline.model, trained_pipeline.datamanager
-    kept = _keep_language(model)
-    empty = torch.zeros(0, dtype=torch.long)
+    inputs = A.build_inputs(model, dm, progress=False)
+    cont = model.rendered_instance_features().detach()
+    torch.testing.assert_close(inputs.leaf_features, cont)
+    assert not torch.allclose(inputs.leaf_features, model.codebook.leaf_centers[model.codebook.leaf_ids])
+    assert inputs.mask_maps.shape[1:] == tuple(dm.train_mask_maps[0].shape)  # full resolution
+    v = 3
+    cam = dm.train_dataset.cameras[v : v + 1].to(model.device)
+    was = model.training
+    model.eval()
     try:
-        monkeypatch.setattr(A, "associate_leaves", lambda *a, **k: A.AssociationResult(
-            empty, empty, empty, torch.zeros(0), seconds=0.0))
-        with pytest.warns(RuntimeWarning, match="no leaf matched any mask.*ins-feat.optimizer.lr"):
-            info = model.bind_language(dm)
-        assert info["num_matches"] == 0 and info["num_bound_leaves"] == 0
-        assert not bool(model.leaf_valid.any()) and bool(torch.isfinite(model.leaf_embeddings).all())
-        monkeypatch.undo()
-        monkeypatch.setattr(model.config, "min_views", 10**6)
-        with pytest.warns(RuntimeWarning, match="no leaf was matched in >= min_views=1000000"):
-            info = model.bind_language(dm)
-        assert info["num_matches"] > 0 and info["num_bound_leaves"] == 0
+        f = model.render(cam, {"p": cont}, rgb=False)["p"]
     finally:
-        for n, v in kept.items():
-            setattr(model, n, v)
+        model.train(was)
+    M = inputs.mask_areas.shape[1]
+    means, var, counts = A.mask_feature_statistics(f, inputs.mask_maps[v], M)
+    torch.testing.assert_close(inputs.mask_features[v], means)
+    assert torch.equal(inputs.mask_areas[v], counts)
+    assert torch.equal(inputs.mask_keep[v], A.keep_masks(var, counts, 0.006))
+    assert inputs.min_visible == 10 and inputs.silhouette_threshold == 0.8

@@ -1,4 +1,4 @@
-"""Tests of oig_nerfstudio.data.clip_features with a random-weight open_clip convnext_base_w."""
+"""Tests of oig_nerfstudio.preprocess.clip_features with a random-weight open_clip convnext_base_w."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from oig_nerfstudio.data.clip_features import (
+from oig_nerfstudio.preprocess.clip_features import (
     ClipModel,
     ContextFeaturesUnsupported,
     context_features,
@@ -272,7 +272,7 @@ def test_batched_crops_equal_the_per_mask_crops(size):
 def test_bfloat16_encoder_gives_float32_features_close_to_float32(clip):
     """CLIP under bfloat16 autocast (the CUDA default): float32, unit-norm outputs close to the
     float32 reference's, and differing from them (so the autocast really ran)."""
-    from oig_nerfstudio.data.precision import resolve_precision
+    from oig_nerfstudio.preprocess.precision import resolve_precision
 
     assert clip.precision == "float32" == resolve_precision("auto", "cpu")
     assert resolve_precision("auto", "cuda") == "bfloat16"

@@ -21,7 +21,7 @@ def _outputs(data, **kw):
 
 @pytest.fixture(scope="module")
 def colmap_scene(tmp_path_factory):
-    from oig_nerfstudio.data.synthetic import SyntheticSceneConfig, make_synthetic_scene
+    from oig_nerfstudio.synthetic.scene import SyntheticSceneConfig, make_synthetic_scene
 
     return make_synthetic_scene(SyntheticSceneConfig(output=tmp_path_factory.mktemp("c") / "s", layout="colmap",
                                                      image_format="jpg", progress=False))

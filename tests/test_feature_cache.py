@@ -1,4 +1,4 @@
-"""Tests of oig_nerfstudio.data.feature_cache (and of the preprocessing's cache key)."""
+"""Tests of oig_nerfstudio.preprocess.feature_cache (and of the preprocessing's cache key)."""
 
 from __future__ import annotations
 
@@ -9,16 +9,16 @@ import time
 import numpy as np
 import pytest
 
-from oig_nerfstudio.data import preprocess
-from oig_nerfstudio.data.feature_cache import (
+from oig_nerfstudio.preprocess import per_image
+from oig_nerfstudio.preprocess.feature_cache import (
     CacheEntry,
     CacheWarning,
     FeatureCache,
     image_digest,
     make_key,
 )
-from oig_nerfstudio.data.preprocess import NOT_KEYED, NOT_KEYED_SAM, PreprocessConfig, cache_settings
-from oig_nerfstudio.data.sam_masks import SamMaskConfig
+from oig_nerfstudio.preprocess.per_image import NOT_KEYED, NOT_KEYED_SAM, PreprocessConfig, cache_settings
+from oig_nerfstudio.preprocess.sam_masks import SamMaskConfig
 
 
 def _entry(n: int = 3, d: int = 8, seed: int = 0, local: bool = True) -> CacheEntry:
@@ -131,7 +131,7 @@ def test_invalidation_on_image_content_and_code_version(tmp_path, monkeypatch):
     changed = IMAGE.copy()
     changed[0, 0, 0] += 1
     assert cache.lookup("img", make_key(image_digest(changed), settings)).status == "stale"
-    monkeypatch.setattr(preprocess, "CODE_VERSION", "another-version")
+    monkeypatch.setattr(per_image, "CODE_VERSION", "another-version")
     assert cache.lookup("img", make_key(image_digest(IMAGE), cache_settings(BASE))).status == "stale"
 
 

@@ -5,9 +5,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from oig_nerfstudio.eval.lerf_ovs import (
     LabelledFrame,
+    SelectionRule,
     binary_iou,
     check_categories,
     find_label_dir,
@@ -18,6 +20,8 @@ from oig_nerfstudio.eval.lerf_ovs import (
     rasterize_polygons,
     resize_mask,
     side_by_side,
+    knn_inliers,
+    reference_selection,
 )
 
 
@@ -302,3 +306,93 @@ def test_side_by_side_shapes():
     assert (side_by_side(pred, gt, np.full((6, 5, 3), 102, np.uint8), separator=1) == under).all()
     with pytest.raises(ValueError):
         side_by_side(pred, gt[:4])
+
+
+# ------------------------------------------------------------------------------ selected Gaussians -> rendered
+
+
+def on_x_axis(xs):
+    return torch.tensor([[float(x), 0.0, 0.0] for x in xs])
+
+
+def test_knn_inliers_by_hand():
+    # n = 9 points on a line, K = floor(sqrt(9)) = 3 nearest, the point itself included (d = 0);
+    # squared distances to them:
+    #   x=2: [0, 16, 16] mean 10.667 | the three 6s: [0, 0, 0] | 7s and 8s: [0, 0, 1] mean 0.333
+    #   x=13: [0, 25, 25] mean 16.667
+    # all 27 values: sum 86, mean 3.185, sum of squares 1766, unbiased std sqrt((1766 - 86^2/27) / 26)
+    # = 7.575: threshold 10.760. Kept: mean below it: all but x=13; x=2 stays by 0.09 (with the
+    # biased std, 7.434, or with the std of the per-point means, or with the self-distance left out,
+    # x=2 would go as well: this case pins the reference's exact statistics).
+    pts = on_x_axis([2, 6, 6, 6, 7, 7, 8, 8, 13])
+    expected = [True] * 8 + [False]
+    assert knn_inliers(pts).tolist() == expected
+    # squared distances against their own statistics: no units, no frame
+    assert knn_inliers(pts * 1000.0 + torch.tensor([5.0, -3.0, 2.0])).tolist() == expected
+
+
+def grid_scene():
+    """A 10 x 10 grid (spacing 1) of small selected Gaussians, one oversized Gaussian at its centre,
+    an outlier cluster of 5 far away, 2 selected but invisible, 3 visible but not selected."""
+    grid = [[x, y, 0.0] for x in range(10) for y in range(10)]
+    outliers = [[100.0 + i, 100.0, 0.0] for i in range(5)]
+    big = [[4.5, 4.5, 0.0]]
+    hidden = [[3.5, 3.5, 0.0], [5.5, 5.5, 0.0]]
+    others = [[4.5, 5.5, 0.0], [5.5, 4.5, 0.0], [50.0, 50.0, 0.0]]
+    means = torch.tensor(grid + outliers + big + hidden + others)
+    n = means.shape[0]
+    scales = torch.full((n, 3), 0.05)
+    scales[105, 1] = 0.2  # one axis over 0.1 is enough to drop it
+    selected = torch.ones(n, dtype=torch.bool)
+    selected[108:] = False
+    visible = torch.ones(n, dtype=torch.bool)
+    visible[106:108] = False
+    return selected, visible, scales, means
+
+
+def test_reference_selection_drops_oversized_invisible_and_outlier_cluster():
+    selected, visible, scales, means = grid_scene()
+    keep = reference_selection(selected, visible, scales, means)
+    # After visibility and scale: the 100 grid points + the 5 outliers (105 >= 100), K = 10.
+    # Grid points: mean squared distance to their 10 nearest (self included) at most 3.9 (a corner:
+    # 0, 1, 1, 2, 4, 4, 5, 5, 8, 9). Outliers: 5 of their 10 nearest are grid points about
+    # 2 * 91^2 = 16562 away: mean over 8000. All 1050 values: mean about 400, std about 2560, so
+    # the threshold is about 3000: the grid stays, the outlier cluster goes.
+    assert keep is not None
+    expected = torch.zeros_like(selected)
+    expected[:100] = True
+    assert keep.tolist() == expected.tolist()
+
+
+def test_reference_selection_count_thresholds():
+    selected, visible, scales, means = grid_scene()
+    selected[100:105] = False  # no outlier cluster
+    visible[0] = False  # 99 grid points + the oversized one
+    no_knn = SelectionRule(outlier_removal=False)
+    assert reference_selection(selected, visible, scales, means, no_knn) is None  # 99 < 100 after the scale filter
+    assert reference_selection(selected, visible, scales, means) is None
+    scales[105] = 0.05  # now the centre one is small: 100 remain
+    keep = reference_selection(selected, visible, scales, means, no_knn)
+    assert keep is not None and int(keep.sum()) == 100 and bool(keep[105])
+    # without the scale filter the oversized one counts as well
+    assert int(reference_selection(selected, visible, torch.full_like(scales, 5.0), means,
+                                   SelectionRule(max_scale=None, outlier_removal=False)).sum()) == 100
+    # The threshold is relative: the full 10 x 10 grid alone (K = 10) has per-point means 1.6
+    # (64 inner points), 2.4 (24 edge points), 2.5 (8 next to a corner) and 3.9 (4 corners); all
+    # 1000 values have mean (64 * 1.6 + 24 * 2.4 + 8 * 2.5 + 4 * 3.9) / 100 = 1.956 and std 1.474:
+    # threshold 3.430, so the 4 corners go (with the outlier cluster above they stayed).
+    grid = torch.ones_like(selected)
+    grid[100:] = False
+    keep = reference_selection(grid, torch.ones_like(grid), scales, means)
+    corners = [0, 9, 90, 99]
+    assert int(keep.sum()) == 96 and not keep[corners].any()
+    # fewer than min_after_outliers after the outlier removal: no prediction. On the line of
+    # test_knn_inliers_by_hand, 8 of 9 stay.
+    line = on_x_axis([2, 6, 6, 6, 7, 7, 8, 8, 13])
+    ones, small = torch.ones(9, dtype=torch.bool), torch.full((9, 3), 0.01)
+    assert int(reference_selection(ones, ones, small, line, SelectionRule(min_count=9, min_after_outliers=8)).sum()) == 8
+    assert reference_selection(ones, ones, small, line, SelectionRule(min_count=9, min_after_outliers=9)) is None
+    # without the outlier removal all 9 are rendered; the final count check still applies (9 < 10)
+    assert int(reference_selection(ones, ones, small, line,
+                                   SelectionRule(min_count=9, outlier_removal=False, min_after_outliers=9)).sum()) == 9
+    assert reference_selection(ones, ones, small, line, SelectionRule(min_count=9, outlier_removal=False)) is None

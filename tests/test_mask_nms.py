@@ -1,4 +1,4 @@
-"""Tests of oig_nerfstudio.data.mask_nms: the vectorised LangSplat mask NMS against its reference."""
+"""Tests of oig_nerfstudio.preprocess.mask_nms: the vectorised LangSplat mask NMS against its reference."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from oig_nerfstudio.data.mask_nms import (
+from oig_nerfstudio.preprocess.mask_nms import (
     mask_nms,
     mask_nms_reference,
     pairwise_intersections,

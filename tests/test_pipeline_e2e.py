@@ -84,7 +84,7 @@ def test_export_reads_back(trained_run, trained_pipeline, tmp_path, cli):
     n = read_3dgs_ply(sub)["means"].shape[0]
     from oig_nerfstudio.query.session import QuerySession
 
-    assert n == int(QuerySession.for_model(model).query("purple egg").selected.sum())
+    assert n == int(QuerySession.for_pipeline(trained_pipeline).query("purple egg").selected.sum())
 
 
 def test_query_command_prints_and_writes(trained_run, tmp_path, cli):

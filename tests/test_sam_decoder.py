@@ -1,4 +1,4 @@
-"""Tests of oig_nerfstudio.data.sam_decoder: the point-prompt decoder against SAM's stock decoder.
+"""Tests of oig_nerfstudio.preprocess.sam_decoder: the point-prompt decoder against SAM's stock decoder.
 
 Random weights (the decoder's architecture, not its training, is what is compared); the image
 embeddings are random too.
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from oig_nerfstudio.data.sam_decoder import decode_point_prompts
-from oig_nerfstudio.data.sam_masks import SamMaskConfig, SamMaskGenerator
+from oig_nerfstudio.preprocess.sam_decoder import decode_point_prompts
+from oig_nerfstudio.preprocess.sam_masks import SamMaskConfig, SamMaskGenerator
 from oig_test_helpers import random_sam
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # (see conftest)
@@ -88,7 +88,7 @@ def test_rejects_a_batch_of_images():
 def test_the_generator_gives_the_same_candidates_through_either_decoder_path(monkeypatch):
     """The generator's wiring (one dense row, slot order, autocast): its masks with the shared path
     equal those with the stock decoder call (filters off so random weights keep masks)."""
-    import oig_nerfstudio.data.sam_masks as sam_masks
+    import oig_nerfstudio.preprocess.sam_masks as sam_masks
 
     sam = random_sam()
     image = (np.random.default_rng(0).random((60, 80, 3)) * 255).astype(np.uint8)

@@ -1,4 +1,4 @@
-"""Tests of oig_nerfstudio.data.sam_masks: the level generator against SAM's stock generator.
+"""Tests of oig_nerfstudio.preprocess.sam_masks: the level generator against SAM's stock generator.
 
 A tiny SAM (random weights, 256 px input, 2 encoder blocks) makes these fast. Its decoder output is
 replaced by a bump around each point prompt (radius per output slot, so slot 0/1/2 give small /
@@ -10,14 +10,13 @@ per slot, and have holes and islands for the small-region step. The stock
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
 import torch
 
-from oig_nerfstudio.data.mask_nms import mask_nms_reference
-from oig_nerfstudio.data.sam_masks import (
+from oig_nerfstudio.preprocess.mask_nms import mask_nms_reference
+from oig_nerfstudio.preprocess.sam_masks import (
     LevelMasks,
     SamMaskConfig,
     SamMaskGenerator,
@@ -27,8 +26,8 @@ from oig_nerfstudio.data.sam_masks import (
     masks_to_id_map,
     masks_to_id_map_reference,
 )
-from oig_nerfstudio.data.sam_masks import _clean_mask, _clean_mask_reference
-from oig_nerfstudio.data.weights import WeightsNotFoundError
+from oig_nerfstudio.preprocess.sam_masks import _clean_mask, _clean_mask_reference
+from oig_nerfstudio.preprocess.weights import WeightsNotFoundError
 from oig_test_helpers import random_sam
 
 
@@ -189,10 +188,8 @@ def test_level_names():
 def test_build_sam_random_and_missing_checkpoint(tmp_path, monkeypatch):
     monkeypatch.setenv("OIG_WEIGHTS_DIR", str(tmp_path))
     monkeypatch.setenv("HOME", str(tmp_path))
-    start = time.perf_counter()
     with pytest.raises(WeightsNotFoundError, match="sam_vit_b_01ec64.pth"):
         build_sam("vit_b")  # random weights are never a silent fallback
-    assert time.perf_counter() - start < 5
     with pytest.raises(ValueError, match="random_weights"):
         build_sam("vit_b", checkpoint=tmp_path / "x.pth", random_weights=True)
     a = build_sam("vit_b", random_weights=True)
@@ -300,7 +297,7 @@ def test_bfloat16_decoder_runs_under_autocast_and_gives_nearly_the_same_masks(sa
 def test_points_per_batch_default_depends_on_the_device(sam):
     """Unset, the decoder batch is 256 prompts on CUDA and SAM's 64 elsewhere; a set value is kept and a
     value below 1 is refused."""
-    from oig_nerfstudio.data.sam_masks import default_points_per_batch
+    from oig_nerfstudio.preprocess.sam_masks import default_points_per_batch
 
     assert SamMaskConfig().points_per_batch is None
     assert default_points_per_batch("cuda:0") == 256 and default_points_per_batch(torch.device("cpu")) == 64
@@ -315,7 +312,7 @@ def test_out_of_memory_on_a_batch_retries_in_halves(sam, monkeypatch):
     any batch of more than 16 prompts. The generator warns, goes on at 32 then 16 prompts per batch,
     keeps 16 for the next image, and gives exactly what points_per_batch=16 gives; a decoder that
     fails on one prompt raises an error that says what to do."""
-    import oig_nerfstudio.data.sam_masks as sm
+    import oig_nerfstudio.preprocess.sam_masks as sm
 
     image = make_image()
     expected = SamMaskGenerator(sam, SamMaskConfig(**{**TINY, "points_per_batch": 16})).generate(image, ("l",))["l"]

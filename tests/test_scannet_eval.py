@@ -13,9 +13,12 @@ from oig_nerfstudio.eval.scannet import (
     SCANNET19,
     ScanNetGT,
     evaluate_point_labels,
+    ignore_low_opacity,
+    is_nyu40_name,
     load_scannet_gt,
     map_labels_to_list,
     point_level_metrics,
+    query_texts,
     scannet_summary,
 )
 
@@ -230,3 +233,35 @@ def test_tied_scores_first_text_or_no_prediction():
         evaluate_point_labels(scores, gt, lists, score_texts=texts, tied="skip")
     with pytest.raises(ValueError, match="tied must be"):
         evaluate_point_labels(gt, gt, lists, tied="skip")  # checked for every prediction form
+
+
+def test_query_texts_are_the_reference_spellings():
+    # the official eval_scannet.py queries NYU40's names (nyu40_dict), its table's keys
+    assert query_texts(SCANNET19)[15] == "showercurtain"
+    assert query_texts(SCANNET19) == [NYU40_LABELS[i] for i in (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16, 24, 28, 33, 34, 36)]
+    assert query_texts(SCANNET19, "paper") == list(SCANNET19)
+    assert query_texts(["Shower Curtain", "purple egg"]) == ["showercurtain", "purple egg"]
+    assert is_nyu40_name("shower curtain") and not is_nyu40_name("purple egg")
+    with pytest.raises(ValueError, match="spelling"):
+        query_texts(SCANNET19, "nyu")
+
+
+def test_low_opacity_points_are_ignored():
+    # NYU40 ids: 1 wall, 5 chair, 6 sofa. Point 4 (a sofa predicted chair) has opacity 0.05.
+    gt = ScanNetGT(labels=np.array([1, 1, 5, 5, 6]), names=dict(NYU40_LABELS))
+    pred = np.array(["wall", "chair", "chair", "chair", "chair"])
+    opacity = np.array([0.9, 0.1, 0.9, 0.9, 0.05])  # 0.1 is not below 0.1: point 1 stays
+    lists = {"t": ("wall", "chair", "sofa")}
+    kept = evaluate_point_labels(pred, gt, lists)["t"]
+    # all points: wall TP 1, FN 1: 1/2; chair TP 2, FP 2 (points 1, 4): 2/4; sofa TP 0: 0
+    assert kept["miou"] == pytest.approx((0.5 + 0.5 + 0.0) / 3) and kept["macc"] == pytest.approx((0.5 + 1 + 0) / 3)
+    ignored, count = ignore_low_opacity(gt, opacity, 0.1)
+    assert count == 1 and ignored.labels.tolist() == [1, 1, 5, 5, -1] and gt.labels[4] == 6
+    r = evaluate_point_labels(pred, ignored, lists)["t"]
+    # point 4 is neither a sofa miss nor a chair false positive; sofa is no longer present:
+    # wall 1/2, chair 2/3; mIoU over the two present classes
+    assert r["present"] == ["wall", "chair"]
+    assert r["miou"] == pytest.approx((0.5 + 2 / 3) / 2) and r["macc"] == pytest.approx((0.5 + 1.0) / 2)
+    assert ignore_low_opacity(gt, opacity, 0.0)[1] == 0
+    with pytest.raises(ValueError, match="Gaussians"):
+        ignore_low_opacity(gt, opacity[:4])

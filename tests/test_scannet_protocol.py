@@ -13,7 +13,7 @@ import torch
 def test_scannet_protocol_resume_and_point_metrics(tmp_path, cli):
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from oig_nerfstudio.data.synthetic import SyntheticSceneConfig, make_synthetic_scene
+    from oig_nerfstudio.synthetic.scene import SyntheticSceneConfig, make_synthetic_scene
     from oig_nerfstudio.eval.open_vocab import evaluate_scannet
 
     tiny_scene = make_synthetic_scene(SyntheticSceneConfig(output=tmp_path / "scene", layout="colmap",
@@ -69,7 +69,52 @@ def test_scannet_protocol_resume_and_point_metrics(tmp_path, cli):
     print("tied=none", untied)
     assert untied["scannetscene_macc"] <= metrics["scannetscene_macc"] + 1e-12
     assert untied["scannetscene_miou"] >= 0.4 and untied["scannetscene_macc"] >= 0.55
+    # The ScanNet lists with a text table keyed as the official assets/text_features_oig.json (NYU40
+    # spellings, e.g. "showercurtain"): the scene's classes renamed to NYU40 classes, their texts the
+    # scene's class vectors, the other ScanNet texts random vectors. ns-eval's evaluation runs to the
+    # end; with the paper's spelling the 19-class list is skipped with a message, the others evaluate.
+    renamed = _scannet_named_scene(tiny_scene, tmp_path / "nyu40")
+    ref_cfg = replace(pipe.config.open_vocab_eval, scannet_labels=renamed / "points3D_labels.npy",
+                      scannet_class_lists="scannet", text_embeddings=renamed / "text_features_oig.json")
+    ref = evaluate_scannet(pipe, ref_cfg)
+    print("reference table", ref.metrics)
+    assert ref.problems == [] and {f"scannet{k}_miou" for k in ("19", "15", "10")} <= set(ref.metrics)
+    assert ref.metrics["scannet19_miou"] >= 0.3
+    paper = evaluate_scannet(pipe, replace(ref_cfg, scannet_query_texts="paper"))
+    assert "scannet19_miou" not in paper.metrics and "scannet10_miou" in paper.metrics
+    assert any("'shower curtain'" in p and "'showercurtain'" in p for p in paper.problems)
     # ns-eval on the COLMAP layout: LeRF-OVS and ScanNet metrics in one JSON
     cli(["ns-eval", "--load-config", config, "--output-path", tmp_path / "eval.json"])
     results = json.loads((tmp_path / "eval.json").read_text())["results"]
     assert results["lerf_ovs_num_queries"] > 0 and "scannetscene_miou" in results
+
+
+def _scannet_named_scene(scene, out):
+    """The synthetic scene's per-point labels with its classes renamed to NYU40 classes (floor stays
+    floor; objects become chair, table, showercurtain, bathtub, ...), and a text table keyed by the
+    official ScanNet query texts."""
+    import numpy as np
+
+    from oig_nerfstudio.eval.scannet import NYU40_LABELS, SCANNET19, query_texts
+
+    out.mkdir(parents=True)
+    instances = json.loads((scene / "instances.json").read_text())
+    names = json.loads((scene / "text_embeddings.json").read_text())
+    objects = ["chair", "table", "showercurtain", "bathtub", "sofa", "bed", "toilet", "sink"]
+    nyu_id = {v: k for k, v in NYU40_LABELS.items()}
+    mapping, table = {}, {}
+    for inst in instances:
+        nyu = "floor" if inst["id"] == 0 else objects[(inst["id"] - 1) % len(objects)]
+        mapping[inst["id"]] = nyu_id[nyu]
+        table[nyu] = names[inst["name"]]
+    ids = np.load(scene / "points3D_labels.npy")
+    np.save(out / "points3D_labels.npy", np.asarray([mapping.get(int(i), 0) for i in ids], dtype=np.int32))  # 0: unlabelled
+    (out / "labels.json").write_text(json.dumps({str(k): v for k, v in NYU40_LABELS.items()}))
+    rng = np.random.default_rng(0)
+    dim = len(next(iter(table.values())))
+    for text in query_texts(SCANNET19):
+        if text not in table:
+            v = rng.standard_normal(dim)
+            table[text] = (v / np.linalg.norm(v)).tolist()
+    (out / "text_features_oig.json").write_text(json.dumps(table))
+    return out

@@ -90,7 +90,7 @@ async def _drive(port: int, camera: dict, text: str, timeout: float = 240.0):
 def test_viewer_answers_a_query(trained_run, trained_pipeline, tiny_scene, tmp_path):
     from PIL import Image
 
-    from oig_nerfstudio.eval.synthetic_gt import instance_names
+    from oig_nerfstudio.synthetic.ground_truth import instance_names
 
     port = _free_port()
     exe = Path(sys.executable).parent / "ns-viewer"

@@ -1,6 +1,6 @@
 """The datamanager: full training images plus, per image, SAM masks and one language embedding per mask.
 
-For every training image it supplies (METHOD.md §1):
+For every training image it supplies (docs/method.md, "Preprocessing"):
 
 - ``ins_mask``: the mask map at the training resolution (int16 ids, -1 where no mask), in the
   batch dict next to ``image``;
@@ -12,11 +12,11 @@ For every training image it supplies (METHOD.md §1):
 Mask sources (``mask_source``):
 
 - ``sam``: SAM automatic masks at LangSplat's levels + CLIP local / context features, computed
-  once per scene before training and cached (:mod:`oig_nerfstudio.data.preprocess`);
+  once per scene before training and cached (:mod:`oig_nerfstudio.preprocess.run`);
 - ``langsplat``: an existing ``language_features/`` folder in the LangSplat layout (features used as
   given; ``fusion_alpha`` does not apply);
-- ``gt``: ground-truth instance masks of a synthetic scene (``gt_masks.npz``), with CLIP features
-  computed on them as for SAM masks;
+- ``gt``: ground-truth instance masks of a synthetic scene (``gt_masks.npz``, read by
+  :mod:`oig_nerfstudio.data.gt_masks`), with CLIP features computed on them as for SAM masks;
 - ``auto``: ``langsplat`` when the data folder has ``language_features/``, else ``sam``;
 - ``none``: no masks at all, for RGB-only training (3DGS); the instance stages then stop with an error.
 
@@ -42,7 +42,11 @@ from nerfstudio.data.datasets.base_dataset import InputDataset
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from oig_nerfstudio.data.dataparser import OIGDataParserConfig
-from oig_nerfstudio.data.preprocess import PreprocessConfig
+from oig_nerfstudio.data.gt_masks import MASK_BACKGROUND, read_gt_masks
+from oig_nerfstudio.data.langsplat_io import read_langsplat
+from oig_nerfstudio.preprocess.clip_features import fuse_features
+from oig_nerfstudio.preprocess.per_image import PreprocessConfig
+from oig_nerfstudio.preprocess.run import preprocess_images
 
 MaskSource = Literal["auto", "sam", "langsplat", "gt", "none"]
 MaskLevel = Literal["whole", "part", "subpart", "all"]
@@ -69,6 +73,8 @@ class OIGDataManagerConfig(FullImageDatamanagerConfig):
     """Where per-image preprocessing results are cached (default: <data>/oig_cache)."""
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     """SAM and CLIP preprocessing settings (models, checkpoints, levels, resolution)."""
+    view_order_seed: int = 0
+    """Seed of the training views' order (a permutation per pass over the images, fixed by the step)."""
 
 
 class OIGDataManager(FullImageDatamanager[InputDataset]):
@@ -138,8 +144,6 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
 
     def set_fusion_alpha(self, alpha: float) -> None:
         """Re-fuse the cached local and context features with another alpha (no preprocessing)."""
-        from oig_nerfstudio.data.clip_features import fuse_features
-
         if self.train_context_features is None:
             if self.train_local_features is not None and alpha == 0.0:
                 self.fusion_alpha = 0.0
@@ -183,10 +187,25 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         return self._feature_table[rows].float()
 
     # ------------------------------------------------------------------------------------------
+    def train_view_at(self, step: int) -> int:
+        """The training image of a step: a fresh permutation of the images per pass, seeded by the pass's
+        number, so the order depends on the step alone and a resumed run sees the same views."""
+        n = len(self.train_dataset)
+        epoch, k = divmod(int(step), n)
+        gen = torch.Generator().manual_seed(int(self.config.view_order_seed) + epoch)
+        return int(torch.randperm(n, generator=gen)[k])
+
     def next_train(self, step: int) -> Tuple[Cameras, Dict]:
-        camera, data = super().next_train(step)
+        """One training image (with its ``ins_mask``) and its camera, as nerfstudio's, in step order."""
+        image_idx = self.train_view_at(step)
+        data = self.cached_train[image_idx].copy()  # a copy: never mutate the cache
+        data["image"] = data["image"].to(self.device)
         if "ins_mask" in data:
             data["ins_mask"] = data["ins_mask"].to(self.device)
+        camera = self.train_cameras[image_idx : image_idx + 1].to(self.device)
+        if camera.metadata is None:
+            camera.metadata = {}
+        camera.metadata["cam_idx"] = image_idx
         return camera, data
 
     # ------------------------------------------------------------------------------------------
@@ -196,8 +215,6 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         """LangSplat layout; when ``<stem>_local.npy`` and ``<stem>_context.npy`` lie beside ``_f.npy``
         (this project's extension of the layout: the two features before fusion, row-aligned with
         ``_f``), they are used instead and fused with ``fusion_alpha``."""
-        from oig_nerfstudio.data.langsplat_io import read_langsplat
-
         folder = data / self.config.language_features_dir
         level = self.config.mask_level
         split = all((folder / f"{n}_local.npy").exists() and (folder / f"{n}_context.npy").exists() for n in names)
@@ -218,8 +235,6 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         return maps, None, None, feats
 
     def _run_preprocessing(self, data: Path, names, sizes, cached, source: str):
-        from oig_nerfstudio.data.preprocess import preprocess_images
-
         cfg = copy.deepcopy(self.config.preprocess)
         cfg.level = self.config.mask_level
         given_masks = None
@@ -241,8 +256,6 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
 
     def _gt_mask(self, data: Path, name: str) -> np.ndarray:
         """Ground-truth instance map of a synthetic scene (255 = background -> -1), distorted frame."""
-        from oig_nerfstudio.data.synthetic import MASK_BACKGROUND, read_gt_masks
-
         if not hasattr(self, "_gt_cache"):
             path = data / "gt_masks.npz"
             if not path.exists():

@@ -1,4 +1,4 @@
-"""Read (and write) LangSplat's preprocessed language features (METHOD.md section 8).
+"""Read (and write) LangSplat's preprocessed language features (docs/method.md, "Preprocessing").
 
 Layout, in a ``language_features/`` folder, per image stem:
 
@@ -18,7 +18,7 @@ from typing import Dict, Tuple, Union
 
 import numpy as np
 
-from oig_nerfstudio.data.sam_masks import LANGSPLAT_LEVELS, level_key
+from oig_nerfstudio.preprocess.sam_masks import LANGSPLAT_LEVELS, level_key
 
 PathLike = Union[str, Path]
 

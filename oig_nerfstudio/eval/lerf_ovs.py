@@ -7,6 +7,14 @@ mask (all polygons of the category in that frame, united) by IoU; a missing pred
 mIoU is the mean IoU over all (frame, category) pairs, mAcc@t the share of pairs with IoU > t
 (strictly greater), for t = 0.25 and 0.5.
 
+Which Gaussians are rendered (the official code's ``gaussian_renderer/__init__.py``, called by
+``render_lerf_by_text.py`` with ``better_vis`` and ``post_process``): of the Gaussians of the
+selected leaves, those visible in the view (the rasterizer gives them a positive radius: in front
+of the near plane and with a screen footprint overlapping the image; no occlusion test) whose three
+scales are all below 0.1 in the scene's original units; no prediction if fewer than 100 remain;
+then a k-nearest-neighbour outlier removal (``knn_inliers``); no prediction if fewer than 10
+remain. ``reference_selection`` applies these rules to per-Gaussian tensors.
+
 This module reads the labels, maps labelled frames to cameras, and does the arithmetic; rendering
 is the caller's. Nothing here raises on malformed labels: problems come back as messages naming
 the file (``LabelSet.problems``, the second value of ``match_frames_to_cameras`` and
@@ -37,6 +45,8 @@ from pathlib import Path, PurePosixPath
 from typing import Any, Dict, List, Literal, Mapping, Optional, Sequence, Set, Tuple
 
 import numpy as np
+import torch
+from torch import Tensor
 
 from oig_nerfstudio.eval.metrics import binary_iou, to_numpy
 
@@ -54,6 +64,9 @@ __all__ = [
     "lerf_ovs_summary",
     "check_categories",
     "side_by_side",
+    "SelectionRule",
+    "knn_inliers",
+    "reference_selection",
 ]
 
 SILHOUETTE_THRESHOLD = 0.7
@@ -666,3 +679,104 @@ def side_by_side(
     line = np.full((height, int(separator), 3), 255.0)
     image = np.concatenate([_panel(pred_np, _PRED_COLOR, under), line, _panel(gt_np, _GT_COLOR, under)], axis=1)
     return np.clip(np.rint(image), 0, 255).astype(np.uint8)
+
+
+# --------------------------------------------------------------------------------------------
+# Selected Gaussians -> the Gaussians rendered for the prediction
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class SelectionRule:
+    """The reference's filters between a query's selected Gaussians and the rendered prediction.
+
+    Attributes:
+        max_scale: keep Gaussians whose three scales are all below this, in the units of the
+            ``scales`` passed (the caller converts to the scene's original units); None: no
+            scale filter.
+        min_count: no prediction when fewer Gaussians remain after the visibility and scale
+            filters.
+        outlier_removal: apply ``knn_inliers`` to what remains.
+        min_after_outliers: no prediction when fewer remain after the outlier removal.
+    """
+
+    max_scale: Optional[float] = 0.1
+    min_count: int = 100
+    outlier_removal: bool = True
+    min_after_outliers: int = 10
+
+
+def _knn_squared_distances(points: Tensor, k: int, max_elements: int = 1 << 24) -> Tensor:
+    """Squared distances of every point to its k nearest points of the same set, itself included
+    (distance 0), ascending. Exact (no matrix-product shortcut), in chunks of queries. [n, k]"""
+    n = points.shape[0]
+    pts = points.float()
+    rows = max(1, max_elements // max(n, 1))
+    out = []
+    for start in range(0, n, rows):
+        d = torch.cdist(pts[start : start + rows], pts, compute_mode="donot_use_mm_for_euclid_dist")
+        out.append(torch.topk(d, k, dim=1, largest=False).values.square())
+    return torch.cat(out, dim=0)
+
+
+def knn_inliers(points: Tensor) -> Tensor:
+    """The reference's kNN outlier removal (``pytorch3d.ops.knn_points`` on the points themselves).
+
+    With n points, K = floor(sqrt(n)) and d_ij the squared distance of point i to its j-th nearest
+    point of the set, itself included (d_i1 = 0): point i is kept when its mean
+    ``mean_j d_ij`` is below ``mean(d) + std(d)``, the mean and the (unbiased) standard deviation
+    of all n * K values. The rule compares squared distances with statistics of squared distances,
+    so it does not depend on the units (nor on a rotation or translation of the points).
+
+    Args:
+        points: [n, 3] Gaussian centres, n >= 1.
+
+    Returns:
+        bool [n].
+    """
+    n = int(points.shape[0])
+    if n == 0:
+        return torch.zeros(0, dtype=torch.bool, device=points.device)
+    k = math.isqrt(n)
+    d = _knn_squared_distances(points, k)
+    threshold = d.mean() + d.std() if d.numel() > 1 else d.mean()
+    return d.mean(dim=1) < threshold
+
+
+def reference_selection(
+    selected: Tensor,
+    visible: Tensor,
+    scales: Tensor,
+    means: Tensor,
+    rule: Optional[SelectionRule] = None,
+) -> Optional[Tensor]:
+    """The Gaussians the reference renders for one query in one view, or None (no prediction).
+
+    Steps (``gaussian_renderer/__init__.py`` with ``better_vis`` and ``post_process``):
+    ``selected & visible & all(scales < max_scale)``; None if fewer than ``min_count``;
+    ``knn_inliers`` of those; None if fewer than ``min_after_outliers``.
+
+    Args:
+        selected: bool [N], the Gaussians of the query's leaves.
+        visible: bool [N], the Gaussians the rasterizer draws in this view (positive radius).
+        scales: [N, 3] activated scales, in the units ``rule.max_scale`` refers to.
+        means: [N, 3] centres (any units: the outlier rule is scale-free).
+        rule: the thresholds (default ``SelectionRule()``, the reference's).
+
+    Returns:
+        bool [N] or None.
+    """
+    r = rule if rule is not None else SelectionRule()
+    keep = selected.bool() & visible.bool().to(selected.device)
+    if r.max_scale is not None:
+        keep &= (scales.to(selected.device) < float(r.max_scale)).all(dim=-1)
+    if int(keep.sum()) < int(r.min_count):
+        return None
+    if r.outlier_removal:
+        idx = torch.nonzero(keep).squeeze(1)
+        inlier = knn_inliers(means.to(selected.device)[idx])
+        keep = torch.zeros_like(keep)
+        keep[idx[inlier]] = True
+    if int(keep.sum()) < int(r.min_after_outliers):
+        return None
+    return keep

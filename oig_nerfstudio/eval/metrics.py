@@ -1,8 +1,8 @@
 """Shared evaluation arithmetic: binary-mask IoU and the class confusion matrix.
 
-Both protocols of METHOD.md section 7 reduce to these two counts: the LeRF-OVS protocol to one
-binary IoU per (frame, category) pair, the ScanNet protocol to a per-class confusion matrix over
-the points of a scene. Everything here is pure numpy; torch tensors are accepted where noted and
+Both protocols of docs/method.md ("Evaluation") reduce to these two counts: the LeRF-OVS protocol
+to one binary IoU per (frame, category) pair, the ScanNet protocol to a per-class confusion matrix
+over the points of a scene. Everything here is pure numpy; torch tensors are accepted where noted and
 converted with ``.detach().cpu().numpy()``.
 """
 

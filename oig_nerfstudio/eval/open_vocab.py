@@ -4,6 +4,21 @@ Called by ``ns-eval`` through :meth:`oig_nerfstudio.pipeline.OIGPipeline.get_ave
 and by the ablation scripts. The protocol arithmetic is in :mod:`oig_nerfstudio.eval.lerf_ovs` and
 :mod:`oig_nerfstudio.eval.scannet`; this module renders the selections.
 
+The defaults follow the official code that produced the published numbers:
+
+- LeRF-OVS: the query picks leaves as ``render_lerf_by_text.py`` does (``QueryConfig``, see
+  :mod:`oig_nerfstudio.query.field`); in each view, the selected Gaussians are filtered as its
+  renderer does (visible in the view, all scales below 0.1 in the scene's original units, at least
+  100, kNN outliers removed, at least 10; :func:`oig_nerfstudio.eval.lerf_ovs.reference_selection`),
+  rendered, and the alpha above 0.7 is the mask. ``lerf_selection="all"`` renders every selected
+  Gaussian instead (the earlier rule).
+- ScanNet: Gaussians with ``sigmoid(opacity) < 0.1`` are ignored in the ground truth; the class
+  texts queried are the official table's keys (NYU40 spellings such as ``showercurtain``).
+
+A text the text-embedding table lacks, or any other query problem, becomes a message in
+``EvalOutcome.problems`` (``open_vocab_problems`` in ns-eval's output); what can still be evaluated
+is.
+
 ``selector`` gives the baselines that a working pipeline must beat: ``random_leaf`` answers every
 query with a random bound leaf (seeded), ``shuffled`` permutes the language embeddings among the
 leaves before answering (the binding is broken, the segmentation intact).
@@ -11,34 +26,69 @@ leaves before answering (the binding is broken, the segmentation intact).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field
 from pathlib import Path
 from typing import Dict, List, Literal, Optional
 
 import numpy as np
 import torch
+from torch import Tensor
+
+from oig_nerfstudio.eval import lerf_ovs as L
+from oig_nerfstudio.eval import scannet as S
+from oig_nerfstudio.model import rendering
+from oig_nerfstudio.query.field import QueryConfig, QueryError
+from oig_nerfstudio.query.session import QuerySession
 
 Selector = Literal["model", "random_leaf", "shuffled"]
 
 
 @dataclass
 class OpenVocabEvalConfig:
-    """Settings of the open-vocabulary metrics reported by ns-eval."""
+    """Settings of the open-vocabulary metrics reported by ns-eval (defaults: the official code's protocol)."""
 
     lerf_ovs: bool = True
     """Report LeRF-OVS mIoU / mAcc when labels are found (label/ in the data folder, label/<scene> beside it)."""
     label_path: Optional[Path] = None
     """Folder of LeRF-OVS label JSONs (default: search the data folder and the release layout)."""
     silhouette_threshold: float = 0.7
-    """A pixel is predicted when the selected Gaussians' accumulated alpha exceeds this (reference: 0.7)."""
+    """A pixel is predicted when the rendered Gaussians' accumulated alpha exceeds this (reference: 0.7)."""
+    text_embeddings: Optional[Path] = None
+    """Text-embedding table (JSON text -> vector, e.g. the official assets/text_features_oig.json) for the queries; default: the model's encoder."""
+    query: QueryConfig = field(default_factory=QueryConfig)
+    """How a text query picks its leaves (default: the official render_lerf_by_text.py rule)."""
+    lerf_selection: Literal["reference", "all"] = "reference"
+    """Render the selected Gaussians filtered as the official renderer does (reference), or all of them (the earlier rule)."""
+    lerf_max_scale: Optional[float] = 0.1
+    """Reference filter: keep Gaussians whose three scales are all below this, in the scene's original (COLMAP) units."""
+    lerf_min_gaussians: int = 100
+    """Reference filter: no prediction when fewer visible, small selected Gaussians remain (reference: 100)."""
+    lerf_outlier_removal: bool = True
+    """Reference filter: drop kNN outliers (K = floor(sqrt(n)); mean squared kNN distance below mean + std)."""
+    lerf_min_after_outliers: int = 10
+    """Reference filter: no prediction when fewer Gaussians remain after the outlier removal (reference: 10)."""
+    lerf_near_plane: float = 0.2
+    """Visibility: a Gaussian is visible beyond this depth (original units; the reference rasterizer's near plane) with its footprint on the image."""
     scannet: bool = True
     """Report ScanNet point-level mIoU / mAcc when per-point ground truth is found and Gaussian i = point i."""
     scannet_labels: Optional[Path] = None
     """Per-point labels (.npy, with labels.json or instances.json beside it); default: <data>/points3D_labels.npy."""
     scannet_class_lists: Literal["auto", "scannet", "scene"] = "auto"
-    """Class lists: ScanNet's 19/15/10 lists, the scene's own class names (synthetic), or auto (scannet if its names are ScanNet classes)."""
+    """Class lists: ScanNet's 19/15/10 lists, the scene's own class names (synthetic), or auto (scannet if the labels used are NYU40 classes)."""
+    scannet_query_texts: Literal["reference", "paper"] = "reference"
+    """Texts queried for ScanNet classes: NYU40 spellings as the official table's keys (showercurtain), or the paper's names (shower curtain)."""
+    scannet_min_opacity: float = 0.1
+    """Points whose Gaussian has sigmoid(opacity) below this are ignored in the ground truth (reference: 0.1; 0 ignores none)."""
     scannet_tied_scores: Literal["first", "none"] = "first"
     """A Gaussian whose leaf bound no language (all texts tie): the list's first text, as the reference's argmax (first), or no prediction (none)."""
+
+
+def _setting(config: OpenVocabEvalConfig, name: str):
+    """A config value; a config saved before the field existed falls back to the field's default."""
+    if hasattr(config, name):
+        return getattr(config, name)
+    f = OpenVocabEvalConfig.__dataclass_fields__[name]
+    return f.default_factory() if f.default_factory is not MISSING else f.default
 
 
 @dataclass
@@ -59,6 +109,66 @@ def _camera_table(datamanager):
         splits[split] = ds
         names[split] = [str(p) for p in ds.image_filenames]
     return splits, names
+
+
+def _session(pipeline, config: OpenVocabEvalConfig) -> QuerySession:
+    """The query session of the eval: its text table (if set) and its leaf-selection rule. Raises QueryError."""
+    session = QuerySession.for_pipeline(pipeline, table=_setting(config, "text_embeddings"))
+    session.config = _setting(config, "query")
+    return session
+
+
+def dataparser_scale(datamanager) -> float:
+    """Scene units per original (e.g. COLMAP) unit: the dataparser's scale (1 when it has none)."""
+    outs = getattr(datamanager, "train_dataparser_outputs", None)
+    if outs is None:
+        return 1.0
+    meta = getattr(outs, "metadata", None) or {}
+    if "dataparser_scale" in meta:
+        return float(meta["dataparser_scale"])
+    return float(getattr(outs, "dataparser_scale", 1.0))
+
+
+def visible_gaussians(model, camera, near_plane: float) -> Tensor:
+    """Gaussians the rasterizer draws in a view (positive radius), all of them projected: in front of
+    ``near_plane`` (scene units) and with a 3-sigma footprint overlapping the image. No occlusion test:
+    this is the reference's ``radii > 0`` of the full render. bool [N]"""
+    p = model.gauss_params
+    viewmat = rendering.get_viewmat(camera.camera_to_worlds.to(model.device))
+    K = camera.get_intrinsics_matrices().to(model.device)
+    W, H = int(camera.width.item()), int(camera.height.item())
+    proj = rendering.project(
+        model.backend, p["means"].detach(), p["quats"].detach(), torch.exp(p["scales"].detach()),
+        torch.sigmoid(p["opacities"].detach()).reshape(-1), viewmat, K, W, H,
+        rasterize_mode=model.config.rasterize_mode, near_plane=float(near_plane),
+    )
+    radii = proj.radii[0]
+    return radii > 0 if radii.dim() == 1 else (radii > 0).all(dim=-1)
+
+
+def selection_rule(config: OpenVocabEvalConfig) -> L.SelectionRule:
+    """The reference filters of a config (:class:`oig_nerfstudio.eval.lerf_ovs.SelectionRule`)."""
+    return L.SelectionRule(
+        max_scale=_setting(config, "lerf_max_scale"),
+        min_count=int(_setting(config, "lerf_min_gaussians")),
+        outlier_removal=bool(_setting(config, "lerf_outlier_removal")),
+        min_after_outliers=int(_setting(config, "lerf_min_after_outliers")),
+    )
+
+
+def rendered_subset(model, camera, selected: Tensor, config: OpenVocabEvalConfig, scale: float) -> Optional[Tensor]:
+    """The Gaussians rendered for a selection in one view: the reference's filters (``lerf_selection``
+    ``"reference"``; scales compared in original units, ``exp(scales) / scale``) or the whole selection
+    (``"all"``). None: no prediction."""
+    mode = _setting(config, "lerf_selection")
+    if mode == "all":
+        return selected
+    if mode != "reference":
+        raise ValueError(f"lerf_selection must be 'reference' or 'all', got {mode!r}")
+    p = model.gauss_params
+    visible = visible_gaussians(model, camera, _setting(config, "lerf_near_plane") * scale)
+    scales = torch.exp(p["scales"].detach()) / scale
+    return L.reference_selection(selected.to(model.device), visible, scales, p["means"].detach(), selection_rule(config))
 
 
 def _selection_mask(model, session, text: str, selector: Selector, rng: np.random.Generator, cache: Dict):
@@ -82,9 +192,6 @@ def _selection_mask(model, session, text: str, selector: Selector, rng: np.rando
 def evaluate_lerf_ovs(pipeline, config: OpenVocabEvalConfig, output_path: Optional[Path] = None,
                       selector: Selector = "model", seed: int = 0) -> EvalOutcome:
     """LeRF-OVS mIoU and mAcc@0.25/0.5 of a pipeline's selections (see module docstring)."""
-    from oig_nerfstudio.eval import lerf_ovs as L
-    from oig_nerfstudio.query.session import QuerySession
-
     out = EvalOutcome()
     model, dm = pipeline.model, pipeline.datamanager
     data = Path(dm.config.dataparser.data)
@@ -99,11 +206,16 @@ def evaluate_lerf_ovs(pipeline, config: OpenVocabEvalConfig, output_path: Option
         return out
     labels = L.load_lerf_labels(label_dir)
     out.problems += labels.problems
-    session = QuerySession.for_model(model)
+    try:
+        session = _session(pipeline, config)
+    except QueryError as err:
+        out.problems.append(f"LeRF-OVS metrics skipped: {err}")
+        return out
     problem = session.ready()
     if problem:
         out.problems.append(f"LeRF-OVS metrics skipped: {problem}")
         return out
+    scale = dataparser_scale(dm)
     saved = None
     if selector == "shuffled":
         g = torch.Generator().manual_seed(seed)
@@ -112,6 +224,7 @@ def evaluate_lerf_ovs(pipeline, config: OpenVocabEvalConfig, output_path: Option
         saved = model.leaf_embeddings.clone()
         model.leaf_embeddings = model.leaf_embeddings.clone()
         model.leaf_embeddings[valid.to(model.device)] = saved[perm.to(model.device)]
+    was_training = model.training
     try:
         splits, names = _camera_table(dm)
         frame_to_cam, problems = L.match_frames_to_cameras([f.name for f in labels.frames], names)
@@ -122,10 +235,10 @@ def evaluate_lerf_ovs(pipeline, config: OpenVocabEvalConfig, output_path: Option
         usable = set(usable)
         rng = np.random.default_rng(seed)
         cache: Dict = {}
+        failed: Dict[str, str] = {}
         ious: Dict = {}
         if output_path is not None:
             Path(output_path).mkdir(parents=True, exist_ok=True)
-        was_training = model.training
         model.eval()
         for frame in labels.frames:
             if frame.name not in frame_to_cam:
@@ -133,26 +246,40 @@ def evaluate_lerf_ovs(pipeline, config: OpenVocabEvalConfig, output_path: Option
             split, index = frame_to_cam[frame.name]
             ds = splits[split]
             camera = ds.cameras[index : index + 1].to(model.device)
-            preds = {}
-            H = W = None
+            H, W = int(camera.height.item()), int(camera.width.item())
+            preds: Dict[str, Optional[np.ndarray]] = {}
             for category in frame.masks:
-                if category not in usable:
+                if category not in usable or category in failed:
                     continue
-                sel = _selection_mask(model, session, category, selector, rng, cache)
-                render = model.render(camera, rgb=output_path is not None, subset=sel,
-                                      background=torch.zeros(3, device=model.device))
-                alpha = render["accumulation"][..., 0]
-                H, W = alpha.shape
-                preds[category] = (alpha > config.silhouette_threshold).cpu().numpy()
+                try:
+                    sel = _selection_mask(model, session, category, selector, rng, cache)
+                except QueryError as err:
+                    failed[category] = str(err)
+                    out.problems.append(f"LeRF-OVS query {category!r} failed, its queries are left out: {err}")
+                    continue
+                subset = rendered_subset(model, camera, sel, config, scale)
+                rgb = None
+                if subset is None:  # the reference renders nothing: a missing prediction (IoU 0)
+                    preds[category] = None
+                    mask = np.zeros((H, W), dtype=bool)
+                else:
+                    render = model.render(camera, rgb=output_path is not None, subset=subset,
+                                          background=torch.zeros(3, device=model.device))
+                    alpha = render["accumulation"][..., 0]
+                    H, W = alpha.shape
+                    mask = (alpha > config.silhouette_threshold).cpu().numpy()
+                    preds[category] = mask
+                    rgb = render["rgb"].cpu().numpy() if "rgb" in render else None
                 if output_path is not None:
                     gt = L.resize_mask(frame.masks[category], H, W)
-                    img = L.side_by_side(preds[category], gt, render["rgb"].cpu().numpy())
+                    img = L.side_by_side(mask, gt, rgb)
                     safe = "".join(ch if ch.isalnum() else "_" for ch in category)
                     _save_png(Path(output_path) / f"lerf_ovs_{frame.stem}_{safe}.png", img)
-            if preds:
-                ious.update(L.frame_ious(frame, preds, H, W))
-        model.train(was_training)
+            if preds:  # categories without a usable query are left out (their problem is reported)
+                pairs = L.frame_ious(frame, preds, H, W)
+                ious.update({k: v for k, v in pairs.items() if k[1] in preds})
     finally:
+        model.train(was_training)
         if saved is not None:
             model.leaf_embeddings = saved
     if not ious:
@@ -169,12 +296,21 @@ def _save_png(path: Path, image: np.ndarray) -> None:
     Image.fromarray(image).save(path)
 
 
+def _uses_scannet_lists(config: OpenVocabEvalConfig, gt: "S.ScanNetGT") -> bool:
+    mode = config.scannet_class_lists
+    if mode in ("scannet", "scene"):
+        return mode == "scannet"
+    used = {gt.names[int(i)] for i in np.unique(gt.labels) if int(i) in gt.names}
+    return bool(used) and all(S.is_nyu40_name(n) for n in used)
+
+
+def _missing_texts(texts: List[str], table: Optional[set]) -> List[str]:
+    return [] if table is None else [t for t in texts if t not in table]
+
+
 @torch.no_grad()
 def evaluate_scannet(pipeline, config: OpenVocabEvalConfig) -> EvalOutcome:
-    """ScanNet point-level mIoU / mAcc: every Gaussian labelled by the best class text."""
-    from oig_nerfstudio.eval import scannet as S
-    from oig_nerfstudio.query.session import QuerySession
-
+    """ScanNet point-level mIoU / mAcc: every Gaussian labelled by the best class text (see module docstring)."""
     out = EvalOutcome()
     model, dm = pipeline.model, pipeline.datamanager
     data = Path(dm.config.dataparser.data)
@@ -187,22 +323,46 @@ def evaluate_scannet(pipeline, config: OpenVocabEvalConfig) -> EvalOutcome:
     except (ValueError, FileNotFoundError) as err:
         out.problems.append(f"ScanNet point-level metrics skipped: {err}")
         return out
-    session = QuerySession.for_model(model)
+    min_opacity = float(_setting(config, "scannet_min_opacity"))
+    if min_opacity > 0:
+        opacity = torch.sigmoid(model.gauss_params["opacities"].detach()).reshape(-1).cpu().numpy()
+        gt, _ = S.ignore_low_opacity(gt, opacity, min_opacity)
+    try:
+        session = _session(pipeline, config)
+    except QueryError as err:
+        out.problems.append(f"ScanNet metrics skipped: {err}")
+        return out
     problem = session.ready()
     if problem:
         out.problems.append(f"ScanNet metrics skipped: {problem}")
         return out
-    names = gt.names
-    use_scannet = config.scannet_class_lists == "scannet" or (
-        config.scannet_class_lists == "auto"
-        and {S.normalize_class_name(n) for n in names.values()} <= {S.normalize_class_name(c) for c in S.SCANNET19}
-    )
-    if use_scannet:
-        lists = {k: list(v) for k, v in S.SCANNET_CLASS_LISTS.items()}
+    if _uses_scannet_lists(config, gt):
+        spelling = _setting(config, "scannet_query_texts")
+        lists = {k: S.query_texts(v, spelling) for k, v in S.SCANNET_CLASS_LISTS.items()}
     else:
-        lists = {"scene": sorted(set(names.values()))}
+        lists = {"scene": sorted(set(gt.names.values()))}
+    table = set(session.encoder.texts) if session.encoder.table is not None else None
+    for key in list(lists):
+        missing = _missing_texts(lists[key], table)
+        if missing:
+            hints = []
+            for m in missing:
+                near = [t for t in sorted(table) if S.normalize_class_name(t) == S.normalize_class_name(m)]
+                hints.append(f"{m!r} (the table has {near[0]!r}: the match is exact)" if near else repr(m))
+            out.problems.append(
+                f"ScanNet {key}-class list skipped: no embedding for {', '.join(hints)} in the text-embedding "
+                f"table; add the text to the table, or choose --pipeline.open-vocab-eval.scannet-query-texts"
+            )
+            del lists[key]
+    if not lists:
+        out.problems.append("ScanNet metrics skipped: no class list has a text embedding for every class")
+        return out
     texts = sorted({t for lst in lists.values() for t in lst})
-    scores = session.label_points(texts).cpu().numpy()
+    try:
+        scores = session.label_points(texts).cpu().numpy()
+    except QueryError as err:
+        out.problems.append(f"ScanNet metrics skipped: {err}")
+        return out
     results = S.evaluate_point_labels(
         scores, gt, class_lists=lists, score_texts=texts, tied=config.scannet_tied_scores
     )

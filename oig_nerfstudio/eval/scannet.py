@@ -19,7 +19,12 @@ Ground-truth layout read by ``load_scannet_gt`` (one scene folder, or the .npy i
       where the .npy holds instance ids and each instance names its class.
 
 Class names are compared after ``normalize_class_name`` (lower case, letters and digits only), so
-NYU40's ``"showercurtain"`` is the paper's ``"shower curtain"``.
+NYU40's ``"showercurtain"`` is the paper's ``"shower curtain"``. The text *queried* for a class is
+another matter: the official evaluation (``scripts/eval_scannet.py``) queries NYU40's spellings
+(``"showercurtain"``), the keys of its text-embedding table; ``query_texts`` gives them.
+
+The official evaluation also ignores the points whose Gaussian is nearly transparent:
+``sigmoid(opacity) < 0.1`` sets their ground truth to "unlabelled" (``ignore_low_opacity``).
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, Literal, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, List, Literal, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -48,6 +53,9 @@ __all__ = [
     "point_level_metrics",
     "evaluate_point_labels",
     "scannet_summary",
+    "query_texts",
+    "ignore_low_opacity",
+    "is_nyu40_name",
 ]
 
 # The paper's appendix ("For text-based queries, we utilize 19 ScanNet-defined categories"), in its order.
@@ -87,6 +95,35 @@ POINT_ORDER_HINT = (
 def normalize_class_name(name: str) -> str:
     """``"Shower Curtain"``, ``"shower_curtain"``, ``"showercurtain"`` -> ``"showercurtain"``."""
     return re.sub(r"[^0-9a-z]", "", str(name).lower())
+
+
+QuerySpelling = Literal["reference", "paper"]
+
+_NYU40_BY_KEY: Dict[str, str] = {normalize_class_name(v): v for v in NYU40_LABELS.values()}
+
+
+def is_nyu40_name(name: str) -> bool:
+    """Whether a class name is one of ScanNet's NYU40 classes (compared after ``normalize_class_name``)."""
+    return normalize_class_name(name) in _NYU40_BY_KEY
+
+
+def query_texts(class_list: Sequence[str], spelling: QuerySpelling = "reference") -> List[str]:
+    """The text queried for each class of a list.
+
+    Args:
+        class_list: class names (e.g. ``SCANNET19``).
+        spelling: ``"reference"``: NYU40's spelling for NYU40 classes, as the official evaluation
+            queries them (``"shower curtain"`` -> ``"showercurtain"``), other names unchanged;
+            ``"paper"``: the names as given (the paper's ``"shower curtain"``).
+
+    Returns:
+        one text per class, in list order.
+    """
+    if spelling == "paper":
+        return [str(c) for c in class_list]
+    if spelling != "reference":
+        raise ValueError(f"query_texts: spelling must be 'reference' or 'paper', got {spelling!r}")
+    return [_NYU40_BY_KEY.get(normalize_class_name(c), str(c)) for c in class_list]
 
 
 @dataclass
@@ -216,6 +253,30 @@ def load_scannet_gt(
     if num_gaussians is not None:
         check_point_count(labels.shape[0], num_gaussians, what=f"labels in {npy.name}")
     return ScanNetGT(labels=labels, names=names, source=npy)
+
+
+def ignore_low_opacity(gt: ScanNetGT, opacities: Any, threshold: float = 0.1) -> Tuple[ScanNetGT, int]:
+    """Points whose Gaussian is nearly transparent become unlabelled, as in the official evaluation.
+
+    ``scripts/eval_scannet.py``: ``ignored_pts = sigmoid(opacity) < 0.1``, whose ground truth is set
+    to 0 (unlabelled): such points count in no class, neither as a hit nor as a false positive,
+    and a class whose every point is ignored is not present.
+
+    Args:
+        gt: the ground truth, one label per Gaussian.
+        opacities: [N] activated opacities (``sigmoid`` of the logits) of the Gaussians.
+        threshold: points with opacity strictly below this are ignored; 0 ignores none.
+
+    Returns:
+        ``(ground truth with those labels set to -1, number of points newly ignored)``.
+    """
+    op = to_numpy(opacities).reshape(-1).astype(np.float64)
+    check_point_count(gt.num_points, op.shape[0], what="ground-truth labels")
+    low = op < float(threshold)
+    labels = gt.labels.copy()
+    newly = int(np.sum(low & (labels >= 0)))
+    labels[low] = -1
+    return ScanNetGT(labels=labels, names=dict(gt.names), source=gt.source), newly
 
 
 def map_labels_to_list(

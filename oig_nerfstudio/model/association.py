@@ -1,15 +1,25 @@
-"""Instance-level 3D-2D association (paper appendix "Instance-Level 3D-2D Association", METHOD.md §4).
+"""Instance-level 3D-2D association (paper appendix "Instance-Level 3D-2D Association").
 
 For every leaf cluster i and training view, the leaf is rendered *alone* (only its own Gaussians,
 so nothing occludes it) and compared with every SAM mask j of that view:
 
     S_ij = IoU(binarise(M^i), B^j) * (1 - ||M^i - P^j||_1)
 
-- ``binarise``: alpha > ``silhouette_threshold``;
-- ``M^i`` in the feature term is the leaf's mean rendered (quantised) feature over its silhouette,
-  un-premultiplied (sum of feature / sum of alpha), as the reference reads it;
-- ``P^j`` is mask j filled with the pseudo-ground-truth feature: the mean, over the mask, of the
-  full-scene render of the frozen stage-1 features;
+as the official code's stage 3 does it (``construct_pseudo_ins_feat(mode="lang")`` in
+OpenGaussian's / OpenInsGaussian's ``train.py``):
+
+- a (leaf, view) pair is skipped when fewer than ``min_visible`` (10) of the leaf's Gaussians are
+  visible in the view (projected radius > 0, the reference's ``radii > 0``);
+- ``binarise``: alpha > ``silhouette_threshold`` (0.8);
+- ``M^i`` in the feature term is the leaf's mean rendered feature over its silhouette pixels: the
+  *continuous* instance features ``(normalize(f) + 1) / 2`` of its Gaussians, alpha-blended
+  (premultiplied, black background) and averaged over the silhouette's pixels, with no division by
+  alpha (the reference's ``pair_mask_feature_mean``);
+- ``P^j`` is mask j filled with its mean feature in the end-of-training render of the same
+  continuous features over the whole scene; a mask whose rendered feature varies too much over its
+  pixels (the variance per channel, averaged over the channels, above 0.006) is dropped, unless it
+  has more than 0.8 x the pixels of the view's largest mask (likely background, where a large
+  variance is unavoidable): the reference's filtered pseudo labels;
 - the L1 distance is the L1 norm of the difference of the two C-dimensional mean features (the sum
   over channels, features in [0, 1]); pairs whose features differ by more than 1 score below 0 and
   are never matched, which is what lets the feature term veto occluded or unrelated masks;
@@ -17,26 +27,38 @@ so nothing occludes it) and compared with every SAM mask j of that view:
 
 Two implementations compute exactly the same thing:
 
-- :func:`associate_reference`: one ``rasterization`` call per (leaf, view), as the reference does;
-  slow and obviously right, kept as the tests' reference;
-- :func:`associate_fast`: all Gaussians are projected once per group of views, then every visible
-  (leaf, view) pair is rendered as a *crop* covering only the tiles its Gaussians touch, many crops
-  per rasterization call, each crop compositing only its own leaf's Gaussians. Crops are aligned to
-  the 16-px tile grid and offsets are integers, so each crop composites exactly like the full-image,
-  leaf-only render (a test checks this to 1e-4); pairs where no Gaussian of the leaf is visible are
-  skipped, since their silhouette is empty.
+- :func:`associate_reference`: per view, one projection for the visibility, then one
+  ``rasterization`` call per visible leaf, as the reference does; slow and obviously right, kept
+  as the tests' reference;
+- :func:`associate_fast`: all Gaussians are projected once per group of views, then every (leaf,
+  view) pair with enough visible Gaussians is rendered as a *crop* covering only the tiles its
+  Gaussians touch, many crops per rasterization call, each crop compositing only its own leaf's
+  Gaussians. Crops are aligned to the 16-px tile grid and offsets are integers, so each crop
+  composites exactly like the full-image, leaf-only render (a test checks this to 1e-4). Views of
+  one group are projected at the group's largest size: give the views one size (as datasets do)
+  for the two paths to agree on visibility.
 """
 
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import List, Optional, Tuple
+from typing import Iterator, List, Optional, Tuple
 
 import torch
+from nerfstudio.utils.rich_utils import CONSOLE
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from torch import Tensor
 
 from oig_nerfstudio.model import rendering
+
+MIN_VISIBLE = 10
+"""A (leaf, view) pair is skipped when fewer of the leaf's Gaussians are visible (reference: 10)."""
+MASK_VARIANCE = 0.006
+"""Masks whose rendered feature varies more over their pixels are dropped (reference: 0.006)."""
+LARGE_MASK_RATIO = 0.8
+"""Masks with more than this fraction of the view's largest mask's pixels are kept whatever their variance."""
 
 
 @dataclass
@@ -44,9 +66,12 @@ class AssociationInputs:
     """Everything the association reads, at association resolution.
 
     means [N,3], quats [N,4], scales [N,3] (activated), opacities [N] (activated),
-    leaf_ids [N], leaf_features [N, C] (quantised rendered features), viewmats [V,4,4],
-    Ks [V,3,3], sizes [V,2] (width, height), mask_maps [V,H,W] int64 (-1 none, padded with -1),
-    mask_areas [V, M] (pixels per mask), mask_features [V, M, C] (P^j), num_leaves.
+    leaf_ids [N], leaf_features [N, C] (the per-Gaussian features a leaf is rendered with: the
+    continuous rendered instance features by default), viewmats [V,4,4], Ks [V,3,3], sizes [V,2]
+    (width, height), mask_maps [V,H,W] int64 (-1 none, padded with -1), mask_areas [V, M] (pixels
+    per mask), mask_features [V, M, C] (P^j), num_leaves; mask_keep [V, M] bool (masks that may be
+    matched; None: all), min_visible (visible Gaussians a pair needs), unpremultiply (divide the
+    leaf's summed feature by its summed alpha instead of its pixel count: not the reference).
     """
 
     means: Tensor
@@ -65,6 +90,9 @@ class AssociationInputs:
     silhouette_threshold: float
     score_threshold: float
     rasterize_mode: str = "classic"
+    mask_keep: Optional[Tensor] = None
+    min_visible: int = MIN_VISIBLE
+    unpremultiply: bool = False
 
     @property
     def width(self) -> int:
@@ -88,6 +116,16 @@ class AssociationResult:
     num_calls: int = 0
 
 
+@contextmanager
+def _progress(description: str, total: int, enabled: bool = True) -> Iterator:
+    """A transient rich progress bar (silent when not writing to a terminal); yields ``advance(n)``."""
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TimeRemainingColumn())
+    with Progress(*columns, console=CONSOLE, transient=True, disable=not (enabled and CONSOLE.is_terminal)) as bar:
+        task = bar.add_task(description, total=total)
+        yield lambda n=1: bar.advance(task, n)
+
+
 # ----------------------------------------------------------------------------------------------
 # inputs
 # ----------------------------------------------------------------------------------------------
@@ -101,15 +139,58 @@ def downscale_mask_map(mask_map: Tensor, factor: int, height: int, width: int) -
     return out
 
 
-@torch.no_grad()
-def build_inputs(model, datamanager) -> AssociationInputs:
-    """Collect cameras, masks, P^j and the Gaussians from a trained model and its datamanager."""
-    from oig_nerfstudio.model.openinsgaussian import get_viewmat
+def mask_feature_statistics(feat: Tensor, mask_map: Tensor, num_masks: int) -> Tuple[Tensor, Tensor, Tensor]:
+    """Mean feature, feature variance and pixel count of every mask of one view.
 
+    The variance is the reference's (``mask_feature_mean(..., return_var=True)``): per channel, the
+    mean squared deviation from the mask's mean over its pixels (population variance), then the
+    mean over the channels (not the sum).
+
+    Args:
+        feat: rendered feature map. [H, W, C]
+        mask_map: mask id per pixel, -1 none. [H, W] int64
+        num_masks: M, ids run 0..M-1.
+
+    Returns:
+        means [M, C], variances [M], pixel counts [M] int64 (0, 0, 0 for masks without pixels).
+    """
+    ok = mask_map >= 0
+    ids = mask_map[ok].long()
+    f = feat[ok]
+    C = feat.shape[-1]
+    counts = torch.bincount(ids, minlength=num_masks)[:num_masks]
+    n = counts.clamp_min(1).to(f.dtype)[:, None]
+    means = f.new_zeros(num_masks, C).index_add_(0, ids, f) / n
+    squared = f.new_zeros(num_masks, C).index_add_(0, ids, (f - means[ids]).square())
+    return means, (squared / n).mean(dim=1), counts
+
+
+def keep_masks(variances: Tensor, counts: Tensor, max_variance: float = MASK_VARIANCE,
+               large_ratio: float = LARGE_MASK_RATIO) -> Tensor:
+    """Masks of one view the association may match (the reference's pseudo-label filter).
+
+    A mask is dropped when its feature variance exceeds ``max_variance`` (a mask spanning several
+    objects in the render: probably a wrong segmentation), unless it has more than
+    ``large_ratio`` x the pixels of the view's largest mask. Masks without pixels are never kept.
+
+    Args:
+        variances: [M] from :func:`mask_feature_statistics`.
+        counts: [M] pixels per mask.
+
+    Returns:
+        [M] bool.
+    """
+    large = counts.to(torch.float64) > large_ratio * float(counts.max()) if counts.numel() else counts > 0
+    return (counts > 0) & (~(variances > max_variance) | large)
+
+
+@torch.no_grad()
+def build_inputs(model, datamanager, progress: bool = True) -> AssociationInputs:
+    """Collect cameras, masks, P^j and the Gaussians from a trained model and its datamanager."""
     cfg = model.config
     book = model.codebook
     if book is None or not book.has_fine:
-        raise RuntimeError("association needs the fine codebook (leaf clusters)")
+        raise RuntimeError("association needs the fine codebook (leaf clusters): train through the fine stage first")
     device = model.device
     d = max(1, int(cfg.association_downscale))
     cams = datamanager.train_dataset.cameras
@@ -125,7 +206,7 @@ def build_inputs(model, datamanager) -> AssociationInputs:
         height=(cams_small.height // d),
         camera_type=cams_small.camera_type,
     )
-    viewmats = get_viewmat(cams_small.camera_to_worlds)
+    viewmats = rendering.get_viewmat(cams_small.camera_to_worlds)
     Ks = cams_small.get_intrinsics_matrices().to(device)
     sizes = torch.stack([cams_small.width[:, 0], cams_small.height[:, 0]], -1).long()
     W, H = int(sizes[:, 0].max()), int(sizes[:, 1].max())
@@ -137,20 +218,33 @@ def build_inputs(model, datamanager) -> AssociationInputs:
     for v, m in enumerate(maps):
         mask_maps[v, : m.shape[0], : m.shape[1]] = m
     M = max(1, int(mask_maps.max()) + 1)
-    valid = mask_maps >= 0
-    flat = (torch.arange(V, device=device)[:, None, None] * M + mask_maps.clamp_min(0))[valid]
-    mask_areas = torch.bincount(flat, minlength=V * M).reshape(V, M)
 
-    # P^j: per-mask mean of the full-scene render of the frozen stage-1 features
-    pgt = model.pgt_features if model.pgt_features is not None else model.rendered_instance_features()
-    C = pgt.shape[1]
-    sums = torch.zeros(V * M, C, device=device)
-    for v in range(V):
-        out = model.render(cams_small[v : v + 1], {"pgt": pgt.to(device)}, rgb=False)
-        f = out["pgt"][: maps[v].shape[0], : maps[v].shape[1]]
-        ok = maps[v] >= 0
-        sums.index_add_(0, v * M + maps[v][ok], f[ok])
-    mask_features = (sums / mask_areas.reshape(-1, 1).clamp_min(1)).reshape(V, M, C)
+    continuous = model.rendered_instance_features().detach()  # (normalize(f) + 1) / 2, [N, C]
+    if cfg.association_leaf_feature == "continuous":
+        leaf_features = continuous
+    elif cfg.association_leaf_feature == "codebook":
+        leaf_features = book.leaf_centers.to(device)[book.leaf_ids.to(device)]
+    else:
+        raise ValueError(f"association_leaf_feature must be 'continuous' or 'codebook', got {cfg.association_leaf_feature!r}")
+    if cfg.association_mask_feature == "final":
+        mask_source = continuous
+    elif cfg.association_mask_feature == "pseudo_gt":
+        mask_source = model.pgt_features.to(device) if model.pgt_features is not None else continuous
+    else:
+        raise ValueError(f"association_mask_feature must be 'final' or 'pseudo_gt', got {cfg.association_mask_feature!r}")
+
+    # P^j: per-mask mean of the full-scene render; the variance filter of the reference's pseudo labels
+    C = mask_source.shape[1]
+    mask_features = torch.zeros(V, M, C, device=device)
+    mask_areas = torch.zeros(V, M, dtype=torch.long, device=device)
+    mask_keep = torch.zeros(V, M, dtype=torch.bool, device=device)
+    with _progress("Association: mask features", V, progress) as advance:
+        for v in range(V):
+            out = model.render(cams_small[v : v + 1], {"p": mask_source}, rgb=False)
+            f = out["p"][: maps[v].shape[0], : maps[v].shape[1]]
+            mask_features[v], var, mask_areas[v] = mask_feature_statistics(f, maps[v], M)
+            mask_keep[v] = keep_masks(var, mask_areas[v], cfg.association_mask_variance)
+            advance()
 
     p = model.gauss_params
     return AssociationInputs(
@@ -159,7 +253,7 @@ def build_inputs(model, datamanager) -> AssociationInputs:
         scales=torch.exp(p["scales"].detach()),
         opacities=torch.sigmoid(p["opacities"].detach()).squeeze(-1),
         leaf_ids=book.leaf_ids.to(device),
-        leaf_features=book.leaf_centers.to(device)[book.leaf_ids.to(device)],
+        leaf_features=leaf_features,
         viewmats=viewmats,
         Ks=Ks,
         sizes=sizes,
@@ -170,6 +264,9 @@ def build_inputs(model, datamanager) -> AssociationInputs:
         silhouette_threshold=float(cfg.silhouette_threshold),
         score_threshold=float(cfg.association_threshold),
         rasterize_mode=cfg.rasterize_mode,
+        mask_keep=mask_keep,
+        min_visible=int(cfg.association_min_visible),
+        unpremultiply=bool(cfg.association_unpremultiply),
     )
 
 
@@ -188,28 +285,37 @@ def score_pairs(
         leaf_feat: the leaf's mean rendered feature over its silhouette. [B, C]
 
     Returns:
-        best mask [B] (-1 when no mask scores above the threshold) and its score [B].
+        best mask [B] (-1 when no mask scores above the threshold) and its score [B]; masks without
+        pixels or dropped by ``mask_keep`` score -1.
     """
     area = inputs.mask_areas[views].to(inter.dtype)  # [B, M]
     union = sil_area[:, None].to(inter.dtype) + area - inter
     iou = inter / union.clamp_min(1)
     dist = (leaf_feat[:, None, :] - inputs.mask_features[views]).abs().sum(-1)  # L1 distance of the mean features
     score = iou * (1.0 - dist)
-    score = torch.where(area > 0, score, torch.full_like(score, -1.0))
+    usable = area > 0
+    if inputs.mask_keep is not None:
+        usable = usable & inputs.mask_keep[views]
+    score = torch.where(usable, score, torch.full_like(score, -1.0))
     best_score, best = score.max(dim=1)
     ok = (best_score > inputs.score_threshold) & (sil_area > 0)
     return torch.where(ok, best, torch.full_like(best, -1)), best_score
 
 
-def _pair_stats(alpha: Tensor, feat: Tensor, ids: Tensor, valid: Tensor, thr: float, M: int):
-    """Per-image statistics of B renders. alpha [B,h,w], feat [B,h,w,C], ids [B,h,w] (-1 none),
-    valid [B,h,w] (pixel inside the camera image) -> inter [B,M], sil_area [B], leaf_feat [B,C]."""
+def _pair_stats(alpha: Tensor, feat: Tensor, ids: Tensor, valid: Tensor, thr: float, M: int,
+                unpremultiply: bool = False):
+    """Per-image statistics of B renders. alpha [B,h,w], feat [B,h,w,C] (premultiplied), ids [B,h,w]
+    (-1 none), valid [B,h,w] (pixel inside the camera image) -> inter [B,M], sil_area [B], leaf_feat
+    [B,C]: the summed feature over the silhouette divided by its pixel count (the reference), or by its
+    summed alpha (``unpremultiply``)."""
     B = alpha.shape[0]
     sil = (alpha > thr) & valid
     sil_area = sil.flatten(1).sum(1)
-    a_sum = (alpha * sil).flatten(1).sum(1)
     f_sum = (feat * sil[..., None]).flatten(1, 2).sum(1)
-    leaf_feat = f_sum / a_sum.clamp_min(1e-12)[:, None]
+    if unpremultiply:
+        leaf_feat = f_sum / (alpha * sil).flatten(1).sum(1).clamp_min(1e-12)[:, None]
+    else:
+        leaf_feat = f_sum / sil_area.clamp_min(1).to(f_sum.dtype)[:, None]
     hit = sil & (ids >= 0)
     key = (torch.arange(B, device=alpha.device)[:, None, None] * M + ids.clamp_min(0))[hit]
     inter = torch.bincount(key, minlength=B * M).reshape(B, M).to(alpha.dtype)
@@ -219,10 +325,23 @@ def _pair_stats(alpha: Tensor, feat: Tensor, ids: Tensor, valid: Tensor, thr: fl
 # ----------------------------------------------------------------------------------------------
 # reference: one rasterization call per (leaf, view)
 # ----------------------------------------------------------------------------------------------
+def visible_gaussians(backend: str, inputs: AssociationInputs, view: int) -> Tensor:
+    """Gaussians visible in one view at the view's size: projected radius > 0. [N] bool"""
+    W, H = int(inputs.sizes[view, 0]), int(inputs.sizes[view, 1])
+    proj = rendering.project(backend, inputs.means, inputs.quats, inputs.scales, inputs.opacities,
+                             inputs.viewmats[view : view + 1], inputs.Ks[view : view + 1], W, H,
+                             rasterize_mode=inputs.rasterize_mode)
+    return proj.radii[0] > 0
+
+
 @torch.no_grad()
-def render_leaf_reference(backend: str, inputs: AssociationInputs, leaf: int, view: int) -> Tuple[Tensor, Tensor]:
-    """The leaf rendered alone in one view at the view's size: alpha [H, W] and feature [H, W, C]."""
+def render_leaf_reference(backend: str, inputs: AssociationInputs, leaf: int, view: int,
+                          subset: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+    """The leaf rendered alone in one view at the view's size: alpha [H, W] and feature [H, W, C].
+    ``subset`` [N] bool: only the leaf's Gaussians in it (the visible ones, as the reference renders)."""
     sel = inputs.leaf_ids == leaf
+    if subset is not None:
+        sel = sel & subset
     W, H = int(inputs.sizes[view, 0]), int(inputs.sizes[view, 1])
     render, alpha, _ = rendering.rasterization(
         backend,
@@ -242,40 +361,47 @@ def render_leaf_reference(backend: str, inputs: AssociationInputs, leaf: int, vi
 
 
 @torch.no_grad()
-def associate_reference(backend: str, inputs: AssociationInputs) -> AssociationResult:
-    """Slow, obviously-correct association: every leaf rendered alone in every view, one call each."""
+def associate_reference(backend: str, inputs: AssociationInputs, progress: bool = True) -> AssociationResult:
+    """Slow, obviously-correct association: in every view, every leaf with at least ``min_visible``
+    visible Gaussians rendered alone, one call each."""
     t0 = time.perf_counter()
     M = inputs.mask_areas.shape[1]
     L, V = inputs.num_leaves, inputs.viewmats.shape[0]
     leaves, views, masks, scores = [], [], [], []
     calls = 0
-    for leaf in range(L):
+    with _progress("Association (reference): views", V, progress) as advance:
         for view in range(V):
-            alpha, feat = render_leaf_reference(backend, inputs, leaf, view)
-            calls += 1
-            H, W = alpha.shape
-            ids = inputs.mask_maps[view, :H, :W]
-            valid = torch.ones_like(ids, dtype=torch.bool)
-            inter, sil_area, leaf_feat = _pair_stats(alpha[None], feat[None], ids[None], valid[None],
-                                                     inputs.silhouette_threshold, M)
-            v = torch.tensor([view], device=alpha.device)
-            best, score = score_pairs(inputs, v, inter, sil_area, leaf_feat)
-            if int(best[0]) >= 0:
-                leaves.append(leaf)
-                views.append(view)
-                masks.append(int(best[0]))
-                scores.append(float(score[0]))
+            visible = visible_gaussians(backend, inputs, view)
+            for leaf in range(L):
+                subset = (inputs.leaf_ids == leaf) & visible
+                if int(subset.sum()) < inputs.min_visible:
+                    continue  # the reference's `filter_idx.sum() < 10: continue`
+                alpha, feat = render_leaf_reference(backend, inputs, leaf, view, subset=subset)
+                calls += 1
+                H, W = alpha.shape
+                ids = inputs.mask_maps[view, :H, :W]
+                valid = torch.ones_like(ids, dtype=torch.bool)
+                inter, sil_area, leaf_feat = _pair_stats(alpha[None], feat[None], ids[None], valid[None],
+                                                         inputs.silhouette_threshold, M, inputs.unpremultiply)
+                v = torch.tensor([view], device=alpha.device)
+                best, score = score_pairs(inputs, v, inter, sil_area, leaf_feat)
+                if int(best[0]) >= 0:
+                    leaves.append(leaf)
+                    views.append(view)
+                    masks.append(int(best[0]))
+                    scores.append(float(score[0]))
+            advance()
     device = inputs.means.device
     rendering.maybe_cuda_sync(device)
-    return AssociationResult(
+    return _sorted(AssociationResult(
         torch.tensor(leaves, dtype=torch.long, device=device),
         torch.tensor(views, dtype=torch.long, device=device),
         torch.tensor(masks, dtype=torch.long, device=device),
         torch.tensor(scores, dtype=torch.float32, device=device),
         time.perf_counter() - t0,
-        num_pairs_rendered=L * V,
+        num_pairs_rendered=calls,
         num_calls=calls,
-    )
+    ))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -283,19 +409,21 @@ def associate_reference(backend: str, inputs: AssociationInputs) -> AssociationR
 # ----------------------------------------------------------------------------------------------
 @dataclass
 class _Pairs:
-    """Visible (leaf, view) pairs of a group of views and their entries (Gaussians)."""
+    """(leaf, view) pairs of a group of views with enough visible Gaussians, and their entries."""
 
     leaf: Tensor  # [P]
     view: Tensor  # [P] (index into the group)
     tile_min: Tensor  # [P, 2] (x, y) in tiles, inclusive
     tile_max: Tensor  # [P, 2] exclusive
-    entry_pair: Tensor  # [E] pair of each entry, sorted
+    entry_pair: Tensor  # [E] pair of each entry, sorted (over every visible pair, kept or not)
     entry_gaussian: Tensor  # [E]
     pair_start: Tensor  # [P] first entry of each pair
-    pair_count: Tensor  # [P]
+    pair_count: Tensor  # [P] visible Gaussians of the pair
 
 
-def _visible_pairs(proj: rendering.Projection, leaf_ids: Tensor, num_leaves: int, tile: int) -> _Pairs:
+def _visible_pairs(proj: rendering.Projection, leaf_ids: Tensor, num_leaves: int, tile: int,
+                   min_visible: int = 1) -> _Pairs:
+    """The (leaf, view) pairs with at least ``min_visible`` visible Gaussians (radius > 0) and their crops."""
     C = proj.radii.shape[0]
     device = proj.radii.device
     cam, g = torch.nonzero(proj.radii > 0, as_tuple=True)
@@ -319,15 +447,16 @@ def _visible_pairs(proj: rendering.Projection, leaf_ids: Tensor, num_leaves: int
         0, inverse[:, None].expand(-1, 2), tmax, reduce="amax", include_self=True
     )
     start = torch.cumsum(counts, 0) - counts
+    keep = torch.nonzero(counts >= min_visible).squeeze(1)  # the reference's `filter_idx.sum() < 10: continue`
     return _Pairs(
-        leaf=uniq // C,
-        view=uniq % C,
-        tile_min=pmin.long(),
-        tile_max=pmax.long(),
+        leaf=(uniq // C)[keep],
+        view=(uniq % C)[keep],
+        tile_min=pmin.long()[keep],
+        tile_max=pmax.long()[keep],
         entry_pair=inverse,
         entry_gaussian=g,
-        pair_start=start,
-        pair_count=counts,
+        pair_start=start[keep],
+        pair_count=counts[keep],
     )
 
 
@@ -339,6 +468,7 @@ def associate_fast(
     batch_pixels: int = 1 << 25,
     tile: int = 16,
     keep_renders: bool = False,
+    progress: bool = True,
 ) -> AssociationResult:
     """Batched association (see module docstring); same result as :func:`associate_reference`.
 
@@ -349,6 +479,7 @@ def associate_fast(
         batch_pixels: crop pixels composited per rasterization call.
         keep_renders: also return every crop (for the tests): ``result.renders`` is a list of
             (leaf, view, x0, y0, alpha [h, w], feature [h, w, C]).
+        progress: show a progress bar over the views (on a terminal).
     """
     t0 = time.perf_counter()
     device = inputs.means.device
@@ -358,79 +489,80 @@ def associate_fast(
     out_leaf, out_view, out_mask, out_score = [], [], [], []
     kept: List = []
     n_pairs = n_calls = 0
-    for v0 in range(0, V, views_per_group):
-        vs = torch.arange(v0, min(V, v0 + views_per_group), device=device)
-        proj = rendering.project(
-            backend,
-            inputs.means,
-            inputs.quats,
-            inputs.scales,
-            inputs.opacities,
-            inputs.viewmats[vs],
-            inputs.Ks[vs],
-            W,
-            H,
-            rasterize_mode=inputs.rasterize_mode,
-        )
-        pairs = _visible_pairs(proj, inputs.leaf_ids, inputs.num_leaves, tile)
-        P = pairs.leaf.numel()
-        if P == 0:
-            continue
-        n_pairs += P
-        ext = (pairs.tile_max - pairs.tile_min).clamp_min(1)  # crop size in tiles
-        # bucket pairs by crop size (powers of two in tiles) so a batch shares one canvas size
-        bucket = torch.ceil(torch.log2(ext.float())).long()
-        bkey = bucket[:, 0] * 64 + bucket[:, 1]
-        for b in torch.unique(bkey).tolist():
-            idx = torch.nonzero(bkey == b).squeeze(1)
-            cw = int(ext[idx, 0].max()) * tile
-            ch = int(ext[idx, 1].max()) * tile
-            per_call = max(1, batch_pixels // (cw * ch))
-            for s in range(0, idx.numel(), per_call):
-                sel = idx[s : s + per_call]
-                B = sel.numel()
-                n_calls += 1
-                counts = pairs.pair_count[sel]
-                entry_image = torch.repeat_interleave(torch.arange(B, device=device), counts)
-                local = torch.arange(int(counts.sum()), device=device) - torch.repeat_interleave(
-                    torch.cumsum(counts, 0) - counts, counts
-                )
-                entry = torch.repeat_interleave(pairs.pair_start[sel], counts) + local
-                offset = pairs.tile_min[sel] * tile  # [B, 2] pixels (x, y)
-                render, alpha = rendering.rasterize_subsets(
-                    backend,
-                    proj,
-                    inputs.leaf_features,
-                    image_camera=pairs.view[sel],
-                    entry_image=entry_image,
-                    entry_gaussian=pairs.entry_gaussian[entry],
-                    image_offset=offset,
-                    width=cw,
-                    height=ch,
-                    tile_size=tile,
-                )
-                gview = vs[pairs.view[sel]]  # global view index
-                ys = offset[:, 1, None] + torch.arange(ch, device=device)[None]  # [B, ch]
-                xs = offset[:, 0, None] + torch.arange(cw, device=device)[None]  # [B, cw]
-                inside = (ys[:, :, None] < inputs.sizes[gview, 1, None, None]) & (
-                    xs[:, None, :] < inputs.sizes[gview, 0, None, None]
-                )
-                ids = inputs.mask_maps[
-                    gview[:, None, None], ys.clamp_max(H - 1)[:, :, None], xs.clamp_max(W - 1)[:, None, :]
-                ]
-                ids = torch.where(inside, ids, torch.full_like(ids, -1))
-                a = alpha[..., 0]
-                inter, sil_area, leaf_feat = _pair_stats(a, render, ids, inside, inputs.silhouette_threshold, M)
-                best, score = score_pairs(inputs, gview, inter, sil_area, leaf_feat)
-                ok = best >= 0
-                out_leaf.append(pairs.leaf[sel][ok])
-                out_view.append(gview[ok])
-                out_mask.append(best[ok])
-                out_score.append(score[ok])
-                if keep_renders:
-                    for i in range(B):
-                        kept.append((int(pairs.leaf[sel][i]), int(gview[i]), int(offset[i, 0]), int(offset[i, 1]),
-                                     (a[i] * inside[i]).cpu(), (render[i] * inside[i][..., None]).cpu()))
+    with _progress("Association: views", V, progress) as advance:
+        for v0 in range(0, V, views_per_group):
+            vs = torch.arange(v0, min(V, v0 + views_per_group), device=device)
+            proj = rendering.project(
+                backend,
+                inputs.means,
+                inputs.quats,
+                inputs.scales,
+                inputs.opacities,
+                inputs.viewmats[vs],
+                inputs.Ks[vs],
+                W,
+                H,
+                rasterize_mode=inputs.rasterize_mode,
+            )
+            pairs = _visible_pairs(proj, inputs.leaf_ids, inputs.num_leaves, tile, inputs.min_visible)
+            P = pairs.leaf.numel()
+            n_pairs += P
+            ext = (pairs.tile_max - pairs.tile_min).clamp_min(1)  # crop size in tiles
+            # bucket pairs by crop size (powers of two in tiles) so a batch shares one canvas size
+            bucket = torch.ceil(torch.log2(ext.float())).long()
+            bkey = bucket[:, 0] * 64 + bucket[:, 1]
+            for b in (torch.unique(bkey).tolist() if P else []):
+                idx = torch.nonzero(bkey == b).squeeze(1)
+                cw = int(ext[idx, 0].max()) * tile
+                ch = int(ext[idx, 1].max()) * tile
+                per_call = max(1, batch_pixels // (cw * ch))
+                for s in range(0, idx.numel(), per_call):
+                    sel = idx[s : s + per_call]
+                    B = sel.numel()
+                    n_calls += 1
+                    counts = pairs.pair_count[sel]
+                    entry_image = torch.repeat_interleave(torch.arange(B, device=device), counts)
+                    local = torch.arange(int(counts.sum()), device=device) - torch.repeat_interleave(
+                        torch.cumsum(counts, 0) - counts, counts
+                    )
+                    entry = torch.repeat_interleave(pairs.pair_start[sel], counts) + local
+                    offset = pairs.tile_min[sel] * tile  # [B, 2] pixels (x, y)
+                    render, alpha = rendering.rasterize_subsets(
+                        backend,
+                        proj,
+                        inputs.leaf_features,
+                        image_camera=pairs.view[sel],
+                        entry_image=entry_image,
+                        entry_gaussian=pairs.entry_gaussian[entry],
+                        image_offset=offset,
+                        width=cw,
+                        height=ch,
+                        tile_size=tile,
+                    )
+                    gview = vs[pairs.view[sel]]  # global view index
+                    ys = offset[:, 1, None] + torch.arange(ch, device=device)[None]  # [B, ch]
+                    xs = offset[:, 0, None] + torch.arange(cw, device=device)[None]  # [B, cw]
+                    inside = (ys[:, :, None] < inputs.sizes[gview, 1, None, None]) & (
+                        xs[:, None, :] < inputs.sizes[gview, 0, None, None]
+                    )
+                    ids = inputs.mask_maps[
+                        gview[:, None, None], ys.clamp_max(H - 1)[:, :, None], xs.clamp_max(W - 1)[:, None, :]
+                    ]
+                    ids = torch.where(inside, ids, torch.full_like(ids, -1))
+                    a = alpha[..., 0]
+                    inter, sil_area, leaf_feat = _pair_stats(a, render, ids, inside, inputs.silhouette_threshold, M,
+                                                             inputs.unpremultiply)
+                    best, score = score_pairs(inputs, gview, inter, sil_area, leaf_feat)
+                    ok = best >= 0
+                    out_leaf.append(pairs.leaf[sel][ok])
+                    out_view.append(gview[ok])
+                    out_mask.append(best[ok])
+                    out_score.append(score[ok])
+                    if keep_renders:
+                        for i in range(B):
+                            kept.append((int(pairs.leaf[sel][i]), int(gview[i]), int(offset[i, 0]), int(offset[i, 1]),
+                                         (a[i] * inside[i]).cpu(), (render[i] * inside[i][..., None]).cpu()))
+            advance(vs.numel())
     rendering.maybe_cuda_sync(device)
 
     def cat(xs: List[Tensor], dtype) -> Tensor:

@@ -37,7 +37,7 @@ from typing import Dict, Optional, Tuple, Union
 import torch
 from torch import Tensor
 
-from oig_nerfstudio.model.instance_losses import _mask_stats
+from oig_nerfstudio.model.instance_losses import mask_stats
 from oig_nerfstudio.model.kmeans import (
     InitMethod,
     KMeansResult,
@@ -414,7 +414,7 @@ def pseudo_gt_feature_map(feat_map: Tensor, mask_map: Tensor) -> Tuple[Tensor, T
         pseudo, valid = pseudo_gt_feature_map(render_of_feat, mask_map)
     """
     with torch.no_grad():
-        stats = _mask_stats(feat_map.detach(), mask_map)
+        stats = mask_stats(feat_map.detach(), mask_map)
         valid = mask_map >= 0
         # the unmasked pixels' slot holds 0
         pseudo = stats.slot_means.index_select(0, stats.slot).reshape(feat_map.shape)

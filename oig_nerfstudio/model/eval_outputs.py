@@ -19,6 +19,8 @@ from typing import Dict
 import torch
 from torch import Tensor
 
+from oig_nerfstudio.query.field import relevancy_colormap
+
 
 def cluster_palette(n: int, device, seed: int = 7) -> Tensor:
     """Distinct, deterministic colours for n clusters. [n, 3]"""
@@ -81,8 +83,6 @@ def eval_channels(model) -> Dict[str, Tensor]:
 
 def finish_eval_outputs(model, camera, out: Dict[str, Tensor]) -> None:
     """Turn rendered channels into display images, and render the selection alone if a query is active."""
-    from oig_nerfstudio.query.field import relevancy_colormap
-
     q = getattr(model, "query_state", None)
     if "relevancy" in out:
         acc = out["accumulation"].clamp_min(1e-6)

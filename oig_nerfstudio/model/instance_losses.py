@@ -13,27 +13,37 @@ different between masks:
 Conventions: a rendered feature map is ``[H, W, C]`` float (C = 6 in the method; any C works),
 a mask map is ``[H, W]`` int64 holding mask ids ``>= 0`` and ``-1`` where no mask covers the
 pixel. Ids need not be contiguous: only ids that own at least one pixel are masks here, so a
-mask id without pixels (a gap) simply does not take part. Every function is device-agnostic,
-vectorised and differentiable; the loss weights are applied by the caller.
+mask id without pixels (a gap) simply does not take part. An optional ``valid`` map ``[H, W]``
+bool restricts the pixels each mask *mean* averages (the reference's mask ∩ rendered alpha > 0.7;
+a mask without a valid pixel gets the mean 0, as there); the smoothing distances still run over
+every pixel of the mask. Every function is device-agnostic, vectorised and differentiable; the
+loss weights are applied by the caller.
 
 Example::
 
-    means, counts, ids = mask_mean_features(feat_map, mask_map)
-    loss = 0.1 * intra_mask_smoothing_loss(feat_map, mask_map) + inter_mask_contrastive_loss(means)
+    valid = accumulation[..., 0] > 0.7
+    means, counts, ids = mask_mean_features(feat_map, mask_map, valid)
+    loss = 0.1 * intra_mask_smoothing_loss(feat_map, mask_map, valid=valid) + inter_mask_contrastive_loss(means)
 """
 
 from __future__ import annotations
 
-from typing import Literal, NamedTuple, Tuple
+from typing import Literal, NamedTuple, Optional, Tuple
 
 import torch
 from torch import Tensor
 
 SmoothingForm = Literal["mean_l2", "mean_squared"]
 ContrastiveForm = Literal["inverse_square_plus_one", "inverse_square"]
+ContrastiveNormalization = Literal["pairs", "paper"]
+
+RANK_WEIGHT_MIN = 0.1
+"""The rank weight of each row's farthest pair (the closest gets 1)."""
+LATE_RANK_WEIGHT_CUT = 0.9
+"""After the switch, rank weights below this drop to :data:`RANK_WEIGHT_MIN` (reference)."""
 
 
-class _MaskStats(NamedTuple):
+class MaskStats(NamedTuple):
     """Per-mask statistics shared by the losses (internal).
 
     Pixels are addressed by *slot*: a mask's slot is its (dense) id, and every unmasked pixel goes to
@@ -41,12 +51,12 @@ class _MaskStats(NamedTuple):
     compacted per pixel (on a GPU the sort of ``torch.unique`` and the sorted backward of boolean
     indexing were most of the losses' time)."""
 
-    means: Tensor  # [M, C] mean feature of every mask that owns a pixel, ids ascending
-    counts: Tensor  # [M] int64 pixels of every mask
+    means: Tensor  # [M, C] mean feature of every mask that owns a pixel (over its valid pixels), ids ascending
+    counts: Tensor  # [M] int64 pixels of every mask (all of them, valid or not)
     ids: Tensor  # [M] int64 mask id of every row, ascending
     flat_feat: Tensor  # [HW, C] the feature map, flattened
     slot: Tensor  # [HW] int64 slot of every pixel: its mask's dense id, S where no mask covers it
-    slot_means: Tensor  # [S + 1, C] mean feature per slot (0 for slots without pixels and for slot S)
+    slot_means: Tensor  # [S + 1, C] mean feature per slot (0 for slots without valid pixels and for slot S)
     rows: Tensor  # [M] int64 slot of every row of ``means``
 
 
@@ -65,8 +75,21 @@ def _check_feature_and_mask_maps(feat: Tensor, mask_map: Tensor) -> None:
         raise ValueError(f"feature map is on {feat.device} but mask map is on {mask_map.device}")
 
 
-def _mask_stats(feat: Tensor, mask_map: Tensor) -> _MaskStats:
+def _check_valid(valid: Optional[Tensor], mask_map: Tensor) -> None:
+    if valid is None:
+        return
+    if valid.dtype != torch.bool or valid.shape != mask_map.shape:
+        raise ValueError(
+            f"valid must be a bool map [H, W] = {tuple(mask_map.shape)} like the mask map (e.g. accumulation[..., 0] > "
+            f"0.7), got {valid.dtype} of shape {tuple(valid.shape)}"
+        )
+    if valid.device != mask_map.device:
+        raise ValueError(f"valid is on {valid.device} but the mask map is on {mask_map.device}")
+
+
+def mask_stats(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor] = None) -> MaskStats:
     _check_feature_and_mask_maps(feat, mask_map)
+    _check_valid(valid, mask_map)
     channels = feat.shape[-1]
     flat_feat = feat.reshape(-1, channels)
     flat_mask = mask_map.reshape(-1).long()
@@ -84,27 +107,37 @@ def _mask_stats(feat: Tensor, mask_map: Tensor) -> _MaskStats:
     slot = torch.where(masked, flat_mask, num_slots)  # slot num_slots: the unmasked pixels
     counts_all = torch.zeros(num_slots + 1, dtype=torch.long, device=feat.device).index_add_(
         0, slot, torch.ones_like(slot))
-    sums = flat_feat.new_zeros(num_slots + 1, channels).index_add_(0, slot, flat_feat)
-    # mbar_i = (B_i . M^f) / sum(B_i); slots without pixels stay 0; the unmasked pixels' slot gets 0
-    means_all = sums[:num_slots] / counts_all[:num_slots].clamp_min(1).unsqueeze(-1).to(sums.dtype)
+    if valid is None:
+        sums = flat_feat.new_zeros(num_slots + 1, channels).index_add_(0, slot, flat_feat)
+        mean_counts = counts_all
+    else:  # the mean runs over the mask's valid pixels only (the reference's mask ∩ alpha > 0.7)
+        flat_valid = valid.reshape(-1)
+        sums = flat_feat.new_zeros(num_slots + 1, channels).index_add_(
+            0, slot, flat_feat * flat_valid.unsqueeze(-1).to(flat_feat.dtype))
+        mean_counts = torch.zeros_like(counts_all).index_add_(0, slot, flat_valid.long())
+    # mbar_i = (B_i . V . M^f) / max(sum(B_i . V), 1): slots without (valid) pixels get 0, as the
+    # reference's clamp(min=1) gives; the unmasked pixels' slot gets 0
+    means_all = sums[:num_slots] / mean_counts[:num_slots].clamp_min(1).unsqueeze(-1).to(sums.dtype)
     slot_means = torch.cat([means_all, means_all.new_zeros(1, channels)])
     rows = torch.nonzero(counts_all[:num_slots] > 0).squeeze(1)  # (one host sync, M rows)
     ids = rows if id_of_slot is None else id_of_slot[rows]
-    return _MaskStats(slot_means.index_select(0, rows), counts_all.index_select(0, rows), ids, flat_feat, slot,
+    return MaskStats(slot_means.index_select(0, rows), counts_all.index_select(0, rows), ids, flat_feat, slot,
                       slot_means, rows)
 
 
-def mask_mean_features(feat: Tensor, mask_map: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+def mask_mean_features(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Tensor]:
     """Mean rendered feature inside every mask of a view (the paper's ``mbar_i``).
 
     Args:
         feat: rendered instance-feature map. [H, W, C]
         mask_map: mask id per pixel, ``-1`` = no mask; ids may have gaps. [H, W] int64
+        valid: optional bool map [H, W]: each mean averages only the mask's valid pixels
+            (0 for a mask without any), as the reference's ``mask_feature_mean(..., image_mask)``.
 
     Returns:
         ``(means, counts, ids)``: the mean feature of each of the M masks that own at least one
-        pixel [M, C] (differentiable w.r.t. ``feat``), their pixel counts [M] int64, and their
-        ids in ascending order [M] int64. M = 0 when no pixel is masked.
+        pixel [M, C] (differentiable w.r.t. ``feat``), their pixel counts [M] int64 (all pixels,
+        valid or not), and their ids in ascending order [M] int64. M = 0 when no pixel is masked.
 
     Example::
 
@@ -113,7 +146,7 @@ def mask_mean_features(feat: Tensor, mask_map: Tensor) -> Tuple[Tensor, Tensor, 
         >>> mask_mean_features(feat, masks)
         (tensor([[2.]]), tensor([3]), tensor([5]))
     """
-    stats = _mask_stats(feat, mask_map)
+    stats = mask_stats(feat, mask_map, valid)
     return stats.means, stats.counts, stats.ids
 
 
@@ -124,7 +157,9 @@ def _safe_norm(squared: Tensor) -> Tensor:
     return torch.where(positive, root, torch.zeros_like(squared))
 
 
-def intra_mask_smoothing_loss(feat: Tensor, mask_map: Tensor, form: SmoothingForm = "mean_l2") -> Tensor:
+def intra_mask_smoothing_loss(
+    feat: Tensor, mask_map: Tensor, form: SmoothingForm = "mean_l2", valid: Optional[Tensor] = None
+) -> Tensor:
     """Intra-mask smoothing loss ``L_s``: pixels of a mask are pulled to the mask's mean feature.
 
     The paper writes ``L_s = sum_i sum_{p in B_i} ||M^f_p - mbar_i||^2`` (a sum, so it grows with
@@ -137,12 +172,15 @@ def intra_mask_smoothing_loss(feat: Tensor, mask_map: Tensor, form: SmoothingFor
     - ``"mean_squared"``: the paper's ``L_s`` divided by the number of masked pixels
       (resolution-independent, big masks weigh more).
 
-    The means are not detached (as in the release). Pixels with id ``-1`` are ignored.
+    The means are not detached (as in the release). Pixels with id ``-1`` are ignored. With
+    ``valid``, each mask's mean averages only its valid pixels (the reference: rendered alpha > 0.7),
+    while the distances to it still run over, and are averaged over, all the mask's pixels.
 
     Args:
         feat: rendered instance-feature map. [H, W, C]
         mask_map: mask id per pixel, ``-1`` = no mask. [H, W] int64
         form: ``"mean_l2"`` or ``"mean_squared"``, see above.
+        valid: optional bool map [H, W] of the pixels the means average.
 
     Returns:
         The loss, a 0-d tensor; a differentiable 0 when no pixel is masked.
@@ -152,7 +190,7 @@ def intra_mask_smoothing_loss(feat: Tensor, mask_map: Tensor, form: SmoothingFor
         loss = 0.1 * intra_mask_smoothing_loss(feat_map, mask_map)
     """
     _check_smoothing_form(form)
-    return _smoothing_from_stats(feat, _mask_stats(feat, mask_map), form)
+    return _smoothing_from_stats(feat, mask_stats(feat, mask_map, valid), form)
 
 
 def _check_smoothing_form(form: str) -> None:
@@ -160,7 +198,7 @@ def _check_smoothing_form(form: str) -> None:
         raise ValueError(f"form must be 'mean_l2' or 'mean_squared', got {form!r}")
 
 
-def _smoothing_from_stats(feat: Tensor, stats: _MaskStats, form: SmoothingForm) -> Tensor:
+def _smoothing_from_stats(feat: Tensor, stats: MaskStats, form: SmoothingForm) -> Tensor:
     if stats.rows.numel() == 0:
         return feat.sum() * 0.0
     num_slots = stats.slot_means.shape[0]
@@ -174,15 +212,41 @@ def _smoothing_from_stats(feat: Tensor, stats: _MaskStats, form: SmoothingForm) 
     return (per_slot.index_select(0, stats.rows) / stats.counts.to(dist.dtype)).mean()
 
 
+def rank_weights(kernel: Tensor, late: bool = False) -> Tensor:
+    """The reference's rank-based pair weights (OpenGaussian's ``separation_loss``), no gradient.
+
+    In each row i the kernels are ranked ascending (``argsort().argsort()``, ties by column): the
+    diagonal (0) ranks 0 and the off-diagonal kernels rank r = 1..m-1, the weight being
+    ``0.1 + 0.9 r / (m - 1)``: the row's closest mask (largest kernel) weighs 1, its farthest
+    ``0.1 + 0.9 / (m - 1)``. ``late`` (the reference's steps after the switch): weights below 0.9
+    become 0.1. Computed in float32 with the reference's expression, so the 0.9 cut falls the same way.
+
+    Args:
+        kernel: [m, m] pair kernels with a zero diagonal, every off-diagonal one > 0.
+
+    Returns:
+        [m, m] weights in ``kernel``'s dtype.
+    """
+    m = kernel.shape[0]
+    with torch.no_grad():
+        rank = kernel.argsort(dim=1, stable=True).argsort(dim=1, stable=True).float()
+        weight = (rank / (m - 1)) * (1.0 - RANK_WEIGHT_MIN) + RANK_WEIGHT_MIN
+        if late:
+            weight = torch.where(weight < LATE_RANK_WEIGHT_CUT, torch.full_like(weight, RANK_WEIGHT_MIN), weight)
+    return weight.to(kernel.dtype)
+
+
 def inter_mask_contrastive_loss(
     means: Tensor,
     form: ContrastiveForm = "inverse_square_plus_one",
     eps: float = 1e-2,
-    rank_weighted: bool = False,
+    rank_weighted: bool = True,
+    late_rank_weights: bool = False,
+    normalization: ContrastiveNormalization = "pairs",
 ) -> Tensor:
     """Inter-mask contrastive loss ``L_c``: mean features of different masks are pushed apart.
 
-    ``L_c = 1 / (m (m + 1)) * sum_{i != j} g(||mbar_i - mbar_j||^2)`` with ``m`` masks and
+    ``L_c = 1 / Z * sum_{i != j} w_ij g(||mbar_i - mbar_j||^2)`` with ``m`` masks and
 
     - ``"inverse_square_plus_one"`` (default): ``g(d^2) = 1 / (d^2 + 1)``, the official release's
       kernel (OpenGaussian's ``separation_loss``, epsilon = 1). It is the default because the
@@ -191,31 +255,37 @@ def inter_mask_contrastive_loss(
     - ``"inverse_square"``: the paper's ``g(d^2) = 1 / d^2``, guarded as ``1 / max(d^2, eps)``
       so coinciding means give a finite value (and a zero gradient for that pair).
 
-    Both use the paper's normalisation ``1 / (m (m + 1))``; the release divides by
-    ``m (m - 1)`` instead, a constant factor for a given ``m`` that the caller's weight absorbs.
+    ``Z`` is ``m (m - 1)``, the number of ordered pairs (``normalization="pairs"``, the release,
+    default), or the paper's ``m (m + 1)`` (``"paper"``).
 
-    With ``rank_weighted=True`` every pair is also multiplied by the release's rank-based weight:
-    in each row i the off-diagonal kernels are ranked (ascending) and the r-th of them
-    (r = 1..m-1) gets ``0.1 + 0.9 r / (m - 1)``, so the closest pairs weigh 1 and the farthest
-    about 0.1. Weights are constants (no gradient through the ranking). The release's late
-    "weights below 0.9 set to 0.1 after epoch 10" switch is not reproduced.
+    ``w_ij`` (``rank_weighted=True``, the release, default) are :func:`rank_weights`: within each
+    row i the pairs are ranked by their kernel, 0.1 for the farthest mask to 1 for the closest;
+    with ``late_rank_weights`` (the release from 5k steps into the instance stage on) every weight
+    below 0.9 drops to 0.1, so each mask is pushed mostly from its nearest neighbours. Weights are
+    constants (no gradient through the ranking). ``rank_weighted=False``: every ``w_ij = 1``.
 
     Args:
         means: mean feature of each mask of a view, e.g. from :func:`mask_mean_features`. [M, C]
         form: ``"inverse_square_plus_one"`` or ``"inverse_square"``, see above.
         eps: the guard of ``"inverse_square"``; ignored by the default form.
         rank_weighted: apply the release's rank-based pair weights.
+        late_rank_weights: the release's late weights (below 0.9 -> 0.1); needs ``rank_weighted``.
+        normalization: ``"pairs"`` (m (m - 1)) or ``"paper"`` (m (m + 1)).
 
     Returns:
         The loss, a 0-d tensor; a differentiable 0 when fewer than two masks are given.
 
     Example::
 
-        means, _, _ = mask_mean_features(feat_map, mask_map)
-        loss = inter_mask_contrastive_loss(means)
+        means, _, _ = mask_mean_features(feat_map, mask_map, accumulation[..., 0] > 0.7)
+        loss = inter_mask_contrastive_loss(means, late_rank_weights=step - instance_start >= 5000)
     """
     if form not in ("inverse_square_plus_one", "inverse_square"):
         raise ValueError(f"form must be 'inverse_square_plus_one' or 'inverse_square', got {form!r}")
+    if normalization not in ("pairs", "paper"):
+        raise ValueError(f"normalization must be 'pairs' (m(m-1)) or 'paper' (m(m+1)), got {normalization!r}")
+    if late_rank_weights and not rank_weighted:
+        raise ValueError("late_rank_weights changes the rank weights: it needs rank_weighted=True")
     if means.dim() != 2:
         raise ValueError(f"means must be [M, C], got shape {tuple(means.shape)}")
     if form == "inverse_square" and not eps > 0:
@@ -231,12 +301,9 @@ def inter_mask_contrastive_loss(
     off_diagonal = ~torch.eye(m, dtype=torch.bool, device=means.device)
     kernel = torch.where(off_diagonal, kernel, torch.zeros_like(kernel))
     if rank_weighted:
-        with torch.no_grad():
-            # diagonal (0) ranks first in each row, the off-diagonal kernels (> 0) rank 1..m-1
-            rank = kernel.argsort(dim=1).argsort(dim=1).to(kernel.dtype)
-            weight = 0.1 + 0.9 * rank / (m - 1)
-        kernel = kernel * weight
-    return kernel.sum() / (m * (m + 1))  # 1 / (m (m + 1)) sum_{i != j}
+        kernel = kernel * rank_weights(kernel, late=late_rank_weights)
+    pairs = m * (m - 1) if normalization == "pairs" else m * (m + 1)
+    return kernel.sum() / pairs
 
 
 def instance_stage_losses(
@@ -244,20 +311,31 @@ def instance_stage_losses(
     mask_map: Tensor,
     smooth_form: SmoothingForm = "mean_l2",
     contrast_form: ContrastiveForm = "inverse_square_plus_one",
+    valid: Optional[Tensor] = None,
+    rank_weighted: bool = True,
+    late_rank_weights: bool = False,
+    contrast_normalization: ContrastiveNormalization = "pairs",
 ) -> Tuple[Tensor, Tensor]:
     """``(L_s, L_c)`` of one view from a single pass over its masked pixels.
 
-    The same values and gradients as ``intra_mask_smoothing_loss(feat, mask_map, smooth_form)`` and
-    ``inter_mask_contrastive_loss(mask_mean_features(feat, mask_map)[0], contrast_form)`` (the
-    reference, compared in the tests), but the per-mask statistics (every pixel's slot, the scatter of
-    the sums and counts) are computed once instead of twice: forward and backward take half the time of
-    the two functions on the CPU at 960x540 (``bench.py instance_losses``).
+    The same values and gradients as ``intra_mask_smoothing_loss(feat, mask_map, smooth_form, valid)``
+    and ``inter_mask_contrastive_loss(mask_mean_features(feat, mask_map, valid)[0], contrast_form,
+    rank_weighted=..., late_rank_weights=..., normalization=...)`` (the reference, compared in the
+    tests), but the per-mask statistics (every pixel's slot, the scatter of the sums and counts) are
+    computed once instead of twice.
+
+    Args:
+        valid: optional bool map [H, W] of the pixels the mask means average (training passes the
+            reference's rendered alpha > 0.7).
+        rank_weighted, late_rank_weights, contrast_normalization: see :func:`inter_mask_contrastive_loss`.
 
     Example::
 
-        ls, lc = instance_stage_losses(feat_map, mask_map)
+        ls, lc = instance_stage_losses(feat_map, mask_map, valid=accumulation[..., 0] > 0.7)
         loss = 0.1 * ls + lc
     """
     _check_smoothing_form(smooth_form)
-    stats = _mask_stats(feat, mask_map)
-    return _smoothing_from_stats(feat, stats, smooth_form), inter_mask_contrastive_loss(stats.means, contrast_form)
+    stats = mask_stats(feat, mask_map, valid)
+    lc = inter_mask_contrastive_loss(stats.means, contrast_form, rank_weighted=rank_weighted,
+                                     late_rank_weights=late_rank_weights, normalization=contrast_normalization)
+    return _smoothing_from_stats(feat, stats, smooth_form), lc

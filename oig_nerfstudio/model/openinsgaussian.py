@@ -1,17 +1,19 @@
 """The OpenInsGaussian model: splatfacto's Gaussians plus a 6-D instance feature per Gaussian.
 
-What lives where (paper / METHOD.md section -> code):
+What lives where (the paper's stages -> code; docs/method.md has the equations):
 
 - 3DGS RGB training (stage 0): :class:`OpenInsGaussianModel` as splatfacto, on gsplat or on the
   CPU reference rasterizer (:mod:`~oig_nerfstudio.model.rendering`);
-- instance features and their losses L_s, L_c (§2): ``ins_feat`` in ``gauss_params``,
+- instance features and their losses L_s, L_c (stage 1): ``ins_feat`` in ``gauss_params``,
   :mod:`~oig_nerfstudio.model.instance_losses`;
-- two-level codebook, straight-through quantisation and L_p (§3):
-  :mod:`~oig_nerfstudio.model.codebook`, :mod:`~oig_nerfstudio.model.kmeans`;
-- 3D-2D association (§4): :mod:`~oig_nerfstudio.model.association`;
-- attention aggregation (§5): :mod:`~oig_nerfstudio.model.aggregation`;
-- the stage schedule driving them (§3): :mod:`~oig_nerfstudio.model.schedule`, wired here as
-  nerfstudio training callbacks.
+- two-level codebook, straight-through quantisation and L_p (stage 2):
+  :mod:`~oig_nerfstudio.model.codebook`, :mod:`~oig_nerfstudio.model.kmeans`,
+  :mod:`~oig_nerfstudio.model.adaptive_k2`;
+- language binding (stage 3): :mod:`~oig_nerfstudio.model.language` (3D-2D association in
+  :mod:`~oig_nerfstudio.model.association`, attention aggregation in
+  :mod:`~oig_nerfstudio.model.aggregation`), run by the pipeline at the schedule's end;
+- the stage schedule: :mod:`~oig_nerfstudio.model.schedule`; the per-stage timings:
+  :mod:`~oig_nerfstudio.model.stage_stats`.
 
 The rendered instance feature of a Gaussian is ``(normalize(f) + 1) / 2`` (in [0, 1]^6, as
 OpenGaussian renders it); it is alpha-blended in the same rasterization pass as colour.
@@ -19,13 +21,13 @@ OpenGaussian renders it); it is alpha-blended in the same rasterization pass as 
 
 from __future__ import annotations
 
-import json
-import time
-import warnings
+import logging
+import random
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Literal, Optional, Tuple, Type, Union
+from typing import Callable, Dict, List, Literal, Optional, Tuple, Type, Union
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -45,10 +47,29 @@ from nerfstudio.models.splatfacto import (
 from nerfstudio.utils.colors import get_color
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from oig_nerfstudio.model import codebook as cb
+from oig_nerfstudio.model import eval_outputs as viewer_outputs
+from oig_nerfstudio.model import instance_losses as il
 from oig_nerfstudio.model import rendering
-from oig_nerfstudio.model.rendering import RasterizerBackend
+from oig_nerfstudio.model.codebook import TwoLevelCodebook, fit_coarse, fit_fine, quantize
+from oig_nerfstudio.model.frozen_geometry import FrozenGeometryCache, build_view_geometry, render_cached
+from oig_nerfstudio.model.gaussian_io import GAUSSIAN_KEYS, load_gaussians, transform_gaussians
+from oig_nerfstudio.model.rendering import RasterizerBackend, get_viewmat
 from oig_nerfstudio.model.schedule import Stage, StageSchedule
+from oig_nerfstudio.model.stage_stats import StageStats, device_clock
 from oig_nerfstudio.model.torch_rasterizer import spherical_harmonics
+from oig_nerfstudio.query.viewer import QueryControls
+
+LOG = logging.getLogger(__name__)
+
+STAGE_TITLES = {
+    "rgb": "RGB stage (3D Gaussian Splatting)",
+    "instance": "instance-feature stage (L_s, L_c)",
+    "coarse": "coarse codebook stage (k-means on features and positions, L_p)",
+    "fine": "fine codebook stage (k-means inside each root, L_p)",
+    "done": "schedule end (language binding)",
+}
+"""How the stage-change log line names each stage."""
 
 EXTRA_STATE_VERSION = 1
 
@@ -86,6 +107,14 @@ class OpenInsGaussianModelConfig(SplatfactoModelConfig):
     """Weight of the inter-mask contrastive loss L_c (stage 1)."""
     contrast_loss_form: Literal["inverse_square_plus_one", "inverse_square"] = "inverse_square_plus_one"
     """L_c pair term: the reference's bounded 1/(d^2+1) (default, the published numbers' form) or the paper's guarded 1/d^2."""
+    contrast_loss_normalization: Literal["pairs", "paper"] = "pairs"
+    """L_c divided by m(m-1), its ordered pairs (reference), or by the paper's m(m+1), for m masks in the view."""
+    contrast_rank_weights: bool = True
+    """Weight each L_c pair by its kernel's rank in its mask's row, 0.1 (farthest) to 1 (closest), as the reference does."""
+    contrast_rank_switch_step: int = 5000
+    """Steps after the instance stage's start from which L_c rank weights under 0.9 drop to 0.1 (reference: 5000); < 0: never."""
+    instance_mean_alpha_threshold: Optional[float] = 0.7
+    """Mask means (L_s's target, L_c's input) average only mask pixels with rendered alpha above this (reference); None: all."""
     pseudo_gt_loss_weight: float = 1.0
     """Weight of the pseudo-ground-truth L1 loss L_p (codebook stages)."""
     coarse_clusters: int = 64
@@ -104,10 +133,20 @@ class OpenInsGaussianModelConfig(SplatfactoModelConfig):
     """Seed of the k-means initialisations (clustering is deterministic for a seed)."""
     association_threshold: float = 0.2
     """A leaf is matched to its best mask in a view only if IoU x (1 - L1 feature distance) exceeds this."""
-    silhouette_threshold: float = 0.5
-    """Alpha above which a pixel belongs to a leaf's rendered silhouette (the binarisation of §4)."""
-    association_downscale: int = 2
-    """Render silhouettes and compare masks at 1/this of the training resolution."""
+    silhouette_threshold: float = 0.8
+    """Alpha above which a pixel belongs to a leaf's rendered silhouette (the association's binarisation; reference 0.8)."""
+    association_downscale: int = 1
+    """Render silhouettes and compare masks at 1/this of the training resolution (reference: full resolution, 1)."""
+    association_min_visible: int = 10
+    """Skip a (leaf, view) pair when fewer of the leaf's Gaussians are visible there (projected radius > 0; reference 10)."""
+    association_leaf_feature: Literal["continuous", "codebook"] = "continuous"
+    """Per-Gaussian feature a leaf is rendered with: the continuous instance feature (reference) or its leaf's codebook centre."""
+    association_unpremultiply: bool = False
+    """Divide a leaf's summed rendered feature over its silhouette by its summed alpha, not by the pixel count (reference: no)."""
+    association_mask_feature: Literal["final", "pseudo_gt"] = "final"
+    """Mask feature P^j from the end-of-training render of the continuous features (reference) or of the stage-1 pseudo-GT ones."""
+    association_mask_variance: float = 0.006
+    """Drop masks whose P^j render varies more (channel-mean variance over the mask) unless over 0.8 of the view's largest; inf: keep all."""
     association_batch_pixels: int = 1 << 25
     """Pixels rendered per batch of (leaf, view) crops in the association fast path (memory bound)."""
     aggregation: Literal["attention", "mean"] = "attention"
@@ -120,40 +159,10 @@ class OpenInsGaussianModelConfig(SplatfactoModelConfig):
     """Also select leaves among the top-10 of a query whose codebook centres are close to the best one (reference)."""
     text_embeddings: Optional[Path] = None
     """JSON table (text -> embedding) for queries; default: <data>/text_embeddings.json if present, else the CLIP text tower."""
+    frozen_geometry_cache_gb: float = 4.0
+    """Memory (GB) for each training view's cached projection and tile sort in the stages with frozen geometry (0: none)."""
     record_stage_stats: bool = True
     """Record wall time per step and peak GPU memory per stage (synchronises CUDA every 100 steps); saved as stage_stats.json."""
-
-
-def get_viewmat(camera_to_world: Tensor) -> Tensor:
-    """nerfstudio camera-to-world [C, 3, 4] (OpenGL axes) -> world-to-camera [C, 4, 4] (OpenCV axes)."""
-    R = camera_to_world[:, :3, :3] * torch.tensor([[[1.0, -1.0, -1.0]]], device=camera_to_world.device)
-    T = camera_to_world[:, :3, 3:4]
-    R_inv = R.transpose(1, 2)
-    viewmat = torch.zeros(R.shape[0], 4, 4, device=R.device, dtype=R.dtype)
-    viewmat[:, 3, 3] = 1.0
-    viewmat[:, :3, :3] = R_inv
-    viewmat[:, :3, 3:4] = -torch.bmm(R_inv, T)
-    return viewmat
-
-
-def _drop_minor_masks(point_mask_ids: Tensor, roots: Tensor, num_roots: int, min_share: float) -> Tensor:
-    """Ignore (view, root, mask) overlaps holding less than ``min_share`` of the root's projected
-    centres in that view (boundary and occluded Gaussians), so that a root counts the masks it
-    really covers. point_mask_ids [V, N] (-1 none), roots [N] -> [V, N]."""
-    V, N = point_mask_ids.shape
-    ids = point_mask_ids.long()
-    ok = ids >= 0
-    if not bool(ok.any()):
-        return ids
-    M = int(ids.max()) + 1
-    view = torch.arange(V, device=ids.device)[:, None].expand(V, N)
-    vr = view * num_roots + roots[None].expand(V, N)
-    key = vr * M + ids.clamp_min(0)
-    triple = torch.bincount(key[ok], minlength=V * num_roots * M)
-    total = torch.bincount(vr[ok], minlength=V * num_roots)
-    share = triple[key].float() / total[vr].clamp_min(1).float()
-    keep = ok & (share >= min_share) & (triple[key] >= 3)
-    return torch.where(keep, ids, torch.full_like(ids, -1))
 
 
 def _lpips_weights_available() -> bool:
@@ -165,27 +174,6 @@ def _lpips_weights_available() -> bool:
         return (Path(torch.hub.get_dir()) / "checkpoints" / name).exists()
     except Exception:
         return False
-
-
-STATS_WINDOW = 100
-"""Steps timed together between two CUDA synchronisations by the stage statistics (``record_stage_stats``)."""
-
-
-def _add_timed_steps(st: Dict[str, float], steps: int, seconds: float) -> None:
-    """Adds timed steps to a stage's figures; ``ms_per_step`` is the mean of the steps after the first."""
-    st["steps"] += steps
-    st["seconds"] += seconds
-    later = st["steps"] - 1
-    st["ms_per_step"] = (1000.0 * st["seconds"] - st["first_step_ms"]) / later if later else st["first_step_ms"]
-
-
-def write_stage_stats(run_dir: Optional[Path], stage_stats: Dict[str, Dict[str, float]], language_info: Dict) -> None:
-    """Writes ``stage_stats.json`` (per stage: steps, seconds, first step, ms per step, peak memory, Gaussians;
-    and the language binding's summary) into the run directory; nothing without a run directory or figures."""
-    if run_dir is None or not stage_stats:
-        return
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "stage_stats.json").write_text(json.dumps({"stages": stage_stats, "language": language_info}, indent=1))
 
 
 class OpenInsGaussianModel(SplatfactoModel):
@@ -267,16 +255,10 @@ class OpenInsGaussianModel(SplatfactoModel):
         self.language_info: Dict = {}
         self._last_fit_step: Dict[str, int] = {}
         self.query_state = None  # set by oig_nerfstudio.query when a text query is active
-        self._final_step: Optional[int] = None
-        from oig_nerfstudio.query.viewer import QueryControls
-
         self.query_controls = QueryControls(self)  # viewer text box, threshold, status (no parameters)
-        self.stage_stats: Dict[str, Dict[str, float]] = {}
-        self._step_start: Optional[float] = None
-        self._stats_stage: Optional[str] = None
-        self._stats_first_pending = False
-        self._stats_window_steps = 0
-        self._run_dir: Optional[Path] = None
+        self.stats = StageStats(cfg.record_stage_stats, self._clock)
+        self.frozen_cache = FrozenGeometryCache(int(cfg.frozen_geometry_cache_gb * 2**30))
+        self._logged_stage: Optional[str] = None
 
     def _initial_gaussians(self) -> Dict[str, Tensor]:
         cfg = self.config
@@ -313,8 +295,6 @@ class OpenInsGaussianModel(SplatfactoModel):
         }
 
     def _pretrained_gaussians(self, path: Path, dim_sh: int) -> Dict[str, Tensor]:
-        from oig_nerfstudio.model.gaussian_io import GAUSSIAN_KEYS, load_gaussians, transform_gaussians
-
         params = load_gaussians(path)
         if path.suffix.lower() == ".ply":
             meta = self.kwargs.get("metadata") or {}
@@ -335,15 +315,6 @@ class OpenInsGaussianModel(SplatfactoModel):
     # ------------------------------------------------------------------------------------------
     # properties and small helpers
     # ------------------------------------------------------------------------------------------
-    @property
-    def datamanager(self):
-        """The datamanager that supplies masks and embeddings (set by the pipeline; not a submodule)."""
-        return self.__dict__.get("_datamanager_ref")
-
-    def set_datamanager(self, dm) -> None:
-        """Attach the datamanager without registering it as a submodule (it must stay out of the state_dict)."""
-        self.__dict__["_datamanager_ref"] = dm
-
     @property
     def ins_feat(self) -> Tensor:
         return self.gauss_params["ins_feat"]
@@ -378,8 +349,6 @@ class OpenInsGaussianModel(SplatfactoModel):
 
     def quantized_instance_features(self, feat: Optional[Tensor] = None) -> Tensor:
         """Rendered instance features replaced by their codebook centres (straight-through). [N, C]"""
-        from oig_nerfstudio.model.codebook import quantize
-
         g = self.rendered_instance_features(feat)
         if self.codebook is None:
             return g
@@ -414,6 +383,56 @@ class OpenInsGaussianModel(SplatfactoModel):
     # ------------------------------------------------------------------------------------------
     # rendering
     # ------------------------------------------------------------------------------------------
+    def _view(self, camera: Cameras) -> Tuple[Tensor, Tensor, int, int]:
+        """A camera's world-to-camera matrix [1, 4, 4], intrinsics [1, 3, 3] and size at the stage's resolution."""
+        c2w = self.camera_optimizer.apply_to_camera(camera) if self.training else camera.camera_to_worlds
+        scale_fac = self._get_downscale_factor()
+        camera.rescale_output_resolution(1 / scale_fac)
+        viewmat = get_viewmat(c2w)
+        K = camera.get_intrinsics_matrices().to(self.device)
+        W, H = int(camera.width.item()), int(camera.height.item())
+        camera.rescale_output_resolution(scale_fac)
+        return viewmat, K, W, H
+
+    def _uses_frozen_geometry(self, camera: Cameras) -> bool:
+        """Whether a training render can reuse the view's cached geometry: a stage with frozen Gaussians and
+        fixed cameras, a known view index."""
+        return (
+            self.training
+            and self.stage in ("instance", "coarse", "fine")
+            and self.config.frozen_geometry_cache_gb > 0
+            and self.config.camera_optimizer.mode == "off"
+            and self.crop_box is None
+            and camera.metadata is not None
+            and "cam_idx" in camera.metadata
+        )
+
+    def render_frozen(self, camera: Cameras, channels: Dict[str, Tensor]) -> Dict[str, Tensor]:
+        """Render per-Gaussian channels over the view's cached projection and tile sort (the same values as
+        :meth:`render` with ``rgb=False``; see :mod:`~oig_nerfstudio.model.frozen_geometry`)."""
+        view = int(camera.metadata["cam_idx"])
+        p = self.gauss_params
+        key = (self.num_points, p["means"].data_ptr(), str(self.device))
+
+        def build():
+            viewmat, K, W, H = self._view(camera)
+            return build_view_geometry(
+                self.backend, p["means"].detach(), p["quats"].detach(), torch.exp(p["scales"].detach()),
+                torch.sigmoid(p["opacities"].detach()).squeeze(-1), viewmat, K, W, H, self.config.rasterize_mode,
+            )
+
+        geom = self.frozen_cache.get(view, key, build)
+        names = list(channels)
+        sizes = [channels[k].shape[-1] for k in names]
+        render, alpha = render_cached(self.backend, geom, torch.cat([channels[k] for k in names], dim=-1))
+        self.last_size = (geom.height, geom.width)
+        out: Dict[str, Tensor] = {"accumulation": alpha}
+        start = 0
+        for name, size in zip(names, sizes):
+            out[name] = render[..., start : start + size]
+            start += size
+        return out
+
     def render(
         self,
         camera: Cameras,
@@ -443,16 +462,7 @@ class OpenInsGaussianModel(SplatfactoModel):
             each channel, and ``info`` (the rasterizer's meta, for densification).
         """
         channels = dict(channels or {})
-        if self.training:
-            c2w = self.camera_optimizer.apply_to_camera(camera)
-        else:
-            c2w = camera.camera_to_worlds
-        scale_fac = self._get_downscale_factor()
-        camera.rescale_output_resolution(1 / scale_fac)
-        viewmat = get_viewmat(c2w)
-        K = camera.get_intrinsics_matrices().to(self.device)
-        W, H = int(camera.width.item()), int(camera.height.item())
-        camera.rescale_output_resolution(scale_fac)
+        viewmat, K, W, H = self._view(camera)
         self.last_size = (H, W)
 
         p = self.gauss_params
@@ -550,13 +560,17 @@ class OpenInsGaussianModel(SplatfactoModel):
                 if self.config.densify and self.info["means2d"].requires_grad:
                     self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step,
                                                     self.info)
-            elif stage == "instance":
-                out = self.render(camera, {"instance_feature": self.rendered_instance_features()}, background=background)
-            else:
-                channels = {"instance_feature": self.quantized_instance_features()}
-                if self.pgt_features is not None:
-                    channels["pseudo_gt_feature"] = self.pgt_features.to(self.device)
-                out = self.render(camera, channels, background=background)
+            else:  # geometry and colour are frozen: only the feature channels are rendered
+                if stage == "instance":
+                    channels = {"instance_feature": self.rendered_instance_features()}
+                else:
+                    channels = {"instance_feature": self.quantized_instance_features()}
+                    if self.pgt_features is not None:
+                        channels["pseudo_gt_feature"] = self.pgt_features.to(self.device)
+                if self._uses_frozen_geometry(camera):
+                    out = self.render_frozen(camera, channels)
+                else:
+                    out = self.render(camera, channels, rgb=False)
             out.pop("info", None)
         else:
             out = self._get_eval_outputs(camera, stage, background)
@@ -566,8 +580,6 @@ class OpenInsGaussianModel(SplatfactoModel):
     def _get_eval_outputs(self, camera: Cameras, stage: Stage, background: Tensor) -> Dict[str, Tensor]:
         """Everything the viewer and ns-eval show: RGB, depth, instance features and, once computed,
         cluster colours and the active text query's relevancy (see :mod:`oig_nerfstudio.query`)."""
-        from oig_nerfstudio.model import eval_outputs as viewer_outputs
-
         channels = viewer_outputs.eval_channels(self)
         out = self.render(camera, channels, depth=True, background=background)
         out.pop("info", None)
@@ -601,9 +613,6 @@ class OpenInsGaussianModel(SplatfactoModel):
         stage = self.stage if self.training else "rgb"
         if stage == "rgb":
             return super().get_loss_dict(outputs, batch, metrics_dict)
-        from oig_nerfstudio.model import codebook as cb
-        from oig_nerfstudio.model import instance_losses as il
-
         feat = outputs["instance_feature"]
         mask = self._batch_mask(batch, feat.shape[:2])
         if mask is None:
@@ -613,8 +622,17 @@ class OpenInsGaussianModel(SplatfactoModel):
             )
         zero = feat.sum() * 0.0  # keeps a graph even for a view without masks
         if stage == "instance":
+            cfg = self.config
+            valid = None
+            if cfg.instance_mean_alpha_threshold is not None:
+                valid = outputs["accumulation"][..., 0].detach() > cfg.instance_mean_alpha_threshold
+            # the reference's rank-weight switch, counted from the instance stage's first step
+            since = self.step - self.schedule.start_of("instance")
+            late = cfg.contrast_rank_weights and 0 <= cfg.contrast_rank_switch_step <= since
             ls, lc = il.instance_stage_losses(
-                feat, mask, smooth_form=self.config.smooth_loss_form, contrast_form=self.config.contrast_loss_form
+                feat, mask, smooth_form=cfg.smooth_loss_form, contrast_form=cfg.contrast_loss_form, valid=valid,
+                rank_weighted=cfg.contrast_rank_weights, late_rank_weights=late,
+                contrast_normalization=cfg.contrast_loss_normalization,
             )
             return {
                 "smooth_loss": self.config.smooth_loss_weight * ls + zero,
@@ -626,6 +644,12 @@ class OpenInsGaussianModel(SplatfactoModel):
         pseudo, valid = cb.pseudo_gt_feature_map(pgt.detach(), mask)
         lp = cb.pseudo_gt_l1_loss(feat, pseudo, valid)
         return {"pseudo_gt_loss": self.config.pseudo_gt_loss_weight * lp + zero}
+
+    def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
+        """Training metrics (logged as plain numbers): PSNR in the RGB stage, the Gaussian count always."""
+        if "rgb" not in outputs:  # the instance and codebook stages render no colour
+            return {"gaussian_count": self.num_points}
+        return super().get_metrics_dict({**outputs, "rgb": outputs["rgb"].detach()}, batch)
 
     def get_image_metrics_and_images(self, outputs, batch):
         gt_rgb = self.composite_with_background(self.get_gt_img(batch["image"]), outputs["background"])
@@ -646,85 +670,42 @@ class OpenInsGaussianModel(SplatfactoModel):
         return {name: [self.gauss_params[name]] for name in names}
 
     def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
+        """The model's own per-step work: step bookkeeping and stage statistics, densification.
+
+        The codebook refits and the language binding need the datamanager's masks and embeddings: the
+        pipeline adds those callbacks (:meth:`oig_nerfstudio.pipeline.OIGPipeline.get_training_callbacks`)."""
         attrs = training_callback_attributes
         if attrs.trainer is not None:
-            self._final_step = attrs.trainer._start_step + attrs.trainer.config.max_num_iterations - 1
-            if self._final_step + 1 < self.schedule.total_steps:
-                CONSOLE.log(
-                    f"[yellow]Training stops at step {self._final_step + 1}, before the schedule's end "
-                    f"({self.schedule.total_steps}): stages after that are cut short"
-                )
-            self._run_dir = Path(attrs.trainer.base_dir)
-        if attrs.pipeline is not None:
-            self.set_datamanager(attrs.pipeline.datamanager)
+            self.stats.run_dir = Path(attrs.trainer.base_dir)
         return [
             TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], self.step_cb, args=[attrs.optimizers]),
-            TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], self.stage_cb),
             TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self.step_post_backward),
             TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self.stats_cb),
-            TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self.final_step_cb),
         ]
 
     def step_cb(self, optimizers: Optimizers, step: int) -> None:
+        """Before a step: the step and optimisers the model needs, a log line when a stage starts."""
         self.step = step
         self.optimizers = optimizers.optimizers
-        if self.config.record_stage_stats:
-            stage = self.stage_at(step)
-            if stage != self._stats_stage:
-                # a stage is complete: its last window is timed and its figures are on disk even if the run is
-                # cut short later; CUDA is synchronised here, after the stage's first step and every
-                # STATS_WINDOW steps, not at every step (a per-step wait keeps the host from queueing ahead)
-                self._close_stats_window()
-                if self.stage_stats:
-                    write_stage_stats(self._run_dir, self.stage_stats, self.language_info)
-                if self.device.type == "cuda":
-                    torch.cuda.reset_peak_memory_stats(self.device)
-                self._stats_stage = stage
-                self._stats_first_pending = True
-                self._stats_window_steps = 0
-                self._step_start = self._stats_sync_now()  # nothing queued before (start-up, a resume) is counted
-
-    def _stats_sync_now(self) -> float:
-        """The wall clock once the GPU has finished the work queued so far (no wait on the CPU)."""
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        return time.perf_counter()
-
-    def _close_stats_window(self) -> None:
-        """Adds the steps since the last synchronisation to the current stage's timed steps."""
-        if self._step_start is None or self._stats_stage is None or not self._stats_window_steps:
-            return
-        now = self._stats_sync_now()
-        _add_timed_steps(self.stage_stats[self._stats_stage], self._stats_window_steps, now - self._step_start)
-        self._stats_window_steps = 0
-        self._step_start = now
+        stage = self.stage_at(step)
+        if stage != self._logged_stage:
+            if self._logged_stage is not None or step > 0:
+                CONSOLE.log(f"Step {step}: {STAGE_TITLES.get(stage, stage)} starts")
+            self._logged_stage = stage
+        self.stats.begin_step(stage, self.device, self.language_info)
 
     def stats_cb(self, step: int) -> None:
-        """Accumulates wall time (forward, backward, optimiser, callbacks) and peak memory per stage.
+        """After a step: its wall time (forward, backward, optimiser, callbacks) and peak memory by stage
+        (:mod:`oig_nerfstudio.model.stage_stats`)."""
+        self.stats.end_step(self.device, self.num_points)
 
-        ``first_step_ms`` is the stage's first step (lazy loads, e.g. gsplat's CUDA extension in the RGB stage's
-        first step, or a one-off wait), timed alone; ``ms_per_step`` is the mean of the steps after it, timed in
-        windows of STATS_WINDOW steps (and the stage's last, shorter window) from one synchronisation to the next,
-        so the trainer's work between steps counts too, as in nerfstudio's console times; ``steps`` and
-        ``seconds`` cover the timed steps, the first included."""
-        if not self.config.record_stage_stats or self._step_start is None:
-            return
-        st = self.stage_stats.setdefault(self._stats_stage, {"steps": 0, "seconds": 0.0, "peak_memory_gb": 0.0})
-        if self._stats_first_pending:
-            now = self._stats_sync_now()
-            dt = now - self._step_start
-            self._stats_first_pending = False
-            self._step_start = now
-            # a stage resumed from a checkpoint keeps the figure of its real first step: this one is a later step
-            st.setdefault("first_step_ms", 1000.0 * dt)
-            _add_timed_steps(st, 1, dt)
-        else:
-            self._stats_window_steps += 1
-            if self._stats_window_steps >= STATS_WINDOW:
-                self._close_stats_window()
-        if self.device.type == "cuda":  # the allocator's host-side counter: no synchronisation
-            st["peak_memory_gb"] = max(st["peak_memory_gb"], torch.cuda.max_memory_allocated(self.device) / 2**30)
-        st["num_gaussians"] = int(self.num_points)
+    def _clock(self) -> float:
+        return device_clock(self.device)()
+
+    @property
+    def stage_stats(self) -> Dict[str, Dict[str, float]]:
+        """Per stage: steps, seconds, first step, ms per step, peak GPU memory, Gaussians."""
+        return self.stats.stages
 
     def step_post_backward(self, step: int) -> None:
         if self.stage_at(step) != "rgb" or not self.config.densify or not self.info["means2d"].requires_grad:
@@ -738,8 +719,13 @@ class OpenInsGaussianModel(SplatfactoModel):
             packed=False,
         )
 
-    def stage_cb(self, step: int) -> None:
-        """Starts each stage's one-shot work and refits the codebook periodically (METHOD.md §3)."""
+    def stage_cb(self, step: int, fine_k: Optional[Callable[[], Union[int, Tensor]]] = None) -> None:
+        """Starts each stage's one-shot work and refits the codebook periodically (docs/method.md, "Codebook").
+
+        Args:
+            step: the training step about to run.
+            fine_k: returns k2 per root for a fine fit (the adaptive k2, from the masks); default: k2 for all.
+        """
         stage = self.stage_at(step)
         if stage in ("coarse", "fine", "done") and self.pgt_features is None:
             # the pseudo ground truth: the stage-1 instance features, frozen
@@ -750,10 +736,8 @@ class OpenInsGaussianModel(SplatfactoModel):
         elif stage in ("fine", "done"):
             if self.codebook is None:
                 self.fit_coarse_codebook(step)
-            if stage == "fine" and self._needs_fit("fine", step):
-                self.fit_fine_codebook(step)
-            elif not self.codebook.has_fine:
-                self.fit_fine_codebook(step)
+            if (stage == "fine" and self._needs_fit("fine", step)) or not self.codebook.has_fine:
+                self.fit_fine_codebook(step, fine_k() if fine_k is not None else None)
 
     def _needs_fit(self, level: str, step: int) -> bool:
         start = self.schedule.start_of("coarse" if level == "coarse" else "fine")
@@ -764,29 +748,12 @@ class OpenInsGaussianModel(SplatfactoModel):
         every = max(1, self.config.codebook_update_every)
         return (step - start) % every == 0 and last != step
 
-    def final_step_cb(self, step: int) -> None:
-        """At the last training step, bind language to the leaves (association + aggregation)."""
-        if self._final_step is None or step != self._final_step:
-            return
-        if self.config.record_stage_stats:  # the last stage's last window, without the binding's time
-            self._close_stats_window()
-        if self.codebook is None:
-            CONSOLE.log("[yellow]Training ended before the codebook stage: no instances, no language binding")
-        elif self.datamanager is None:
-            CONSOLE.log("[yellow]No datamanager to bind language from")
-        else:
-            self.bind_language(self.datamanager)
-        # the stage timings are written however far the schedule got
-        write_stage_stats(self._run_dir, self.stage_stats, self.language_info)
-
     # ------------------------------------------------------------------------------------------
     # codebook (stage 2)
     # ------------------------------------------------------------------------------------------
     @torch.no_grad()
     def fit_coarse_codebook(self, step: int) -> None:
         """k-means over [feature, position_weight * xyz] (k1 roots); warm-started when refitting."""
-        from oig_nerfstudio.model.codebook import TwoLevelCodebook, fit_coarse
-
         g = self.rendered_instance_features().detach()
         init = None
         if self.codebook is not None and self.codebook.coarse_centers.shape[0] == self.config.coarse_clusters:
@@ -802,16 +769,17 @@ class OpenInsGaussianModel(SplatfactoModel):
         )
         self.codebook = TwoLevelCodebook.from_coarse(res, self.config.instance_feature_dim, self.config.position_weight)
         self._last_fit_step["coarse"] = step
+        LOG.debug("step %d: coarse k-means refit (%d roots)", step, self.codebook.num_roots)
         self.leaf_embeddings = None
 
     @torch.no_grad()
-    def fit_fine_codebook(self, step: int) -> None:
-        """k-means on the features inside each root (k2 leaves per root, adaptive if enabled)."""
-        from oig_nerfstudio.model.codebook import fit_fine
-
+    def fit_fine_codebook(self, step: int, k_per_root: Optional[Union[int, Tensor]] = None) -> None:
+        """k-means on the features inside each root: ``k_per_root`` leaves per root (an int or [num_roots];
+        default k2 for every root; the pipeline passes the adaptive k2 of :mod:`~oig_nerfstudio.model.adaptive_k2`)."""
         assert self.codebook is not None
         g = self.rendered_instance_features().detach()
-        k_per_root = self._fine_k_per_root()
+        if k_per_root is None:
+            k_per_root = self.config.fine_clusters
         init = None
         if self.codebook.has_fine and self.codebook.fine_centers.shape[1] == self.config.fine_clusters:
             init = self.codebook.fine_centers.to(g)
@@ -827,123 +795,8 @@ class OpenInsGaussianModel(SplatfactoModel):
         )
         self.codebook = self.codebook.with_fine(res)
         self._last_fit_step["fine"] = step
+        LOG.debug("step %d: fine k-means refit (%d leaves)", step, self.codebook.num_leaves)
         self.leaf_embeddings = None
-
-    @torch.no_grad()
-    def _fine_k_per_root(self):
-        """k2 per root: the number of masks a root overlaps in a view (max over a few views), capped at k2."""
-        from oig_nerfstudio.model.codebook import adaptive_k2_per_root, count_masks_per_root
-
-        k2 = self.config.fine_clusters
-        dm = self.datamanager
-        if not self.config.adaptive_fine_clusters or dm is None or not hasattr(dm, "train_mask_maps"):
-            return k2
-        cams = dm.train_dataset.cameras
-        n_views = len(dm.train_mask_maps)
-        views = torch.linspace(0, n_views - 1, steps=min(n_views, 16)).round().long().unique()
-        ids = []
-        for v in views.tolist():
-            cam = cams[v : v + 1].to(self.device)
-            ids.append(self._mask_ids_at_centres(cam, dm.train_mask_maps[v].to(self.device)))
-        point_mask_ids = torch.stack(ids)  # [V, N]
-        point_mask_ids = _drop_minor_masks(point_mask_ids, self.codebook.coarse_ids.to(self.device),
-                                           self.codebook.num_roots, min_share=0.1)
-        counts = count_masks_per_root(self.codebook.coarse_ids, point_mask_ids, self.codebook.num_roots)
-        return adaptive_k2_per_root(counts, k2)
-
-    def _mask_ids_at_centres(self, camera: Cameras, mask_map: Tensor) -> Tensor:
-        """Mask id under each Gaussian centre's projection in one view (-1 outside / no mask). [N]"""
-        viewmat = get_viewmat(camera.camera_to_worlds)
-        K = camera.get_intrinsics_matrices().to(self.device)[0]
-        H, W = mask_map.shape
-        sx, sy = W / float(camera.width.item()), H / float(camera.height.item())
-        pc = self.means.detach() @ viewmat[0, :3, :3].T + viewmat[0, :3, 3]
-        z = pc[:, 2]
-        u = ((K[0, 0] * pc[:, 0] / z.clamp_min(1e-6) + K[0, 2]) * sx).floor().long()
-        v = ((K[1, 1] * pc[:, 1] / z.clamp_min(1e-6) + K[1, 2]) * sy).floor().long()
-        ok = (z > 0.01) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        out = torch.full_like(u, -1)
-        out[ok] = mask_map.long()[v[ok], u[ok]]
-        return out
-
-    # ------------------------------------------------------------------------------------------
-    # association + aggregation (after stage 2)
-    # ------------------------------------------------------------------------------------------
-    @torch.no_grad()
-    def bind_language(self, datamanager, aggregation: Optional[str] = None, fast: bool = True) -> Dict:
-        """Associate leaves with masks in every training view, then aggregate their embeddings.
-
-        Args:
-            datamanager: the openinsgaussian datamanager (masks and per-mask embeddings).
-            aggregation: 'attention' or 'mean' (default: the config's).
-            fast: use the batched association path (False: the per-leaf, per-view reference).
-
-        Returns:
-            a summary (leaves, matched views, timings) also stored as ``self.language_info``.
-        """
-        from oig_nerfstudio.model.aggregation import aggregate_leaves
-        from oig_nerfstudio.model.association import associate_leaves
-
-        if self.codebook is None:
-            raise RuntimeError("no codebook yet: train through the coarse/fine stages before binding language")
-        if not self.codebook.has_fine:
-            self.fit_fine_codebook(self.step)
-        was_training = self.training
-        self.eval()
-        try:
-            assoc = associate_leaves(self, datamanager, fast=fast)
-        finally:
-            self.train(was_training)
-        feats = datamanager.mask_embeddings(assoc.view_index, assoc.mask_index).to(self.device)
-        method = aggregation or self.config.aggregation
-        res = aggregate_leaves(
-            feats.float(),
-            assoc.leaf_index.to(self.device),
-            self.codebook.num_leaves,
-            method=method,
-            temperature=self.config.attention_temperature,
-            min_views=self.config.min_views,
-        )
-        self.leaf_embeddings = res.embeddings.float()
-        self.leaf_num_views = res.num_views
-        self.leaf_valid = res.valid
-        self.language_info = {
-            "aggregation": method,
-            "num_leaves": int(self.codebook.num_leaves),
-            "num_bound_leaves": int(res.valid.sum()),
-            "num_matches": int(assoc.leaf_index.numel()),
-            "association_seconds": float(assoc.seconds),
-            "association_path": "fast" if fast else "reference",
-        }
-        CONSOLE.log(
-            f"Language bound ({method}): {self.language_info['num_bound_leaves']} of {self.codebook.num_leaves} leaves "
-            f"seen in >= {self.config.min_views} views, {assoc.leaf_index.numel()} leaf-mask matches, "
-            f"association {assoc.seconds:.2f} s"
-        )
-        self._warn_if_nothing_bound(int(assoc.leaf_index.numel()), int(res.valid.sum()))
-        return self.language_info
-
-    def _warn_if_nothing_bound(self, num_matches: int, num_bound: int) -> None:
-        """A warning, saying what to change, when no leaf got a language embedding (queries then find nothing)."""
-        cfg = self.config
-        if num_matches == 0:
-            warnings.warn(
-                f"no leaf matched any mask in any training view (score IoU x (1 - L1 feature distance) under "
-                f"association_threshold={cfg.association_threshold}), so no leaf has language and text queries will "
-                "find nothing. The instance features are probably under-trained: a shortened schedule needs a larger "
-                "instance-feature learning rate (--optimizers.ins-feat.optimizer.lr 0.02, as oig-demo uses) or a "
-                "longer instance stage (--pipeline.model.instance-end-step)",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-        elif num_bound == 0:
-            warnings.warn(
-                f"{num_matches} leaf-mask matches, but no leaf was matched in >= min_views={cfg.min_views} views, so no "
-                "leaf has language and text queries will find nothing: lower --pipeline.model.min-views for a scene "
-                "with few views",
-                RuntimeWarning,
-                stacklevel=2,
-            )
 
     # ------------------------------------------------------------------------------------------
     # checkpoints
@@ -958,14 +811,21 @@ class OpenInsGaussianModel(SplatfactoModel):
                 state[name] = value.detach().cpu()
         state["language_info"] = dict(self.language_info)
         state["last_fit_step"] = dict(self._last_fit_step)
-        if self.config.record_stage_stats:  # a checkpoint holds every step timed so far
-            self._close_stats_window()
-        state["stage_stats"] = {k: dict(v) for k, v in self.stage_stats.items()}
+        self.stats.close_window()  # a checkpoint holds every step timed so far
+        state["stage_stats"] = {k: dict(v) for k, v in self.stats.stages.items()}
+        # what a resumed run needs to continue exactly as the uninterrupted one: the densification's
+        # accumulators and the random generators (densification samples, random backgrounds)
+        state["strategy_state"] = {k: v.detach().cpu() if isinstance(v, Tensor) else v
+                                   for k, v in self.strategy_state.items()}
+        np_name, np_keys, np_pos, np_gauss, np_cached = np.random.get_state()
+        state["rng"] = {"torch": torch.get_rng_state(), "python": random.getstate(),  # plain types: weights_only loads
+                        "numpy": [np_name, torch.from_numpy(np_keys.astype(np.int64)), int(np_pos), int(np_gauss),
+                                  float(np_cached)]}
+        if torch.cuda.is_available():
+            state["rng"]["cuda"] = torch.cuda.get_rng_state_all()
         return state
 
     def set_extra_state(self, state: Dict) -> None:
-        from oig_nerfstudio.model.codebook import TwoLevelCodebook
-
         if not isinstance(state, dict) or state.get("version") != EXTRA_STATE_VERSION:
             raise ValueError("checkpoint extra state of an unknown version: was it written by another oig-nerfstudio?")
         device = self.device
@@ -977,7 +837,18 @@ class OpenInsGaussianModel(SplatfactoModel):
             setattr(self, name, None if value is None else value.to(device))
         self.language_info = dict(state.get("language_info", {}))
         self._last_fit_step = dict(state.get("last_fit_step", {}))
-        self.stage_stats = {k: dict(v) for k, v in state.get("stage_stats", {}).items()}
+        self.stats.stages = {k: dict(v) for k, v in state.get("stage_stats", {}).items()}
+        if "strategy_state" in state:
+            self.strategy_state = {k: v.to(device) if isinstance(v, Tensor) else v
+                                   for k, v in state["strategy_state"].items()}
+        rng = state.get("rng")
+        if rng is not None:
+            torch.set_rng_state(rng["torch"])
+            random.setstate(rng["python"])
+            name, keys, pos, has_gauss, cached = rng["numpy"]
+            np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
+            if "cuda" in rng and torch.cuda.is_available() and len(rng["cuda"]) == torch.cuda.device_count():
+                torch.cuda.set_rng_state_all(rng["cuda"])
 
     def load_state_dict(self, dict, **kwargs):  # type: ignore[override]
         # resize the per-Gaussian parameters to the checkpoint's number of Gaussians

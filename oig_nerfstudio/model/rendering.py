@@ -43,6 +43,18 @@ def resolve_backend(name: str, device: torch.device) -> str:
     return name
 
 
+def get_viewmat(camera_to_world: Tensor) -> Tensor:
+    """nerfstudio camera-to-world [C, 3, 4] (OpenGL axes) -> world-to-camera [C, 4, 4] (OpenCV axes)."""
+    R = camera_to_world[:, :3, :3] * torch.tensor([[[1.0, -1.0, -1.0]]], device=camera_to_world.device)
+    T = camera_to_world[:, :3, 3:4]
+    R_inv = R.transpose(1, 2)
+    viewmat = torch.zeros(R.shape[0], 4, 4, device=R.device, dtype=R.dtype)
+    viewmat[:, 3, 3] = 1.0
+    viewmat[:, :3, :3] = R_inv
+    viewmat[:, :3, 3:4] = -torch.bmm(R_inv, T)
+    return viewmat
+
+
 def rasterization(backend: str, **kwargs):
     """Call ``rasterization`` of the chosen concrete backend with gsplat's keyword arguments."""
     if backend == "gsplat":

@@ -4,9 +4,13 @@
   made the mask features (its text tower) or from a precomputed table (a JSON object mapping each
   text to its vector, as LangSplat-style scenes ship), for scenes whose features came from elsewhere;
 - :func:`query_leaves` scores every leaf by the cosine similarity of its language embedding with the
-  text, selects the best leaf, optionally expands to neighbouring leaves (among the top 10, those
-  whose codebook centres lie within ``neighbour_distance`` of the best one's, the reference's
-  expansion), and gives a per-Gaussian relevancy (its leaf's score) and selection mask;
+  text, selects the best leaf, optionally expands to neighbouring leaves, and gives a per-Gaussian
+  relevancy (its leaf's score) and selection mask. :class:`QueryConfig` holds the rule; its
+  defaults are the official code's (``render_lerf_by_text.py``): leaves without language (matched
+  in fewer than ``min_views`` views) score 0, as the reference's zeroed features do; among the 10
+  best leaves, a candidate joins the best one when the L2 distance between their leaf centres in
+  the raw (unnormalised) instance-feature space is below 0.9 and its leaf number (root * k2 +
+  slot) is below the best one's + k2 (the reference's signed condition, see ``neighbour_id_rule``);
 - :func:`label_points` labels every Gaussian with the best of a list of texts (ScanNet protocol).
 
 Negative texts (optional) make a query relative: a leaf's score becomes its similarity to the query
@@ -19,11 +23,13 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Literal, Optional, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
+from oig_nerfstudio.preprocess.clip_features import load_clip
 
 
 class QueryError(ValueError):
@@ -68,8 +74,6 @@ class TextEncoder:
     def from_clip(cls, model_name: str, pretrained: Optional[str], device="cpu", random_weights: bool = False,
                   checkpoint: Optional[Path] = None) -> "TextEncoder":
         """The text tower of an open_clip model (the one that made the image features)."""
-        from oig_nerfstudio.data.clip_features import load_clip
-
         bundle = load_clip(model_name, pretrained, device=device, random_weights=random_weights, checkpoint=checkpoint)
         import open_clip
 
@@ -100,13 +104,42 @@ class TextEncoder:
         return F.normalize(self.clip_model.encode_text(tokens).float(), dim=-1)
 
 
+NeighbourIdRule = Literal["reference", "same_root", "none"]
+
+
+@dataclass
+class QueryConfig:
+    """How a text query picks its leaves; the defaults are the official code's (render_lerf_by_text.py)."""
+
+    top_k: int = 10
+    """Candidates of the neighbour expansion: the best leaves by score, the best one included (reference: 10)."""
+    neighbour_distance: float = 0.9
+    """A candidate joins the best leaf when their leaf centres are closer than this (reference: L2 below 0.9)."""
+    neighbour_metric: Literal["l2", "mean_abs"] = "l2"
+    """Distance between leaf centres: Euclidean (reference) or the mean absolute difference (the earlier rule)."""
+    neighbour_centers: Literal["raw", "codebook"] = "raw"
+    """Leaf centres compared: mean raw (unnormalised) instance feature of each leaf's Gaussians (reference) or the codebook's."""
+    neighbour_id_rule: NeighbourIdRule = "reference"
+    """Leaf-number condition (number = root * k2 + slot): 'reference' keeps number - best's < k2, 'same_root', or 'none'."""
+    unbound_leaves: Literal["zero", "excluded"] = "zero"
+    """Leaves without language (fewer than min_views views): score 0 like the reference's zeroed features, or never selected."""
+
+    @classmethod
+    def earlier(cls) -> "QueryConfig":
+        """The rule this package used before following the official code: codebook centres, mean-abs
+        distance 0.1, no leaf-number condition, unbound leaves never selected."""
+        return cls(neighbour_distance=0.1, neighbour_metric="mean_abs", neighbour_centers="codebook",
+                   neighbour_id_rule="none", unbound_leaves="excluded")
+
+
 @dataclass
 class QueryResult:
     """The answer to one text query.
 
-    scores [L] (cosine per leaf, -inf for leaves without language), best_leaf, best_score,
-    selected_leaves [k], selected [N] bool (Gaussians of the selected leaves), relevancy [N]
-    (each Gaussian's leaf score mapped to [0, 1]).
+    scores [L] (cosine per leaf; leaves without language score 0, or -inf when the config excludes
+    them), best_leaf, best_score, selected_leaves [k], selected [N] bool (Gaussians of the selected
+    leaves), relevancy [N] (each Gaussian's leaf score mapped to [0, 1] over the leaves with
+    language; 0 for the others).
     """
 
     text: str
@@ -118,6 +151,24 @@ class QueryResult:
     relevancy: Tensor
 
 
+def leaf_mean_features(features: Tensor, leaf_ids: Tensor, num_leaves: int) -> Tensor:
+    """Mean feature of each leaf's Gaussians (0 for a leaf without Gaussians). [L, C]
+
+    With the raw (unnormalised) instance features this is the reference's leaf centre: its fine
+    k-means runs on the raw features, so a centre is the mean raw feature of its members.
+    """
+    ids = leaf_ids.to(features.device).long()
+    sums = torch.zeros(num_leaves, features.shape[1], device=features.device, dtype=torch.float32)
+    sums.index_add_(0, ids, features.float())
+    counts = torch.bincount(ids, minlength=num_leaves).clamp_min(1).unsqueeze(1)
+    return sums / counts
+
+
+def reference_leaf_numbers(leaf_to_coarse: Tensor, leaf_to_fine: Tensor, slots_per_root: int) -> Tensor:
+    """The reference's leaf number of each leaf, root * k2 + slot (its leaves are all k1 * k2 slots). [L]"""
+    return leaf_to_coarse.long() * int(slots_per_root) + leaf_to_fine.long()
+
+
 def query_leaves(
     text_embedding: Tensor,
     leaf_embeddings: Tensor,
@@ -126,26 +177,43 @@ def query_leaves(
     leaf_centers: Optional[Tensor] = None,
     negative_embeddings: Optional[Tensor] = None,
     neighbours: bool = True,
-    neighbour_distance: float = 0.1,
-    top_k: int = 10,
+    config: Optional[QueryConfig] = None,
+    leaf_numbers: Optional[Tensor] = None,
+    slots_per_root: Optional[int] = None,
     text: str = "",
 ) -> QueryResult:
     """Select the leaves (and Gaussians) answering one text query.
+
+    The best leaf is the one whose embedding is most similar to the text (cosine). With
+    ``neighbours``, each other leaf among the ``config.top_k`` best joins it when
+    ``distance(centre, best's centre) < config.neighbour_distance`` and, when ``leaf_numbers`` and
+    ``slots_per_root`` are given, the leaf-number condition of ``config.neighbour_id_rule`` holds:
+    ``"reference"``: ``number - best's number < slots_per_root`` (signed: every leaf of the best
+    one's root and of lower-numbered roots passes, of the next root only slots below the best's,
+    of later roots none; the official code's condition, marked TODO there), ``"same_root"``:
+    ``number // slots_per_root`` equal, ``"none"``: no condition.
 
     Args:
         text_embedding: unit text embedding. [D]
         leaf_embeddings: language embedding per leaf (unit, or 0 when unbound). [L, D]
         leaf_valid: leaves with a bound embedding. [L] bool
         leaf_ids: leaf of every Gaussian. [N]
-        leaf_centers: codebook centre of every leaf, for the neighbour expansion. [L, C]
+        leaf_centers: centre of every leaf, for the neighbour expansion (which centres is the
+            caller's choice, see ``QueryConfig.neighbour_centers``). [L, C]
         negative_embeddings: optional unit embeddings of negative texts. [K, D]
-        neighbours: expand to close leaves among the top ``top_k``.
-        neighbour_distance: the largest mean-abs distance between leaf centres to count as close.
+        neighbours: expand to close leaves among the top ``config.top_k``.
+        config: the selection rule (default ``QueryConfig()``, the reference's).
+        leaf_numbers: each leaf's number in the reference's layout, root * k2 + slot
+            (:func:`reference_leaf_numbers`). [L]
+        slots_per_root: k2 of that layout.
 
     Returns:
         :class:`QueryResult`; a text that matches nothing well still selects its best leaf, with
         its (low) score.
     """
+    cfg = config if config is not None else QueryConfig()
+    if cfg.unbound_leaves not in ("zero", "excluded"):
+        raise QueryError(f"unbound_leaves must be 'zero' or 'excluded', got {cfg.unbound_leaves!r}")
     if leaf_embeddings.numel() == 0 or not bool(leaf_valid.any()):
         raise QueryError("no leaf has a language embedding yet: train through the last stage (language binding) first")
     emb = leaf_embeddings.float()
@@ -155,24 +223,50 @@ def query_leaves(
             f"text embedding has {t.shape[0]} dimensions but the leaves' language embeddings have {emb.shape[1]}: "
             "use the CLIP model (or text table) that made the mask features"
         )
+    valid = leaf_valid.to(emb.device)
     scores = emb @ t
     if negative_embeddings is not None and negative_embeddings.numel():
         scores = scores - (emb @ F.normalize(negative_embeddings.float().to(emb.device), dim=-1).T).amax(dim=1)
-    scores = torch.where(leaf_valid.to(emb.device), scores, torch.full_like(scores, float("-inf")))
+    fill = 0.0 if cfg.unbound_leaves == "zero" else float("-inf")
+    scores = torch.where(valid, scores, torch.full_like(scores, fill))
     best = int(torch.argmax(scores))
     selected = torch.tensor([best], device=emb.device)
     if neighbours and leaf_centers is not None:
-        k = min(top_k, int(leaf_valid.sum()))
-        top = torch.topk(scores, k).indices
-        dist = (leaf_centers[top].float() - leaf_centers[best].float()).abs().mean(-1)
-        selected = torch.unique(torch.cat([selected, top[dist <= neighbour_distance]]))
+        selected = torch.unique(torch.cat([selected, _neighbours(scores, valid, best, leaf_centers, cfg,
+                                                                 leaf_numbers, slots_per_root)]))
     ids = leaf_ids.to(emb.device)
     sel_mask = torch.isin(ids, selected)
-    finite = scores[leaf_valid.to(emb.device)]
-    lo, hi = float(finite.min()), float(finite.max())
+    bound = scores[valid]
+    lo, hi = float(bound.min()), float(bound.max())
     rel_leaf = ((scores - lo) / max(hi - lo, 1e-6)).clamp(0, 1)
-    rel_leaf = torch.where(torch.isfinite(scores), rel_leaf, torch.zeros_like(rel_leaf))
+    rel_leaf = torch.where(valid, rel_leaf, torch.zeros_like(rel_leaf))
     return QueryResult(text, scores, best, float(scores[best]), selected, sel_mask, rel_leaf[ids])
+
+
+def _neighbours(scores: Tensor, valid: Tensor, best: int, centers: Tensor, cfg: QueryConfig,
+                numbers: Optional[Tensor], slots_per_root: Optional[int]) -> Tensor:
+    """Leaves among the top ``cfg.top_k`` (the best excluded) that join the best one (see query_leaves)."""
+    pool = scores.shape[0] if cfg.unbound_leaves == "zero" else int(valid.sum())
+    top = torch.topk(scores, min(int(cfg.top_k), pool)).indices
+    cand = top[top != best]
+    diff = centers[cand].float() - centers[best].float()
+    if cfg.neighbour_metric == "l2":
+        dist = diff.norm(dim=-1)
+    elif cfg.neighbour_metric == "mean_abs":
+        dist = diff.abs().mean(-1)
+    else:
+        raise QueryError(f"neighbour_metric must be 'l2' or 'mean_abs', got {cfg.neighbour_metric!r}")
+    ok = dist < float(cfg.neighbour_distance)
+    if numbers is not None and slots_per_root is not None and cfg.neighbour_id_rule != "none":
+        num = numbers.to(scores.device).long()
+        k2 = int(slots_per_root)
+        if cfg.neighbour_id_rule == "reference":
+            ok &= (num[cand] - num[best]) < k2
+        elif cfg.neighbour_id_rule == "same_root":
+            ok &= (num[cand] // k2) == (num[best] // k2)
+        else:
+            raise QueryError(f"neighbour_id_rule must be 'reference', 'same_root' or 'none', got {cfg.neighbour_id_rule!r}")
+    return cand[ok]
 
 
 def label_points(text_embeddings: Tensor, leaf_embeddings: Tensor, leaf_valid: Tensor, leaf_ids: Tensor) -> Tensor:

@@ -14,39 +14,66 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor
 
-from oig_nerfstudio.query.field import ActiveQuery, QueryError, QueryResult, TextEncoder, label_points, query_leaves
+from oig_nerfstudio.preprocess.per_image import PreprocessConfig
+from oig_nerfstudio.query.field import (
+    ActiveQuery,
+    QueryConfig,
+    QueryError,
+    QueryResult,
+    TextEncoder,
+    label_points,
+    leaf_mean_features,
+    query_leaves,
+    reference_leaf_numbers,
+)
 
 
-def encoder_for_model(model, data_dir: Optional[Path] = None, table: Optional[Path] = None) -> TextEncoder:
-    """The text encoder that matches the model's language embeddings (see module docstring)."""
-    dm = model.datamanager
-    if data_dir is None and dm is not None:
-        data_dir = Path(dm.config.dataparser.data)
+def encoder_for_model(model, data_dir: Optional[Path] = None, table: Optional[Path] = None,
+                      preprocess: Optional[PreprocessConfig] = None) -> TextEncoder:
+    """The text encoder that matches the model's language embeddings (see module docstring).
+
+    Args:
+        model: the trained model (its ``text_embeddings`` option and device).
+        data_dir: the scene's data folder (where a ``text_embeddings.json`` may lie).
+        table: an explicit text-embedding table; overrides everything else.
+        preprocess: the preprocessing config that made the image features (which CLIP model); default:
+            the default CLIP model.
+    """
     explicit = table if table is not None else getattr(model.config, "text_embeddings", None)
     if explicit is not None:
         return TextEncoder.from_table(Path(explicit))  # a missing file is a clear QueryError
     if data_dir is not None and (Path(data_dir) / "text_embeddings.json").exists():
         return TextEncoder.from_table(Path(data_dir) / "text_embeddings.json")
-    pre = dm.config.preprocess if dm is not None else None
-    if pre is None:
-        from oig_nerfstudio.data.preprocess import PreprocessConfig
-
-        pre = PreprocessConfig()
+    pre = preprocess if preprocess is not None else PreprocessConfig()
     return TextEncoder.from_clip(pre.clip_model, pre.clip_pretrained, device=model.device,
                                  random_weights=pre.random_weights, checkpoint=pre.clip_checkpoint)
 
 
 class QuerySession:
-    """Answers text queries on one trained model and keeps the active one on ``model.query_state``."""
+    """Answers text queries on one trained model and keeps the active one on ``model.query_state``.
 
-    def __init__(self, model, encoder: TextEncoder):
+    ``config`` (a :class:`~oig_nerfstudio.query.field.QueryConfig`, default the reference's rule)
+    says how a query picks its leaves; it may be replaced at any time.
+    """
+
+    def __init__(self, model, encoder: TextEncoder, config: Optional[QueryConfig] = None):
         self.model = model
         self.encoder = encoder
+        self.config = config if config is not None else QueryConfig()
         self.result: Optional[QueryResult] = None
 
     @classmethod
-    def for_model(cls, model, data_dir: Optional[Path] = None, table: Optional[Path] = None) -> "QuerySession":
-        return cls(model, encoder_for_model(model, data_dir, table))
+    def for_model(cls, model, data_dir: Optional[Path] = None, table: Optional[Path] = None,
+                  preprocess: Optional[PreprocessConfig] = None) -> "QuerySession":
+        """A session on a model, with the text encoder chosen from these (see :func:`encoder_for_model`)."""
+        return cls(model, encoder_for_model(model, data_dir, table, preprocess))
+
+    @classmethod
+    def for_pipeline(cls, pipeline, table: Optional[Path] = None) -> "QuerySession":
+        """A session on a pipeline's model, with the text encoder of its data folder and preprocessing."""
+        dm = pipeline.datamanager
+        return cls.for_model(pipeline.model, Path(dm.config.dataparser.data), table,
+                             getattr(dm.config, "preprocess", None))
 
     def ready(self) -> Optional[str]:
         """None when queries can be answered, else a message saying why not (yet)."""
@@ -68,13 +95,21 @@ class QuerySession:
         book = m.codebook
         emb = self.encoder.encode([text])[0].to(m.device)
         neg = self.encoder.encode(list(negatives)).to(m.device) if negatives else None
+        cfg = self.config
+        leaf_ids = book.leaf_ids.to(m.device)
+        if cfg.neighbour_centers == "raw":
+            centers = leaf_mean_features(m.ins_feat.detach(), leaf_ids, book.num_leaves)
+        else:
+            centers = book.leaf_centers.to(m.device)
+        k2 = int(book.fine_centers.shape[1])
         res = query_leaves(
-            emb, m.leaf_embeddings, m.leaf_valid, book.leaf_ids.to(m.device), book.leaf_centers.to(m.device),
+            emb, m.leaf_embeddings, m.leaf_valid, leaf_ids, centers,
             negative_embeddings=neg, neighbours=m.config.query_neighbours if neighbours is None else neighbours,
-            text=text,
+            config=cfg, leaf_numbers=reference_leaf_numbers(book.leaf_to_coarse, book.leaf_to_fine, k2).to(m.device),
+            slots_per_root=k2, text=text,
         )
         if threshold < 1.0:
-            finite = torch.isfinite(res.scores)
+            finite = torch.isfinite(res.scores) & m.leaf_valid.to(res.scores.device)
             lo, hi = res.scores[finite].min(), res.scores[finite].max()
             rel = torch.where(finite, (res.scores - lo) / (hi - lo).clamp_min(1e-6), torch.zeros_like(res.scores))
             extra = torch.nonzero(rel >= threshold).squeeze(1)

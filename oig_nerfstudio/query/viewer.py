@@ -14,6 +14,9 @@ from typing import Optional
 
 import torch
 
+from oig_nerfstudio.query.field import QueryError
+from oig_nerfstudio.query.session import QuerySession
+
 
 class QueryControls(torch.nn.Module):
     """Viewer elements wired to a :class:`~oig_nerfstudio.query.session.QuerySession` (no parameters)."""
@@ -24,6 +27,7 @@ class QueryControls(torch.nn.Module):
 
         self.__dict__["_model"] = model  # not a submodule (the model owns these controls)
         self.__dict__["_session"] = None
+        self.__dict__["_text_source"] = {}
         self.query = ViewerText("Query", "", cb_hook=self._update, hint="Text to look for, e.g. 'the teapot'")
         self.negatives = ViewerText("Negative texts", "", cb_hook=self._update,
                                     hint="Comma-separated texts the selection should not be")
@@ -33,13 +37,16 @@ class QueryControls(torch.nn.Module):
                                          hint="Also select close leaves among the top 10")
         self.status = ViewerText("Query status", "type a text query", disabled=True)
 
+    def set_text_source(self, data_dir=None, preprocess=None) -> None:
+        """Where the text encoder comes from: the scene's data folder (a ``text_embeddings.json``) and the
+        preprocessing config that made the image features (set by the pipeline)."""
+        self.__dict__["_text_source"] = {"data_dir": data_dir, "preprocess": preprocess}
+        self.__dict__["_session"] = None
+
     def _set_status(self, text: str) -> None:
         self.status.value = text
 
     def _update(self, _element=None) -> None:
-        from oig_nerfstudio.query.field import QueryError
-        from oig_nerfstudio.query.session import QuerySession
-
         model = self.__dict__["_model"]
         text = (self.query.value or "").strip()
         if not text:
@@ -49,7 +56,7 @@ class QueryControls(torch.nn.Module):
         try:
             session = self.__dict__["_session"]
             if session is None:
-                session = QuerySession.for_model(model)
+                session = QuerySession.for_model(model, **self.__dict__["_text_source"])
                 self.__dict__["_session"] = session
             problem = session.ready()
             if problem:

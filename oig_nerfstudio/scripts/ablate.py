@@ -52,6 +52,7 @@ def run(cmd: AblateCommand) -> List[dict]:
         CONSOLE.log("[yellow]these features come fused (LangSplat layout without _local/_context): only the "
                     "aggregation is ablated")
     from oig_nerfstudio.model.association import associate_leaves
+    from oig_nerfstudio.model.language import bind_language
 
     assoc = associate_leaves(model, dm, fast=True)  # the segmentation is fixed: associate once
     rows = []
@@ -59,12 +60,12 @@ def run(cmd: AblateCommand) -> List[dict]:
         if alpha is not None:
             dm.set_fusion_alpha(alpha)
         for agg in cmd.aggregations:
-            _rebind(model, dm, assoc, agg)
+            bind_language(model, dm, aggregation=agg, association=assoc)
             res = evaluate_lerf_ovs(pipeline, cfg)
             sc = evaluate_scannet(pipeline, cfg)
             row = {"alpha": alpha, "aggregation": agg, **{k: v for k, v in res.metrics.items() if k != "per_query"},
                    **sc.metrics, "bound_leaves": int(model.leaf_valid.sum()),
-                   "mean_best_cosine": _mean_best_cosine(model, res.metrics.get("per_query", []))}
+                   "mean_best_cosine": _mean_best_cosine(pipeline, res.metrics.get("per_query", []))}
             rows.append(row)
             CONSOLE.print(f"alpha {alpha} {agg:9s} " + ", ".join(
                 f"{k} {v:.3f}" for k, v in row.items() if isinstance(v, float) and k != "alpha"))
@@ -72,7 +73,7 @@ def run(cmd: AblateCommand) -> List[dict]:
     return rows
 
 
-def _mean_best_cosine(model, per_query) -> float:
+def _mean_best_cosine(pipeline, per_query) -> float:
     """Mean, over the evaluated categories, of the cosine between the text and its best leaf: how
     cleanly the language is bound, even where the selection (and so the IoU) does not change."""
     from oig_nerfstudio.query.session import QuerySession
@@ -80,19 +81,8 @@ def _mean_best_cosine(model, per_query) -> float:
     texts = sorted({q["category"] for q in per_query})
     if not texts:
         return float("nan")
-    session = QuerySession.for_model(model)
+    session = QuerySession.for_pipeline(pipeline)
     return float(sum(session.query(t).best_score for t in texts) / len(texts))
-
-
-def _rebind(model, dm, assoc, aggregation: str) -> None:
-    from oig_nerfstudio.model.aggregation import aggregate_leaves
-
-    feats = dm.mask_embeddings(assoc.view_index, assoc.mask_index).to(model.device)
-    res = aggregate_leaves(feats.float(), assoc.leaf_index.to(model.device), model.codebook.num_leaves,
-                           method=aggregation, temperature=model.config.attention_temperature,
-                           min_views=model.config.min_views)
-    model.leaf_embeddings, model.leaf_num_views, model.leaf_valid = res.embeddings, res.num_views, res.valid
-    model.query_state = None
 
 
 def _write(stem: Path, rows: List[dict], cmd: AblateCommand) -> None:

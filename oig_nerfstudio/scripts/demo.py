@@ -44,7 +44,7 @@ def _bin(name: str) -> str:
 
 
 def run(cmd: DemoCommand) -> dict:
-    from oig_nerfstudio.data.synthetic import SyntheticSceneConfig, make_synthetic_scene
+    from oig_nerfstudio.synthetic.scene import SyntheticSceneConfig, make_synthetic_scene
     from oig_nerfstudio.scripts.schedules import run_ns_train, synthetic_args
 
     t_all = time.perf_counter()
@@ -81,13 +81,13 @@ def _queries(config: Path, scene: Path, folder: Path) -> list:
     from nerfstudio.utils.eval_utils import eval_setup
     from PIL import Image
 
-    from oig_nerfstudio.eval.synthetic_gt import instance_names, pipeline_gaussian_labels, selection_majority
+    from oig_nerfstudio.synthetic.ground_truth import instance_names, pipeline_gaussian_labels, selection_majority
     from oig_nerfstudio.query.session import QuerySession
 
     _, pipeline, _, _ = eval_setup(config, test_mode="test")
     model, dm = pipeline.model, pipeline.datamanager
     labels = pipeline_gaussian_labels(pipeline, scene)
-    session = QuerySession.for_model(model)
+    session = QuerySession.for_pipeline(pipeline)
     dm.cached_train
     cam = dm.train_dataset.cameras[0:1].to(model.device)
     folder.mkdir(parents=True, exist_ok=True)

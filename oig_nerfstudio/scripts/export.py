@@ -47,10 +47,11 @@ def export_ply(model, path: Path, selection=None, labels=None, label_scores=None
 
     p = {k: model.gauss_params[k].detach().cpu() for k in GAUSSIAN_KEYS}
     if world_frame:
-        if transform is None:
-            dm = model.datamanager
-            outs = dm.train_dataparser_outputs
-            transform, scale = outs.dataparser_transform, outs.dataparser_scale
+        if transform is None:  # the dataparser's transform, which the model got with its metadata
+            meta = model.kwargs.get("metadata") or {}
+            if "dataparser_transform" not in meta:
+                raise ValueError("the model has no dataparser transform: pass transform= and scale=, or world_frame=False")
+            transform, scale = meta["dataparser_transform"], meta["dataparser_scale"]
         p = untransform_gaussians(p, transform, float(scale))
     extra = {"ins_feat": model.rendered_instance_features().detach().cpu()}
     book = model.codebook
@@ -99,7 +100,7 @@ def run(cmd: ExportCommand) -> Path:
     selection = labels = scores = None
     try:
         if cmd.query is not None or cmd.label_text:
-            session = QuerySession.for_model(model, table=cmd.text_embeddings)
+            session = QuerySession.for_pipeline(pipeline, table=cmd.text_embeddings)
             if cmd.query is not None:
                 res = session.query(cmd.query)
                 selection = res.selected

@@ -63,7 +63,7 @@ def run(cmd: QueryCommand) -> List[dict]:
     _, pipeline, _, _ = eval_setup(cmd.load_config, test_mode="test")
     model = pipeline.model
     try:
-        session = QuerySession.for_model(model, table=cmd.text_embeddings)
+        session = QuerySession.for_pipeline(pipeline, table=cmd.text_embeddings)
         answers = []
         for i, text in enumerate(cmd.text):
             res = session.query(text, cmd.negative, neighbours=cmd.neighbours)

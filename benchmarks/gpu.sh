@@ -1,0 +1,352 @@
+#!/usr/bin/env bash
+# benchmarks/gpu.sh: the GPU benchmarks, as one time-boxed call.
+#
+#   BUDGET=500 bash benchmarks/gpu.sh preprocess association stages
+#   DRY_RUN=1 BUDGET=500 bash benchmarks/gpu.sh all      # prints the plan and every command, runs nothing
+#
+# Run from the repository root on a machine with one CUDA GPU. The parts named on the command line
+# run in the order given. BUDGET (seconds, default 540) is the wall time the whole call may take:
+# each part gets at most its allowance (the table below), no step runs past BUDGET - RESERVE
+# (RESERVE, default 15 s, is kept for packing the results), and a step with less than 10 s left is
+# skipped and listed in skipped.txt. Waiting for gsplat's CUDA build and making the synthetic scene
+# come out of the budget but not out of a part's allowance. Put the parts that need no gsplat first:
+# they then run while gsplat compiles in the background (2-4 min on a fresh machine), on a host that
+# the compile loads (preprocess/host.txt says so; run `preprocess` alone, or with a carried build,
+# for quiet-host figures).
+#
+# Parts (allowance in s; * = needs gsplat's CUDA extension; + = needs the synthetic scene):
+#   kmeans            40  k-means at 10^6 points: coarse 9-D K=64, fine 64 roots x 10  (bench.py kmeans)
+#   query             30  query latency after the text encoder, 600 leaves x 640-D, 10^6 Gaussians (bench.py query)
+#   nms               50  mask NMS of 200 masks at 1080x607, vectorised vs the pairwise reference (bench.py nms)
+#   preprocess       150  s/image of SAM ViT-H + CLIP ConvNeXt-B on 4 fox photographs (random weights), five SAM
+#                         variants (encoder precision : prompts per batch : decoder precision), each stage-2 part
+#   sam_decoder       40  SAM's mask decoder, stock vs the shared first layer (bench.py sam_decoder)
+#   preprocess_worst  90  preprocessing with every SAM candidate passing the filters (bench.py preprocess --all-pass)
+#   sharded          120  sharded preprocessing of 12 fox images, 1 vs 2 worker processes (sharded_preprocess.py)
+#   instance_losses   40  instance-stage losses of one 1080x1920 view, forward + backward (bench.py instance_losses)
+#   parity*          120  the torch rasterizer against gsplat's kernels (tests/test_gsplat_parity.py, error report)
+#   tiny*            180  the tiny synthetic scene end to end: leaf purity, coverage, queries (synthetic_e2e.py)
+#   scene            150  the realistic synthetic scene (200 views, 8 objects, 640-D stand-in embeddings, 10% of
+#                         views corrupted), made once per machine and reused; the parts marked + make it if missing
+#   association*+    120  association fast path vs the per-leaf reference, ~600 leaves x 200 views (bench.py association_gt)
+#   train*+          330  openinsgaussian on 2.6% of the default schedule (RGB 1000, instance 300, coarse 200, fine 300
+#                         steps): stage_stats.json (ms per step, peak memory), language binding; then the viewer's
+#                         frame time with a query (bench.py viewer)
+#   splatfacto*+      90  stock splatfacto on the same scene, 1000 steps (the speed baseline of `train`)
+#   stages*+         260  all four stages at full resolution in one run (RGB 300, instance 300, coarse 200, fine 200),
+#                         then stock splatfacto at full resolution, 300 steps; console step times of both
+#   densified*+      430  peak memory at a densified Gaussian count: RGB to step 10000 (densification's end),
+#                         then instance 300, coarse 200, fine 200 steps
+#   fox*             150  fox photographs, RGB only, 3000 steps from a random start, then ns-eval PSNR / SSIM
+#   all                   every part above, in that order (about 2400 s: split it over several calls)
+#
+# Environment it expects (relative paths are from the repository root):
+#   - python3 with torch and CUDA (PYTHON overrides the interpreter). If WHEELS (default .whl/) holds wheels,
+#     they and this package are installed with one `pip install --no-index --no-deps --target $SITE` (default
+#     /tmp/site), for a machine without network: wheels of nerfstudio 1.1.5, gsplat 1.4.0, open_clip_torch 4.3.0,
+#     segment-anything 1.0, timm 1.0.31 and every dependency the machine lacks (fetched elsewhere with
+#     `pip download --no-deps --only-binary=:all: --python-version 3.12 ... -d .whl NAME==VERSION`).
+#     Without wheels the current environment is used as it is (`pip install -e .` done, as scripts/install.sh does).
+#   - FOX (default .fox/): the fox capture of NVlabs/instant-ngp (data/nerf/fox: 67 photographs at 1080x1920,
+#     transforms.json), for preprocess, preprocess_worst, sharded and fox.
+#   - GSPLAT_BUILD (default .gsplat_build/gsplat_build.tgz): a gsplat CUDA build saved by an earlier call on
+#     the same image; restored before anything else (ready in seconds instead of a 2-4 min compile). A call
+#     that compiles gsplat itself saves its build as $OUT/gsplat_build.tgz.
+#   - OUT (default bench_out/): three files, whatever the parts: results.tgz (everything under $R, packed
+#     after every step, so a call cut short still brings back what finished), summary.txt (card, commit,
+#     each part's exit code and seconds) and gsplat_build.tgz. R (default /tmp/oig_bench/results) is emptied at the start of every call;
+#     WORK (default /tmp/oig_bench) keeps the scene, the runs and the full logs.
+#   - Scene size: SCENE_WIDTH x SCENE_HEIGHT (default 1920 x 1080), SCENE_POINTS (default 200000);
+#     ASSOC_DOWNSCALE (default 2) is the association's resolution divisor (use 1 with a 960x540 scene).
+#   - QUIET_PREPROCESS=1: `preprocess` first waits for a running gsplat build to end (out of the budget, not
+#     of its allowance), so that its figures come from a quiet host.
+# Measured figures go to docs/benchmarks.md, with the card, the commit and the date.
+set -u -o pipefail
+
+BUDGET=${BUDGET:-540}
+RESERVE=${RESERVE:-15}
+MIN_STEP=10
+DRY_RUN=${DRY_RUN:-}
+PY=${PYTHON:-python3}
+WHEELS=${WHEELS:-.whl}
+SITE=${SITE:-/tmp/site}
+FOX=${FOX:-.fox}
+GSPLAT_BUILD=${GSPLAT_BUILD:-.gsplat_build/gsplat_build.tgz}
+OUT=${OUT:-bench_out}
+WORK=${WORK:-/tmp/oig_bench}
+R=${R:-$WORK/results}
+LOGS=$WORK/logs
+SCENE_WIDTH=${SCENE_WIDTH:-1920}
+SCENE_HEIGHT=${SCENE_HEIGHT:-1080}
+SCENE_POINTS=${SCENE_POINTS:-200000}
+SCENE_DIR=$WORK/scene_${SCENE_WIDTH}x${SCENE_HEIGHT}_${SCENE_POINTS}
+ASSOC_DOWNSCALE=${ASSOC_DOWNSCALE:-2}
+QUIET_PREPROCESS=${QUIET_PREPROCESS:-}
+B="$PY benchmarks/bench.py"
+
+ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded instance_losses parity tiny scene
+           association train splatfacto stages densified fox)
+declare -A ALLOW=([kmeans]=40 [query]=30 [nms]=50 [preprocess]=150 [sam_decoder]=40 [preprocess_worst]=90
+                  [sharded]=120 [instance_losses]=40 [parity]=120 [tiny]=180 [scene]=150 [association]=120
+                  [train]=330 [splatfacto]=90 [stages]=260 [densified]=430 [fox]=150)
+NEEDS_GSPLAT=" parity tiny association train splatfacto stages densified fox "
+NEEDS_SCENE=" association train splatfacto stages densified "
+NEEDS_FOX=" preprocess preprocess_worst sharded fox "
+
+usage() { sed -n '2,/^set -u/p' "$0" | sed '$d' | sed 's/^# \{0,1\}//'; }
+
+# ---- arguments ------------------------------------------------------------------------------------
+parts=()
+for a in "$@"; do
+  case $a in
+    -h|--help) usage; exit 0 ;;
+    all) parts+=("${ALL_PARTS[@]}") ;;
+    *) [[ -n ${ALLOW[$a]+x} ]] || { echo "unknown part '$a'; the parts are: ${ALL_PARTS[*]} (or all)" >&2; exit 2; }
+       parts+=("$a") ;;
+  esac
+done
+(( ${#parts[@]} )) || { echo "usage: BUDGET=SECONDS bash benchmarks/gpu.sh PART... (bash benchmarks/gpu.sh --help lists the parts)" >&2; exit 2; }
+[[ -f benchmarks/bench.py ]] || { echo "run this from the repository root (benchmarks/bench.py not found)" >&2; exit 2; }
+[[ $BUDGET =~ ^[0-9]+$ ]] || { echo "BUDGET must be a whole number of seconds, got '$BUDGET'" >&2; exit 2; }
+DEADLINE=$(( BUDGET - RESERVE ))
+need_gsplat=""; need_fox=""
+for p in "${parts[@]}"; do
+  [[ $NEEDS_GSPLAT == *" $p "* ]] && need_gsplat=1
+  [[ $NEEDS_FOX == *" $p "* ]] && need_fox=1
+done
+if [[ -n $need_fox && ! -d $FOX/images && -z $DRY_RUN ]]; then
+  echo "the fox photographs are missing: put instant-ngp's data/nerf/fox at $FOX (or set FOX=...)" >&2; exit 2
+fi
+
+SECONDS=0
+[[ -n $DRY_RUN ]] || mkdir -p "$OUT"
+mkdir -p "$LOGS"
+rm -rf "$R"; mkdir -p "$R"
+SUMMARY=$R/summary.txt
+
+# ---- results --------------------------------------------------------------------------------------
+pack() {  # everything under $R -> $OUT/results.tgz (atomically), plus summary.txt beside it
+  [[ -n $DRY_RUN ]] && return 0
+  tar -czf "$OUT/results_tmp.tgz" -C "$R" . 2>/dev/null && mv "$OUT/results_tmp.tgz" "$OUT/results.tgz"
+  cp "$SUMMARY" "$OUT/summary.txt" 2>/dev/null || true
+}
+note() { echo "$*" | tee -a "$SUMMARY"; }
+
+# step WANT NAME CMD...: runs CMD with a timeout of at most WANT s that ends by the part's end and by the
+# call's deadline; its whole output goes to $LOGS/NAME.log (copied, or its last 200 kB, to $R/PART/NAME.log)
+step() {
+  local want=$1 name=$2; shift 2
+  local end=$(( PART_END < DEADLINE ? PART_END : DEADLINE ))
+  local t=$(( end - SECONDS ))
+  (( want > 0 && want < t )) && t=$want
+  if (( t < MIN_STEP )); then echo "SKIPPED (time, $t s left): $PART/$name: $*" | tee -a "$R/skipped.txt"; return 124; fi
+  echo "== [$SECONDS s] $PART/$name (timeout $t s): $(printf "%q " "$@")" | tee -a "$R/steps.log"
+  [[ -n $DRY_RUN ]] && return 0
+  local log=$LOGS/$name.log rc
+  timeout -k 5 "$t" "$@" > "$log" 2>&1; rc=$?
+  tail -c 200000 "$log" > "$R/$PART/$name.log"
+  tail -n 3 "$log"
+  echo "   [$SECONDS s] $PART/$name exit $rc" | tee -a "$R/steps.log"
+  pack
+  return $rc
+}
+# the mean step time of each console row of nerfstudio (step, share, ms) -> $R/PART/console_NAME.txt
+console_steps() { [[ -n $DRY_RUN ]] || grep -aoE "^[0-9]+ \([0-9.]+%\) +[0-9.]+ ms" "$LOGS/$1.log" | sort -un > "$R/$PART/console_$1.txt"; }
+
+# ---- environment ----------------------------------------------------------------------------------
+run_setup() {  # echoes in a dry run, runs otherwise (never past the deadline)
+  echo "== setup: $(printf "%q " "$@")" | tee -a "$R/steps.log"
+  [[ -n $DRY_RUN ]] || timeout -k 5 $(( DEADLINE - SECONDS > 1 ? DEADLINE - SECONDS : 1 )) "$@"
+}
+export PYTHONUNBUFFERED=1 HF_HUB_OFFLINE=1
+if compgen -G "$WHEELS/*.whl" > /dev/null; then
+  # one pip command for the wheels and this package: with --target, a second install would keep the first
+  # one's bin/ and drop its own console scripts. A warm machine keeps $SITE, and --target skips what is
+  # there: this package is removed first, so the call runs the tree it was given.
+  run_setup rm -rf "$SITE/oig_nerfstudio" "$SITE"/oig_nerfstudio-*.dist-info
+  run_setup "$PY" -m pip install -q --no-index --no-deps --no-build-isolation --no-compile --no-cache-dir \
+    --target "$SITE" "$WHEELS"/*.whl . || { echo "installing the wheels failed" >&2; exit 1; }
+  export PYTHONPATH=$SITE${PYTHONPATH:+:$PYTHONPATH} PATH=$SITE/bin:$PATH
+else
+  echo "== setup: no wheels in $WHEELS/: using the current environment" | tee -a "$R/steps.log"
+fi
+if [[ -n $DRY_RUN ]]; then
+  note "dry run: nothing is executed"
+else
+  timeout 30 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$R/device.txt" 2>&1
+  timeout 60 "$PY" -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available())" >> "$R/device.txt" 2>&1
+  nproc | sed 's/^/cpu cores /' >> "$R/device.txt"
+  note "card: $(head -1 "$R/device.txt")"
+  note "commit: ${COMMIT:-$(git rev-parse --short HEAD 2>/dev/null || echo unknown)}  date: $(date -u +%Y-%m-%dT%H:%MZ)"
+fi
+
+# gsplat's JIT-compiled CUDA extension: restored from a carried build, else compiled in the background
+GSPLAT_DONE=$WORK/gsplat_done
+gsplat_saved=""
+gsplat_start() {
+  if [[ -n $DRY_RUN ]]; then echo "== setup: gsplat build (restore $GSPLAT_BUILD if present, else compile in the background)"; return; fi
+  local ext gs
+  ext=$("$PY" -c "import torch.utils.cpp_extension as c; print(c._get_build_directory('gsplat_cuda', False))" 2>/dev/null)
+  if [[ -n $ext && -f $GSPLAT_BUILD && ! -f $ext/gsplat_cuda.so ]]; then
+    # tar keeps the build's file times; gsplat's installed sources are dated back before them, so ninja finds
+    # every output newer than its inputs (touching the outputs instead makes ninja's deps log out of date:
+    # a full rebuild)
+    gs=$("$PY" -c "import importlib.util as u; print(u.find_spec('gsplat').submodule_search_locations[0])")
+    mkdir -p "$ext" && tar -xzf "$GSPLAT_BUILD" -C "$ext" && find "$gs" -type f -exec touch -d 2000-01-01 {} + \
+      && note "gsplat build restored from $GSPLAT_BUILD"
+  fi
+  rm -f "$GSPLAT_DONE"
+  ( t0=$SECONDS
+    MAX_JOBS=${MAX_JOBS:-10} "$PY" -c "from gsplat.cuda._backend import _C; print('gsplat extension loaded:', _C is not None)" \
+      > "$LOGS/gsplat_build.log" 2>&1
+    echo "gsplat ready $(( SECONDS - t0 )) s after its build (or load) started" >> "$LOGS/gsplat_build.log"
+    touch "$GSPLAT_DONE" ) > /dev/null 2>&1 &
+  GSPLAT_PID=$!
+}
+gsplat_wait() {  # until the build is done or UNTIL s into the call
+  local until=$1 t0=$SECONDS
+  [[ -n $DRY_RUN ]] && { echo "== wait for gsplat's build"; return 0; }
+  while [[ ! -f $GSPLAT_DONE ]] && (( SECONDS < until )); do sleep 2; done
+  if [[ -f $GSPLAT_DONE ]]; then
+    (( SECONDS - t0 > 2 )) && note "waited $(( SECONDS - t0 )) s for gsplat's build"
+    cp "$LOGS/gsplat_build.log" "$R/gsplat_build.log"
+    if [[ -z $gsplat_saved && ! -f $GSPLAT_BUILD ]]; then  # a build made here: bring it back for next time
+      local d
+      d=$("$PY" -c "import torch.utils.cpp_extension as c; print(c._get_build_directory('gsplat_cuda', False))")
+      if tar -czf "$OUT/gsplat_build.tgz" -C "$d" . 2>/dev/null; then
+        note "gsplat build saved as $OUT/gsplat_build.tgz ($(du -h "$OUT/gsplat_build.tgz" | cut -f1)): next time put it at $GSPLAT_BUILD"
+      fi
+    fi
+    gsplat_saved=1
+    return 0
+  fi
+  note "gsplat's build is not ready after waiting $(( SECONDS - t0 )) s"; return 1
+}
+[[ -n $need_gsplat ]] && gsplat_start
+
+# ---- the parts ------------------------------------------------------------------------------------
+part_kmeans() { step 0 kmeans $B kmeans --out "$R/$PART"; }
+part_query() { step 0 query $B query --out "$R/$PART"; }
+part_nms() { step 0 nms $B nms --out "$R/$PART" --masks 200; }
+part_preprocess() {
+  if [[ -n $need_gsplat && -z $DRY_RUN && ! -f $GSPLAT_DONE ]]; then echo "gsplat compiling in the background" > "$R/$PART/host.txt"
+  else echo "quiet (no gsplat compile running)" > "$R/$PART/host.txt"; fi
+  step 0 preprocess $B preprocess --out "$R/$PART" --images "$FOX/images" --num 4 --masks 100 \
+    --variants bfloat16:256,bfloat16:64,float32:64,bfloat16:256:bfloat16,bfloat16:1024:bfloat16
+}
+part_sam_decoder() { step 0 sam_decoder $B sam_decoder --out "$R/$PART"; }
+part_preprocess_worst() { step 0 preprocess_all_pass $B preprocess --out "$R/$PART" --images "$FOX/images" --num 2 --masks 100 --all-pass; }
+part_sharded() { step 0 sharded $PY benchmarks/sharded_preprocess.py --images "$FOX/images" --num 12 --workers 1 2 --out "$R/$PART"; }
+part_instance_losses() { step 0 instance_losses $B instance_losses --out "$R/$PART"; }
+part_parity() { OIG_PARITY_REPORT=$R/$PART/parity.jsonl step 0 parity "$PY" -m pytest -q -p no:cacheprovider tests/test_gsplat_parity.py; }
+part_tiny() {
+  run_setup rm -rf "$WORK/tiny"
+  step 0 tiny $PY benchmarks/synthetic_e2e.py --out "$WORK/tiny" --device cuda; local rc=$?
+  [[ -n $DRY_RUN ]] || cp "$WORK/tiny/result.json" "$R/$PART/" 2>/dev/null
+  return $rc
+}
+part_scene() {
+  step 0 scene oig-synthetic --output "$SCENE_DIR" --num-views 200 --width "$SCENE_WIDTH" --height "$SCENE_HEIGHT" \
+    --num-points "$SCENE_POINTS" --num-objects 8 --layout colmap --image-format jpg --device cuda --embedding-dim 640 \
+    --corrupt-fraction 0.1 --overwrite --no-progress; local rc=$?
+  [[ -n $DRY_RUN ]] && { dry_scene=1; return 0; }
+  if (( rc == 0 )) && [[ -d $SCENE_DIR ]]; then touch "$SCENE_DIR/.complete"; du -sh "$SCENE_DIR" > "$R/$PART/scene_size.txt"; fi
+  return $rc
+}
+part_association() {
+  step 0 association_gt $B association_gt --out "$R/$PART" --scene "$SCENE_DIR" --leaves 600 --downscale "$ASSOC_DOWNSCALE" \
+    --reference-leaves 8
+}
+# train_oig WANT NAME ARGS...: openinsgaussian on the scene; keeps stage_stats.json, the binding's log lines and
+# the console's step times; sets cfg to the run's config.yml
+train_oig() {
+  local want=$1 name=$2; shift 2
+  run_setup rm -rf "$WORK/runs_$name"
+  step "$want" "$name" ns-train openinsgaussian --data "$SCENE_DIR" --output-dir "$WORK/runs_$name" --vis tensorboard \
+    --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.model.background-color white "$@"
+  local rc=$?
+  cfg=""
+  [[ -n $DRY_RUN ]] && { cfg="$WORK/runs_$name/.../config.yml"; return 0; }
+  cfg=$(find "$WORK/runs_$name" -name config.yml 2>/dev/null | head -1)
+  [[ -n $cfg ]] && cp "$(dirname "$cfg")/stage_stats.json" "$R/$PART/stage_stats_$name.json" 2>/dev/null
+  grep -aE "Language bound|Masks ready|ssociation|train_iteration" "$LOGS/$name.log" | tail -6 > "$R/$PART/${name}_summary.txt"
+  console_steps "$name"
+  return $rc
+}
+# train_splatfacto WANT NAME STEPS [ARGS...]: stock splatfacto on the scene, the same background
+train_splatfacto() {
+  local want=$1 name=$2 steps=$3; shift 3
+  run_setup rm -rf "$WORK/runs_$name"
+  step "$want" "$name" $PY benchmarks/stock_splatfacto.py --data "$SCENE_DIR" --output-dir "$WORK/runs_$name" --vis tensorboard \
+    --max-num-iterations "$steps" --steps-per-eval-image 100000 --steps-per-save 100000 \
+    --pipeline.model.background-color white "$@" colmap --colmap-path sparse/0 --downscale-factor 1
+  local rc=$?
+  console_steps "$name"
+  return $rc
+}
+# instance-feature learning rate 0.02 in every shortened schedule: with the default 0.001 (the reference's, for
+# 10k instance steps) a few hundred steps leave the features near their random start and no leaf matches a mask
+part_train() {
+  train_oig 240 train --pipeline.model.rgb-end-step 1000 --pipeline.model.instance-end-step 1300 \
+    --pipeline.model.coarse-end-step 1500 --pipeline.model.fine-end-step 1800 --max-num-iterations 1800 \
+    --pipeline.model.codebook-update-every 100 --optimizers.means.scheduler.max-steps 1000 \
+    --pipeline.model.stop-split-at 1000 --optimizers.ins-feat.optimizer.lr 0.02; local rc=$?
+  if [[ -n $cfg ]]; then step 90 viewer $B viewer --out "$R/$PART" --config "$cfg" --text "red ball"; fi
+  return $rc
+}
+part_splatfacto() { train_splatfacto 0 splatfacto 1000; }
+part_stages() {
+  train_oig 170 stages --pipeline.model.num-downscales 0 --pipeline.model.rgb-end-step 300 \
+    --pipeline.model.instance-end-step 600 --pipeline.model.coarse-end-step 800 --pipeline.model.fine-end-step 1000 \
+    --max-num-iterations 1000 --pipeline.model.codebook-update-every 100 --optimizers.ins-feat.optimizer.lr 0.02
+  train_splatfacto 0 splatfacto_full_res 300 --pipeline.model.num-downscales 0
+}
+part_densified() {
+  train_oig 0 densified --pipeline.model.rgb-end-step 10000 --pipeline.model.instance-end-step 10300 \
+    --pipeline.model.coarse-end-step 10500 --pipeline.model.fine-end-step 10700 --max-num-iterations 10700 \
+    --pipeline.model.codebook-update-every 100 --optimizers.ins-feat.optimizer.lr 0.02
+}
+part_fox() {
+  run_setup rm -rf "$WORK/runs_fox"
+  step 100 fox ns-train openinsgaussian --data "$FOX" --output-dir "$WORK/runs_fox" --vis tensorboard --max-num-iterations 3000 \
+    --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.datamanager.mask-source none \
+    --pipeline.model.rgb-end-step 3000 --optimizers.means.scheduler.max-steps 3000
+  console_steps fox
+  local fcfg="$WORK/runs_fox/.../config.yml"
+  [[ -n $DRY_RUN ]] || fcfg=$(find "$WORK/runs_fox" -name config.yml 2>/dev/null | head -1)
+  [[ -n $fcfg ]] || { note "fox: no config.yml, no evaluation"; return 1; }
+  step 0 fox_eval ns-eval --load-config "$fcfg" --output-path "$R/$PART/fox_eval.json"
+}
+
+dry_scene=""
+scene_ready() { if [[ -n $DRY_RUN ]]; then [[ -n $dry_scene ]]; else [[ -f $SCENE_DIR/.complete ]]; fi; }
+
+# ---- the plan, then the parts ---------------------------------------------------------------------
+total=0
+for p in "${parts[@]}"; do total=$(( total + ALLOW[$p] )); done
+note "budget $BUDGET s (parts until $DEADLINE s); parts: ${parts[*]}; their allowances add up to $total s"
+(( total > DEADLINE )) && note "the allowances exceed the budget: the last parts will be cut short or skipped"
+
+cfg=""
+for PART in "${parts[@]}"; do
+  mkdir -p "$R/$PART"
+  if (( DEADLINE - SECONDS < MIN_STEP )); then
+    echo "SKIPPED (time): part $PART" | tee -a "$R/skipped.txt"; note "$PART skipped (time)"; continue
+  fi
+  if [[ $NEEDS_SCENE == *" $PART "* ]] && ! scene_ready; then  # made once, outside the part's allowance
+    _part=$PART; PART=scene; mkdir -p "$R/scene"; PART_END=$(( SECONDS + ALLOW[scene] )); t0=$SECONDS
+    part_scene; note "scene (for $_part) exit $? in $(( SECONDS - t0 )) s"; PART=$_part
+    scene_ready || { note "$PART skipped: no scene"; continue; }
+  fi
+  if [[ $NEEDS_GSPLAT == *" $PART "* || ( $PART == preprocess && -n $QUIET_PREPROCESS && -n $need_gsplat ) ]]; then
+    gsplat_wait $(( DEADLINE - MIN_STEP )) || true
+  fi
+  t0=$SECONDS
+  PART_END=$(( SECONDS + ALLOW[$PART] ))
+  "part_$PART"; rc=$?
+  note "$PART exit $rc in $(( SECONDS - t0 )) s"
+  pack
+done
+[[ -n ${GSPLAT_PID:-} && ! -f $GSPLAT_DONE && -z $DRY_RUN ]] && note "gsplat's build (pid $GSPLAT_PID) is still running"
+note "done at $SECONDS s of $BUDGET"
+pack

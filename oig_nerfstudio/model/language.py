@@ -1,0 +1,115 @@
+"""Language binding: every leaf gets a language embedding, once, at the end of training.
+
+Two steps of the paper, run by the pipeline at the schedule's last step (and by ``oig-ablate``):
+
+1. the 3D-2D association (:mod:`oig_nerfstudio.model.association`): each leaf, rendered alone in
+   every training view, is matched to its best SAM mask by ``IoU x (1 - L1)``;
+2. the aggregation (:mod:`oig_nerfstudio.model.aggregation`): the matched masks' fused CLIP
+   embeddings are combined by attention over views (or by the plain mean, the ablation).
+
+The results live on the model (``leaf_embeddings``, ``leaf_num_views``, ``leaf_valid``,
+``language_info``) and in its checkpoints. See docs/method.md, "Association" and "Aggregation".
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Dict, Optional
+
+import torch
+from nerfstudio.utils.rich_utils import CONSOLE
+
+from oig_nerfstudio.model.aggregation import aggregate_leaves
+from oig_nerfstudio.model.association import AssociationResult, associate_leaves
+
+
+class LanguageBindingError(RuntimeError):
+    """The binding cannot run (no codebook) or would produce unusable embeddings."""
+
+
+@torch.no_grad()
+def bind_language(model, datamanager, aggregation: Optional[str] = None, fast: bool = True,
+                  association: Optional[AssociationResult] = None) -> Dict:
+    """Associate leaves with masks in every training view, then aggregate their embeddings.
+
+    Args:
+        model: a trained :class:`~oig_nerfstudio.model.openinsgaussian.OpenInsGaussianModel`.
+        datamanager: the openinsgaussian datamanager (masks and per-mask embeddings).
+        aggregation: 'attention' or 'mean' (default: the model config's).
+        fast: use the batched association path (False: the per-leaf, per-view reference).
+        association: a precomputed association to reuse (the segmentation is fixed: ablations over
+            the aggregation or the feature fusion associate once).
+
+    Returns:
+        a summary (leaves, matched views, timings), also stored as ``model.language_info``.
+    """
+    if model.codebook is None:
+        raise LanguageBindingError("no codebook yet: train through the coarse/fine stages before binding language")
+    if not model.codebook.has_fine:
+        model.fit_fine_codebook(model.step)
+    assoc = association
+    if assoc is None:
+        was_training = model.training
+        model.eval()
+        try:
+            assoc = associate_leaves(model, datamanager, fast=fast)
+        finally:
+            model.train(was_training)
+    feats = datamanager.mask_embeddings(assoc.view_index, assoc.mask_index).to(model.device).float()
+    if feats.numel() and not bool(torch.isfinite(feats).all()):
+        raise LanguageBindingError(
+            "the matched masks' language embeddings contain NaN or infinite values: check the scene's language "
+            "features (the datamanager names the file when it reads them) and recompute them"
+        )
+    method = aggregation or model.config.aggregation
+    res = aggregate_leaves(
+        feats,
+        assoc.leaf_index.to(model.device),
+        model.codebook.num_leaves,
+        method=method,
+        temperature=model.config.attention_temperature,
+        min_views=model.config.min_views,
+    )
+    if not bool(torch.isfinite(res.embeddings[res.valid]).all()):
+        raise LanguageBindingError("the aggregation produced a NaN leaf embedding: refusing to store it")
+    model.leaf_embeddings = res.embeddings.float()
+    model.leaf_num_views = res.num_views
+    model.leaf_valid = res.valid
+    model.query_state = None
+    model.language_info = {
+        "aggregation": method,
+        "num_leaves": int(model.codebook.num_leaves),
+        "num_bound_leaves": int(res.valid.sum()),
+        "num_matches": int(assoc.leaf_index.numel()),
+        "association_seconds": float(assoc.seconds),
+        "association_path": "fast" if fast else "reference",
+    }
+    CONSOLE.log(
+        f"Language bound ({method}): {model.language_info['num_bound_leaves']} of {model.codebook.num_leaves} leaves "
+        f"seen in >= {model.config.min_views} views, {assoc.leaf_index.numel()} leaf-mask matches, "
+        f"association {assoc.seconds:.2f} s"
+    )
+    warn_if_nothing_bound(model.config, int(assoc.leaf_index.numel()), int(res.valid.sum()))
+    return model.language_info
+
+
+def warn_if_nothing_bound(cfg, num_matches: int, num_bound: int) -> None:
+    """A warning, saying what to change, when no leaf got a language embedding (queries then find nothing)."""
+    if num_matches == 0:
+        warnings.warn(
+            f"no leaf matched any mask in any training view (score IoU x (1 - L1 feature distance) under "
+            f"association_threshold={cfg.association_threshold}), so no leaf has language and text queries will "
+            "find nothing. The instance features are probably under-trained: a shortened schedule needs a larger "
+            "instance-feature learning rate (--optimizers.ins-feat.optimizer.lr 0.02, as oig-demo uses) or a "
+            "longer instance stage (--pipeline.model.instance-end-step)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    elif num_bound == 0:
+        warnings.warn(
+            f"{num_matches} leaf-mask matches, but no leaf was matched in >= min_views={cfg.min_views} views, so no "
+            "leaf has language and text queries will find nothing: lower --pipeline.model.min-views for a scene "
+            "with few views",
+            RuntimeWarning,
+            stacklevel=3,
+        )

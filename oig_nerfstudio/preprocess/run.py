@@ -1,0 +1,169 @@
+"""Preprocessing of a scene's training images: the entry point the datamanager calls (docs/method.md, "Preprocessing").
+
+:func:`preprocess_images` takes the training images (as nerfstudio caches them: [H, W, 3] uint8
+numpy or torch, undistorted) and a stable name per image, and returns one
+:class:`~oig_nerfstudio.preprocess.per_image.ImageFeatures` per image. Each image is computed by
+:func:`~oig_nerfstudio.preprocess.per_image.compute_entry` and stored in the
+:class:`~oig_nerfstudio.preprocess.feature_cache.FeatureCache`.
+
+Images already in the cache with the same pixels and settings are not recomputed, and the models
+are built only if some image misses the cache.
+
+With several GPUs (``PreprocessConfig.num_workers``, default one worker per visible GPU) the cache
+misses are computed by worker processes, one per GPU, all saving into the same cache
+(:mod:`oig_nerfstudio.preprocess.sharded`); with one worker (CPU, one GPU), in this process.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from pathlib import Path
+from typing import Any, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+
+from oig_nerfstudio.preprocess.feature_cache import CacheEntry, CacheWarning, FeatureCache, image_digest, make_key
+from oig_nerfstudio.preprocess.per_image import (
+    ImageFeatures,
+    PreprocessConfig,
+    PreprocessModels,
+    cache_settings,
+    check_models_match,
+    compute_entry,
+    features_from_entry,
+    load_models,
+    out_of_memory_error,
+    progress_bar,
+    resolve_device,
+    to_mask_map,
+    to_uint8_rgb,
+)
+from oig_nerfstudio.preprocess.sharded import plan_workers, run_sharded
+
+
+def preprocess_images(
+    images: Sequence[Any],
+    names: Sequence[str],
+    config: PreprocessConfig,
+    cache_dir: Optional[Union[str, Path]],
+    device: Optional[Union[str, torch.device]] = None,
+    models: Optional[PreprocessModels] = None,
+    progress: bool = True,
+    masks: Optional[Sequence[Any]] = None,
+) -> List[ImageFeatures]:
+    """Mask maps and local + context features of every image, using the cache.
+
+    Args:
+        images: [H, W, 3] uint8 RGB images (numpy or torch; [H, W, 4] and float in [0, 1] accepted).
+        names: one stable, unique name per image (e.g. the image file name): the cache entry's name.
+        config: the settings.
+        cache_dir: cache folder (e.g. ``<data>/oig_cache``); None disables caching (and sharding).
+        device: device of the models (overrides ``config.device``); ignored when ``models`` is given.
+            With several workers on CUDA, every visible GPU is used (``CUDA_VISIBLE_DEVICES`` limits them).
+        models: prebuilt models; None builds them, only if some image misses the cache. Prebuilt
+            models run in this process: ``config.num_workers=0`` then means one worker, and an
+            explicit ``num_workers > 1`` is a ValueError.
+        progress: show a rich progress bar (images done, images/s).
+        masks: optional given mask maps instead of SAM's, one [H, W] int array per image (-1 = none,
+            same frame and resolution as its image), e.g. ground-truth instances. SAM is then neither
+            built nor run; ids are renumbered 0..n-1 in increasing order, ids without pixels dropped.
+
+    Returns:
+        one :class:`ImageFeatures` per image, in order (tensors on the CPU; the mask map at
+        preprocessing resolution, :meth:`ImageFeatures.mask_map_at` resizes it).
+
+    Raises:
+        RuntimeError: with several workers, when a worker died or failed; the entries finished by
+            then are kept, so calling again computes only the missing images.
+    """
+    images = list(images)
+    names = list(names)
+    if len(images) != len(names):
+        raise ValueError(f"got {len(images)} images but {len(names)} names: give one name per image")
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})[:5]
+        raise ValueError(f"image names must be unique (they name cache entries); repeated: {dup}")
+    if masks is not None and len(masks) != len(images):
+        raise ValueError(f"got {len(images)} images but {len(masks)} given mask maps: give one per image")
+    if models is not None and models.sam is not None:
+        model_device = models.sam.device
+    elif models is not None and models.clip is not None:
+        model_device = models.clip.device
+    else:
+        model_device = resolve_device(device, config)
+    settings = cache_settings(config, model_device)
+    settings["mask_source"] = "sam" if masks is None else "given"
+    cache = FeatureCache(cache_dir) if cache_dir is not None else None
+
+    prepared: List[Tuple[np.ndarray, str, Optional[np.ndarray]]] = []
+    results: List[Optional[ImageFeatures]] = [None] * len(images)
+    todo: List[int] = []
+    unusable: List[str] = []
+    for i, (image, name) in enumerate(zip(images, names)):
+        arr = to_uint8_rgb(image)
+        given = None if masks is None else to_mask_map(masks[i], arr.shape[:2])
+        digest = image_digest(arr) if given is None else image_digest(arr) + image_digest(given)
+        key = make_key(digest, settings)
+        prepared.append((arr, key, given))
+        if cache is None:
+            todo.append(i)
+            continue
+        found = cache.lookup(name, key, need_local=config.compute_local, need_context=config.compute_context)
+        if found.status == "hit":
+            results[i] = features_from_entry(name, found.entry, arr.shape[:2], from_cache=True)
+        else:
+            todo.append(i)
+            if found.status in ("stale", "corrupt"):
+                unusable.append(f"{name}: {found.reason}")
+    if unusable:
+        shown = "; ".join(unusable[:5]) + (f"; ... ({len(unusable) - 5} more)" if len(unusable) > 5 else "")
+        warnings.warn(f"{len(unusable)} feature cache entries are recomputed: {shown}", CacheWarning, stacklevel=2)
+
+    if todo:
+        workers = plan_workers(config, device, len(todo), has_cache=cache is not None, has_models=models is not None)
+        if workers > 1:
+            assert cache is not None  # plan_workers never shards without a cache folder
+            computed = run_sharded(
+                [prepared[i] for i in todo], [names[i] for i in todo], config, settings, cache, device, workers,
+                progress=progress, given_masks=masks is not None,
+            )
+            for i, feats in zip(todo, computed):
+                results[i] = feats
+            return [r for r in results if r is not None]
+
+        if models is None:
+            models = load_models(config, device, sam=masks is None)
+        check_models_match(config, models, need_sam=masks is None)
+        bar = progress_bar() if progress else None
+        start = time.perf_counter()
+        if bar is not None:
+            bar.start()
+            task = bar.add_task("OpenInsGaussian preprocessing", total=len(todo))
+        try:
+            for i in todo:
+                arr, key, given = prepared[i]
+                try:
+                    entry = compute_entry(arr, config, models, settings, start, given)
+                except torch.cuda.OutOfMemoryError as err:
+                    raise out_of_memory_error(names[i], config, err, cached=cache is not None) from err
+                if cache is not None:
+                    cache.save(names[i], key, entry)
+                # Same float16 rounding as a cache hit, so a first run and a re-run agree exactly.
+                stored = CacheEntry(
+                    mask_map=entry.mask_map,
+                    local=None if entry.local is None else entry.local.astype(np.float16).astype(np.float32),
+                    context=None if entry.context is None else entry.context.astype(np.float16).astype(np.float32),
+                    scores=entry.scores,
+                )
+                results[i] = features_from_entry(names[i], stored, arr.shape[:2], from_cache=False)
+                if bar is not None:
+                    bar.advance(task)
+        finally:
+            if bar is not None:
+                bar.stop()
+    return [r for r in results if r is not None]
+
+
+__all__ = ["preprocess_images"]

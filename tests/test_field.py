@@ -1,0 +1,152 @@
+"""Tests of oig_nerfstudio.query.field: the leaf-selection rule of a text query, on hand-made leaves.
+
+Expected selections are worked out from the official rule (``render_lerf_by_text.py``): leaves
+matched in fewer than 5 views have their language zeroed (score 0); the best leaf, plus every
+other leaf among the 10 best whose raw leaf centre is within L2 0.9 of the best one's and whose
+number (root * k2 + slot) is below the best one's + k2.
+"""
+
+import json
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from oig_nerfstudio.model.aggregation import aggregate_leaves
+from oig_nerfstudio.query.field import (
+    QueryConfig,
+    QueryError,
+    TextEncoder,
+    label_points,
+    leaf_mean_features,
+    query_leaves,
+    reference_leaf_numbers,
+)
+
+D = 8
+
+
+def unit(*components):
+    v = torch.zeros(D)
+    for i, c in enumerate(components):
+        v[i] = c
+    return F.normalize(v, dim=0)
+
+
+def along(dist, dim=6):
+    """A leaf centre at L2 distance ``dist`` from the origin (on the first axis)."""
+    c = torch.zeros(dim)
+    c[0] = dist
+    return c
+
+
+def test_leaf_seen_in_four_views_gets_no_score():
+    text = unit(1.0)
+    # leaf 0: matched in 4 views with the text's own direction; leaf 1: 5 views, a bit off.
+    feats = torch.stack([unit(1.0)] * 4 + [unit(1.0, 0.5)] * 5)
+    leaf_of_match = torch.tensor([0] * 4 + [1] * 5)
+    agg = aggregate_leaves(feats, leaf_of_match, 2, method="mean", min_views=5)
+    assert agg.valid.tolist() == [False, True]
+    leaf_ids = torch.tensor([0, 0, 1, 1, 1])
+    res = query_leaves(text, agg.embeddings, agg.valid, leaf_ids, neighbours=False)
+    assert res.best_leaf == 1
+    assert res.scores[0].item() == 0.0  # the reference's zeroed feature: cosine 0
+    assert res.selected.tolist() == [False, False, True, True, True]
+    # relevancy is over the leaves with language only
+    assert res.relevancy[:2].tolist() == [0.0, 0.0]
+
+
+def test_unbound_leaf_scores_zero_or_is_excluded():
+    # every bound leaf is opposite to the text: the reference's unbound leaf (score 0) wins
+    emb = torch.stack([torch.zeros(D), -unit(1.0), -unit(1.0, 1.0)])
+    valid = torch.tensor([False, True, True])
+    leaf_ids = torch.arange(3)
+    text = unit(1.0)
+    assert query_leaves(text, emb, valid, leaf_ids, neighbours=False).best_leaf == 0
+    excluded = QueryConfig(unbound_leaves="excluded")
+    res = query_leaves(text, emb, valid, leaf_ids, neighbours=False, config=excluded)
+    assert res.best_leaf == 2 and res.scores[0].item() == float("-inf")
+
+
+def scored_leaves(n):
+    """n bound leaves whose scores fall with the index (leaf 0 best)."""
+    emb = torch.stack([unit(1.0, 0.1 * i) for i in range(n)])
+    return emb, torch.ones(n, dtype=torch.bool), torch.arange(n), unit(1.0)
+
+
+def test_neighbours_within_l2_0_9_of_the_best_centre():
+    emb, valid, leaf_ids, text = scored_leaves(4)
+    # leaf 1 at L2 0.85 from the best leaf's raw centre, leaf 2 at 0.95, leaf 3 at exactly 0.9
+    centers = torch.stack([along(0.0), along(0.85), along(0.95), along(0.9)])
+    res = query_leaves(text, emb, valid, leaf_ids, centers)
+    assert res.selected_leaves.tolist() == [0, 1]  # strictly below 0.9
+    # the earlier rule (mean absolute difference <= 0.1): 0.85 / 6 = 0.142 is too far
+    old = query_leaves(text, emb, valid, leaf_ids, centers, config=QueryConfig.earlier())
+    assert old.selected_leaves.tolist() == [0]
+    # L2 in 6-D, not per axis: (0.5, 0.5, 0.5, 0, 0, 0) is 0.866 away, (0.4,) * 6 is 0.980 away
+    centers = torch.stack([torch.zeros(6), torch.tensor([0.5, 0.5, 0.5, 0, 0, 0.0]), torch.full((6,), 0.4),
+                           along(5.0)])
+    assert query_leaves(text, emb, valid, leaf_ids, centers).selected_leaves.tolist() == [0, 1]
+
+
+def test_only_the_ten_best_are_candidates():
+    emb, valid, leaf_ids, text = scored_leaves(12)
+    centers = torch.zeros(12, 6)  # all at distance 0
+    res = query_leaves(text, emb, valid, leaf_ids, centers)
+    assert res.selected_leaves.tolist() == list(range(10))  # leaves 10 and 11 rank 11th and 12th
+    assert query_leaves(text, emb, valid, leaf_ids, centers,
+                        config=QueryConfig(top_k=3)).selected_leaves.tolist() == [0, 1, 2]
+    assert query_leaves(text, emb, valid, leaf_ids, centers, neighbours=False).selected_leaves.tolist() == [0]
+
+
+def test_signed_leaf_number_condition():
+    # k2 = 10; leaf numbers root * 10 + slot. The best leaf is number 23 (root 2, slot 3).
+    numbers = torch.tensor([23, 15, 29, 32, 34, 45])
+    emb, valid, leaf_ids, text = scored_leaves(6)
+    centers = torch.zeros(6, 6)
+    kw = dict(leaf_numbers=numbers, slots_per_root=10)
+    # reference: number - 23 < 10: 15 (-8), 29 (6), 32 (9) pass; 34 (11) and 45 (22) do not
+    ref = query_leaves(text, emb, valid, leaf_ids, centers, **kw)
+    assert sorted(numbers[ref.selected_leaves].tolist()) == [15, 23, 29, 32]
+    same = query_leaves(text, emb, valid, leaf_ids, centers, config=QueryConfig(neighbour_id_rule="same_root"), **kw)
+    assert sorted(numbers[same.selected_leaves].tolist()) == [23, 29]
+    none = query_leaves(text, emb, valid, leaf_ids, centers, config=QueryConfig(neighbour_id_rule="none"), **kw)
+    assert sorted(numbers[none.selected_leaves].tolist()) == [15, 23, 29, 32, 34, 45]
+    # without leaf numbers there is no number condition
+    assert query_leaves(text, emb, valid, leaf_ids, centers).selected_leaves.tolist() == list(range(6))
+
+
+def test_leaf_numbers_and_raw_centres():
+    assert reference_leaf_numbers(torch.tensor([0, 0, 2, 5]), torch.tensor([0, 3, 1, 9]), 10).tolist() == [0, 3, 21, 59]
+    feats = torch.tensor([[1.0, 2.0], [3.0, 4.0], [10.0, 0.0], [7.0, 7.0]])
+    ids = torch.tensor([0, 0, 2, 2])
+    torch.testing.assert_close(leaf_mean_features(feats, ids, 4),
+                               torch.tensor([[2.0, 3.0], [0.0, 0.0], [8.5, 3.5], [0.0, 0.0]]))
+
+
+def test_query_errors():
+    emb, valid, leaf_ids, text = scored_leaves(3)
+    with pytest.raises(QueryError, match="language"):
+        query_leaves(text, emb, torch.zeros(3, dtype=torch.bool), leaf_ids)
+    with pytest.raises(QueryError, match="dimensions"):
+        query_leaves(torch.ones(D + 1), emb, valid, leaf_ids)
+    with pytest.raises(QueryError, match="neighbour_metric"):
+        query_leaves(text, emb, valid, leaf_ids, torch.zeros(3, 6), config=QueryConfig(neighbour_metric="cos"))
+
+
+def test_label_points_unbound_leaves_tie():
+    emb = torch.stack([unit(1.0), torch.zeros(D)])
+    scores = label_points(torch.stack([unit(0.0, 1.0), unit(1.0)]), emb, torch.tensor([True, False]), torch.tensor([0, 1, 1]))
+    assert scores.argmax(1).tolist() == [1, 0, 0]
+    assert scores[1].tolist() == [-1.0, -1.0]
+
+
+def test_text_table_with_the_reference_keys(tmp_path):
+    # the official table's form: {text: [floats]}, keys as queried (NYU40 spellings, mixed case)
+    path = tmp_path / "text_features_oig.json"
+    path.write_text(json.dumps({"showercurtain": [1.0, 0.0, 0.0], "Stainless steel pots": [0.0, 2.0, 0.0]}))
+    enc = TextEncoder.from_table(path)
+    assert enc.texts == ["showercurtain", "Stainless steel pots"]
+    torch.testing.assert_close(enc.encode(["Stainless steel pots"]), torch.tensor([[0.0, 1.0, 0.0]]))
+    with pytest.raises(QueryError, match="shower curtain"):
+        enc.encode(["shower curtain"])

@@ -1,0 +1,74 @@
+"""Tests of the language binding (model/language.py) on the trained tiny SYNTHETIC scene."""
+
+import pytest
+import torch
+
+from oig_nerfstudio.model import association as A
+from oig_nerfstudio.model import language as L
+
+
+def _keep_language(model):
+    """The model's language state, to put back after a test rebinds it (the pipeline is session-wide)."""
+    names = ("leaf_embeddings", "leaf_num_views", "leaf_valid", "language_info")
+    return {n: getattr(model, n) for n in names}
+
+
+def test_binding_nothing_warns_and_leaves_no_language(trained_pipeline, monkeypatch):
+    """No leaf-mask match at all (under-trained instance features): a warning that says what to change,
+    and a graceful result (no leaf valid, finite embeddings); too few views per leaf: the other warning."""
+    model, dm = trained_pipeline.model, trained_pipeline.datamanager
+    kept = _keep_language(model)
+    empty = torch.zeros(0, dtype=torch.long)
+    try:
+        monkeypatch.setattr(L, "associate_leaves", lambda *a, **k: A.AssociationResult(
+            empty, empty, empty, torch.zeros(0), seconds=0.0))
+        with pytest.warns(RuntimeWarning, match="no leaf matched any mask.*ins-feat.optimizer.lr"):
+            info = L.bind_language(model, dm)
+        assert info["num_matches"] == 0 and info["num_bound_leaves"] == 0
+        assert not bool(model.leaf_valid.any()) and bool(torch.isfinite(model.leaf_embeddings).all())
+        monkeypatch.undo()
+        monkeypatch.setattr(model.config, "min_views", 10**6)
+        with pytest.warns(RuntimeWarning, match="no leaf was matched in >= min_views=1000000"):
+            info = L.bind_language(model, dm)
+        assert info["num_matches"] > 0 and info["num_bound_leaves"] == 0
+    finally:
+        for n, v in kept.items():
+            setattr(model, n, v)
+
+
+def test_binding_refuses_nan_embeddings(trained_pipeline, monkeypatch):
+    """A NaN in the matched masks' embeddings (a corrupt feature file) is refused, naming the cause,
+    and the model's language is left as it was."""
+    model, dm = trained_pipeline.model, trained_pipeline.datamanager
+    kept = _keep_language(model)
+    real = dm.mask_embeddings
+
+    def poisoned(views, masks):
+        out = real(views, masks).clone()
+        out[0, 0] = float("nan")
+        return out
+
+    monkeypatch.setattr(dm, "mask_embeddings", poisoned)
+    try:
+        with pytest.raises(L.LanguageBindingError, match="NaN"):
+            L.bind_language(model, dm)
+        assert model.leaf_embeddings is kept["leaf_embeddings"]
+    finally:
+        for n, v in kept.items():
+            setattr(model, n, v)
+
+
+def test_binding_reuses_a_given_association(trained_pipeline):
+    """Rebinding with a precomputed association (oig-ablate) gives the same leaves as binding afresh."""
+    model, dm = trained_pipeline.model, trained_pipeline.datamanager
+    kept = _keep_language(model)
+    try:
+        assoc = A.associate_leaves(model, dm, fast=True)
+        L.bind_language(model, dm, aggregation="mean", association=assoc)
+        reused = model.leaf_embeddings.clone()
+        L.bind_language(model, dm, aggregation="mean")
+        torch.testing.assert_close(model.leaf_embeddings, reused)
+        assert model.language_info["aggregation"] == "mean"
+    finally:
+        for n, v in kept.items():
+            setattr(model, n, v)

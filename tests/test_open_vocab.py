@@ -1,0 +1,118 @@
+"""Tests of oig_nerfstudio.eval.open_vocab on hand-made stand-ins for a trained pipeline.
+
+- ScanNet: ``evaluate_scannet`` (what ns-eval calls) with a text table keyed as the official
+  ``assets/text_features_oig.json`` (NYU40 spellings: ``showercurtain``) runs to the end; a text
+  the table lacks is a message, never an exception; points with sigmoid(opacity) < 0.1 are ignored.
+- LeRF-OVS: the Gaussians rendered for a selection in one view: visibility (the rasterizer's
+  radius, near plane in original units) and the scale filter in original units.
+"""
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from nerfstudio.cameras.cameras import Cameras
+
+from oig_nerfstudio.eval.open_vocab import OpenVocabEvalConfig, evaluate_scannet, rendered_subset, visible_gaussians
+from oig_nerfstudio.eval.scannet import NYU40_LABELS, SCANNET19, query_texts
+
+REFERENCE_KEYS = query_texts(SCANNET19) + ["spoon", "Stainless steel pots"]  # as the official table's
+
+
+def logit(p):
+    return float(np.log(p / (1 - p)))
+
+
+def scannet_stub(tmp_path, table_keys=REFERENCE_KEYS):
+    """6 Gaussians in 4 leaves. Leaves 0, 1, 2 carry the embeddings of wall, showercurtain, chair;
+    leaf 3 is unbound. GT (NYU40): wall, wall, showercurtain, chair, chair, bathtub; Gaussian 1 has
+    opacity 0.05."""
+    scene = tmp_path / "scene"
+    scene.mkdir(parents=True)
+    np.save(scene / "points3D_labels.npy", np.array([1, 1, 28, 5, 5, 36], dtype=np.int32))
+    (scene / "labels.json").write_text(json.dumps({str(k): v for k, v in NYU40_LABELS.items()}))
+    dim = len(table_keys)
+    table = {k: F.one_hot(torch.tensor(i), dim).float().tolist() for i, k in enumerate(table_keys)}
+    path = tmp_path / "text_features_oig.json"
+    path.write_text(json.dumps(table))
+    vec = {k: torch.tensor(v) for k, v in table.items()}
+    emb = torch.stack([vec.get(k, torch.zeros(dim)) for k in ("wall", "showercurtain", "chair")] + [torch.zeros(dim)])
+    book = SimpleNamespace(leaf_ids=torch.tensor([0, 0, 1, 2, 2, 3]), num_leaves=4)
+    opac = torch.tensor([[logit(0.9)], [logit(0.05)], [logit(0.9)], [logit(0.9)], [logit(0.9)], [logit(0.9)]])
+    model = SimpleNamespace(num_points=6, gauss_params={"opacities": opac}, codebook=book, leaf_embeddings=emb,
+                            leaf_valid=torch.tensor([True, True, True, False]), device=torch.device("cpu"),
+                            config=SimpleNamespace(text_embeddings=None, query_neighbours=True))
+    dm = SimpleNamespace(config=SimpleNamespace(dataparser=SimpleNamespace(data=scene)))
+    return SimpleNamespace(model=model, datamanager=dm), path
+
+
+def test_scannet_eval_with_the_reference_table_runs_to_the_end(tmp_path):
+    pipeline, table = scannet_stub(tmp_path)
+    out = evaluate_scannet(pipeline, OpenVocabEvalConfig(text_embeddings=table))
+    assert out.problems == []
+    # 19 classes: Gaussian 1 (opacity 0.05) is ignored. wall: Gaussian 0 hit, Gaussian 5 (bathtub,
+    # unbound leaf: all texts tie, the first text wall wins) a false positive: 1/2; showercurtain 1;
+    # chair 1; bathtub 0. mAcc: 1, 1, 1, 0.
+    assert out.metrics["scannet19_miou"] == pytest.approx((0.5 + 1 + 1 + 0) / 4)
+    assert out.metrics["scannet19_macc"] == pytest.approx(0.75)
+    # 15 and 10 classes: showercurtain and bathtub are outside the lists, their points ignored
+    for key in ("15", "10"):
+        assert out.metrics[f"scannet{key}_miou"] == pytest.approx(1.0)
+    # without the opacity rule Gaussian 1 is a second wall hit: wall 2/3
+    kept = evaluate_scannet(pipeline, OpenVocabEvalConfig(text_embeddings=table, scannet_min_opacity=0.0))
+    assert kept.metrics["scannet19_miou"] == pytest.approx((2 / 3 + 1 + 1 + 0) / 4)
+
+
+def test_scannet_missing_text_is_a_message_not_a_crash(tmp_path):
+    pipeline, table = scannet_stub(tmp_path)
+    # the paper's spelling is not a key of the reference table: the 19-class list is skipped
+    out = evaluate_scannet(pipeline, OpenVocabEvalConfig(text_embeddings=table, scannet_query_texts="paper"))
+    assert "scannet19_miou" not in out.metrics and "scannet10_miou" in out.metrics and "scannet15_miou" in out.metrics
+    assert len(out.problems) == 1
+    assert "19-class" in out.problems[0] and "'shower curtain'" in out.problems[0] and "'showercurtain'" in out.problems[0]
+    # a table without a class of every list: everything skipped, with messages
+    pipeline, table = scannet_stub(tmp_path / "b", table_keys=[k for k in REFERENCE_KEYS if k != "wall"])
+    out = evaluate_scannet(pipeline, OpenVocabEvalConfig(text_embeddings=table))
+    assert not any(k.startswith("scannet") for k in out.metrics)
+    assert sum("'wall'" in p for p in out.problems) == 3 and "no class list" in out.problems[-1]
+    # a table that does not exist
+    out = evaluate_scannet(pipeline, OpenVocabEvalConfig(text_embeddings=tmp_path / "nowhere.json"))
+    assert out.metrics == {} and "does not exist" in out.problems[0]
+
+
+def lerf_stub(scale_factor):
+    """A camera at the origin looking down -z (64 x 48, f = 50) and 7 Gaussians, in scene units
+    (scene = scale_factor x original):
+    0-2 in view at depth 5, scale 0.04 (0.08 original at factor 0.5); 3 in view, scale 0.06
+    (0.12 original); 4 behind the camera; 5 at depth 0.08 (0.16 original, before the 0.2 near
+    plane); 6 far outside the image."""
+    means = torch.tensor([[0.0, 0.0, -5.0], [0.1, 0.0, -5.0], [0.0, 0.1, -5.0], [0.1, 0.1, -5.0],
+                          [0.0, 0.0, 5.0], [0.0, 0.0, -0.08], [100.0, 0.0, -5.0]])
+    scales = torch.full((7, 3), 0.04)
+    scales[3] = 0.06
+    params = {"means": means, "quats": torch.tensor([[1.0, 0, 0, 0]]).repeat(7, 1), "scales": scales.log(),
+              "opacities": torch.full((7, 1), 2.0)}
+    model = SimpleNamespace(gauss_params=params, backend="torch", device=torch.device("cpu"),
+                            config=SimpleNamespace(rasterize_mode="classic"))
+    camera = Cameras(camera_to_worlds=torch.eye(4)[None, :3, :], fx=50.0, fy=50.0, cx=32.0, cy=24.0, width=64, height=48)
+    return model, camera
+
+
+def test_visibility_and_scale_filter_in_original_units():
+    model, camera = lerf_stub(0.5)
+    assert visible_gaussians(model, camera, near_plane=0.2 * 0.5).tolist() == [True] * 4 + [False] * 3
+    # our renders' near plane (0.01 scene units) would draw Gaussian 5
+    assert bool(visible_gaussians(model, camera, near_plane=0.01)[5])
+    selected = torch.ones(7, dtype=torch.bool)
+    cfg = OpenVocabEvalConfig(lerf_min_gaussians=3, lerf_min_after_outliers=3, lerf_outlier_removal=False)
+    keep = rendered_subset(model, camera, selected, cfg, scale=0.5)
+    # 0-2: visible and 0.08 < 0.1 original; 3 is 0.12 original (0.06 in scene units would pass)
+    assert keep.tolist() == [True] * 3 + [False] * 4
+    # at dataparser scale 1 the scene is in original units: 3 is 0.06 < 0.1, 5 is 0.08 < 0.2 deep
+    assert rendered_subset(model, camera, selected, cfg, scale=1.0).tolist() == [True] * 4 + [False] * 3
+    # fewer than lerf_min_gaussians: no prediction; the earlier rule renders the whole selection
+    assert rendered_subset(model, camera, selected, OpenVocabEvalConfig(), scale=0.5) is None
+    assert rendered_subset(model, camera, selected, OpenVocabEvalConfig(lerf_selection="all"), scale=0.5) is selected

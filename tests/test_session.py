@@ -1,0 +1,45 @@
+"""Tests of oig_nerfstudio.query.session: the leaf centres and numbers a session feeds the query rule."""
+
+from types import SimpleNamespace
+
+import torch
+import torch.nn.functional as F
+
+from oig_nerfstudio.query.field import QueryConfig, TextEncoder
+from oig_nerfstudio.query.session import QuerySession
+
+
+def stub_model():
+    """4 leaves of 2 Gaussians each; k1 = 3 roots, k2 = 2 slots: leaf numbers 0, 1, 2, 4."""
+    emb = F.normalize(torch.tensor([[1.0, 0.0], [1.0, 0.1], [1.0, 0.2], [1.0, 0.3]]), dim=-1)  # leaf 0 best
+    leaf_ids = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3])
+    # raw features: leaf 1's mean is 0.85 from leaf 0's, leaf 2's 0.95, leaf 3's 0.5
+    raw = torch.zeros(8, 6)
+    raw[2:4, 0] = 0.85
+    raw[4, 0], raw[5, 0] = 0.9, 1.0
+    raw[6:8, 1] = 0.5
+    book = SimpleNamespace(
+        leaf_ids=leaf_ids,
+        num_leaves=4,
+        leaf_centers=torch.tensor([[0.0] * 6, [0.05] * 6, [0.5] * 6, [0.5] * 6]),  # codebook space
+        fine_centers=torch.zeros(3, 2, 6),
+        leaf_to_coarse=torch.tensor([0, 0, 1, 2]),
+        leaf_to_fine=torch.tensor([0, 1, 0, 0]),
+    )
+    return SimpleNamespace(codebook=book, leaf_embeddings=emb, leaf_valid=torch.ones(4, dtype=torch.bool),
+                           ins_feat=raw, device=torch.device("cpu"), config=SimpleNamespace(query_neighbours=True),
+                           query_state=None)
+
+
+def test_session_uses_raw_centres_and_reference_numbers():
+    enc = TextEncoder(table={"thing": torch.tensor([1.0, 0.0])})
+    session = QuerySession(stub_model(), enc)
+    # raw centres: leaves 1 (0.85) and 3 (0.5) are within 0.9, leaf 2 (0.95) is not; leaf 3 is
+    # number 4 = 0 + k2 + 2, 4 - 0 >= k2 = 2: the signed condition drops it
+    assert session.query("thing").selected_leaves.tolist() == [0, 1]
+    session.config = QueryConfig(neighbour_id_rule="none")
+    assert session.query("thing").selected_leaves.tolist() == [0, 1, 3]
+    # the earlier rule on the codebook's centres: leaf 1 is 0.05 away (mean abs), the others 0.5
+    session.config = QueryConfig.earlier()
+    assert session.query("thing").selected_leaves.tolist() == [0, 1]
+    assert session.query("thing", neighbours=False).selected_leaves.tolist() == [0]
