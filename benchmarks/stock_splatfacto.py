@@ -2,7 +2,7 @@
 
 Stock splatfacto builds an LPIPS metric at construction, which downloads AlexNet weights; with no
 network that fails. This wrapper replaces only that metric by a stub (LPIPS is then reported as 0)
-and runs the unmodified training entry point, as the speed baseline of benchmarks/RESULTS.md.
+and runs the unmodified training entry point, as the speed baseline of docs/benchmarks.md.
 
     python benchmarks/stock_splatfacto.py --data SCENE --max-num-iterations 3000 ... colmap --colmap-path sparse/0
 """

@@ -82,6 +82,7 @@ class OIGPipeline(VanillaPipeline):
         if trainer is not None:
             self._trainer = trainer
             self._plan_steps(trainer)
+            self._start_preprocessing(int(trainer._start_step))
             if self.config.save_on_interrupt:
                 self._install_signal_handlers()
         callbacks += [
@@ -132,8 +133,27 @@ class OIGPipeline(VanillaPipeline):
                 "stages after that are cut short"
             )
 
+    def _start_preprocessing(self, start_step: int) -> None:
+        """Masks and language features are first needed at the instance stage: when training starts in the RGB
+        stage, the datamanager preprocesses in the background meanwhile; otherwise now."""
+        dm = self.datamanager
+        if not hasattr(dm, "prepare_masks"):
+            return
+        if self.model.stage_at(start_step) == "rgb" and self.model.schedule.rgb_end > start_step:
+            dm.start_background_preprocessing()
+        else:
+            dm.prepare_masks()
+
     def codebook_cb(self, step: int) -> None:
-        """Before a step: the codebook stages' fits (the model decides when), with the adaptive k2."""
+        """Before a step: the masks at the first step past the RGB stage (waiting for the background
+        preprocessing if it has not finished), and the codebook stages' fits (the model decides when),
+        with the adaptive k2."""
+        dm = self.datamanager
+        if self.model.stage_at(step) != "rgb" and hasattr(dm, "prepare_masks"):
+            dm.prepare_masks()  # at once when the masks are ready
+            notes = self.model.stats.notes
+            if dm.preprocess_wait_seconds is not None and "preprocess_wait_seconds" not in notes:
+                notes["preprocess_wait_seconds"] = float(dm.preprocess_wait_seconds)
         if self._trainer is not None and self._total_steps is not None and step == self._trainer._start_step:
             # the progress bar and ETA count absolute steps against the whole schedule
             writer.GLOBAL_BUFFER["max_iter"] = self._total_steps

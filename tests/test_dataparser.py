@@ -106,3 +106,41 @@ def test_instant_ngp_layout_of_the_fox_capture():
     assert int(cams.width[0]) == 1080 and int(cams.height[0]) == 1920
     assert float(cams.distortion_params.abs().sum()) > 0
     assert "points3D_xyz" not in outs.metadata  # no seed point cloud: random initialisation
+
+
+def test_a_folder_of_photos_points_to_oig_prepare(tmp_path):
+    """Photos without poses: the error says how to make a scene from them."""
+    from PIL import Image
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    Image.new("RGB", (8, 8)).save(photos / "a.jpg")
+    with pytest.raises(SceneDataError, match="oig-prepare"):
+        OIGDataParserConfig(data=photos).setup().get_dataparser_outputs("train")
+
+
+def test_an_image_of_another_size_than_its_camera_is_named(tiny_scene, tmp_path):
+    import json
+
+    from PIL import Image
+
+    scene = tmp_path / "scene"
+    shutil.copytree(tiny_scene, scene, ignore=shutil.ignore_patterns("oig_cache"))
+    small = scene / "images" / "frame_00002.png"
+    with Image.open(small) as im:
+        w, h = im.size
+        im.resize((w // 2, h // 2)).save(small)
+    with pytest.raises(SceneDataError, match=rf"frame_00002.png is {w // 2}x{h // 2} but its camera says {w}x{h}") as err:
+        _outputs(scene)
+    assert "resize the images" in str(err.value) and "in each frame" in str(err.value)
+    # the advice works: intrinsics per frame, the resized one's scaled
+    meta = json.loads((scene / "transforms.json").read_text())
+    keys = ("fl_x", "fl_y", "cx", "cy", "w", "h")
+    shared = {k: meta.pop(k) for k in keys}
+    for frame in meta["frames"]:
+        scale = 0.5 if frame["file_path"].endswith("frame_00002.png") else 1.0
+        frame.update({k: v * scale if k in ("fl_x", "fl_y", "cx", "cy") else int(v * scale) for k, v in shared.items()})
+    (scene / "transforms.json").write_text(json.dumps(meta))
+    out = _outputs(scene)
+    sizes = {p.name: (int(c.width), int(c.height)) for p, c in zip(out.image_filenames, out.cameras)}
+    assert sizes["frame_00002.png"] == (w // 2, h // 2) and sizes["frame_00000.png"] == (w, h)

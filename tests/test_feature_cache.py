@@ -232,3 +232,118 @@ def test_leftover_temporaries_are_ignored_and_cleaned(tmp_path):
     os.utime(partial, (old, old))
     FeatureCache(tmp_path)
     assert not partial.exists()
+
+
+@pytest.mark.parametrize("umask,mode", [(0o002, 0o664), (0o022, 0o644), (0o077, 0o600)])
+def test_entry_files_follow_the_umask(tmp_path, umask, mode):
+    from oig_nerfstudio.preprocess.feature_cache import current_umask
+
+    cache = FeatureCache(tmp_path)
+    before = os.umask(umask)
+    try:
+        assert current_umask() == umask
+        path = cache.save("img", "k", _entry())
+        lock = cache.try_lock("other")
+        lock_mode = cache.lock_path("other").stat().st_mode & 0o777
+        cache.release(lock)
+    finally:
+        os.umask(before)
+    assert path.stat().st_mode & 0o777 == mode
+    assert lock_mode == mode
+
+
+@pytest.mark.parametrize("field", ["local", "context", "scores"])
+def test_non_finite_entry_is_corrupt_and_named(tmp_path, field):
+    cache = FeatureCache(tmp_path)
+    path = cache.save("img", "k", _entry())
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays[field] = arrays[field].copy()
+    arrays[field].reshape(arrays[field].shape[0], -1)[1, 0] = np.nan
+    np.savez(path, **arrays)
+    found = cache.lookup("img", "k")
+    assert found.status == "corrupt"
+    assert str(path) in found.reason and f"{field} holds NaN or infinite values (row 1" in found.reason
+    with pytest.warns(CacheWarning, match="recomputing"):
+        assert cache.load("img", "k") is None
+
+
+def _dead_pid() -> int:
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
+                          check=True)
+    return int(proc.stdout)
+
+
+def _write_lock(cache: FeatureCache, name: str, **info) -> None:
+    import json
+    import socket
+
+    info = {"pid": os.getpid(), "host": socket.gethostname(), "process_start": None, "created": time.time(),
+            "token": "theirs", **info}
+    cache.lock_path(name).write_text(json.dumps(info))
+
+
+def test_lock_is_exclusive_until_released(tmp_path):
+    cache, other = FeatureCache(tmp_path), FeatureCache(tmp_path)  # two users of one folder
+    lock = cache.try_lock("img")
+    assert lock is not None and cache.lock_path("img").exists()
+    assert other.try_lock("img") is None  # held by a live process (this one)
+    assert other.holder("img")["pid"] == os.getpid()
+    assert other.try_lock("img2") is not None  # locks are per entry
+    cache.release(lock)
+    assert not cache.lock_path("img").exists() and other.holder("img") is None
+    again = other.try_lock("img")
+    assert again is not None
+    cache.release(lock)  # releasing a lock that is no longer ours leaves the new holder's file alone
+    assert cache.lock_path("img").exists()
+    other.release(again)
+
+
+def test_lock_of_a_dead_process_is_taken_over(tmp_path):
+    cache = FeatureCache(tmp_path)
+    _write_lock(cache, "img", pid=_dead_pid())
+    assert cache.holder("img") is None
+    lock = cache.try_lock("img")
+    assert lock is not None and "theirs" not in cache.lock_path("img").read_text()
+    cache.release(lock)
+
+
+def test_lock_of_a_reused_pid_is_taken_over(tmp_path):
+    from oig_nerfstudio.preprocess.feature_cache import _process_start
+
+    start = _process_start(os.getpid())
+    if start is None:
+        pytest.skip("no /proc: process start times are unknown here")
+    cache = FeatureCache(tmp_path)
+    _write_lock(cache, "img", process_start=start + 1)  # this pid, but another process's start time
+    assert cache.try_lock("img") is not None
+
+
+def test_lock_not_refreshed_is_stale_and_other_hosts_count_by_refresh(tmp_path):
+    cache = FeatureCache(tmp_path)
+    _write_lock(cache, "img", host="another-machine", pid=1)
+    assert cache.try_lock("img") is None  # fresh: its holder may be working on the other machine
+    old = time.time() - 2 * FeatureCache.LOCK_STALE_SECONDS
+    os.utime(cache.lock_path("img"), (old, old))
+    assert cache.try_lock("img") is not None
+    _write_lock(cache, "img2")  # alive (this process) but not refreshed: hung
+    os.utime(cache.lock_path("img2"), (old, old))
+    assert cache.try_lock("img2") is not None
+    _write_lock(cache, "img3")
+    assert cache.try_lock("img3") is None and cache.try_lock("img3", take_over=True) is not None
+
+
+def test_held_locks_are_refreshed(tmp_path, monkeypatch):
+    monkeypatch.setattr(FeatureCache, "LOCK_HEARTBEAT_SECONDS", 0.05)
+    cache = FeatureCache(tmp_path)
+    lock = cache.try_lock("img")
+    old = time.time() - 1000
+    os.utime(lock.path, (old, old))
+    deadline = time.time() + 30
+    while lock.path.stat().st_mtime < old + 500 and time.time() < deadline:
+        time.sleep(0.05)
+    assert lock.path.stat().st_mtime > old + 500
+    cache.release(lock)

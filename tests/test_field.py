@@ -150,3 +150,11 @@ def test_text_table_with_the_reference_keys(tmp_path):
     torch.testing.assert_close(enc.encode(["Stainless steel pots"]), torch.tensor([[0.0, 1.0, 0.0]]))
     with pytest.raises(QueryError, match="shower curtain"):
         enc.encode(["shower curtain"])
+
+
+@pytest.mark.parametrize("bad", ["NaN", "Infinity", "-Infinity"])
+def test_text_table_with_non_finite_values_is_refused_naming_the_file(tmp_path, bad):
+    path = tmp_path / "table.json"
+    path.write_text('{"chair": [1.0, 0.0], "table": [0.5, %s]}' % bad)  # JSON as Python's json writes NaN
+    with pytest.raises(QueryError, match=r"table\.json: the embedding of 'table' holds NaN or infinite values \(at index 1\)"):
+        TextEncoder.from_table(path)

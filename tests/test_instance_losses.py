@@ -10,6 +10,7 @@ from oig_nerfstudio.model.instance_losses import (
     inter_mask_contrastive_loss,
     intra_mask_smoothing_loss,
     mask_mean_features,
+    rank_weights,
 )
 
 DEVICES = [
@@ -132,24 +133,82 @@ def test_smoothing_no_masked_pixel_is_differentiable_zero():
 
 def test_contrastive_by_hand_two_masks():
     means = torch.tensor([[1.0, 0.0], [0.0, 3.0]])  # the 2x3 map's means: d^2 = 1 + 9 = 10
-    # m = 2, 1 / (m (m + 1)) = 1/6, two ordered pairs
-    assert inter_mask_contrastive_loss(means, "inverse_square").item() == pytest.approx(2 * (1 / 10) / 6)  # 1/30
-    assert inter_mask_contrastive_loss(means).item() == pytest.approx(2 * (1 / 11) / 6)  # 1/33, default form
+    # the paper: m = 2, 1 / (m (m + 1)) = 1/6, two ordered pairs, no weights
+    paper = dict(rank_weighted=False, normalization="paper")
+    assert inter_mask_contrastive_loss(means, "inverse_square", **paper).item() == pytest.approx(2 * (1 / 10) / 6)
+    assert inter_mask_contrastive_loss(means, **paper).item() == pytest.approx(2 * (1 / 11) / 6)  # 1/33
+    # the default (reference): 1 / (m (m - 1)) = 1/2; each row's only pair ranks r = 1 = m - 1: weight 1
+    assert inter_mask_contrastive_loss(means).item() == pytest.approx(2 * (1 / 11) / 2)
 
 
 def test_contrastive_by_hand_three_masks():
     feat, mask = map_4x4()
     means, _, _ = mask_mean_features(feat, mask)  # 1, 5, 6: d^2 = 16 (0,1), 25 (0,2), 1 (1,2)
-    # m = 3: normalisation 1 / 12
+    # the paper, m = 3: normalisation 1 / (m (m + 1)) = 1 / 12, no weights
+    paper = dict(rank_weighted=False, normalization="paper")
     expected_paper = 2 * (1 / 16 + 1 / 25 + 1 / 1) / 12
-    expected_ref = 2 * (1 / 17 + 1 / 26 + 1 / 2) / 12
-    assert inter_mask_contrastive_loss(means, "inverse_square").item() == pytest.approx(expected_paper)
-    assert inter_mask_contrastive_loss(means, "inverse_square_plus_one").item() == pytest.approx(expected_ref)
-    # rank weights (release), per row, weight of the r-th smallest off-diagonal kernel = 0.1 + 0.9 r / 2:
-    # row 0: 1/26 (r=1, 0.55), 1/17 (r=2, 1.0); row 1: 1/17 (0.55), 1/2 (1.0); row 2: 1/26 (0.55), 1/2 (1.0)
-    expected_rank = (1 / 17 + 0.55 / 26 + 0.55 / 17 + 0.5 + 0.55 / 26 + 0.5) / 12
-    got = inter_mask_contrastive_loss(means, rank_weighted=True).item()
-    assert got == pytest.approx(expected_rank)
+    expected_unweighted = 2 * (1 / 17 + 1 / 26 + 1 / 2) / 12
+    assert inter_mask_contrastive_loss(means, "inverse_square", **paper).item() == pytest.approx(expected_paper)
+    assert inter_mask_contrastive_loss(means, "inverse_square_plus_one", **paper).item() == pytest.approx(
+        expected_unweighted)
+
+
+def test_contrastive_rank_weights_by_hand_three_masks():
+    """The reference's L_c (OpenGaussian's separation_loss): kernel 1 / (d^2 + 1), normalised by
+    m (m - 1) = 6, each pair weighted by the rank of its kernel within its row (ascending, the zero
+    diagonal first): the r-th (r = 1, 2) off-diagonal kernel weighs 0.1 + 0.9 r / (m - 1), so 0.55 and 1.
+    After the switch (5k steps into the instance stage) weights under 0.9 become 0.1.
+
+    Means 1, 5, 6 (C = 1): d^2 = 16 (0,1), 25 (0,2), 1 (1,2); kernels 1/17, 1/26, 1/2.
+        row 0: 1/26 (r=1, 0.55), 1/17 (r=2, 1)     after: 0.1, 1
+        row 1: 1/17 (r=1, 0.55), 1/2  (r=2, 1)     after: 0.1, 1
+        row 2: 1/26 (r=1, 0.55), 1/2  (r=2, 1)     after: 0.1, 1
+    """
+    means = torch.tensor([[1.0], [5.0], [6.0]])
+    before = (0.55 / 26 + 1 / 17 + 0.55 / 17 + 1 / 2 + 0.55 / 26 + 1 / 2) / 6
+    after = (0.1 / 26 + 1 / 17 + 0.1 / 17 + 1 / 2 + 0.1 / 26 + 1 / 2) / 6
+    assert inter_mask_contrastive_loss(means).item() == pytest.approx(before)
+    assert inter_mask_contrastive_loss(means, late_rank_weights=True).item() == pytest.approx(after)
+    kernel = 1.0 / (torch.tensor([[0.0, 16, 25], [16, 0, 1], [25, 1, 0]]) + 1.0) * (1 - torch.eye(3))
+    torch.testing.assert_close(rank_weights(kernel), torch.tensor([[0.1, 1.0, 0.55], [0.55, 0.1, 1.0],
+                                                                    [0.55, 1.0, 0.1]]))
+    # four masks: r = 1, 2, 3 -> 0.4, 0.7, 1.0 before, 0.1, 0.1, 1.0 after (the diagonal ranks 0: 0.1)
+    means4 = torch.tensor([[0.0], [1.0], [3.0], [7.0]])
+    k4 = 1.0 / ((means4 - means4.T).square() + 1.0) * (1 - torch.eye(4))
+    w = rank_weights(k4)
+    assert w[0].tolist() == pytest.approx([0.1, 1.0, 0.7, 0.4])  # row 0: mask 1 closest, mask 3 farthest
+    assert rank_weights(k4, late=True)[0].tolist() == pytest.approx([0.1, 1.0, 0.1, 0.1])
+
+
+def test_mask_means_over_alpha_above_07_by_hand():
+    """The reference takes each mask's mean over mask ∩ (rendered alpha > 0.7); the smoothing distances
+    still run over all the mask's pixels; a mask without such a pixel gets the mean 0 (clamp(min=1)).
+
+    One row, C = 1:
+        feature   0     2     4     1     1
+        alpha     0.65  0.75  0.9   0.5   0.6
+        mask      0     0     0     1     1
+    mask 0: pixel at 0.65 out, 0.75 in -> mean (2 + 4) / 2 = 3 (all pixels: 2);
+            L2 distances 3, 1, 1 -> per-mask 5/3
+    mask 1: no pixel above 0.7 -> mean 0; distances 1, 1 -> per-mask 1
+    L_s (mean over masks) = (5/3 + 1) / 2 = 4/3
+    L_c: d^2 = 9, kernel 1/10 both ways, weight 1 (m = 2), over m (m - 1) = 2 -> 0.1
+    """
+    feat = torch.tensor([[[0.0], [2.0], [4.0], [1.0], [1.0]]])
+    alpha = torch.tensor([[0.65, 0.75, 0.9, 0.5, 0.6]])
+    mask = torch.tensor([[0, 0, 0, 1, 1]])
+    valid = alpha > 0.7
+    means, counts, _ = mask_mean_features(feat, mask, valid)
+    assert means.flatten().tolist() == [3.0, 0.0] and counts.tolist() == [3, 2]
+    assert intra_mask_smoothing_loss(feat, mask, valid=valid).item() == pytest.approx(4 / 3)
+    ls, lc = instance_stage_losses(feat, mask, valid=valid)
+    assert ls.item() == pytest.approx(4 / 3) and lc.item() == pytest.approx(0.1)
+    # without the alpha restriction (the paper): mask 0's mean 2, distances 2, 0, 2; mask 1's mean 1
+    assert intra_mask_smoothing_loss(feat, mask).item() == pytest.approx((4 / 3 + 0) / 2)
+    # the gradient of the means reaches only the valid pixels (the 0.65 pixel only through its own distance)
+    g = feat.clone().requires_grad_(True)
+    mask_mean_features(g, mask, valid)[0].sum().backward()
+    assert g.grad.flatten().tolist() == [0.0, 0.5, 0.5, 0.0, 0.0]
 
 
 def test_contrastive_fewer_than_two_masks_is_differentiable_zero():
@@ -164,7 +223,7 @@ def test_contrastive_fewer_than_two_masks_is_differentiable_zero():
 @pytest.mark.parametrize("form", ["inverse_square_plus_one", "inverse_square"])
 def test_contrastive_coinciding_means_finite(form):
     means = torch.tensor([[0.5, 0.5], [0.5, 0.5], [0.0, 1.0]], requires_grad=True)
-    loss = inter_mask_contrastive_loss(means, form, eps=1e-2)
+    loss = inter_mask_contrastive_loss(means, form, eps=1e-2, rank_weighted=False, normalization="paper")
     loss.backward()
     assert torch.isfinite(loss) and torch.isfinite(means.grad).all()
     # pair (0, 1) contributes 1/max(0, eps) = 100 (paper) or 1/(0 + 1) = 1 (release); d^2 = 0.5 to mask 2
@@ -183,7 +242,8 @@ def test_contrastive_gradient_pushes_means_apart():
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("smooth_form", ["mean_l2", "mean_squared"])
 @pytest.mark.parametrize("contrast_form", ["inverse_square_plus_one", "inverse_square"])
-def test_one_pass_losses_match_the_separate_functions(device, smooth_form, contrast_form):
+@pytest.mark.parametrize("variant", ["reference", "reference_late", "paper"])
+def test_one_pass_losses_match_the_separate_functions(device, smooth_form, contrast_form, variant):
     """instance_stage_losses (one pass, what training uses) gives the values and the gradient of the two
     separate losses (the reference), on a map with gaps in its ids and unmasked pixels."""
     g = torch.Generator().manual_seed(3)
@@ -191,12 +251,18 @@ def test_one_pass_losses_match_the_separate_functions(device, smooth_form, contr
     mask_map = torch.randint(-1, 9, (60, 80), generator=g)
     mask_map[mask_map == 4] = 7  # a gap: id 4 owns no pixel
     mask_map = mask_map.to(device)
+    valid = (torch.rand(60, 80, generator=g) > 0.3).to(device) if variant != "paper" else None
+    opts = dict(rank_weighted=variant != "paper", late_rank_weights=variant == "reference_late",
+                normalization="paper" if variant == "paper" else "pairs")
     ref_feat = feat.clone().requires_grad_(True)
-    ref_s = intra_mask_smoothing_loss(ref_feat, mask_map, form=smooth_form)
-    ref_c = inter_mask_contrastive_loss(mask_mean_features(ref_feat, mask_map)[0], form=contrast_form)
+    ref_s = intra_mask_smoothing_loss(ref_feat, mask_map, form=smooth_form, valid=valid)
+    ref_c = inter_mask_contrastive_loss(mask_mean_features(ref_feat, mask_map, valid)[0], form=contrast_form, **opts)
     (0.1 * ref_s + ref_c).backward()
     one_feat = feat.clone().requires_grad_(True)
-    ls, lc = instance_stage_losses(one_feat, mask_map, smooth_form=smooth_form, contrast_form=contrast_form)
+    ls, lc = instance_stage_losses(one_feat, mask_map, smooth_form=smooth_form, contrast_form=contrast_form,
+                                   valid=valid, rank_weighted=opts["rank_weighted"],
+                                   late_rank_weights=opts["late_rank_weights"],
+                                   contrast_normalization=opts["normalization"])
     (0.1 * ls + lc).backward()
     torch.testing.assert_close(ls, ref_s)
     torch.testing.assert_close(lc, ref_c)
@@ -223,6 +289,14 @@ def test_bad_inputs_raise():
         inter_mask_contrastive_loss(torch.rand(3, 6), form="cosine")
     with pytest.raises(ValueError, match=r"\[M, C\]"):
         inter_mask_contrastive_loss(torch.rand(3))
+    with pytest.raises(ValueError, match="normalization"):
+        inter_mask_contrastive_loss(torch.rand(3, 6), normalization="m2")
+    with pytest.raises(ValueError, match="rank_weighted"):
+        inter_mask_contrastive_loss(torch.rand(3, 6), rank_weighted=False, late_rank_weights=True)
+    with pytest.raises(ValueError, match="bool map"):
+        mask_mean_features(feat, mask, valid=torch.ones(2, 3))
+    with pytest.raises(ValueError, match="bool map"):
+        instance_stage_losses(feat, mask, valid=torch.ones(3, 2, dtype=torch.bool))
     assert math.isfinite(inter_mask_contrastive_loss(torch.rand(4, 6)).item())
 
 
@@ -242,46 +316,78 @@ def test_smoothing_loss_backward_is_bit_reproducible_with_threads(several_torch_
         assert torch.equal(grads[0], later)
 
 
-def _loop_reference_losses(feat, mask_map, smooth_form, contrast_form):
-    """The losses written the obvious way, one mask at a time (the slow reference)."""
+def _loop_reference_losses(feat, mask_map, smooth_form, contrast_form, valid=None, rank_weighted=False, late=False,
+                           normalization="paper"):
+    """The losses written the obvious way, one mask at a time (the slow reference).
+
+    Each mask's mean averages its pixels where ``valid`` (0 when it has none, as the official code's
+    clamp(min=1)); the smoothing runs over all its pixels. The rank weight of pair (a, b) is computed
+    from the rank of b's kernel among row a's off-diagonal kernels, as the official code's
+    ``0.1 + 0.9 r / (m - 1)`` in float32 (and < 0.9 -> 0.1 late)."""
     means, smooth_terms, squared_sum, pixels = [], [], 0.0, 0
     for i in sorted(set(mask_map[mask_map >= 0].tolist())):
         pix = feat[mask_map == i]  # [n_i, C]
-        mean = pix.mean(0)
+        if valid is None:
+            mean = pix.mean(0)
+        else:
+            inside = valid[mask_map == i]
+            mean = pix[inside].sum(0) / max(int(inside.sum()), 1)
         means.append(mean)
         sq = (pix - mean).square().sum(-1)
         smooth_terms.append(torch.sqrt(sq + 1e-30).mean())
         squared_sum, pixels = squared_sum + sq.sum(), pixels + pix.shape[0]
     ls = squared_sum / pixels if smooth_form == "mean_squared" else torch.stack(smooth_terms).mean()
     m = len(means)
+
+    def kernel(a, b):
+        d2 = (means[a] - means[b]).square().sum()
+        return 1.0 / (d2 + 1.0) if contrast_form == "inverse_square_plus_one" else 1.0 / d2.clamp_min(1e-2)
+
     lc = 0.0
     for a in range(m):
-        for b in range(m):
-            if a != b:
-                d2 = (means[a] - means[b]).square().sum()
-                lc = lc + (1.0 / (d2 + 1.0) if contrast_form == "inverse_square_plus_one" else 1.0 / d2.clamp_min(1e-2))
-    return ls, lc / (m * (m + 1))
+        row = {b: kernel(a, b) for b in range(m) if b != a}
+        value = {b: float(k.detach()) for b, k in row.items()}
+        for b, k in row.items():
+            w = 1.0
+            if rank_weighted:
+                r = 1 + sum(1 for c, kc in value.items() if kc < value[b] or (kc == value[b] and c < b))
+                w = float(torch.tensor(float(r)) / (m - 1) * (1.0 - 0.1) + 0.1)  # float32, as the official code
+                if late and w < 0.9:
+                    w = 0.1
+            lc = lc + w * k
+    return ls, lc / (m * (m + 1) if normalization == "paper" else m * (m - 1))
 
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("smooth_form", ["mean_l2", "mean_squared"])
 @pytest.mark.parametrize("ids", ["dense_with_gaps", "sparse"])
-def test_one_pass_losses_match_a_loop_over_masks(device, smooth_form, ids):
+@pytest.mark.parametrize("variant", ["reference", "reference_late", "paper"])
+def test_one_pass_losses_match_a_loop_over_masks(device, smooth_form, ids, variant):
     """The slot-based statistics (no sort, no gather) against a per-mask loop: values and gradients, on
     a map with id gaps and unmasked pixels, and with ids far sparser than the pixels (10**9: the
-    statistics number them densely first)."""
+    statistics number them densely first); the reference's variant with alpha-restricted means (one
+    mask without any valid pixel), rank weights and m (m - 1), before and after the switch."""
     g = torch.Generator().manual_seed(5)
     feat = torch.rand(30, 40, 6, generator=g, dtype=torch.float64)
     mask_map = torch.randint(-1, 7, (30, 40), generator=g)
     mask_map[mask_map == 2] = 5
+    valid = None
+    if variant != "paper":
+        valid = torch.rand(30, 40, generator=g) > 0.3  # e.g. accumulation > 0.7
+        valid[mask_map == 3] = False  # mask 3 has no valid pixel: its mean is 0
     if ids == "sparse":
         mask_map = torch.where(mask_map >= 0, mask_map * 10**9 + 3, -1)
+    opts = dict(rank_weighted=variant != "paper", late=variant == "reference_late",
+                normalization="paper" if variant == "paper" else "pairs")
     for form in ("inverse_square_plus_one", "inverse_square"):
         ref_feat = feat.clone().requires_grad_(True)
-        ref_s, ref_c = _loop_reference_losses(ref_feat, mask_map, smooth_form, form)
+        ref_s, ref_c = _loop_reference_losses(ref_feat, mask_map, smooth_form, form, valid, **opts)
         (0.1 * ref_s + ref_c).backward()
         one_feat = feat.clone().to(device).requires_grad_(True)
-        ls, lc = instance_stage_losses(one_feat, mask_map.to(device), smooth_form=smooth_form, contrast_form=form)
+        ls, lc = instance_stage_losses(one_feat, mask_map.to(device), smooth_form=smooth_form, contrast_form=form,
+                                       valid=None if valid is None else valid.to(device),
+                                       rank_weighted=opts["rank_weighted"], late_rank_weights=opts["late"],
+                                       contrast_normalization=opts["normalization"])
         (0.1 * ls + lc).backward()
         torch.testing.assert_close(ls.cpu(), ref_s)
         torch.testing.assert_close(lc.cpu(), ref_c)
@@ -290,3 +396,57 @@ def test_one_pass_losses_match_a_loop_over_masks(device, smooth_form, ids):
     means, counts, got_ids = mask_mean_features(feat, mask_map)
     assert got_ids.tolist() == sorted(set(mask_map[mask_map >= 0].tolist()))
     assert counts.tolist() == [int((mask_map == i).sum()) for i in got_ids.tolist()]
+
+
+class _FakeModel:
+    """What ``OpenInsGaussianModel.get_loss_dict`` reads in the instance stage (no Gaussians needed)."""
+
+    training = True
+    stage = "instance"
+
+    def __init__(self, step, schedule, **config):
+        from oig_nerfstudio.model.openinsgaussian import OpenInsGaussianModelConfig
+
+        self.config = OpenInsGaussianModelConfig(**config)
+        self.step, self.schedule = step, schedule
+
+    def _batch_mask(self, batch, shape):
+        return batch["ins_mask"]
+
+
+@pytest.mark.parametrize("pretrained", [False, True])
+def test_model_passes_the_reference_settings(monkeypatch, pretrained):
+    """get_loss_dict: valid = rendered alpha > 0.7, rank weights on, the late weights from 5000 steps after the
+    instance stage's start (not an absolute step), m (m - 1); the config fields change each of them."""
+    from oig_nerfstudio.model import openinsgaussian as O
+    from oig_nerfstudio.model.schedule import StageSchedule
+
+    schedule = StageSchedule(30000, 40000, 50000, 70000)
+    if pretrained:
+        schedule = schedule.skip_rgb()  # the instance stage starts at step 0
+    start = schedule.start_of("instance")
+    seen = {}
+
+    def spy(feat, mask, **kw):
+        seen.update(kw)
+        return feat.sum() * 0, feat.sum() * 0
+
+    monkeypatch.setattr(O.il, "instance_stage_losses", spy)
+    feat = torch.rand(1, 3, 6)
+    outputs = {"instance_feature": feat, "accumulation": torch.tensor([[[0.65], [0.75], [0.9]]])}
+    batch = {"ins_mask": torch.zeros(1, 3, dtype=torch.long)}
+    O.OpenInsGaussianModel.get_loss_dict(_FakeModel(start + 4999, schedule), outputs, batch)
+    assert seen["valid"].tolist() == [[False, True, True]]
+    assert seen["rank_weighted"] is True and seen["late_rank_weights"] is False
+    assert seen["contrast_normalization"] == "pairs"
+    O.OpenInsGaussianModel.get_loss_dict(_FakeModel(start + 5000, schedule), outputs, batch)
+    assert seen["late_rank_weights"] is True
+    O.OpenInsGaussianModel.get_loss_dict(_FakeModel(start + 100, schedule, contrast_rank_switch_step=100), outputs, batch)
+    assert seen["late_rank_weights"] is True
+    O.OpenInsGaussianModel.get_loss_dict(_FakeModel(start + 10**6, schedule, contrast_rank_switch_step=-1,
+                                                    instance_mean_alpha_threshold=None,
+                                                    contrast_loss_normalization="paper"), outputs, batch)
+    assert seen["late_rank_weights"] is False and seen["valid"] is None and seen["contrast_normalization"] == "paper"
+    O.OpenInsGaussianModel.get_loss_dict(_FakeModel(start + 10**6, schedule, contrast_rank_weights=False),
+                                         outputs, batch)
+    assert seen["rank_weighted"] is False and seen["late_rank_weights"] is False

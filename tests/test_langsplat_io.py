@@ -63,3 +63,22 @@ def test_clear_errors(tmp_path):
         read_langsplat(tmp_path, "x", "whole")
     with pytest.raises(ValueError, match="unknown mask level"):
         read_langsplat(tmp_path, "x", "huge")
+
+
+def test_non_finite_features_name_the_file_and_row(tmp_path):
+    mask_map = np.array([[0, 1], [1, -1]])
+    feats = np.ones((2, 4), np.float32)
+    s, f = write_langsplat(tmp_path, "img", {"l": (mask_map, feats)})
+    bad = np.load(f)
+    bad[1, 2] = np.nan
+    np.save(f, bad)
+    with pytest.raises(ValueError, match=r"img_f\.npy row 1 holds NaN or infinite"):
+        read_langsplat(tmp_path, "img", "whole")
+    bad[1, 2] = np.inf
+    np.save(f, bad)
+    with pytest.raises(ValueError, match="row 1"):
+        read_langsplat(tmp_path, "img", "whole")
+    # a damaged row the level does not use is not read, so it is not refused
+    np.save(s, np.where(np.load(s) == 1, -1, np.load(s)))
+    _, rows = read_langsplat(tmp_path, "img", "whole")
+    assert rows.shape == (1, 4) and np.isfinite(rows).all()

@@ -77,8 +77,10 @@ def test_export_reads_back(trained_run, trained_pipeline, tmp_path, cli):
     for key in [f"ins_feat_{i}" for i in range(6)] + ["coarse_id", "leaf_id", "label", "label_score"]:
         assert key in g, key
     assert torch.equal(g["leaf_id"].long(), model.codebook.leaf_ids.cpu())
+    assert set(g["label"].tolist()) == {0, 1}  # the repeated --label-text: both texts label Gaussians
     leaves = np.load(full.with_suffix(".leaves.npz"))
     assert leaves["embeddings"].shape[0] == model.codebook.num_leaves
+    assert leaves["label_texts"].tolist() == ["purple egg", "floor"]
     sub = tmp_path / "egg.ply"
     cli(["oig-export", "--load-config", trained_run, "--output", sub, "--query", "purple egg"])
     n = read_3dgs_ply(sub)["means"].shape[0]
@@ -87,12 +89,41 @@ def test_export_reads_back(trained_run, trained_pipeline, tmp_path, cli):
     assert n == int(QuerySession.for_pipeline(trained_pipeline).query("purple egg").selected.sum())
 
 
-def test_query_command_prints_and_writes(trained_run, tmp_path, cli):
-    img = tmp_path / "egg.png"
-    proc = cli(["oig-query", "--load-config", trained_run, "--text", "purple egg", "--image-out", img,
-                "--ply-out", tmp_path / "egg.ply"])
-    assert "'purple egg': leaf" in proc.stdout
-    assert img.exists() and (tmp_path / "egg.ply").exists()
+def test_query_command_prints_and_writes(trained_run, tiny_scene, tmp_path, cli):
+    other = next(o["name"] for o in json.loads((tiny_scene / "instances.json").read_text())
+                 if o["name"] not in ("floor", "purple egg"))
+    img = tmp_path / "q.png"
+    proc = cli(["oig-query", "--load-config", trained_run, "--text", "purple egg", "--text", other,
+                "--image-out", img, "--ply-out", tmp_path / "q.ply"])
+    assert "'purple egg': leaf" in proc.stdout and f"{other!r}: leaf" in proc.stdout  # both repeated --text
+    for i in range(2):  # one file per text
+        assert (tmp_path / f"q_{i}.png").exists() and (tmp_path / f"q_{i}.ply").exists()
+
+
+def test_ns_eval_without_labels_says_how_to_name_them_and_that_works(trained_run, tiny_scene, tmp_path, cli):
+    """Labels elsewhere than the default places: ns-eval says where to name them, and naming them
+    there (label_path under open_vocab_eval in the run's config.yml) evaluates them."""
+    import yaml
+
+    scene = tmp_path / "scene"
+    shutil.copytree(tiny_scene, scene, ignore=shutil.ignore_patterns("label"))
+    shutil.copytree(tiny_scene / "label", tmp_path / "my_labels")
+    config = yaml.load(trained_run.read_text(), Loader=yaml.Loader)
+    config.data = config.pipeline.datamanager.data = scene
+    moved = tmp_path / "config.yml"
+    moved.write_text(yaml.dump(config))
+    out = tmp_path / "eval.json"
+    cli(["ns-eval", "--load-config", moved, "--output-path", out])
+    results = json.loads(out.read_text())["results"]
+    said = " ".join(results.get("open_vocab_problems", []))
+    assert "lerf_ovs_miou" not in results and "no LeRF-OVS labels found" in said
+    assert "label_path under open_vocab_eval" in said and "--pipeline.open-vocab-eval.label-path" in said
+    text = moved.read_text()
+    assert text.count("label_path: null") == 1
+    moved.write_text(text.replace("label_path: null", f"label_path: {tmp_path / 'my_labels'}"))
+    cli(["ns-eval", "--load-config", moved, "--output-path", out])
+    results = json.loads(out.read_text())["results"]
+    assert results["lerf_ovs_num_queries"] >= 10 and "lerf_ovs_miou" in results
 
 
 def test_pretrained_ply_renders_above_a_psnr_floor(trained_run, trained_pipeline, tmp_path):

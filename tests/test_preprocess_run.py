@@ -224,3 +224,132 @@ def test_importing_is_cheap():
     )
     subprocess.run([sys.executable, "-c", code], check=True)
 
+
+
+# ---- several processes sharing one cache folder -----------------------------------------------------
+SHARED_WORKER = r"""
+import json, os, sys, time
+from pathlib import Path
+import numpy as np
+from oig_nerfstudio.preprocess import run
+from oig_nerfstudio.preprocess.feature_cache import CacheEntry
+from oig_nerfstudio.preprocess.per_image import PreprocessConfig, PreprocessModels
+
+cache_dir, log, ready, n = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[3]), int(sys.argv[4])
+
+def counted_compute(image, config, models, settings, start, mask_map=None):
+    with open(log, "a") as f:
+        f.write(f"{os.getpid()} {int(image[0, 0, 0])}\n")
+    time.sleep(0.2)
+    h, w = image.shape[:2]
+    ids = np.zeros((h, w), np.int32)
+    ids[:, w // 2:] = 1
+    feats = np.eye(2, 8, dtype=np.float32)
+    return CacheEntry(mask_map=ids, local=feats, context=feats[::-1].copy(), scores=np.ones(2, np.float32))
+
+run.compute_entry = counted_compute
+run.load_models = lambda *args, **kwargs: PreprocessModels(sam=None, clip=None)
+run.check_models_match = lambda *args, **kwargs: None
+ready.mkdir(exist_ok=True)
+(ready / str(os.getpid())).touch()
+deadline = time.time() + 120
+while len(list(ready.iterdir())) < 2 and time.time() < deadline:  # start together
+    time.sleep(0.02)
+images = [np.full((12, 16, 3), 10 * i, np.uint8) for i in range(n)]
+config = PreprocessConfig(random_weights=True, device="cpu", num_workers=1)
+out = run.preprocess_images(images, [f"img_{i}.png" for i in range(n)], config, cache_dir, device="cpu",
+                            progress=False, wait_timeout=60)
+print(json.dumps([[f.name, f.num_masks] for f in out]))
+"""
+
+
+def test_two_processes_on_one_cache_compute_each_entry_once(tmp_path):
+    import json
+
+    script = tmp_path / "worker.py"
+    script.write_text(SHARED_WORKER)
+    log, n = tmp_path / "computed.txt", 8
+    args = [sys.executable, str(script), str(tmp_path / "oig_cache"), str(log), str(tmp_path / "ready"), str(n)]
+    procs = [subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-3000:]
+        assert json.loads(out.strip().splitlines()[-1]) == [[f"img_{i}.png", 2] for i in range(n)]
+    computed = [int(line.split()[1]) // 10 for line in log.read_text().splitlines()]
+    assert sorted(computed) == list(range(n))  # every image once, by one of the two
+    assert not list((tmp_path / "oig_cache").glob(".*.lock"))  # every lock released
+
+
+def _fake_compute(calls):
+    def compute(image, config, models, settings, start, mask_map=None):
+        calls.append(int(image[0, 0, 0]))
+        h, w = image.shape[:2]
+        feats = np.eye(1, 8, dtype=np.float32)
+        return per_image.CacheEntry(mask_map=np.zeros((h, w), np.int32), local=feats, context=feats,
+                                    scores=np.ones(1, np.float32))
+    return compute
+
+
+@pytest.fixture
+def counted(monkeypatch):
+    """compute_entry replaced by a cheap one that records the images it computes (no models)."""
+    calls = []
+    monkeypatch.setattr(run, "compute_entry", _fake_compute(calls))
+    monkeypatch.setattr(run, "load_models", lambda *args, **kwargs: PreprocessModels(sam=None, clip=None))
+    monkeypatch.setattr(run, "check_models_match", lambda *args, **kwargs: None)
+    return calls
+
+
+def test_locks_of_a_dead_process_are_taken_over(tmp_path, counted):
+    import json
+    import socket
+    import warnings
+
+    from oig_nerfstudio.preprocess.feature_cache import FeatureCache
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
+                          check=True)
+    cache = FeatureCache(tmp_path)
+    names = ["a.png", "b.png"]
+    for name in names:  # a training that was killed while it held these entries
+        cache.lock_path(name).write_text(json.dumps({"pid": int(dead.stdout), "host": socket.gethostname()}))
+    images = [np.full((12, 16, 3), v, np.uint8) for v in (10, 20)]
+    config = PreprocessConfig(random_weights=True, device="cpu", num_workers=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CacheWarning)  # taken over at once, not after a wait that times out
+        out = preprocess_images(images, names, config, tmp_path, device="cpu", progress=False, wait_timeout=60)
+    assert [f.name for f in out] == names and sorted(counted) == [10, 20]
+    assert not list(tmp_path.glob(".*.lock"))
+
+
+def test_a_live_holder_is_waited_for_and_a_hung_one_taken_over(tmp_path, counted, monkeypatch):
+    import threading
+
+    from oig_nerfstudio.preprocess.feature_cache import FeatureCache
+
+    config = PreprocessConfig(random_weights=True, device="cpu", num_workers=1)
+    image = np.full((12, 16, 3), 30, np.uint8)
+    other = FeatureCache(tmp_path)  # "another process" (this one: its pid lives)
+    lock = other.try_lock("c.png")
+
+    def finish_later():  # the holder saves the entry, then lets go
+        time.sleep(0.5)
+        run.preprocess_images([image], ["c.png"], config, tmp_path / "scratch", device="cpu", progress=False)
+        (done,) = (tmp_path / "scratch").glob("*.npz")
+        other.cache_dir.joinpath(other.path_for("c.png").name).write_bytes(done.read_bytes())
+        other.release(lock)
+
+    holder = threading.Thread(target=finish_later)
+    holder.start()
+    (feats,) = preprocess_images([image], ["c.png"], config, tmp_path, device="cpu", progress=False, wait_timeout=60)
+    holder.join()
+    assert feats.from_cache and counted == [30]  # computed once, by the holder (into its scratch cache)
+
+    counted.clear()
+    stuck = other.try_lock("d.png")  # held and refreshed, but its entry never comes
+    assert stuck is not None
+    with pytest.warns(CacheWarning, match="made no progress"):
+        (feats,) = preprocess_images([np.full((12, 16, 3), 40, np.uint8)], ["d.png"], config, tmp_path,
+                                     device="cpu", progress=False, wait_timeout=0.5)
+    assert not feats.from_cache and counted == [40]
+    other.release(stuck)

@@ -59,7 +59,7 @@ def test_scannet_protocol_resume_and_point_metrics(tmp_path, cli):
     print({k: v for k, v in metrics.items() if k.startswith("scannet")})
     # Bars below the measured spread (six trainings on one CPU host: mIoU 0.486-0.613, mAcc
     # 0.673-0.798; values differ between hosts) and far above chance (uniform random labels: mIoU
-    # ~0.1). Why the ceiling is ~0.63: benchmarks/RESULTS.md, row "ScanNet protocol".
+    # ~0.1). Why the ceiling is ~0.63: docs/benchmarks.md, row "ScanNet protocol".
     assert metrics["scannetscene_miou"] >= 0.4
     assert metrics["scannetscene_macc"] >= 0.55
     # Unbound leaves scored as no prediction: the first text loses its false positives and its

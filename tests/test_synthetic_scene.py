@@ -395,3 +395,19 @@ def test_cli_main(tmp_path, monkeypatch, capsys):
     assert len(list((out / "images").iterdir())) == 3
     assert "not CLIP" in capsys.readouterr().out
 
+
+
+def test_cli_refuses_an_unwritable_or_non_empty_output_before_generating(tmp_path, monkeypatch):
+    from oig_nerfstudio.synthetic import scene
+
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "mine.txt").write_text("x")
+    for out, needle in ((a_file / "scene", f"{a_file} is a file, not a folder"), (a_file, "is a file: give a folder"),
+                        (tmp_path / "full", "not empty: pass --overwrite")):
+        monkeypatch.setattr(sys, "argv", ["oig-synthetic", "--output", str(out), "--num-views", "2"])
+        with pytest.raises(SystemExit) as err:
+            scene.main()
+        assert needle in str(err.value.code)
+    assert not (tmp_path / "full" / "images").exists()

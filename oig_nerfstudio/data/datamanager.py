@@ -28,6 +28,7 @@ resolution.
 from __future__ import annotations
 
 import copy
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple, Type, Union
@@ -46,7 +47,14 @@ from oig_nerfstudio.data.gt_masks import MASK_BACKGROUND, read_gt_masks
 from oig_nerfstudio.data.langsplat_io import read_langsplat
 from oig_nerfstudio.preprocess.clip_features import fuse_features
 from oig_nerfstudio.preprocess.per_image import PreprocessConfig
+from oig_nerfstudio.preprocess.background import (
+    GPU_MEMORY_NEEDED_GB,
+    BackgroundPreprocess,
+    BackgroundPreprocessError,
+    gpu_has_room,
+)
 from oig_nerfstudio.preprocess.run import preprocess_images
+from oig_nerfstudio.preprocess.weights import check_weights
 
 MaskSource = Literal["auto", "sam", "langsplat", "gt", "none"]
 MaskLevel = Literal["whole", "part", "subpart", "all"]
@@ -73,6 +81,8 @@ class OIGDataManagerConfig(FullImageDatamanagerConfig):
     """Where per-image preprocessing results are cached (default: <data>/oig_cache)."""
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     """SAM and CLIP preprocessing settings (models, checkpoints, levels, resolution)."""
+    overlap_preprocessing: bool = True
+    """Compute SAM + CLIP preprocessing in a background process while the RGB stage trains (sources sam, gt)."""
     view_order_seed: int = 0
     """Seed of the training views' order (a permutation per pass over the images, fixed by the step)."""
 
@@ -91,16 +101,68 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
                          local_rank=local_rank, **kwargs)
         self._original_cameras = copy.deepcopy(self.train_dataset.cameras)
         self._masks_ready = False
-        self.train_mask_maps: List[Tensor] = []
+        self._train_mask_maps: List[Tensor] = []
         self.mask_source: Optional[str] = None
-        if test_mode == "val":  # training: everything is ready before the first step
+        self._background: Optional[BackgroundPreprocess] = None
+        self.preprocess_wait_seconds: Optional[float] = None
+        if test_mode == "val" and not self._can_overlap():
+            self.prepare_masks()  # everything is ready before the first step (else: on first use, or overlapped)
+
+    @property
+    def train_mask_maps(self) -> List[Tensor]:
+        """Mask id map [H, W] int16 per training image (-1 = no mask), at the training resolution."""
+        self.prepare_masks()
+        return self._train_mask_maps
+
+    @train_mask_maps.setter
+    def train_mask_maps(self, maps: List[Tensor]) -> None:
+        self._train_mask_maps = maps
+
+    def _resolve_source(self) -> str:
+        source = self.config.mask_source
+        if source == "auto":
+            data = Path(self.config.dataparser.data)
+            source = "langsplat" if (data / self.config.language_features_dir).is_dir() else "sam"
+        return source
+
+    def _can_overlap(self) -> bool:
+        return bool(self.config.overlap_preprocessing) and self._resolve_source() in ("sam", "gt")
+
+    def start_background_preprocessing(self) -> bool:
+        """Start the SAM + CLIP preprocessing in a background process, to overlap the RGB stage (the
+        pipeline calls this when training starts); :meth:`prepare_masks` waits for it. Falls back to
+        preprocessing now, with a log line, when the GPU has too little free memory for both. Returns
+        whether a background process was started."""
+        if self._masks_ready or self._background is not None or not self._can_overlap():
+            return False
+        if not gpu_has_room(self.device):
+            CONSOLE.log(f"Preprocessing before training, not beside it: less than {GPU_MEMORY_NEEDED_GB:.0f} GB of "
+                        "GPU memory free for SAM + CLIP next to the RGB stage")
             self.prepare_masks()
+            return False
+        source = self._resolve_source()
+        data = Path(self.config.dataparser.data)
+        names = [Path(p).stem for p in self.train_dataset.image_filenames]
+        images, cfg, cache_dir, given = self._preprocess_inputs(data, names, self.cached_train, source)
+        check_weights(cfg, sam=given is None)  # missing weights stop the run now, not at the instance stage
+        threads = max(1, (os.cpu_count() or 2) // 2) if torch.device(self.device).type != "cuda" else 0
+        self._background = BackgroundPreprocess.start(images, names, cfg, cache_dir, self.device, given, threads)
+        CONSOLE.log(f"Preprocessing {len(images)} images in the background while the RGB stage trains")
+        return True
 
     # ------------------------------------------------------------------------------------------
     def prepare_masks(self) -> None:
         """Compute (or load from cache) masks and embeddings for every training image; idempotent."""
         if self._masks_ready:
             return
+        if self._background is not None:
+            background, self._background = self._background, None
+            try:
+                self.preprocess_wait_seconds = background.wait()
+                CONSOLE.log(f"Background preprocessing done ({background.num_images} images); waited "
+                            f"{self.preprocess_wait_seconds:.1f} s for it")
+            except BackgroundPreprocessError as err:
+                CONSOLE.log(f"[yellow]{err}\n[yellow]Preprocessing the missing images here instead")
         cached = self.cached_train  # loads and undistorts the images, updating the cameras
         data = Path(self.config.dataparser.data)
         source = self.config.mask_source
@@ -234,7 +296,9 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
             CONSOLE.log("[yellow]fusion_alpha is ignored for LangSplat features: they come fused")
         return maps, None, None, feats
 
-    def _run_preprocessing(self, data: Path, names, sizes, cached, source: str):
+    def _preprocess_inputs(self, data: Path, names, cached, source: str):
+        """What preprocess_images takes: uint8 images, the config at our mask level, the cache folder, and the
+        given masks (ground truth, for source 'gt')."""
         cfg = copy.deepcopy(self.config.preprocess)
         cfg.level = self.config.mask_level
         given_masks = None
@@ -244,6 +308,10 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         if images and images[0].dtype != np.uint8:
             images = [np.clip(im * 255.0 + 0.5, 0, 255).astype(np.uint8) for im in images]
         cache_dir = self.config.cache_dir if self.config.cache_dir is not None else data / "oig_cache"
+        return images, cfg, cache_dir, given_masks
+
+    def _run_preprocessing(self, data: Path, names, sizes, cached, source: str):
+        images, cfg, cache_dir, given_masks = self._preprocess_inputs(data, names, cached, source)
         results = preprocess_images(images, names, cfg, cache_dir=cache_dir, device=self.device, masks=given_masks)
         maps, local, context = [], [], []
         for r, size in zip(results, sizes):

@@ -70,6 +70,7 @@ class OIGDataParser(Nerfstudio):
         else:
             outputs = self._nerfstudio_outputs(split)
         _check_images_exist(outputs.image_filenames, data)
+        _check_image_sizes(outputs, data, fmt)
         # the model needs these to bring pretrained Gaussians (a 3DGS .ply in the data's frame) into this frame
         outputs.metadata["dataparser_transform"] = outputs.dataparser_transform
         outputs.metadata["dataparser_scale"] = float(outputs.dataparser_scale)
@@ -85,7 +86,8 @@ class OIGDataParser(Nerfstudio):
         raise SceneDataError(
             f"{data} holds neither a transforms.json (nerfstudio / instant-ngp layout) nor a COLMAP model "
             f"({self.config.colmap_path}/ or colmap/sparse/0/ with cameras, images, points3D): "
-            "point --data at a scene folder in one of these layouts"
+            "point --data at a scene folder in one of these layouts; for a folder of photos, make one first "
+            f"with `oig-prepare {data} SCENE_DIR` (structure from motion) and train on SCENE_DIR"
         )
 
     def _colmap_dir(self, data: Path) -> Optional[Path]:
@@ -203,4 +205,32 @@ def _check_images_exist(filenames: List[Path], data: Path) -> None:
         raise SceneDataError(
             f"{len(missing)} image(s) named by the poses in {data} do not exist: {shown}{more}. "
             "Restore the images or remove their frames from the pose file"
+        )
+
+
+def _check_image_sizes(outputs: DataparserOutputs, data: Path, fmt: str) -> None:
+    """Every image must have its camera's width and height (nerfstudio asserts it later, inside a
+    thread pool and naming no file); only the image headers are read."""
+    from PIL import Image
+
+    widths = outputs.cameras.width.reshape(-1).tolist()
+    heights = outputs.cameras.height.reshape(-1).tolist()
+    wrong = []
+    for path, w, h in zip(outputs.image_filenames, widths, heights):
+        try:
+            with Image.open(path) as im:
+                size = im.size
+        except Exception as err:  # PIL raises several types on damaged files
+            raise SceneDataError(f"image {path} cannot be read ({err}): restore it or remove its frame") from err
+        if size != (int(w), int(h)):
+            wrong.append(f"{path} is {size[0]}x{size[1]} but its camera says {int(w)}x{int(h)}")
+    if wrong:
+        shown = "; ".join(wrong[:5]) + (f"; and {len(wrong) - 5} more" if len(wrong) > 5 else "")
+        fix = ("give every frame its own intrinsics in transforms.json (fl_x, fl_y, cx, cy, w, h in each frame, "
+               "scaled for the resized ones, and none at the top level: nerfstudio ignores per-frame values "
+               "when the top level has them)"
+               if fmt != "colmap" else "give these images a camera of their size in the COLMAP model")
+        raise SceneDataError(
+            f"{len(wrong)} image(s) in {data} differ in size from their camera: {shown}. Every image must have "
+            f"its camera's width and height: resize the images to the camera's size, or {fix}"
         )

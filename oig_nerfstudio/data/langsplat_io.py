@@ -48,7 +48,8 @@ def read_langsplat(
 
     Raises:
         FileNotFoundError: a file is missing.
-        ValueError: shapes that do not fit the layout, non-integer or out-of-range ids.
+        ValueError: shapes that do not fit the layout, non-integer or out-of-range ids, NaN or
+            infinite features in the rows the level uses (the message names the file and the row).
     """
     row_index = LANGSPLAT_LEVELS.index(level_key(level))
     seg_path, feat_path = langsplat_paths(folder, stem, feature_suffix)
@@ -79,6 +80,14 @@ def read_langsplat(
             f"{total} rows (valid ids: -1..{total - 1}); the two files do not belong together"
         )
     used = np.unique(ids[ids >= 0])
+    bad = used[~np.isfinite(feats[used]).all(axis=1)] if used.size else used
+    if bad.size:
+        raise ValueError(
+            f"{feat_path} row {int(bad[0])} holds NaN or infinite values ({bad.size} such row(s) used by level "
+            f"{level!r}, rows {', '.join(map(str, bad[:5].tolist()))}{' ...' if bad.size > 5 else ''}): the features are "
+            "damaged: regenerate them (LangSplat's preprocess.py), or train with --pipeline.datamanager.mask-source sam "
+            "to compute masks and features here instead"
+        )
     remap = np.full(total + 1, -1, dtype=np.int32)
     remap[used] = np.arange(used.size, dtype=np.int32)
     mask_map = np.where(ids >= 0, remap[np.maximum(ids, 0)], -1).astype(np.int32)

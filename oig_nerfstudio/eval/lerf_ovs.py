@@ -1,4 +1,4 @@
-"""The LeRF-OVS evaluation protocol (METHOD.md section 7), as pure functions.
+"""The LeRF-OVS evaluation protocol (docs/method.md, "Evaluation"), as pure functions.
 
 What the protocol computes: for every annotated frame and every category annotated in it, the
 Gaussians selected by that category's text are rendered from the frame's camera, the silhouette
@@ -600,7 +600,7 @@ def check_categories(
 
     Args:
         categories: category -> names of the frames using it (``LabelSet.categories()``).
-        available_texts: the texts of the precomputed table (METHOD.md section 8: a JSON object
+        available_texts: the texts of the precomputed table (the official release's format: a JSON object
             text -> embedding), or None when texts are encoded on the fly (everything is usable).
             Matching is exact (the table's keys are the query strings).
 

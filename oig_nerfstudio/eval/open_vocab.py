@@ -156,9 +156,11 @@ def selection_rule(config: OpenVocabEvalConfig) -> L.SelectionRule:
     )
 
 
-def rendered_subset(model, camera, selected: Tensor, config: OpenVocabEvalConfig, scale: float) -> Optional[Tensor]:
+def rendered_subset(model, camera, selected: Tensor, config: OpenVocabEvalConfig, scale: float,
+                    visible: Optional[Tensor] = None) -> Optional[Tensor]:
     """The Gaussians rendered for a selection in one view: the reference's filters (``lerf_selection``
-    ``"reference"``; scales compared in original units, ``exp(scales) / scale``) or the whole selection
+    ``"reference"``; scales compared in original units, ``exp(scales) / scale``; ``visible`` from
+    :func:`visible_gaussians` when already computed for this view) or the whole selection
     (``"all"``). None: no prediction."""
     mode = _setting(config, "lerf_selection")
     if mode == "all":
@@ -166,7 +168,8 @@ def rendered_subset(model, camera, selected: Tensor, config: OpenVocabEvalConfig
     if mode != "reference":
         raise ValueError(f"lerf_selection must be 'reference' or 'all', got {mode!r}")
     p = model.gauss_params
-    visible = visible_gaussians(model, camera, _setting(config, "lerf_near_plane") * scale)
+    if visible is None:
+        visible = visible_gaussians(model, camera, _setting(config, "lerf_near_plane") * scale)
     scales = torch.exp(p["scales"].detach()) / scale
     return L.reference_selection(selected.to(model.device), visible, scales, p["means"].detach(), selection_rule(config))
 
@@ -202,7 +205,9 @@ def evaluate_lerf_ovs(pipeline, config: OpenVocabEvalConfig, output_path: Option
         return out
     if label_dir is None:
         out.problems.append(f"no LeRF-OVS labels found for {data} (label/ inside it, or label/{data.name} beside it): "
-                            "LeRF-OVS metrics skipped; pass --label-path to point at them")
+                            "LeRF-OVS metrics skipped; put the label JSONs there, or name their folder in the run's "
+                            "config.yml (label_path under open_vocab_eval, which ns-eval reads) or when training "
+                            "(ns-train ... --pipeline.open-vocab-eval.label-path FOLDER)")
         return out
     labels = L.load_lerf_labels(label_dir)
     out.problems += labels.problems
@@ -247,6 +252,9 @@ def evaluate_lerf_ovs(pipeline, config: OpenVocabEvalConfig, output_path: Option
             ds = splits[split]
             camera = ds.cameras[index : index + 1].to(model.device)
             H, W = int(camera.height.item()), int(camera.width.item())
+            visible = None
+            if _setting(config, "lerf_selection") == "reference":
+                visible = visible_gaussians(model, camera, _setting(config, "lerf_near_plane") * scale)
             preds: Dict[str, Optional[np.ndarray]] = {}
             for category in frame.masks:
                 if category not in usable or category in failed:
@@ -257,7 +265,7 @@ def evaluate_lerf_ovs(pipeline, config: OpenVocabEvalConfig, output_path: Option
                     failed[category] = str(err)
                     out.problems.append(f"LeRF-OVS query {category!r} failed, its queries are left out: {err}")
                     continue
-                subset = rendered_subset(model, camera, sel, config, scale)
+                subset = rendered_subset(model, camera, sel, config, scale, visible)
                 rgb = None
                 if subset is None:  # the reference renders nothing: a missing prediction (IoU 0)
                     preds[category] = None

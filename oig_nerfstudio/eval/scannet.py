@@ -1,4 +1,4 @@
-"""The ScanNetV2 point-level protocol (METHOD.md section 7), as pure functions.
+"""The ScanNetV2 point-level protocol (docs/method.md, "Evaluation"), as pure functions.
 
 What the protocol computes: every Gaussian (== initial point i of the scene's point cloud, since
 the ScanNet configuration freezes coordinates and never densifies) is labelled with the best of a

@@ -1,4 +1,4 @@
-"""Attention-driven feature aggregation, the paper's second contribution (METHOD.md section 5).
+"""Attention-driven feature aggregation, the paper's second contribution (docs/method.md, "Aggregation").
 
 Each leaf of the codebook is matched to one SAM mask in some views; every match brings the
 mask's language feature ``F_i``. The leaf's language embedding is

@@ -180,7 +180,9 @@ def keep_masks(variances: Tensor, counts: Tensor, max_variance: float = MASK_VAR
     Returns:
         [M] bool.
     """
-    large = counts.to(torch.float64) > large_ratio * float(counts.max()) if counts.numel() else counts > 0
+    if counts.numel() == 0:
+        return torch.zeros(0, dtype=torch.bool, device=counts.device)
+    large = counts.to(torch.float64) > large_ratio * float(counts.max())
     return (counts > 0) & (~(variances > max_variance) | large)
 
 

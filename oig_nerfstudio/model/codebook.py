@@ -1,4 +1,4 @@
-"""Stage 2: the two-level codebook that discretises the instance features (METHOD.md section 3).
+"""Stage 2: the two-level codebook that discretises the instance features (docs/method.md, "Codebook").
 
 The paper's appendix "Two-Level Codebook Feature Discretization":
 

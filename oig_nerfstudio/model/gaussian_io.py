@@ -113,7 +113,25 @@ def read_3dgs_ply(path: Path) -> Dict[str, Tensor]:
     for k in names:
         if k not in known:
             out[k] = torch.from_numpy(np.asarray(v[k]))
+    check_finite_gaussians(out, path)
     return out
+
+
+def check_finite_gaussians(params: Mapping[str, Tensor], source: Path) -> None:
+    """Raise :class:`GaussianFileError` naming the file, the parameter and the first Gaussian when a
+    per-Gaussian parameter holds NaN or infinite values (they would poison every render)."""
+    for k in GAUSSIAN_KEYS:
+        value = params.get(k)
+        if value is None or not torch.is_floating_point(value) or value.numel() == 0:
+            continue
+        bad = ~torch.isfinite(value.reshape(value.shape[0], -1)).all(dim=1)
+        if bool(bad.any()):
+            rows = torch.nonzero(bad).squeeze(1)
+            raise GaussianFileError(
+                f"{source}: {k} of Gaussian {int(rows[0])} holds NaN or infinite values ({rows.numel()} of "
+                f"{value.shape[0]} Gaussians): the training that wrote it diverged; use an earlier checkpoint "
+                "or retrain"
+            )
 
 
 def read_splatfacto_checkpoint(path: Path) -> Dict[str, Tensor]:
@@ -129,6 +147,7 @@ def read_splatfacto_checkpoint(path: Path) -> Dict[str, Tensor]:
         if key is None:
             raise GaussianFileError(f"{path} holds no Gaussians (no gauss_params.{k}): is it a splatfacto checkpoint?")
         out[k] = state[key].float()
+    check_finite_gaussians(out, path)
     return out
 
 

@@ -1,6 +1,6 @@
 """Stage 1 losses: class-agnostic instance features learnt from SAM masks.
 
-The paper's appendix "Contrastive Feature Learning" (METHOD.md section 2) trains a 6-D feature
+The paper's appendix "Contrastive Feature Learning" (docs/method.md) trains a 6-D feature
 per Gaussian so that the rendered feature map ``M^f`` is constant inside every SAM mask and
 different between masks:
 

@@ -1,4 +1,4 @@
-"""K-means in PyTorch for the two-level codebook (METHOD.md section 3).
+"""K-means in PyTorch for the two-level codebook (docs/method.md, "Codebook").
 
 - :func:`kmeans` is Lloyd's algorithm over all points (the codebook's coarse level: 1e6 Gaussians
   x 9-D x k1 = 64), with distances computed in chunks of points so memory stays bounded.

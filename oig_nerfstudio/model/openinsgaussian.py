@@ -813,6 +813,7 @@ class OpenInsGaussianModel(SplatfactoModel):
         state["last_fit_step"] = dict(self._last_fit_step)
         self.stats.close_window()  # a checkpoint holds every step timed so far
         state["stage_stats"] = {k: dict(v) for k, v in self.stats.stages.items()}
+        state["stage_notes"] = dict(self.stats.notes)
         # what a resumed run needs to continue exactly as the uninterrupted one: the densification's
         # accumulators and the random generators (densification samples, random backgrounds)
         state["strategy_state"] = {k: v.detach().cpu() if isinstance(v, Tensor) else v
@@ -838,6 +839,7 @@ class OpenInsGaussianModel(SplatfactoModel):
         self.language_info = dict(state.get("language_info", {}))
         self._last_fit_step = dict(state.get("last_fit_step", {}))
         self.stats.stages = {k: dict(v) for k, v in state.get("stage_stats", {}).items()}
+        self.stats.notes = dict(state.get("stage_notes", {}))
         if "strategy_state" in state:
             self.strategy_state = {k: v.to(device) if isinstance(v, Tensor) else v
                                    for k, v in state["strategy_state"].items()}
@@ -851,6 +853,25 @@ class OpenInsGaussianModel(SplatfactoModel):
                 torch.cuda.set_rng_state_all(rng["cuda"])
 
     def load_state_dict(self, dict, **kwargs):  # type: ignore[override]
+        # refuse NaN / infinite Gaussians and language state (a diverged training), naming the parameter
+        extra = dict.get("_extra_state")
+        extra = extra if hasattr(extra, "get") else {}
+        named = [(k, v) for k, v in dict.items() if k.startswith("gauss_params.")]
+        named += [(k, extra.get(k)) for k in ("pgt_features", "leaf_embeddings")]
+        named += [(f"codebook.{k}", v) for k, v in (extra.get("codebook") or {}).items()]
+        for key, value in named:
+            if not isinstance(value, Tensor) or not torch.is_floating_point(value) or value.numel() == 0:
+                continue
+            bad = ~torch.isfinite(value.reshape(value.shape[0] if value.dim() else 1, -1)).all(dim=1)
+            valid = extra.get("leaf_valid")
+            if key == "leaf_embeddings" and isinstance(valid, Tensor) and valid.shape == bad.shape:
+                bad &= valid.bool()  # unbound leaves hold no embedding to use
+            if bool(bad.any()):
+                raise ValueError(
+                    f"the checkpoint's {key} holds NaN or infinite values (row {int(bad.nonzero()[0])}, "
+                    f"{int(bad.sum())} of {bad.numel()} rows): the training diverged; load an earlier checkpoint "
+                    "(move the later step-*.ckpt out of the run's nerfstudio_models/) or retrain"
+                )
         # resize the per-Gaussian parameters to the checkpoint's number of Gaussians
         newp = dict["gauss_params.means"].shape[0]
         for name, param in self.gauss_params.items():

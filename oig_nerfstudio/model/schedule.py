@@ -1,4 +1,4 @@
-"""The training schedule of OpenInsGaussian (METHOD.md §3): which stage a step belongs to.
+"""The training schedule of OpenInsGaussian (docs/method.md, "RGB stage" to "Codebook"): which stage a step belongs to.
 
 Stages, in order: ``rgb`` (3DGS photometric training), ``instance`` (6-D instance features with
 the intra-mask smoothing and inter-mask contrastive losses, geometry and colour frozen),

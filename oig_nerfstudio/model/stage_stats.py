@@ -31,13 +31,18 @@ def add_timed_steps(st: Dict[str, float], steps: int, seconds: float) -> None:
     st["ms_per_step"] = (1000.0 * st["seconds"] - st["first_step_ms"]) / later if later else st["first_step_ms"]
 
 
-def write_stage_stats(run_dir: Optional[Path], stage_stats: Dict[str, Dict[str, float]], language_info: Dict) -> None:
-    """Writes ``stage_stats.json`` (the stages' figures and the language binding's summary) into the run
-    directory; nothing without a run directory or figures."""
+def write_stage_stats(run_dir: Optional[Path], stage_stats: Dict[str, Dict[str, float]], language_info: Dict,
+                      notes: Optional[Dict] = None) -> None:
+    """Writes ``stage_stats.json`` (the stages' figures, the language binding's summary and other notes,
+    e.g. the wait for the background preprocessing) into the run directory; nothing without a run
+    directory or figures."""
     if run_dir is None or not stage_stats:
         return
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "stage_stats.json").write_text(json.dumps({"stages": stage_stats, "language": language_info}, indent=1))
+    data = {"stages": stage_stats, "language": language_info}
+    if notes:
+        data["notes"] = notes
+    (run_dir / "stage_stats.json").write_text(json.dumps(data, indent=1))
 
 
 class StageStats:
@@ -53,6 +58,7 @@ class StageStats:
         self.enabled = enabled
         self.sync = sync
         self.stages: Dict[str, Dict[str, float]] = {}
+        self.notes: Dict[str, float] = {}
         self.run_dir: Optional[Path] = None
         self._stage: Optional[str] = None
         self._start: Optional[float] = None
@@ -66,7 +72,7 @@ class StageStats:
             return
         self.close_window()
         if self.stages:
-            write_stage_stats(self.run_dir, self.stages, language_info)
+            write_stage_stats(self.run_dir, self.stages, language_info, self.notes)
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
         self._stage = stage
@@ -108,7 +114,7 @@ class StageStats:
         """Closes the open window and writes every stage's figures (the end of training)."""
         if self.enabled:
             self.close_window()
-        write_stage_stats(self.run_dir, self.stages, language_info)
+        write_stage_stats(self.run_dir, self.stages, language_info, self.notes)
 
 
 def device_clock(device: torch.device) -> Callable[[], float]:

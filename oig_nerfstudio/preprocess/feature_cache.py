@@ -16,8 +16,16 @@ Writes are atomic: the entry is written to a temporary file in the same folder, 
 and moved into place with ``os.replace``, so an interrupted run leaves either the old entry, the new
 one, or none -- never a half-written file under the entry's name -- and a re-run resumes with the
 images not yet cached. An entry that cannot be read (truncated, not an npz, missing arrays,
-inconsistent shapes) or that was made from another image or other settings is reported by
-:meth:`FeatureCache.lookup` with a reason, so the caller recomputes it (and warns).
+inconsistent shapes, NaN or infinite values) or that was made from another image or other
+settings is reported by :meth:`FeatureCache.lookup` with a reason naming the file, so the caller
+recomputes it (and warns). Entry files get the permissions the umask gives new files (0644 or 0664
+under the usual umasks), so a cache folder can be shared.
+
+Several processes may fill one cache (two trainings on the same data folder): the one that computes
+an entry holds a lock file, ``.<entry stem>.lock`` (created with ``O_EXCL``, holding its pid, host
+and start time, refreshed while it works), and the others wait for the entry instead of computing it
+again (:meth:`FeatureCache.try_lock`). The lock of a process that died, or one not refreshed for
+:attr:`FeatureCache.LOCK_STALE_SECONDS`, is taken over.
 """
 
 from __future__ import annotations
@@ -27,8 +35,11 @@ import io
 import json
 import os
 import re
+import socket
 import tempfile
+import threading
 import time
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Literal, Mapping, Optional, Union
@@ -43,6 +54,20 @@ LookupStatus = Literal["hit", "miss", "stale", "corrupt"]
 
 class CacheWarning(UserWarning):
     """A cache entry was unusable (corrupt, or made with other settings) and is recomputed."""
+
+
+def current_umask() -> int:
+    """The process's umask (read from /proc where it can be, so it is never changed, even briefly)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def image_digest(image: Any) -> str:
@@ -142,6 +167,57 @@ class CacheLookup:
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 
+@dataclass
+class EntryLock:
+    """A process's claim on one cache entry (see :meth:`FeatureCache.try_lock`)."""
+
+    name: str
+    """The image name."""
+    path: Path
+    """The lock file."""
+    token: str
+    """Unique id written into the lock file, so a process only removes its own lock."""
+
+
+def _read_text(path: Path) -> Optional[str]:
+    try:
+        return path.read_text()
+    except (OSError, UnicodeDecodeError):
+        return None
+
+
+def _process_start(pid: int) -> Optional[int]:
+    """Start time of a process in clock ticks since boot (Linux /proc), to tell a reused pid apart; None elsewhere."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return int(fields[19])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _process_alive(pid: int, start: Optional[int]) -> bool:
+    """Whether process ``pid`` of this machine runs (and is the one that started at ``start``, where known)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # another user's process: it exists
+    except OSError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        if fields[0] in ("Z", "X"):  # exited, not yet reaped
+            return False
+        if start is not None and int(fields[19]) != int(start):
+            return False  # the pid was reused by another process
+    except (OSError, IndexError, ValueError):
+        pass
+    return True
+
+
 class FeatureCache:
     """A folder of per-image entries.
 
@@ -158,9 +234,17 @@ class FeatureCache:
 
     TEMP_SUFFIX = ".tmp"
     STALE_TEMP_SECONDS = 3600.0
+    LOCK_SUFFIX = ".lock"
+    LOCK_HEARTBEAT_SECONDS = 10.0
+    """How often a holder refreshes the modification time of its locks."""
+    LOCK_STALE_SECONDS = 120.0
+    """A lock not refreshed for this long is abandoned (its holder hung, or died on another machine)."""
 
     def __init__(self, cache_dir: Union[str, Path]):
         self.cache_dir = Path(cache_dir)
+        self._held: Dict[str, EntryLock] = {}
+        self._held_guard = threading.Lock()
+        self._heartbeat: Optional[threading.Thread] = None
         try:
             self.cache_dir.mkdir(parents=True, exist_ok=True)
         except OSError as err:
@@ -192,7 +276,7 @@ class FeatureCache:
         try:
             entry = self._read(path)
         except Exception as err:  # anything a damaged file can raise
-            return CacheLookup("corrupt", reason=f"{path.name} is unreadable ({type(err).__name__}: {err})")
+            return CacheLookup("corrupt", reason=f"{path} is unreadable ({type(err).__name__}: {err})")
         if entry.meta.get("format") != CACHE_FORMAT_VERSION:
             return CacheLookup("stale", reason=f"{path.name} has cache format {entry.meta.get('format')}, not {CACHE_FORMAT_VERSION}")
         if entry.meta.get("key") != key:
@@ -233,6 +317,7 @@ class FeatureCache:
         path = self.path_for(name)
         fd, tmp = tempfile.mkstemp(dir=self.cache_dir, prefix=f".{path.stem}.", suffix=self.TEMP_SUFFIX)
         try:
+            os.fchmod(fd, 0o666 & ~current_umask())  # mkstemp makes 0600; entries follow the umask, as other files
             with os.fdopen(fd, "wb") as f:
                 f.write(buffer.getvalue())
                 f.flush()
@@ -246,6 +331,129 @@ class FeatureCache:
             raise
         self._fsync_dir()
         return path
+
+    # ----------------------------------------------------------------------------------------------
+    # locks: several processes (two trainings on one data folder) share the cache; an entry being
+    # computed by one is waited for by the others instead of being computed twice
+    # ----------------------------------------------------------------------------------------------
+    def lock_path(self, name: str) -> Path:
+        """Lock file of an image's entry (``.<entry stem>.lock`` beside the entry)."""
+        return self.cache_dir / f".{self.path_for(name).stem}{self.LOCK_SUFFIX}"
+
+    def try_lock(self, name: str, take_over: bool = False) -> Optional["EntryLock"]:
+        """Claim an image's entry for computing it.
+
+        The lock file is created with ``O_EXCL`` and holds this process's id, host and start time.
+        While this process holds locks, a background thread refreshes their modification times.
+
+        Args:
+            name: the image's name.
+            take_over: take the lock even from a live holder (a caller that waited long enough).
+
+        Returns:
+            the lock (release it with :meth:`release` once the entry is saved), or None when another
+            live process holds it. A lock whose holder is dead, or that has not been refreshed for
+            :attr:`LOCK_STALE_SECONDS`, is taken over.
+        """
+        path = self.lock_path(name)
+        for _ in range(5):
+            lock = self._create_lock(name, path)
+            if lock is not None:
+                return lock
+            text = _read_text(path)
+            if text is None:  # released in the meantime: try again
+                continue
+            if not take_over and self._lock_is_live(path, text):
+                return None
+            self._break_lock(path, text)
+        return None
+
+    def holder(self, name: str) -> Optional[Dict[str, Any]]:
+        """Who holds an image's lock (pid, host, ...) while the lock is live; None when free, stale or dead."""
+        path = self.lock_path(name)
+        text = _read_text(path)
+        if text is None or not self._lock_is_live(path, text):
+            return None
+        try:
+            return dict(json.loads(text))
+        except (ValueError, TypeError):
+            return {}
+
+    def release(self, lock: "EntryLock") -> None:
+        """Give a lock back (removes its file if it is still this lock's)."""
+        with self._held_guard:
+            self._held.pop(lock.token, None)
+        text = _read_text(lock.path)
+        if text is not None and lock.token in text:
+            try:
+                lock.path.unlink()
+            except OSError:
+                pass
+
+    def _create_lock(self, name: str, path: Path) -> Optional["EntryLock"]:
+        token = uuid.uuid4().hex
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "process_start": _process_start(os.getpid()),
+                "created": time.time(), "token": token}
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666)
+        except FileExistsError:
+            return None
+        with os.fdopen(fd, "w") as f:
+            f.write(json.dumps(info))
+        lock = EntryLock(name=name, path=path, token=token)
+        with self._held_guard:
+            self._held[token] = lock
+            if self._heartbeat is None:
+                self._heartbeat = threading.Thread(target=self._refresh_locks, name="oig-cache-locks", daemon=True)
+                self._heartbeat.start()
+        return lock
+
+    def _refresh_locks(self) -> None:
+        while True:
+            time.sleep(self.LOCK_HEARTBEAT_SECONDS)
+            with self._held_guard:
+                paths = [lock.path for lock in self._held.values()]
+                if not paths:
+                    self._heartbeat = None
+                    return
+            for path in paths:
+                try:
+                    os.utime(path)
+                except OSError:
+                    pass
+
+    def _lock_is_live(self, path: Path, text: str) -> bool:
+        try:
+            age = time.time() - path.stat().st_mtime
+        except OSError:
+            return False
+        if age > self.LOCK_STALE_SECONDS:
+            return False
+        try:
+            info = json.loads(text)
+            pid, host = int(info["pid"]), str(info["host"])
+        except (ValueError, TypeError, KeyError):
+            return age < 5.0  # being written right now, or left empty by a crash
+        if host != socket.gethostname():
+            return True  # another machine's process: only its refreshes tell that it lives
+        return _process_alive(pid, info.get("process_start"))
+
+    def _break_lock(self, path: Path, text: str) -> None:
+        """Remove an abandoned lock, unless another process replaced it meanwhile."""
+        grave = path.with_name(f"{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.broken")
+        try:
+            os.rename(path, grave)  # atomic: of several processes breaking the same lock, one succeeds
+        except OSError:
+            return
+        if _read_text(grave) != text:  # a fresh lock took its place between the read and the rename
+            try:
+                os.link(grave, path)  # put it back (never over a newer one)
+            except OSError:
+                pass
+        try:
+            grave.unlink()
+        except OSError:
+            pass
 
     # ----------------------------------------------------------------------------------------------
     @staticmethod
@@ -264,6 +472,11 @@ class FeatureCache:
                 meta=meta,
             )
         entry.validate()
+        for name in ("local", "context", "scores"):
+            arr = getattr(entry, name)
+            if arr is not None and arr.size and not np.isfinite(arr).all():
+                bad = np.flatnonzero(~np.isfinite(arr.reshape(arr.shape[0], -1)).all(axis=1))
+                raise ValueError(f"{name} holds NaN or infinite values (row {int(bad[0])}, {bad.size} row(s))")
         return entry
 
     def _fsync_dir(self) -> None:
@@ -294,7 +507,9 @@ __all__ = [
     "CacheEntry",
     "CacheLookup",
     "CacheWarning",
+    "EntryLock",
     "FeatureCache",
+    "current_umask",
     "canonical_settings",
     "image_digest",
     "make_key",

@@ -7,7 +7,10 @@ numpy or torch, undistorted) and a stable name per image, and returns one
 :class:`~oig_nerfstudio.preprocess.feature_cache.FeatureCache`.
 
 Images already in the cache with the same pixels and settings are not recomputed, and the models
-are built only if some image misses the cache.
+are built only if some image misses the cache. Processes sharing a cache folder (two trainings on one
+data folder) split the work: each entry is computed under a lock file by one process, and the
+others wait for it (:meth:`~oig_nerfstudio.preprocess.feature_cache.FeatureCache.try_lock`); a
+dead process's entries are taken over.
 
 With several GPUs (``PreprocessConfig.num_workers``, default one worker per visible GPU) the cache
 misses are computed by worker processes, one per GPU, all saving into the same cache
@@ -42,6 +45,11 @@ from oig_nerfstudio.preprocess.per_image import (
 )
 from oig_nerfstudio.preprocess.sharded import plan_workers, run_sharded
 
+LOCK_POLL_SECONDS = 0.25
+"""How often a process waiting for another process's entries looks for them."""
+WAIT_TIMEOUT_SECONDS = 1800.0
+"""How long to wait for another process's entries without any of them appearing before computing them here."""
+
 
 def preprocess_images(
     images: Sequence[Any],
@@ -52,6 +60,7 @@ def preprocess_images(
     models: Optional[PreprocessModels] = None,
     progress: bool = True,
     masks: Optional[Sequence[Any]] = None,
+    wait_timeout: float = WAIT_TIMEOUT_SECONDS,
 ) -> List[ImageFeatures]:
     """Mask maps and local + context features of every image, using the cache.
 
@@ -69,6 +78,9 @@ def preprocess_images(
         masks: optional given mask maps instead of SAM's, one [H, W] int array per image (-1 = none,
             same frame and resolution as its image), e.g. ground-truth instances. SAM is then neither
             built nor run; ids are renumbered 0..n-1 in increasing order, ids without pixels dropped.
+        wait_timeout: seconds to wait for entries another process is computing (it holds their
+            locks) without any of them appearing; then this process computes them itself. A dead
+            process's locks are taken over at once.
 
     Returns:
         one :class:`ImageFeatures` per image, in order (tensors on the CPU; the mask map at
@@ -121,49 +133,173 @@ def preprocess_images(
         shown = "; ".join(unusable[:5]) + (f"; ... ({len(unusable) - 5} more)" if len(unusable) > 5 else "")
         warnings.warn(f"{len(unusable)} feature cache entries are recomputed: {shown}", CacheWarning, stacklevel=2)
 
-    if todo:
-        workers = plan_workers(config, device, len(todo), has_cache=cache is not None, has_models=models is not None)
-        if workers > 1:
-            assert cache is not None  # plan_workers never shards without a cache folder
-            computed = run_sharded(
-                [prepared[i] for i in todo], [names[i] for i in todo], config, settings, cache, device, workers,
-                progress=progress, given_masks=masks is not None,
-            )
-            for i, feats in zip(todo, computed):
-                results[i] = feats
-            return [r for r in results if r is not None]
+    remaining, forced = todo, set()
+    while remaining:
+        waiting, models = _compute(remaining, forced, prepared, names, results, config, settings, cache, device,
+                                   models, progress, masks is not None)
+        if not waiting:
+            break
+        remaining, forced = _wait_for_others(waiting, prepared, names, results, config, cache, wait_timeout, progress)
+    return [r for r in results if r is not None]
 
-        if models is None:
-            models = load_models(config, device, sam=masks is None)
-        check_models_match(config, models, need_sam=masks is None)
-        bar = progress_bar() if progress else None
-        start = time.perf_counter()
-        if bar is not None:
-            bar.start()
-            task = bar.add_task("OpenInsGaussian preprocessing", total=len(todo))
+
+def _compute(
+    todo: List[int],
+    forced: set,
+    prepared: List[Tuple[np.ndarray, str, Optional[np.ndarray]]],
+    names: List[str],
+    results: List[Optional[ImageFeatures]],
+    config: PreprocessConfig,
+    settings: dict,
+    cache: Optional[FeatureCache],
+    device: Optional[Union[str, torch.device]],
+    models: Optional[PreprocessModels],
+    progress: bool,
+    given_masks: bool,
+) -> Tuple[List[int], Optional[PreprocessModels]]:
+    """Compute the images ``todo`` whose entries this process can lock, filling ``results``.
+
+    Returns:
+        the images another live process is computing (their locks are held elsewhere), and the
+        models (built here if some image was computed in this process).
+    """
+    workers = plan_workers(config, device, len(todo), has_cache=cache is not None, has_models=models is not None)
+    if workers > 1:
+        assert cache is not None  # plan_workers never shards without a cache folder
+        locks, waiting, mine = {}, [], []
         try:
             for i in todo:
-                arr, key, given = prepared[i]
-                try:
-                    entry = compute_entry(arr, config, models, settings, start, given)
-                except torch.cuda.OutOfMemoryError as err:
-                    raise out_of_memory_error(names[i], config, err, cached=cache is not None) from err
-                if cache is not None:
-                    cache.save(names[i], key, entry)
-                # Same float16 rounding as a cache hit, so a first run and a re-run agree exactly.
-                stored = CacheEntry(
-                    mask_map=entry.mask_map,
-                    local=None if entry.local is None else entry.local.astype(np.float16).astype(np.float32),
-                    context=None if entry.context is None else entry.context.astype(np.float16).astype(np.float32),
-                    scores=entry.scores,
+                lock = cache.try_lock(names[i], take_over=i in forced)
+                if lock is None:
+                    waiting.append(i)
+                    continue
+                locks[i] = lock
+                if not _from_cache(i, prepared, names, results, config, cache):  # finished meanwhile?
+                    mine.append(i)
+            if mine:
+                computed = run_sharded(
+                    [prepared[i] for i in mine], [names[i] for i in mine], config, settings, cache, device, workers,
+                    progress=progress, given_masks=given_masks,
                 )
-                results[i] = features_from_entry(names[i], stored, arr.shape[:2], from_cache=False)
-                if bar is not None:
-                    bar.advance(task)
+                for i, feats in zip(mine, computed):
+                    results[i] = feats
         finally:
+            for lock in locks.values():
+                cache.release(lock)
+        return waiting, models
+
+    waiting = []
+    checked = False
+    bar = progress_bar() if progress else None
+    start = time.perf_counter()
+    if bar is not None:
+        bar.start()
+        task = bar.add_task("OpenInsGaussian preprocessing", total=len(todo))
+    try:
+        for i in todo:
+            arr, key, given = prepared[i]
+            lock = None
+            if cache is not None:
+                lock = cache.try_lock(names[i], take_over=i in forced)
+                if lock is None:  # another process computes it: collect it afterwards
+                    waiting.append(i)
+                    continue
+            try:
+                if lock is not None and _from_cache(i, prepared, names, results, config, cache):
+                    pass  # another process finished it between the lookup and the lock
+                else:
+                    if models is None:  # built only once some image is really computed here
+                        models = load_models(config, device, sam=not given_masks)
+                    if not checked:
+                        check_models_match(config, models, need_sam=not given_masks)
+                        checked = True
+                    try:
+                        entry = compute_entry(arr, config, models, settings, start, given)
+                    except torch.cuda.OutOfMemoryError as err:
+                        raise out_of_memory_error(names[i], config, err, cached=cache is not None) from err
+                    if cache is not None:
+                        cache.save(names[i], key, entry)
+                    # Same float16 rounding as a cache hit, so a first run and a re-run agree exactly.
+                    stored = CacheEntry(
+                        mask_map=entry.mask_map,
+                        local=None if entry.local is None else entry.local.astype(np.float16).astype(np.float32),
+                        context=None if entry.context is None else entry.context.astype(np.float16).astype(np.float32),
+                        scores=entry.scores,
+                    )
+                    results[i] = features_from_entry(names[i], stored, arr.shape[:2], from_cache=False)
+            finally:
+                if lock is not None:
+                    cache.release(lock)
             if bar is not None:
-                bar.stop()
-    return [r for r in results if r is not None]
+                bar.advance(task)
+    finally:
+        if bar is not None:
+            bar.stop()
+    return waiting, models
+
+
+def _from_cache(i: int, prepared, names, results, config: PreprocessConfig, cache: FeatureCache) -> bool:
+    """Fill ``results[i]`` from the cache if its entry is there and usable."""
+    arr, key, _ = prepared[i]
+    found = cache.lookup(names[i], key, need_local=config.compute_local, need_context=config.compute_context)
+    if found.status != "hit":
+        return False
+    results[i] = features_from_entry(names[i], found.entry, arr.shape[:2], from_cache=True)
+    return True
+
+
+def _wait_for_others(
+    waiting: List[int],
+    prepared,
+    names: List[str],
+    results: List[Optional[ImageFeatures]],
+    config: PreprocessConfig,
+    cache: FeatureCache,
+    wait_timeout: float,
+    progress: bool,
+) -> Tuple[List[int], set]:
+    """Wait for the entries other processes are computing, filling ``results`` as they appear.
+
+    Returns:
+        the images still to compute here, because their holder let go without a usable entry (it
+        failed, died or hung: its lock was released or went stale), and, of those, the ones whose
+        holder made no progress for ``wait_timeout`` seconds (their locks are taken over).
+    """
+    pending = list(waiting)
+    again: List[int] = []
+    holders = {str((cache.holder(names[i]) or {}).get("pid", "?")) for i in pending}
+    bar = progress_bar() if progress else None
+    if bar is not None:
+        bar.start()
+        task = bar.add_task(f"Waiting for entries another process computes (pid {', '.join(sorted(holders))})",
+                            total=len(pending))
+    last_progress = time.monotonic()
+    try:
+        while pending:
+            still = []
+            for i in pending:
+                if _from_cache(i, prepared, names, results, config, cache):
+                    last_progress = time.monotonic()
+                    if bar is not None:
+                        bar.advance(task)
+                elif cache.holder(names[i]) is None:
+                    again.append(i)  # nobody computes it any more: this process does
+                else:
+                    still.append(i)
+            pending = still
+            if pending and time.monotonic() - last_progress > wait_timeout:
+                warnings.warn(
+                    f"{len(pending)} feature cache entries locked by another process made no progress for "
+                    f"{wait_timeout:.0f} s (e.g. {cache.lock_path(names[pending[0]])}): computing them here",
+                    CacheWarning, stacklevel=3,
+                )
+                return again + pending, set(pending)
+            if pending:
+                time.sleep(LOCK_POLL_SECONDS)
+    finally:
+        if bar is not None:
+            bar.stop()
+    return again, set()
 
 
 __all__ = ["preprocess_images"]

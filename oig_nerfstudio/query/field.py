@@ -1,4 +1,4 @@
-"""The query field (METHOD.md §6): text -> embedding -> leaves -> Gaussians.
+"""The query field (docs/method.md, "Queries"): text -> embedding -> leaves -> Gaussians.
 
 - :class:`TextEncoder` turns texts into unit embeddings, either with the same open_clip model that
   made the mask features (its text tower) or from a precomputed table (a JSON object mapping each
@@ -64,6 +64,9 @@ class TextEncoder:
             t = torch.tensor(v, dtype=torch.float32)
             if t.dim() != 1:
                 raise QueryError(f"{path}: the embedding of {k!r} is not a flat list of numbers")
+            if not bool(torch.isfinite(t).all()):
+                raise QueryError(f"{path}: the embedding of {k!r} holds NaN or infinite values (at index "
+                                 f"{int((~torch.isfinite(t)).nonzero()[0])}): regenerate the table")
             table[k] = F.normalize(t, dim=0)
         dims = {t.shape[0] for t in table.values()}
         if len(dims) != 1:

@@ -20,7 +20,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Tuple
 
-import tyro
+from oig_nerfstudio.scripts.cli_args import CommandError, parse, require_file, require_writable_file
+
+AGGREGATIONS = ("mean", "attention")
+"""The aggregations the language binding knows."""
 
 
 @dataclass
@@ -32,12 +35,30 @@ class AblateCommand:
     output: Path = Path("ablation")
     """Output stem: writes <output>.md and <output>.json."""
     alphas: Tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
-    """Fusion alphas to bind with (0 = local only, 1 = context only)."""
-    aggregations: Tuple[str, ...] = ("mean", "attention")
-    """Aggregations to bind with."""
+    """Fusion alphas to bind with (0 = local only, 1 = context only); repeat the flag or list them: --alphas 0 0.5 1."""
+    aggregations: Tuple[str, ...] = AGGREGATIONS
+    """Aggregations to bind with (mean, attention)."""
+
+
+def validate(cmd: AblateCommand) -> None:
+    """Check the arguments and paths before anything heavy is imported (raises :class:`CommandError`)."""
+    require_file(cmd.load_config, "--load-config", "the config.yml of a trained run (outputs/<experiment>/openinsgaussian/<time>/config.yml)")
+    if not cmd.alphas:
+        raise CommandError("--alphas is empty: give at least one fusion alpha in [0, 1]")
+    bad = [a for a in cmd.alphas if not 0.0 <= a <= 1.0]  # NaN fails both comparisons
+    if bad:
+        raise CommandError(f"--alphas {' '.join(map(str, bad))}: a fusion alpha lies in [0, 1]")
+    if not cmd.aggregations:
+        raise CommandError(f"--aggregations is empty: give one or more of {', '.join(AGGREGATIONS)}")
+    unknown = [a for a in cmd.aggregations if a not in AGGREGATIONS]
+    if unknown:
+        raise CommandError(f"--aggregations {' '.join(unknown)}: unknown; choose from {', '.join(AGGREGATIONS)}")
+    for suffix in (".md", ".json"):
+        require_writable_file(Path(f"{cmd.output}{suffix}"), "--output")
 
 
 def run(cmd: AblateCommand) -> List[dict]:
+    validate(cmd)
     from nerfstudio.utils.eval_utils import eval_setup
     from nerfstudio.utils.rich_utils import CONSOLE
 
@@ -46,6 +67,7 @@ def run(cmd: AblateCommand) -> List[dict]:
     _, pipeline, _, _ = eval_setup(cmd.load_config, test_mode="val")  # val: masks and features loaded
     model, dm = pipeline.model, pipeline.datamanager
     cfg = pipeline.config.open_vocab_eval
+    dm.prepare_masks()
     has_split = dm.train_context_features is not None and dm.train_local_features is not None
     alphas = list(cmd.alphas) if has_split else [None]
     if not has_split:
@@ -103,7 +125,7 @@ def _write(stem: Path, rows: List[dict], cmd: AblateCommand) -> None:
 
 
 def main() -> None:
-    run(tyro.cli(AblateCommand))
+    run(parse(AblateCommand))
 
 
 if __name__ == "__main__":

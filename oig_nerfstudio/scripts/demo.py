@@ -20,7 +20,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import tyro
+from oig_nerfstudio.scripts.cli_args import CommandError, parse, require_writable_folder
 
 
 @dataclass
@@ -43,7 +43,18 @@ def _bin(name: str) -> str:
     return str(Path(sys.executable).parent / name)
 
 
+def validate(cmd: DemoCommand) -> None:
+    """Check the arguments and the output folder before anything heavy is imported (raises :class:`CommandError`)."""
+    if cmd.width < 8 or cmd.height < 8:
+        raise CommandError(f"--width {cmd.width} --height {cmd.height}: the synthetic views need at least 8x8 pixels")
+    if cmd.views < 4:
+        raise CommandError(f"--views {cmd.views}: give at least 4 views (the language binding needs each object "
+                           "in 3 training views besides the eval views; 24 by default)")
+    require_writable_folder(cmd.output, "--output")
+
+
 def run(cmd: DemoCommand) -> dict:
+    validate(cmd)
     from oig_nerfstudio.synthetic.scene import SyntheticSceneConfig, make_synthetic_scene
     from oig_nerfstudio.scripts.schedules import run_ns_train, synthetic_args
 
@@ -109,7 +120,7 @@ def _queries(config: Path, scene: Path, folder: Path) -> list:
 
 
 def main() -> None:
-    run(tyro.cli(DemoCommand))
+    run(parse(DemoCommand))
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Optional
 
-import tyro
+from oig_nerfstudio.scripts.cli_args import CommandError, parse, require_file, require_writable_file
 
 
 @dataclass
@@ -86,15 +86,28 @@ def save_leaves(model, path: Path, texts: Optional[List[str]] = None) -> None:
     np.savez(path, **data)
 
 
+def validate(cmd: ExportCommand) -> None:
+    """Check the arguments and paths before anything heavy is imported (raises :class:`CommandError`)."""
+    require_file(cmd.load_config, "--load-config", "the config.yml of a trained run (outputs/<experiment>/openinsgaussian/<time>/config.yml)")
+    require_file(cmd.text_embeddings, "--text-embeddings", "a JSON table text -> embedding, or leave it out")
+    if cmd.query is not None and not cmd.query.strip():
+        raise CommandError("--query is empty: give the words to select, or leave it out to export everything")
+    if any(not t.strip() for t in cmd.label_text):
+        raise CommandError("a --label-text is empty: give the words of each label")
+    if len(set(cmd.label_text)) != len(cmd.label_text):
+        raise CommandError(f"--label-text repeats a text ({', '.join(cmd.label_text)}): give each label once")
+    require_writable_file(cmd.output, "--output")
+    require_writable_file(cmd.output.with_suffix(".leaves.npz"), "--output (its leaf embeddings)")
+
+
 def run(cmd: ExportCommand) -> Path:
+    validate(cmd)
     from nerfstudio.utils.eval_utils import eval_setup
     from nerfstudio.utils.rich_utils import CONSOLE
 
     from oig_nerfstudio.query.field import QueryError
     from oig_nerfstudio.query.session import QuerySession
 
-    if not cmd.load_config.exists():
-        raise SystemExit(f"{cmd.load_config} does not exist: pass the config.yml of a trained run")
     _, pipeline, _, _ = eval_setup(cmd.load_config, test_mode="test")
     model = pipeline.model
     selection = labels = scores = None
@@ -119,7 +132,7 @@ def run(cmd: ExportCommand) -> Path:
 
 
 def main() -> None:
-    run(tyro.cli(ExportCommand))
+    run(parse(ExportCommand))
 
 
 if __name__ == "__main__":

@@ -285,7 +285,8 @@ def prepare(cmd: PrepareCommand) -> PrepareResult:
             )
             rec = _largest_model(models)
             num_registered = 0 if rec is None else rec.num_reg_images()
-            bar.update(task, completed=num_registered)
+            bar.update(task, completed=num_registered, total=max(num_registered, 1),
+                       description=f"incremental mapping: {num_registered} of {len(names)} photos placed")
             if num_registered < MIN_REGISTERED:
                 raise PrepareError(
                     f"structure from motion placed {num_registered} of {len(names)} photos (at least "

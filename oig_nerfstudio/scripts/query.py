@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Literal, Optional
 
-import tyro
+from oig_nerfstudio.scripts.cli_args import CommandError, parse, require_file, require_writable_file
 
 
 @dataclass
@@ -48,7 +48,26 @@ def _numbered(path: Path, i: int, n: int) -> Path:
     return path if n == 1 else path.with_name(f"{path.stem}_{i}{path.suffix}")
 
 
+def validate(cmd: QueryCommand) -> None:
+    """Check the arguments and paths before anything heavy is imported (raises :class:`CommandError`)."""
+    if not cmd.text:
+        raise CommandError("give at least one --text (repeat it for several: --text 'red ball' --text 'blue box')")
+    if any(not t.strip() for t in cmd.text + cmd.negative):
+        raise CommandError("a --text / --negative is empty: give words to look for")
+    require_file(cmd.load_config, "--load-config", "the config.yml of a trained run (outputs/<experiment>/openinsgaussian/<time>/config.yml)")
+    require_file(cmd.text_embeddings, "--text-embeddings", "a JSON table text -> embedding, or leave it out")
+    if cmd.camera_index < 0:
+        raise CommandError(f"--camera-index {cmd.camera_index} is negative: give the index of a camera (0, 1, ...)")
+    if cmd.top < 0:
+        raise CommandError(f"--top {cmd.top} is negative: give how many runners-up to print (0 for none)")
+    for flag, path in (("--image-out", cmd.image_out), ("--ply-out", cmd.ply_out)):
+        if path is not None:
+            for i in range(len(cmd.text)):
+                require_writable_file(_numbered(path, i, len(cmd.text)), flag)
+
+
 def run(cmd: QueryCommand) -> List[dict]:
+    validate(cmd)
     import torch
     from nerfstudio.utils.eval_utils import eval_setup
     from nerfstudio.utils.rich_utils import CONSOLE
@@ -56,10 +75,6 @@ def run(cmd: QueryCommand) -> List[dict]:
     from oig_nerfstudio.query.field import QueryError
     from oig_nerfstudio.query.session import QuerySession
 
-    if not cmd.text:
-        raise SystemExit("give at least one --text")
-    if not cmd.load_config.exists():
-        raise SystemExit(f"{cmd.load_config} does not exist: pass the config.yml of a trained run")
     _, pipeline, _, _ = eval_setup(cmd.load_config, test_mode="test")
     model = pipeline.model
     try:
@@ -119,7 +134,7 @@ def _write_image(pipeline, session, text: str, cmd: QueryCommand, path: Path) ->
 
 
 def main() -> None:
-    run(tyro.cli(QueryCommand))
+    run(parse(QueryCommand))
 
 
 if __name__ == "__main__":

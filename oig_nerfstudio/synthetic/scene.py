@@ -68,6 +68,7 @@ import numpy as np
 import torch
 
 from oig_nerfstudio.data.gt_masks import MASK_BACKGROUND
+from oig_nerfstudio.scripts.cli_args import CommandError, parse, require_writable_folder
 from oig_nerfstudio.synthetic.render import (
     FLOOR_COLORS,
     FLOOR_NAME,
@@ -653,11 +654,17 @@ def load_scene_config(folder: Path) -> SyntheticSceneConfig:
 
 def main() -> None:
     """CLI entry point (``oig-synthetic``)."""
-    import tyro
     from rich.console import Console
 
-    config = tyro.cli(SyntheticSceneConfig)
-    out = make_synthetic_scene(config)
+    config = parse(SyntheticSceneConfig)
+    require_writable_folder(config.output, "--output")
+    if config.output.is_dir() and any(config.output.iterdir()) and not config.overwrite:
+        raise CommandError(f"--output {config.output} is not empty: pass --overwrite (only the generator's own "
+                           "files are replaced) or choose another folder")
+    try:
+        out = make_synthetic_scene(config)
+    except (ValueError, OSError) as err:
+        raise CommandError(str(err)) from err
     meta = json.loads((out / "scene.json").read_text())
     console = Console()
     console.print(

@@ -1,0 +1,76 @@
+"""Tests of the preprocessing overlapped with the RGB stage (preprocess/background.py, and the
+datamanager and pipeline that use it).
+
+The images are small SYNTHETIC ones with given masks, so SAM is not needed; CLIP is a small ConvNeXt
+with random weights: these tests check the plumbing, not the features.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from oig_nerfstudio.preprocess.background import BackgroundPreprocess, BackgroundPreprocessError, gpu_has_room
+from oig_nerfstudio.preprocess.per_image import PreprocessConfig
+from oig_nerfstudio.preprocess.run import preprocess_images
+from oig_nerfstudio.scripts.schedules import synthetic_args
+
+from test_sam_masks import make_image  # noqa: E402 (pytest puts tests/ on sys.path)
+
+SMALL_CLIP = "convnext_tiny"
+
+
+def _inputs(n=2):
+    images = [make_image(48, 64, seed=s) for s in range(n)]
+    masks = []
+    for s in range(n):
+        m = np.full((48, 64), -1, dtype=np.int32)
+        m[5:30, 4:30] = 0
+        m[20:45, 35:60] = 1
+        masks.append(m)
+    return images, [f"frame_{s:05d}" for s in range(n)], masks
+
+
+def _config(**kw):
+    return PreprocessConfig(**{"clip_model": SMALL_CLIP, "random_weights": True, "device": "cpu", **kw})
+
+
+def test_background_fills_the_cache_the_next_run_reads(tmp_path):
+    images, names, masks = _inputs()
+    bg = BackgroundPreprocess.start(images, names, _config(), tmp_path / "cache", "cpu", masks, threads=1)
+    waited = bg.wait(timeout=600)
+    assert waited >= 0 and bg.done()
+    again = preprocess_images(images, names, _config(), tmp_path / "cache", device="cpu", progress=False, masks=masks)
+    assert [r.from_cache for r in again] == [True, True]  # nothing recomputed: the background did it all
+    assert all(r.local.shape[0] == 2 for r in again)
+
+
+def test_a_failing_background_reports_why(tmp_path):
+    images, names, masks = _inputs(1)
+    bg = BackgroundPreprocess.start(images, names, _config(clip_model="no_such_clip_model"), tmp_path / "c", "cpu",
+                                    masks)
+    with pytest.raises(BackgroundPreprocessError, match="no_such_clip_model"):
+        bg.wait(timeout=600)
+
+
+def test_the_cpu_always_has_room():
+    assert gpu_has_room("cpu", needed_gb=1e9)
+
+
+@pytest.mark.slow
+def test_training_overlaps_preprocessing_and_waits_at_the_instance_stage(tiny_scene, tmp_path, cli):
+    """ns-train with SAM-style preprocessing (here CLIP on the ground-truth masks): it starts in the
+    background, the instance stage waits for it, the wait is recorded, and the binding runs on its masks."""
+    out = tmp_path / "run"
+    args = [*synthetic_args(tiny_scene, out, rgb=60, instance=40, coarse=20, fine=20, every=10),
+            "--pipeline.datamanager.mask-source", "gt", "--pipeline.datamanager.cache-dir", tmp_path / "cache",
+            "--pipeline.datamanager.preprocess.random-weights", "True",
+            "--pipeline.datamanager.preprocess.clip-model", SMALL_CLIP]
+    proc = cli(["ns-train", *args])
+    log = proc.stdout
+    assert "in the background while the RGB stage trains" in log
+    assert "Background preprocessing done" in log
+    stats = json.loads(next(out.glob("**/stage_stats.json")).read_text())
+    assert stats["notes"]["preprocess_wait_seconds"] >= 0
+    assert list(stats["stages"]) == ["rgb", "instance", "coarse", "fine"]
+    assert stats["language"]["num_leaves"] > 0  # the binding ran on the masks the background made
