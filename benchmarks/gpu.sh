@@ -24,7 +24,8 @@
 #   preprocess_worst  90  preprocessing with every SAM candidate passing the filters (bench.py preprocess --all-pass)
 #   sharded          120  sharded preprocessing of 12 fox images, 1 vs 2 worker processes (sharded_preprocess.py)
 #   instance_losses   40  instance-stage losses of one 1080x1920 view, forward + backward (bench.py instance_losses)
-#   parity*          120  the torch rasterizer against gsplat's kernels (tests/test_gsplat_parity.py, error report)
+#   parity*          120  the torch rasterizer against gsplat's kernels (tests/test_gsplat_parity.py, error report), and
+#                         the frozen-geometry cache against the uncached render on gsplat (tests/test_frozen_geometry.py)
 #   tiny*            180  the tiny synthetic scene end to end: leaf purity, coverage, queries (synthetic_e2e.py)
 #   scene            150  the realistic synthetic scene (200 views, 8 objects, 640-D stand-in embeddings, 10% of
 #                         views corrupted), made once per machine and reused; the parts marked + make it if missing
@@ -35,6 +36,8 @@
 #   splatfacto*+      90  stock splatfacto on the same scene, 1000 steps (the speed baseline of `train`)
 #   stages*+         260  all four stages at full resolution in one run (RGB 300, instance 300, coarse 200, fine 200),
 #                         then stock splatfacto at full resolution, 300 steps; console step times of both
+#   uncached*+       170  the same four stages without the frozen-geometry cache (--pipeline.model.frozen-geometry-cache-gb 0),
+#                         the baseline of the cached instance, coarse and fine steps of `stages`
 #   densified*+      430  peak memory at a densified Gaussian count: RGB to step 10000 (densification's end),
 #                         then instance 300, coarse 200, fine 200 steps
 #   fox*             150  fox photographs, RGB only, 3000 steps from a random start, then ns-eval PSNR / SSIM
@@ -85,12 +88,12 @@ QUIET_PREPROCESS=${QUIET_PREPROCESS:-}
 B="$PY benchmarks/bench.py"
 
 ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded instance_losses parity tiny scene
-           association train splatfacto stages densified fox)
+           association train splatfacto stages uncached densified fox)
 declare -A ALLOW=([kmeans]=40 [query]=30 [nms]=50 [preprocess]=150 [sam_decoder]=40 [preprocess_worst]=90
                   [sharded]=120 [instance_losses]=40 [parity]=120 [tiny]=180 [scene]=150 [association]=120
-                  [train]=330 [splatfacto]=90 [stages]=260 [densified]=430 [fox]=150)
-NEEDS_GSPLAT=" parity tiny association train splatfacto stages densified fox "
-NEEDS_SCENE=" association train splatfacto stages densified "
+                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [densified]=430 [fox]=150)
+NEEDS_GSPLAT=" parity tiny association train splatfacto stages uncached densified fox "
+NEEDS_SCENE=" association train splatfacto stages uncached densified "
 NEEDS_FOX=" preprocess preprocess_worst sharded fox "
 
 usage() { sed -n '2,/^set -u/p' "$0" | sed '$d' | sed 's/^# \{0,1\}//'; }
@@ -238,7 +241,10 @@ part_sam_decoder() { step 0 sam_decoder $B sam_decoder --out "$R/$PART"; }
 part_preprocess_worst() { step 0 preprocess_all_pass $B preprocess --out "$R/$PART" --images "$FOX/images" --num 2 --masks 100 --all-pass; }
 part_sharded() { step 0 sharded $PY benchmarks/sharded_preprocess.py --images "$FOX/images" --num 12 --workers 1 2 --out "$R/$PART"; }
 part_instance_losses() { step 0 instance_losses $B instance_losses --out "$R/$PART"; }
-part_parity() { OIG_PARITY_REPORT=$R/$PART/parity.jsonl step 0 parity "$PY" -m pytest -q -p no:cacheprovider tests/test_gsplat_parity.py; }
+part_parity() {
+  OIG_PARITY_REPORT=$R/$PART/parity.jsonl step 0 parity "$PY" -m pytest -q -p no:cacheprovider tests/test_gsplat_parity.py \
+    tests/test_frozen_geometry.py
+}
 part_tiny() {
   run_setup rm -rf "$WORK/tiny"
   step 0 tiny $PY benchmarks/synthetic_e2e.py --out "$WORK/tiny" --device cuda; local rc=$?
@@ -296,11 +302,13 @@ part_train() {
 }
 part_splatfacto() { train_splatfacto 0 splatfacto 1000; }
 part_stages() {
-  train_oig 170 stages --pipeline.model.num-downscales 0 --pipeline.model.rgb-end-step 300 \
-    --pipeline.model.instance-end-step 600 --pipeline.model.coarse-end-step 800 --pipeline.model.fine-end-step 1000 \
-    --max-num-iterations 1000 --pipeline.model.codebook-update-every 100 --optimizers.ins-feat.optimizer.lr 0.02
+  train_oig 170 stages "${STAGES_ARGS[@]}"
   train_splatfacto 0 splatfacto_full_res 300 --pipeline.model.num-downscales 0
 }
+STAGES_ARGS=(--pipeline.model.num-downscales 0 --pipeline.model.rgb-end-step 300 --pipeline.model.instance-end-step 600
+             --pipeline.model.coarse-end-step 800 --pipeline.model.fine-end-step 1000 --max-num-iterations 1000
+             --pipeline.model.codebook-update-every 100 --optimizers.ins-feat.optimizer.lr 0.02)
+part_uncached() { train_oig 0 stages_uncached "${STAGES_ARGS[@]}" --pipeline.model.frozen-geometry-cache-gb 0; }
 part_densified() {
   train_oig 0 densified --pipeline.model.rgb-end-step 10000 --pipeline.model.instance-end-step 10300 \
     --pipeline.model.coarse-end-step 10500 --pipeline.model.fine-end-step 10700 --max-num-iterations 10700 \

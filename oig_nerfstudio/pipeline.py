@@ -27,8 +27,9 @@ import signal
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional, Type, Union
+from typing import List, Optional, Tuple, Type, Union
 
+from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
 from nerfstudio.utils import writer
@@ -158,10 +159,17 @@ class OIGPipeline(VanillaPipeline):
             # the progress bar and ETA count absolute steps against the whole schedule
             writer.GLOBAL_BUFFER["max_iter"] = self._total_steps
             self._trainer.config.max_num_iterations = self._total_steps
-        self.model.stage_cb(step, fine_k=self.fine_k_per_root)
+        self.model.stage_cb(step, fine_k=self.fine_k_per_root, views=self.training_views)
+
+    def training_views(self) -> Tuple[Cameras, List[Tensor]]:
+        """The training cameras and their mask maps [H, W] (-1 none), at the training resolution: the codebook
+        stages' pseudo ground truth and the reference's adaptive k2 render every training view."""
+        dm = self.datamanager
+        return dm.train_dataset.cameras, list(getattr(dm, "train_mask_maps", None) or [])
 
     def fine_k_per_root(self) -> Union[int, Tensor]:
-        """k2 per root for the fine fit: adaptive from the training masks, or the configured k2."""
+        """k2 per root by the earlier rule (masks under each root's projected centres; ``adaptive_k2_rule
+        "centres"``), or the configured k2."""
         model, dm = self.model, self.datamanager
         k2 = model.config.fine_clusters
         maps = getattr(dm, "train_mask_maps", None)

@@ -15,7 +15,10 @@ from oig_nerfstudio.eval.open_vocab import OpenVocabEvalConfig, evaluate_lerf_ov
 
 
 def test_lerf_ovs_beats_random_and_shuffled_baselines(trained_pipeline):
-    cfg = OpenVocabEvalConfig()
+    # The reference renders nothing for a selection with fewer than 100 visible small Gaussians, a
+    # count made for real scenes (1e5-1e6 Gaussians); this scene has 2000 in all, its leaves tens:
+    # the count is scaled down here, the other reference filters stay.
+    cfg = OpenVocabEvalConfig(lerf_min_gaussians=10)
     ours = evaluate_lerf_ovs(trained_pipeline, cfg).metrics
     rand = evaluate_lerf_ovs(trained_pipeline, cfg, selector="random_leaf").metrics
     shuf = evaluate_lerf_ovs(trained_pipeline, cfg, selector="shuffled").metrics
@@ -26,6 +29,13 @@ def test_lerf_ovs_beats_random_and_shuffled_baselines(trained_pipeline):
     assert ours["lerf_ovs_macc@0.25"] >= 0.7
     assert ours["lerf_ovs_miou"] > rand["lerf_ovs_miou"] + 0.2
     assert ours["lerf_ovs_miou"] > shuf["lerf_ovs_miou"] + 0.2
+    # the reference's count as is: the same queries, the small selections scored as missing (0);
+    # the earlier rule (every selected Gaussian rendered) is still available
+    strict = evaluate_lerf_ovs(trained_pipeline, OpenVocabEvalConfig()).metrics
+    assert strict["lerf_ovs_num_queries"] == ours["lerf_ovs_num_queries"]
+    assert strict["lerf_ovs_miou"] <= ours["lerf_ovs_miou"] + 1e-9
+    every = evaluate_lerf_ovs(trained_pipeline, OpenVocabEvalConfig(lerf_selection="all")).metrics
+    assert every["lerf_ovs_miou"] >= 0.4 and every["lerf_ovs_num_queries"] == ours["lerf_ovs_num_queries"]
 
 
 def test_ns_eval_reports_lerf_ovs_and_saves_masks(trained_run, tmp_path, cli):

@@ -688,22 +688,16 @@ def side_by_side(
 
 @dataclass
 class SelectionRule:
-    """The reference's filters between a query's selected Gaussians and the rendered prediction.
-
-    Attributes:
-        max_scale: keep Gaussians whose three scales are all below this, in the units of the
-            ``scales`` passed (the caller converts to the scene's original units); None: no
-            scale filter.
-        min_count: no prediction when fewer Gaussians remain after the visibility and scale
-            filters.
-        outlier_removal: apply ``knn_inliers`` to what remains.
-        min_after_outliers: no prediction when fewer remain after the outlier removal.
-    """
+    """The reference's filters between a query's selected Gaussians and the rendered prediction."""
 
     max_scale: Optional[float] = 0.1
+    """Keep Gaussians whose three scales are all below this, in the units of the scales passed (original units); None: no filter."""
     min_count: int = 100
+    """No prediction when fewer Gaussians remain after the visibility and scale filters."""
     outlier_removal: bool = True
+    """Apply ``knn_inliers`` to what remains."""
     min_after_outliers: int = 10
+    """No prediction when fewer remain after the outlier removal."""
 
 
 def _knn_squared_distances(points: Tensor, k: int, max_elements: int = 1 << 24) -> Tensor:

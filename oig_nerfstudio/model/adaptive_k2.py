@@ -1,21 +1,52 @@
-"""Adaptive k2: how many leaves each root gets at the fine codebook stage.
+"""Adaptive k2: how many leaf slots each root gets at the fine codebook stage.
 
-As in the reference, a root is split into as many leaves as the masks it covers in a view (the
-maximum over a few training views), capped at k2 (``fine_clusters``). A root covers a mask when
-enough of the root's Gaussian centres project into it: boundary and occluded Gaussians that fall
-into a neighbouring mask are ignored (:func:`drop_minor_masks`). The counting itself is
-:func:`oig_nerfstudio.model.codebook.count_masks_per_root`; see docs/method.md, "Codebook".
+Two rules (``--pipeline.model.adaptive-k2-rule``; docs/fidelity.md row 6.6):
+
+- ``reference``, the official code's (``train.py`` ``construct_pseudo_ins_feat(mode="leaf")``),
+  at the fine stage's start: in every training view, each root is rendered alone from its visible
+  Gaussians whose three scales are below 0.5 (source units), when it has at least 100 of them and
+  its alpha exceeds 0.8 somewhere (:func:`root_mask_counts`). Its silhouette is alpha > 0.9; the
+  pseudo-GT masks covered by it for more than 0.2 of their own area are candidates, kept when the
+  mask's pseudo feature and the root's mean rendered feature over the covered pixels differ by
+  less than 0.9 (L1) and 0.5 (L2); more than 10 kept count as 10 (:func:`masks_in_root`). A root
+  with no kept mask does not "occur" in that view (the fine loss skips it there). The count is
+  the maximum over the views, at least 1, and the root gets ``min(count + 1, k2)`` slots
+  (:func:`reference_k2_per_root`).
+- ``centres``, this package's earlier rule: the number of masks a root's projected centres fall in
+  (maximum over a few views), ignoring masks holding few of them (:func:`drop_minor_masks`), at
+  least 1, at most k2 (:func:`fine_k_per_root`; the counting itself is
+  :func:`oig_nerfstudio.model.codebook.count_masks_per_root`).
+
+See docs/method.md, "Codebook".
 """
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor
 
+from oig_nerfstudio.model import rendering
 from oig_nerfstudio.model.codebook import TwoLevelCodebook, adaptive_k2_per_root, count_masks_per_root
 from oig_nerfstudio.model.rendering import get_viewmat
+
+ROOT_MIN_GAUSSIANS = 100
+"""A root is rendered in a view only with at least this many visible, small Gaussians (reference: 100)."""
+ROOT_MAX_SCALE = 0.5
+"""Only Gaussians whose three scales are below this (source units) are rendered (reference: 0.5)."""
+ROOT_MIN_ALPHA = 0.8
+"""A rendered root occurs in the view only if its alpha exceeds this somewhere (reference: 0.8)."""
+ROOT_SILHOUETTE = 0.9
+"""The root's silhouette: alpha above this (reference: 0.9)."""
+MIN_COVER = 0.2
+"""A mask is a candidate when the silhouette covers more than this share of its pixels (reference: 0.2)."""
+MAX_L1 = 0.9
+"""A candidate counts when the L1 distance of its pseudo feature to the root's render is below this."""
+MAX_L2 = 0.5
+"""... and the L2 distance below this (reference: 0.9 and 0.5)."""
+MAX_MASKS = 10
+"""More kept masks than this count as this many (reference: 10)."""
 
 MAX_VIEWS = 16
 """Training views (evenly spaced) whose masks are counted."""
@@ -97,3 +128,110 @@ def fine_k_per_root(means: Tensor, codebook: TwoLevelCodebook, cameras, mask_map
     point_mask_ids = drop_minor_masks(torch.stack(ids), roots, codebook.num_roots, min_share=min_share)
     counts = count_masks_per_root(codebook.coarse_ids, point_mask_ids, codebook.num_roots)
     return adaptive_k2_per_root(counts, k2)
+
+
+# ----------------------------------------------------------------------------------------------
+# the official code's rule
+# ----------------------------------------------------------------------------------------------
+def masks_in_root(alpha: Tensor, render: Tensor, mask_map: Tensor, table: Tensor, keep: Tensor) -> int:
+    """How many pseudo-GT masks one root rendered alone holds in one view (the reference's test).
+
+    Args:
+        alpha: the root's alpha. [H, W]
+        render: the root's rendered continuous features (premultiplied). [H, W, C]
+        mask_map: mask id per pixel, -1 none. [H, W] int64
+        table: the view's pseudo-GT table (the mean feature of every mask). [M, C]
+        keep: masks the variance filter kept (the others are empty in the reference). [M] bool
+
+    Returns:
+        The number of kept masks, at most :data:`MAX_MASKS` (0: the root does not occur here).
+    """
+    M = table.shape[0]
+    if M == 0:
+        return 0
+    sil = alpha > ROOT_SILHOUETTE
+    ok = mask_map >= 0
+    ids = mask_map[ok].long()
+    area = torch.bincount(ids, minlength=M)[:M].to(render.dtype)
+    inside = sil[ok]
+    inter_ids = ids[inside]
+    inter = torch.bincount(inter_ids, minlength=M)[:M].to(render.dtype)
+    cover = inter / (area + 1e-6)
+    candidates = keep & (cover > MIN_COVER)
+    # the root's mean rendered feature over mask ∩ silhouette
+    b = render.new_zeros(M, render.shape[-1]).index_add_(0, inter_ids, render[ok][inside]) / inter.clamp_min(1)[:, None]
+    d = table.to(render.dtype) - b
+    l1, l2 = d.abs().sum(1), d.square().sum(1).sqrt()
+    kept = candidates & (l1 < MAX_L1) & (l2 < MAX_L2)
+    return min(int(kept.sum()), MAX_MASKS)
+
+
+def reference_k2_per_root(counts: Tensor, k2: int) -> Tensor:
+    """Leaf slots per root from the reference's counts: ``min(count + 1, k2)`` (counts start at 1). [k1]"""
+    if int(k2) < 1:
+        raise ValueError(f"k2 must be >= 1, got {k2}")
+    return (counts.long() + 1).clamp(max=int(k2)).clamp_min(1)
+
+
+def _visible(model, camera, means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor) -> Tensor:
+    """Gaussians with a positive projected radius in one view (the reference's ``radii > 0``). [N] bool"""
+    viewmat = get_viewmat(camera.camera_to_worlds)
+    K = camera.get_intrinsics_matrices().to(means.device)
+    W, H = int(camera.width.item()), int(camera.height.item())
+    proj = rendering.project(model.backend, means, quats, scales, opacities, viewmat, K, W, H,
+                             rasterize_mode=model.config.rasterize_mode)
+    r = proj.radii[0]
+    return (r > 0).all(-1) if r.dim() == 2 else r > 0
+
+
+@torch.no_grad()
+def root_mask_counts(model, cameras, mask_maps: Sequence[Tensor], tables: Sequence[Tensor],
+                     keeps: Sequence[Tensor], source_scale: float = 1.0,
+                     progress: Optional[object] = None) -> Tuple[Tensor, Tensor]:
+    """The reference's per-root mask counts and per-view root occurrence (module docstring).
+
+    Args:
+        model: the model (its Gaussians, coarse codebook and continuous features are read).
+        cameras: the training cameras (nerfstudio ``Cameras`` [V]), at the mask maps' resolution.
+        mask_maps: V mask maps [H, W] (-1 none).
+        tables, keeps: each view's pseudo-GT table [M, C] and kept masks [M]
+            (:func:`~oig_nerfstudio.model.codebook.pseudo_gt_table`).
+        source_scale: the dataparser scale (Gaussian scales / it = source units).
+        progress: called with 1 after each view (a progress bar's advance), or None.
+
+    Returns:
+        ``(counts [k1] int64, at least 1; occurs [V, k1] bool)``.
+    """
+    book: TwoLevelCodebook = model.codebook
+    device = model.device
+    k1 = book.num_roots
+    p = model.gauss_params
+    means, quats = p["means"].detach(), p["quats"].detach()
+    scales = torch.exp(p["scales"].detach())
+    opac = torch.sigmoid(p["opacities"].detach()).squeeze(-1)
+    feat = model.rendered_instance_features().detach()
+    roots = book.coarse_ids.to(device)
+    small = (scales / float(source_scale) < ROOT_MAX_SCALE).all(dim=1)
+    counts = torch.ones(k1, dtype=torch.long)
+    occurs = torch.zeros(len(mask_maps), k1, dtype=torch.bool)
+    for v in range(len(mask_maps)):
+        camera = cameras[v : v + 1].to(device)
+        camera.metadata = {"cam_idx": v}
+        cand = _visible(model, camera, means, quats, scales, opac) & small
+        per_root = torch.bincount(roots[cand], minlength=k1)
+        mask_map = mask_maps[v].to(device).long()
+        for r in torch.nonzero(per_root >= ROOT_MIN_GAUSSIANS).squeeze(1).tolist():
+            out = model.render(camera, {"f": feat}, rgb=False, subset=cand & (roots == r))
+            alpha = out["accumulation"][..., 0]
+            if alpha.shape != mask_map.shape:
+                raise ValueError(f"view {v}: the render is {tuple(alpha.shape)} but its mask map "
+                                 f"{tuple(mask_map.shape)}: the mask maps must be at the training resolution")
+            if float(alpha.max()) <= ROOT_MIN_ALPHA:
+                continue
+            n = masks_in_root(alpha, out["f"], mask_map, tables[v].to(device), keeps[v].to(device))
+            if n > 0:
+                occurs[v, r] = True
+                counts[r] = max(int(counts[r]), n)
+        if progress is not None:
+            progress(1)
+    return counts, occurs

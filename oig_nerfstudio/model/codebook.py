@@ -1,50 +1,59 @@
 """Stage 2: the two-level codebook that discretises the instance features (docs/method.md, "Codebook").
 
-The paper's appendix "Two-Level Codebook Feature Discretization":
+The paper's appendix "Two-Level Codebook Feature Discretization", as the official code does it
+(``scene/kmeans_quantize.py`` ``Quantize_kMeans`` and ``train.py``, docs/fidelity.md rows 6.x):
 
-- coarse level: k-means over ``[f, pos_weight * xyz]`` (6 + 3 dimensions), ``k1 = 64`` roots
+- the features clustered are the raw per-Gaussian instance features ``f`` (not normalised; the
+  render shows ``(normalize(f) + 1) / 2``);
+- coarse level: k-means over ``[f, pos_weight * xyz]`` (6 + 3 dimensions), ``xyz`` in the source
+  (COLMAP) units (:func:`to_source_frame` undoes nerfstudio's dataparser), ``k1 = 64`` roots,
+  started from random Gaussians, 5 Lloyd iterations, an empty cluster's centre becomes the origin
   (:func:`fit_coarse`);
-- fine level: inside each root, k-means over ``f`` alone, ``k2 = 10`` leaves per root, fewer
-  where the caller adapts k2 to the number of masks overlapping the root (:func:`fit_fine`,
-  :func:`count_masks_per_root`, :func:`adaptive_k2_per_root`);
-- the quantised features replace ``f`` through a straight-through estimator (:func:`quantize`),
-  and the loss becomes ``L_p = ||M^p - M^c||_1`` between the render of the quantised features
-  and a pseudo ground truth, the per-mask means of the stage-1 render filled into each mask
-  (:func:`pseudo_gt_feature_map`, :func:`pseudo_gt_l1_loss`).
+- fine level: inside each root, k-means over ``f`` alone, at most ``k2 = 10`` leaves per root, one
+  root at a time (:func:`init_fine_random` for the start, :func:`fit_fine_root` for one root;
+  :func:`fit_fine` fits every root at once);
+- the quantised features replace ``f`` through a straight-through estimator (:func:`quantize`);
+  the loss compares the render of the quantised features with a pseudo ground truth, each SAM
+  mask filled with its mean feature in a render of the continuous features, high-variance masks
+  and unmasked pixels 0 (:func:`pseudo_gt_table`, :func:`pseudo_gt_from_table`), summed over the
+  channels and averaged over the pixels where the render's alpha exceeds 0.7
+  (:func:`masked_pixel_loss`: L1 at the coarse level, L2 at the fine level).
 
 :class:`TwoLevelCodebook` holds the result (roots, leaves, per-Gaussian ids) and round-trips
 through ``state_dict()`` / ``from_state_dict()`` so the model can keep it in a checkpoint.
 
-Coordinates: ``xyz`` is used as given, scaled by ``pos_weight`` only. The caller passes the
-Gaussians' means in nerfstudio's normalised scene frame (the scene fits in about [-1, 1]^3),
-so ``pos_weight`` balances them against the features (in [0, 1] after ``(f + 1) / 2``, or in
-[-1, 1] if normalised features are passed). The release uses raw 3DGS coordinates with
-``pos_weight`` 0.5 on LeRF and 1.0 elsewhere.
-
 Example::
 
-    book = fit_two_level_codebook(feat, xyz, k1=64, k2=10, pos_weight=1.0)
-    feat_q = quantize(feat, book.leaf_features())       # fine stage: [N, 6], straight-through
-    pseudo, valid = pseudo_gt_feature_map(stage1_render, mask_map)
-    loss = pseudo_gt_l1_loss(render_of_feat_q, pseudo, valid)
+    book = fit_two_level_codebook(raw_feat, xyz_source, k1=64, k2=10, pos_weight=0.5)
+    feat_q = quantize(raw_feat, book.leaf_features())   # fine stage: [N, 6], straight-through
+    table = pseudo_gt_table(continuous_render, mask_map, num_masks)
+    pseudo, _ = pseudo_gt_from_table(table, mask_map)
+    loss = masked_pixel_loss(render_of_feat_q, pseudo, alpha > 0.7, "l1")
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
-from typing import Dict, Optional, Tuple, Union
+from typing import Dict, Literal, Optional, Tuple, Union
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
+from oig_nerfstudio.model.association import MASK_VARIANCE, keep_masks, mask_feature_statistics
 from oig_nerfstudio.model.instance_losses import mask_stats
 from oig_nerfstudio.model.kmeans import (
+    EmptyRule,
     InitMethod,
     KMeansResult,
     SegmentedKMeansResult,
     kmeans,
     segmented_kmeans,
 )
+
+FeatureSpace = Literal["raw", "rendered"]
+"""Which per-Gaussian features a codebook clusters: the raw ``f`` (official code) or ``(normalize(f) + 1) / 2``."""
+_SPACE_CODES = {"raw": 0, "rendered": 1}
 
 _COARSE_KEYS = ("coarse_centers", "coarse_ids")
 _FINE_KEYS = ("fine_centers", "fine_ids", "fine_valid", "leaf_ids", "leaf_centers", "leaf_to_coarse", "leaf_to_fine")
@@ -67,6 +76,8 @@ class TwoLevelCodebook:
     """C, the instance-feature dimension (6)."""
     pos_weight: float = 1.0
     """The weight the coordinates were multiplied by in the coarse clustering."""
+    feature_space: str = "raw"
+    """The features' space: "raw" (the instance features as stored) or "rendered" ((normalize(f) + 1) / 2)."""
     fine_centers: Optional[Tensor] = None
     """Fine centres of every root; invalid slots are 0. [k1, k2, C]"""
     fine_ids: Optional[Tensor] = None
@@ -84,13 +95,16 @@ class TwoLevelCodebook:
 
     # ---- construction -------------------------------------------------------------------------
     @classmethod
-    def from_coarse(cls, coarse: KMeansResult, feature_dim: int, pos_weight: float = 1.0) -> "TwoLevelCodebook":
+    def from_coarse(cls, coarse: KMeansResult, feature_dim: int, pos_weight: float = 1.0,
+                    feature_space: FeatureSpace = "raw") -> "TwoLevelCodebook":
         """A codebook with the coarse level only, from :func:`fit_coarse`'s result."""
         if coarse.centers.dim() != 2 or coarse.centers.shape[1] != feature_dim + 3:
             raise ValueError(
                 f"coarse centres must be [k1, C + 3] = [k1, {feature_dim + 3}], got {tuple(coarse.centers.shape)}"
             )
-        return cls(coarse.centers, coarse.labels.long(), int(feature_dim), float(pos_weight))
+        if feature_space not in _SPACE_CODES:
+            raise ValueError(f"feature_space must be 'raw' or 'rendered', got {feature_space!r}")
+        return cls(coarse.centers, coarse.labels.long(), int(feature_dim), float(pos_weight), feature_space)
 
     def with_fine(self, fine: SegmentedKMeansResult) -> "TwoLevelCodebook":
         """This codebook with the fine level of :func:`fit_fine` (run on the same roots) added."""
@@ -117,6 +131,30 @@ class TwoLevelCodebook:
             leaf_to_fine=leaf_to_fine,
         )
 
+    def with_root_refit(self, root: int, centers: Tensor, local_labels: Tensor, members: Tensor) -> "TwoLevelCodebook":
+        """This codebook with one root's fine level replaced (the official code's one-root reassignment).
+
+        Args:
+            root: the root refitted.
+            centers: its new fine centres, slots 0..k_r-1 (the other slots become 0 and invalid). [k_r, C]
+            local_labels: the slot of each member. [n_r] int64
+            members: the members' Gaussian indices. [n_r] int64
+        """
+        if not self.has_fine:
+            raise RuntimeError("with_root_refit needs a fine level: start it with with_fine(init_fine_random(...))")
+        k2 = self.fine_centers.shape[1]
+        k_r = centers.shape[0]
+        if centers.dim() != 2 or centers.shape[1] != self.feature_dim or not 1 <= k_r <= k2:
+            raise ValueError(f"centers must be [k_r, {self.feature_dim}] with 1 <= k_r <= {k2}, got {tuple(centers.shape)}")
+        fine_centers = self.fine_centers.clone()
+        fine_centers[root] = 0.0
+        fine_centers[root, :k_r] = centers.to(fine_centers)
+        fine_valid = self.fine_valid.clone()
+        fine_valid[root] = torch.arange(k2, device=fine_valid.device) < k_r
+        fine_ids = self.fine_ids.clone()
+        fine_ids[members.to(fine_ids.device)] = local_labels.to(fine_ids)
+        return self.with_fine(SegmentedKMeansResult(fine_centers, fine_ids, fine_valid))
+
     # ---- sizes --------------------------------------------------------------------------------
     @property
     def num_points(self) -> int:
@@ -140,14 +178,20 @@ class TwoLevelCodebook:
 
     # ---- quantised features -------------------------------------------------------------------
     def coarse_features(self) -> Tensor:
-        """Feature part of every Gaussian's root centre, what the coarse stage renders. [N, C]"""
+        """Feature part of every Gaussian's root centre, what the coarse stage quantises to. [N, C]"""
         return self.coarse_centers[self.coarse_ids, : self.feature_dim]
 
     def leaf_features(self) -> Tensor:
-        """Every Gaussian's leaf centre, what the fine stage renders. [N, C]"""
+        """Every Gaussian's leaf centre, what the fine stage quantises to. [N, C]"""
         if not self.has_fine:
             raise RuntimeError("the fine level is not fitted yet: call with_fine(fit_fine(...)) first")
         return self.leaf_centers[self.leaf_ids]
+
+    def rendered_leaf_features(self) -> Tensor:
+        """Every Gaussian's leaf centre as the renderer shows it, ``(normalize(c) + 1) / 2`` for a raw-space
+        codebook (the centre itself for a rendered-space one). [N, C]"""
+        c = self.leaf_features()
+        return (F.normalize(c, dim=-1) + 1.0) / 2.0 if self.feature_space == "raw" else c
 
     # ---- persistence --------------------------------------------------------------------------
     def state_dict(self) -> Dict[str, Tensor]:
@@ -157,6 +201,7 @@ class TwoLevelCodebook:
             "coarse_ids": self.coarse_ids,
             "feature_dim": torch.tensor(self.feature_dim, dtype=torch.long),
             "pos_weight": torch.tensor(self.pos_weight, dtype=torch.float64),
+            "feature_space": torch.tensor(_SPACE_CODES[self.feature_space], dtype=torch.long),
         }
         if self.has_fine:
             for key in _FINE_KEYS:
@@ -175,11 +220,14 @@ class TwoLevelCodebook:
                 f"codebook state has only part of the fine level: missing {sorted(set(_FINE_KEYS) - set(fine_present))}"
             )
         fine = {k: state[k] for k in fine_present}
+        names = {v: k for k, v in _SPACE_CODES.items()}
         book = cls(
             coarse_centers=state["coarse_centers"],
             coarse_ids=state["coarse_ids"].long(),
             feature_dim=int(state["feature_dim"]),
             pos_weight=float(state["pos_weight"]),
+            # codebooks saved before the raw space existed clustered the rendered features
+            feature_space=names[int(state["feature_space"])] if "feature_space" in state else "rendered",
             **fine,
         )
         book._validate()
@@ -210,12 +258,37 @@ class TwoLevelCodebook:
         return TwoLevelCodebook(**moved)
 
 
+def to_source_frame(xyz: Tensor, transform: Optional[Tensor] = None, scale: float = 1.0) -> Tensor:
+    """Gaussian centres back in the data's own frame and units: nerfstudio's dataparser undone.
+
+    The dataparser maps x to ``x' = scale * (R x + t)`` (its ``dataparser_transform`` [3, 4] and
+    ``dataparser_scale``); this returns ``x = R^T (x' / scale - t)``. The official code clusters
+    the centres in the COLMAP units of the trained 3DGS scene, which this gives back (up to the
+    rotation about the origin nerfstudio's COLMAP reader applies, which changes no distance).
+
+    Args:
+        xyz: centres in the dataparser frame. [N, 3]
+        transform: the dataparser transform (None: the identity). [3, 4] or [4, 4]
+        scale: the dataparser scale.
+
+    Returns:
+        The centres in the source frame. [N, 3]
+    """
+    if float(scale) <= 0:
+        raise ValueError(f"the dataparser scale must be positive, got {scale}")
+    x = xyz.detach().double() / float(scale)
+    if transform is not None:
+        T = torch.as_tensor(transform).to(device=x.device, dtype=torch.float64)[:3, :4]
+        x = (x - T[:, 3]) @ T[:, :3]  # R^T (x - t), row vectors
+    return x.to(xyz.dtype if xyz.is_floating_point() else torch.float32)
+
+
 def coarse_points(feat: Tensor, xyz: Tensor, pos_weight: float = 1.0) -> Tensor:
     """The coarse level's points ``[f, pos_weight * xyz]``.
 
     Args:
         feat: instance feature of every Gaussian. [N, C]
-        xyz: Gaussian centres, used as given (nerfstudio's normalised scene frame). [N, 3]
+        xyz: Gaussian centres, used as given (the model passes them in the source units, :func:`to_source_frame`). [N, 3]
         pos_weight: weight of the coordinates.
 
     Returns:
@@ -233,22 +306,28 @@ def fit_coarse(
     xyz: Tensor,
     k1: int = 64,
     pos_weight: float = 1.0,
-    iters: int = 10,
+    iters: int = 5,
     seed: int = 0,
-    init: InitMethod = "kmeans++",
+    init: InitMethod = "random",
     init_centers: Optional[Tensor] = None,
+    empty: EmptyRule = "zero",
 ) -> KMeansResult:
     """Coarse level: k-means over ``[f, pos_weight * xyz]`` (paper: k1 = 64).
 
+    The defaults are the official code's ``cluster_assign(mode="root")``: random Gaussians as the
+    first centres, 5 Lloyd iterations, an empty cluster's centre at the origin, then a final
+    assignment.
+
     Args:
-        feat: instance feature of every Gaussian. [N, C]
+        feat: instance feature of every Gaussian (raw, for the official code's space). [N, C]
         xyz: Gaussian centres, used as given (see the module docstring). [N, 3]
         k1: number of roots (clamped to N).
-        pos_weight: weight of the coordinates (release: 0.5 on LeRF, 1.0 elsewhere).
-        iters: maximum k-means iterations.
+        pos_weight: weight of the coordinates (release: 0.5 on LeRF, 0.1 on teatime, 1.0 on ScanNet).
+        iters: Lloyd iterations (fewer when a fixed point is reached first: the same result).
         seed: seed of the initialisation.
-        init: ``"kmeans++"`` or ``"random"`` (the release draws random points).
+        init: ``"random"`` (random Gaussians, the release) or ``"kmeans++"``.
         init_centers: warm start, e.g. the previous roots when re-assigning periodically. [k1, C + 3]
+        empty: ``"zero"`` (release) or ``"farthest"`` (see :mod:`~oig_nerfstudio.model.kmeans`).
 
     Returns:
         :class:`KMeansResult` with centres in the joint space [k1, C + 3] and roots [N].
@@ -259,7 +338,7 @@ def fit_coarse(
         book = TwoLevelCodebook.from_coarse(coarse, feature_dim=feat.shape[1], pos_weight=0.5)
     """
     points = coarse_points(feat, xyz, pos_weight)
-    return kmeans(points, k1, iters=iters, seed=seed, init=init, init_centers=init_centers)
+    return kmeans(points, k1, iters=iters, seed=seed, init=init, init_centers=init_centers, empty=empty)
 
 
 def fit_fine(
@@ -268,12 +347,17 @@ def fit_fine(
     k2_per_root: Union[int, Tensor] = 10,
     k2: Optional[int] = None,
     num_roots: Optional[int] = None,
-    iters: int = 10,
+    iters: int = 5,
     seed: int = 0,
-    init: InitMethod = "kmeans++",
+    init: InitMethod = "random",
     init_centers: Optional[Tensor] = None,
+    empty: EmptyRule = "zero",
 ) -> SegmentedKMeansResult:
     """Fine level: k-means over ``f`` alone inside every root, all roots at once (paper: k2 = 10).
+
+    The official code fits one root at a time (:func:`init_fine_random`, :func:`fit_fine_root`);
+    this fits them all in one call (the package's earlier schedule, and the fallback when training
+    ends before the fine stage).
 
     Each root r gets ``min(k2_per_root[r], k2, members of r)`` leaves, at least 1 (a root
     without members gets none).
@@ -285,10 +369,11 @@ def fit_fine(
             :func:`adaptive_k2_per_root`). int or [k1] int64
         k2: the cap and slot count; defaults to ``k2_per_root`` (int) or its maximum (tensor).
         num_roots: k1; defaults to ``len(k2_per_root)`` (tensor) or ``coarse_ids.max() + 1``.
-        iters: maximum k-means iterations.
+        iters: Lloyd iterations.
         seed: seed of the initialisation.
-        init: ``"kmeans++"`` or ``"random"``.
+        init: ``"random"`` or ``"kmeans++"`` (inside each root).
         init_centers: warm start, e.g. the previous fine centres. [k1, k2, C]
+        empty: ``"zero"`` or ``"farthest"``.
 
     Returns:
         :class:`SegmentedKMeansResult` ``(centers [k1, k2, C], labels [N] local slot,
@@ -321,8 +406,80 @@ def fit_fine(
         raise ValueError(f"k2 must be >= 1, got {kmax}")
     per_root = per_root.clamp(1, kmax)  # cap at k2; segmented_kmeans caps at the members
     return segmented_kmeans(
-        feat.detach(), coarse_ids, per_root, kmax, iters=iters, seed=seed, init=init, init_centers=init_centers
+        feat.detach(), coarse_ids, per_root, kmax, iters=iters, seed=seed, init=init, init_centers=init_centers,
+        empty=empty,
     )
+
+
+def init_fine_random(
+    feat: Tensor,
+    coarse_ids: Tensor,
+    k2_per_root: Union[int, Tensor],
+    k2: int,
+    num_roots: int,
+    seed: int = 0,
+) -> SegmentedKMeansResult:
+    """The fine level's start, as the official code's first fine ``cluster_assign``: slot j of root r
+    holds the feature of random Gaussian ``perm[r * k2 + j]`` (any Gaussian of the scene, ``perm`` a
+    random permutation of all of them; cycled when there are fewer than k1 x k2).
+
+    The official code then leaves every Gaussian on a dummy leaf until its root's first
+    reassignment; here every Gaussian starts on the nearest of its own root's first ``k2_r`` slots
+    (no iteration), so every Gaussian always has a leaf.
+
+    Args:
+        feat: instance feature of every Gaussian. [N, C]
+        coarse_ids: root of every Gaussian. [N] int64
+        k2_per_root: slots per root (each clamped to 1..k2 and to the root's members). int or [k1]
+        k2: the slot count.
+        num_roots: k1.
+        seed: seed of the permutation.
+
+    Returns:
+        :class:`SegmentedKMeansResult` for :meth:`TwoLevelCodebook.with_fine`.
+    """
+    n = feat.shape[0]
+    if n == 0:
+        raise ValueError("init_fine_random needs at least one Gaussian, got N = 0")
+    k2, num_roots = int(k2), int(num_roots)
+    gen = torch.Generator(device=feat.device)
+    gen.manual_seed(int(seed))
+    perm = torch.randperm(n, generator=gen, device=feat.device)
+    slots = torch.arange(num_roots * k2, device=feat.device) % n
+    centers = feat.detach()[perm[slots]].reshape(num_roots, k2, -1)
+    return fit_fine(feat, coarse_ids, k2_per_root, k2=k2, num_roots=num_roots, iters=0, init_centers=centers)
+
+
+def fit_fine_root(
+    book: TwoLevelCodebook,
+    feat: Tensor,
+    root: int,
+    iters: int = 5,
+    empty: EmptyRule = "zero",
+) -> TwoLevelCodebook:
+    """One root's fine level reassigned, as the official code's ``cluster_assign(mode="leaf")``: k-means
+    over the raw features of the root's Gaussians, warm-started from the root's current slots (its
+    ``k2_r`` valid ones), ``iters`` Lloyd iterations, empty slots to the origin, a final assignment.
+
+    Args:
+        book: a codebook with a fine level (e.g. from :func:`init_fine_random`).
+        feat: instance feature of every Gaussian, in the codebook's space. [N, C]
+        root: the root to reassign.
+        iters: Lloyd iterations (release: 5).
+        empty: ``"zero"`` (release) or ``"farthest"``.
+
+    Returns:
+        The codebook with that root's centres and its members' leaves replaced (the others unchanged).
+    """
+    if not book.has_fine:
+        raise RuntimeError("fit_fine_root needs a fine level: start it with book.with_fine(init_fine_random(...))")
+    members = (book.coarse_ids.to(feat.device) == int(root)).nonzero().squeeze(1)
+    k_r = int(book.fine_valid[int(root)].sum())
+    if members.numel() == 0 or k_r == 0:
+        return book
+    init = book.fine_centers[int(root), :k_r].to(feat)
+    res = kmeans(feat.detach()[members], k_r, iters=iters, init_centers=init, empty=empty)
+    return book.with_root_refit(int(root), res.centers, res.labels, members)
 
 
 def fit_two_level_codebook(
@@ -332,9 +489,11 @@ def fit_two_level_codebook(
     k2: int = 10,
     pos_weight: float = 1.0,
     k2_per_root: Optional[Tensor] = None,
-    iters: int = 10,
+    iters: int = 5,
     seed: int = 0,
-    init: InitMethod = "kmeans++",
+    init: InitMethod = "random",
+    empty: EmptyRule = "zero",
+    feature_space: FeatureSpace = "raw",
 ) -> TwoLevelCodebook:
     """Both levels in one call: :func:`fit_coarse` then :func:`fit_fine`.
 
@@ -346,9 +505,11 @@ def fit_two_level_codebook(
         pos_weight: weight of the coordinates at the coarse level.
         k2_per_root: adaptive leaves per root; note its length must match the fitted k1
             (``min(k1, N)``). [k1] int64
-        iters: maximum k-means iterations at each level.
+        iters: Lloyd iterations at each level.
         seed: seed of both initialisations (the fine level uses ``seed + 1``).
-        init: ``"kmeans++"`` or ``"random"``.
+        init: ``"random"`` or ``"kmeans++"``.
+        empty: ``"zero"`` or ``"farthest"``.
+        feature_space: what ``feat`` is, recorded in the codebook.
 
     Returns:
         The :class:`TwoLevelCodebook` with both levels.
@@ -358,8 +519,9 @@ def fit_two_level_codebook(
         book = fit_two_level_codebook(feat, xyz, k1=64, k2=10)
         book.leaf_ids.shape, book.leaf_centers.shape      # [N], [L, 6]
     """
-    coarse = fit_coarse(feat, xyz, k1=k1, pos_weight=pos_weight, iters=iters, seed=seed, init=init)
-    book = TwoLevelCodebook.from_coarse(coarse, feature_dim=feat.shape[1], pos_weight=pos_weight)
+    coarse = fit_coarse(feat, xyz, k1=k1, pos_weight=pos_weight, iters=iters, seed=seed, init=init, empty=empty)
+    book = TwoLevelCodebook.from_coarse(coarse, feature_dim=feat.shape[1], pos_weight=pos_weight,
+                                        feature_space=feature_space)
     fine = fit_fine(
         feat,
         book.coarse_ids,
@@ -369,6 +531,7 @@ def fit_two_level_codebook(
         iters=iters,
         seed=seed + 1,
         init=init,
+        empty=empty,
     )
     return book.with_fine(fine)
 
@@ -442,6 +605,81 @@ def pseudo_gt_l1_loss(pred_map: Tensor, pseudo_map: Tensor, valid: Tensor) -> Te
     abs_err = (pred_map - pseudo_map.detach()).abs() * weight
     denom = weight.sum().clamp_min(1.0) * pred_map.shape[-1]
     return abs_err.sum() / denom
+
+
+def pseudo_gt_table(feat_map: Tensor, mask_map: Tensor, num_masks: int,
+                    max_variance: float = MASK_VARIANCE) -> Tuple[Tensor, Tensor]:
+    """One view's pseudo ground truth as a table: the mean feature of every mask, as the official code's
+    ``construct_pseudo_ins_feat`` builds it (``filter=True``).
+
+    The means are over the mask's pixels of ``feat_map`` (a render of the continuous features); a
+    mask whose features vary more than ``max_variance`` (per-channel variance over its pixels,
+    averaged over the channels) is dropped, unless it has more than 0.8 x the pixels of the view's
+    largest mask (:func:`~oig_nerfstudio.model.association.keep_masks`); dropped masks get feature 0.
+
+    Args:
+        feat_map: render of the continuous instance features. [H, W, C]
+        mask_map: mask id per pixel, -1 none. [H, W] int64
+        num_masks: M, ids run 0..M-1.
+        max_variance: the variance filter (``inf``: keep every mask with pixels).
+
+    Returns:
+        ``(table [M, C], keep [M] bool)``: dropped masks' rows are 0.
+    """
+    if feat_map.dim() != 3 or mask_map.shape != feat_map.shape[:2]:
+        raise ValueError(f"feat_map must be [H, W, C] and mask_map [H, W], got {tuple(feat_map.shape)} and "
+                         f"{tuple(mask_map.shape)}")
+    with torch.no_grad():
+        means, var, counts = mask_feature_statistics(feat_map.detach().float(), mask_map.long(), int(num_masks))
+        keep = keep_masks(var, counts, max_variance)
+        return means * keep.unsqueeze(1).to(means.dtype), keep
+
+
+def pseudo_gt_from_table(table: Tensor, mask_map: Tensor) -> Tuple[Tensor, Tensor]:
+    """The pseudo-ground-truth image of one view from its table: each pixel the row of its mask, 0 where
+    no mask (the official code's ``pesudo_ins_feat``).
+
+    Args:
+        table: from :func:`pseudo_gt_table`. [M, C]
+        mask_map: mask id per pixel, -1 none. [H, W] int64
+
+    Returns:
+        ``(pseudo [H, W, C], in_mask [H, W] bool)``.
+    """
+    ids = mask_map.long()
+    if ids.numel() and int(ids.max()) >= table.shape[0]:
+        raise ValueError(f"mask id {int(ids.max())} has no row in a pseudo-GT table of {table.shape[0]} masks: "
+                         "the table was built from other mask maps; rebuild it")
+    inside = ids >= 0
+    rows = table.new_zeros(1, table.shape[1]) if table.shape[0] == 0 else table
+    pseudo = rows[ids.clamp_min(0)] * inside.unsqueeze(-1).to(table.dtype)
+    return pseudo, inside
+
+
+def masked_pixel_loss(pred_map: Tensor, target_map: Tensor, keep: Tensor, form: Literal["l1", "l2"] = "l1") -> Tensor:
+    """The official code's ``l1_loss`` / ``l2_loss`` with a mask: the absolute (or squared) difference
+    summed over the channels and the kept pixels, divided by the number of kept pixels (at least 1).
+
+    Args:
+        pred_map: render of the quantised features. [H, W, C]
+        target_map: the pseudo ground truth. [H, W, C]
+        keep: pixels supervised (the reference: rendered alpha > 0.7). [H, W] bool
+        form: ``"l1"`` (coarse level) or ``"l2"`` (fine level).
+
+    Returns:
+        The loss, a 0-d tensor; a differentiable 0 when no pixel is kept.
+    """
+    if pred_map.dim() != 3 or pred_map.shape != target_map.shape:
+        raise ValueError(f"pred_map and target_map must both be [H, W, C], got {tuple(pred_map.shape)} and "
+                         f"{tuple(target_map.shape)}")
+    if keep.shape != pred_map.shape[:2]:
+        raise ValueError(f"keep must be [H, W] = {tuple(pred_map.shape[:2])}, got {tuple(keep.shape)}")
+    if form not in ("l1", "l2"):
+        raise ValueError(f"form must be 'l1' or 'l2', got {form!r}")
+    diff = pred_map - target_map.detach()
+    err = diff.abs() if form == "l1" else diff.square()
+    weight = keep.to(pred_map.dtype).unsqueeze(-1)
+    return (err * weight).sum() / weight.sum().clamp_min(1.0)
 
 
 def count_masks_per_root(coarse_ids: Tensor, point_mask_ids: Tensor, num_roots: int) -> Tensor:

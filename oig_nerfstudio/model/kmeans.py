@@ -13,11 +13,14 @@
 Rules shared by all of them:
 
 - ties in the assignment go to the lowest centre index;
-- a cluster left empty by an update is re-seeded at the point farthest from its centre under the
-  current assignment (the e empty clusters, in index order, take the e farthest points, ties by
-  point index), so re-seeding is deterministic;
-- iterations stop early once an assignment repeats the previous one with no empty cluster (the
-  centres are then a fixed point); the returned labels are the assignment to the returned centres.
+- a cluster left empty by an update follows the ``empty`` rule: ``"zero"`` (the official code's
+  ``cluster_assign``: the centre is its members' sum over its count plus a tiny epsilon, i.e. the
+  origin) or ``"farthest"``: re-seeded at the point farthest from its centre under the current
+  assignment (the e empty clusters, in index order, take the e farthest points, ties by point index);
+  both are deterministic;
+- iterations stop early once an assignment repeats the previous one (with ``"farthest"``: and no
+  cluster is empty), the centres are then a fixed point, so the result is that of running all
+  ``iters`` iterations; the returned labels are the assignment to the returned centres.
 
 Randomness comes only from a ``torch.Generator`` seeded with ``seed`` on the data's device: the
 same seed on the same device gives identical results, and the global RNG state is untouched.
@@ -32,6 +35,7 @@ import torch
 from torch import Tensor
 
 InitMethod = Literal["kmeans++", "random"]
+EmptyRule = Literal["farthest", "zero"]
 
 DEFAULT_CHUNK_SIZE = 65536  # points per distance chunk: 65536 x 64 centres x 4 B = 16 MiB
 
@@ -89,6 +93,11 @@ def _check_k(k: int) -> int:
 def _check_init(init: str) -> None:
     if init not in ("kmeans++", "random"):
         raise ValueError(f"init must be 'kmeans++' or 'random', got {init!r}")
+
+
+def _check_empty(empty: str) -> None:
+    if empty not in ("farthest", "zero"):
+        raise ValueError(f"empty must be 'farthest' or 'zero', got {empty!r}")
 
 
 def _assign(x: Tensor, centers: Tensor, chunk_size: int) -> Tuple[Tensor, Tensor]:
@@ -161,12 +170,14 @@ def kmeans(
     init: InitMethod = "kmeans++",
     chunk_size: int = DEFAULT_CHUNK_SIZE,
     init_centers: Optional[Tensor] = None,
+    empty: EmptyRule = "farthest",
 ) -> KMeansResult:
     """Lloyd's k-means, chunked, deterministic for a given seed.
 
     ``k`` larger than the number of points N is clamped to N (every point becomes its own
-    centre), so ``centers`` has ``min(k, N)`` rows. Empty clusters are re-seeded at the farthest
-    points (see the module docstring). Points are detached: k-means is not differentiable.
+    centre), so ``centers`` has ``min(k, N)`` rows, unless ``init_centers`` gives the centres
+    (then their number, even above N). Empty clusters follow ``empty`` (see the module
+    docstring). Points are detached: k-means is not differentiable.
 
     Args:
         x: points, e.g. ``[feature, pos_weight * xyz]`` of every Gaussian. [N, D]
@@ -178,6 +189,8 @@ def kmeans(
         chunk_size: points per distance chunk (memory ~ chunk_size x k floats).
         init_centers: start from these centres instead (e.g. the previous fit, to re-assign
             periodically during training). [k, D]
+        empty: ``"farthest"`` (re-seed an empty cluster at the farthest point) or ``"zero"``
+            (its centre becomes the origin, as the official code's).
 
     Returns:
         :class:`KMeansResult` ``(centers [k', D], labels [N] int64, inertia 0-d)``.
@@ -197,6 +210,7 @@ def kmeans(
     if int(chunk_size) < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     chunk_size = int(chunk_size)
+    _check_empty(empty)
     if init_centers is None:
         k = min(_check_k(k), n)
         _check_init(init)
@@ -216,16 +230,18 @@ def kmeans(
         counts = torch.bincount(labels, minlength=k)
         sums = xs.new_zeros(k, dim).index_add_(0, labels, xs)
         new_centers = sums / counts.clamp_min(1).unsqueeze(-1).to(xs.dtype)
-        empty = counts == 0
-        any_empty = bool(empty.any())
-        if any_empty:
+        is_empty = counts == 0
+        any_empty = bool(is_empty.any())
+        if any_empty and empty == "farthest":
             # re-seed the empty clusters, in index order, at the farthest points (ties by index)
             order = torch.sort(mind2, descending=True, stable=True).indices
-            empty_idx = empty.nonzero().squeeze(1)
+            empty_idx = is_empty.nonzero().squeeze(1)
             new_centers[empty_idx] = xs[order[: empty_idx.shape[0]]]
+        elif any_empty:
+            new_centers[is_empty] = -offset  # the origin of the original coordinates
         centers = new_centers
         new_labels, mind2 = _assign(xs, centers, chunk_size)
-        converged = not any_empty and torch.equal(new_labels, labels)
+        converged = (empty == "zero" or not any_empty) and torch.equal(new_labels, labels)
         labels = new_labels
         if converged:
             break
@@ -315,6 +331,7 @@ def segmented_kmeans(
     init: InitMethod = "kmeans++",
     chunk_size: int = DEFAULT_CHUNK_SIZE,
     init_centers: Optional[Tensor] = None,
+    empty: EmptyRule = "farthest",
 ) -> SegmentedKMeansResult:
     """Independent k-means inside every segment, all segments at once (the codebook's fine level).
 
@@ -336,6 +353,8 @@ def segmented_kmeans(
         init: ``"kmeans++"`` (default) or ``"random"``, inside each segment.
         chunk_size: points per distance chunk (memory ~ chunk_size x kmax x D floats).
         init_centers: start from these centres instead; only the valid slots are read. [S, kmax, D]
+        empty: ``"farthest"`` (re-seed an empty slot at its segment's farthest point) or
+            ``"zero"`` (its centre becomes the origin, as the official code's).
 
     Returns:
         :class:`SegmentedKMeansResult` ``(centers [S, kmax, D], labels [N] local index in
@@ -358,6 +377,7 @@ def segmented_kmeans(
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     chunk_size = int(chunk_size)
     _check_init(init)
+    _check_empty(empty)
     if segment.shape != (n,):
         raise ValueError(f"segment must be [N] = [{n}], got shape {tuple(segment.shape)}")
     if segment.dtype.is_floating_point or segment.dtype == torch.bool:
@@ -406,17 +426,20 @@ def segmented_kmeans(
         counts = torch.bincount(flat, minlength=num_segments * kmax).reshape(num_segments, kmax)
         sums = xs.new_zeros(num_segments * kmax, dim).index_add_(0, flat, xs).reshape(num_segments, kmax, dim)
         new_centers = sums / counts.clamp_min(1).unsqueeze(-1).to(xs.dtype)
-        empty = valid & (counts == 0)
-        any_empty = bool(empty.any())
-        if any_empty:
+        is_empty = valid & (counts == 0)
+        any_empty = bool(is_empty.any())
+        if any_empty and empty == "farthest":
             # the e-th empty slot of segment s (in slot order) takes the segment's e-th farthest point
             order = _sort_within_segments(segment, mind2, descending=True)
-            empty_rank = empty.long().cumsum(1) - 1  # [S, kmax]
-            s_idx, j_idx = empty.nonzero(as_tuple=True)
+            empty_rank = is_empty.long().cumsum(1) - 1  # [S, kmax]
+            s_idx, j_idx = is_empty.nonzero(as_tuple=True)
             new_centers[s_idx, j_idx] = xs[order[starts[s_idx] + empty_rank[s_idx, j_idx]]]
+        elif any_empty:
+            s_idx, j_idx = is_empty.nonzero(as_tuple=True)
+            new_centers[s_idx, j_idx] = -offsets[s_idx]  # the origin of the original coordinates
         centers = torch.where(valid.unsqueeze(-1), new_centers, torch.zeros_like(new_centers))
         new_labels, mind2 = _segmented_assign(xs, segment, centers, valid, chunk_size)
-        converged = not any_empty and torch.equal(new_labels, labels)
+        converged = (empty == "zero" or not any_empty) and torch.equal(new_labels, labels)
         labels = new_labels
         if converged:
             break
@@ -425,18 +448,21 @@ def segmented_kmeans(
 
 
 def kmeans_reference(
-    x: np.ndarray, init_centers: np.ndarray, iters: int = 10
+    x: np.ndarray, init_centers: np.ndarray, iters: int = 10, empty: EmptyRule = "farthest"
 ) -> Tuple[np.ndarray, np.ndarray, float]:
     """Slow NumPy Lloyd's algorithm, the tests' reference for :func:`kmeans`.
 
     Float64, explicit point-by-centre differences, the same rules as :func:`kmeans` (ties to the
-    lowest index, empty clusters re-seeded at the farthest points, early stop at a fixed point).
-    Running it on each segment's points mirrors :func:`segmented_kmeans`.
+    lowest index, empty clusters by the ``empty`` rule, early stop at a fixed point). Running it
+    on each segment's points mirrors :func:`segmented_kmeans`. With ``empty="zero"`` and all
+    ``iters`` iterations it is the official code's ``cluster_assign`` (without its 1e-6 in the
+    counts).
 
     Args:
         x: points. [N, D]
         init_centers: initial centres, e.g. from :func:`kmeans_init`. [k, D]
         iters: maximum number of iterations.
+        empty: ``"farthest"`` or ``"zero"`` (see the module docstring).
 
     Returns:
         ``(centers [k, D], labels [N], inertia)``.
@@ -453,19 +479,19 @@ def kmeans_reference(
     labels, mind2 = assign(centers)
     for _ in range(iters):
         new_centers = np.zeros_like(centers)
-        empty = []
+        empty_ids = []
         for j in range(k):
             members = x[labels == j]
             if len(members) == 0:
-                empty.append(j)
+                empty_ids.append(j)
             else:
                 new_centers[j] = members.mean(0)
         farthest = np.argsort(-mind2, kind="stable")
-        for e, j in enumerate(empty):
-            new_centers[j] = x[farthest[e]]
+        for e, j in enumerate(empty_ids):
+            new_centers[j] = x[farthest[e]] if empty == "farthest" else 0.0
         new_labels, mind2 = assign(new_centers)
         centers = new_centers
-        converged = not empty and np.array_equal(new_labels, labels)
+        converged = (empty == "zero" or not empty_ids) and np.array_equal(new_labels, labels)
         labels = new_labels
         if converged:
             break

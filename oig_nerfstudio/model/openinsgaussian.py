@@ -47,11 +47,22 @@ from nerfstudio.models.splatfacto import (
 from nerfstudio.utils.colors import get_color
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from oig_nerfstudio.model import adaptive_k2
 from oig_nerfstudio.model import codebook as cb
 from oig_nerfstudio.model import eval_outputs as viewer_outputs
 from oig_nerfstudio.model import instance_losses as il
 from oig_nerfstudio.model import rendering
-from oig_nerfstudio.model.codebook import TwoLevelCodebook, fit_coarse, fit_fine, quantize
+from oig_nerfstudio.model.association import _progress
+from oig_nerfstudio.model.codebook import (
+    TwoLevelCodebook,
+    fit_coarse,
+    fit_fine,
+    fit_fine_root,
+    init_fine_random,
+    pseudo_gt_table,
+    quantize,
+    to_source_frame,
+)
 from oig_nerfstudio.model.frozen_geometry import FrozenGeometryCache, build_view_geometry, render_cached
 from oig_nerfstudio.model.gaussian_io import GAUSSIAN_KEYS, load_gaussians, transform_gaussians
 from oig_nerfstudio.model.rendering import RasterizerBackend, get_viewmat
@@ -83,8 +94,8 @@ class OpenInsGaussianModelConfig(SplatfactoModelConfig):
     """Rasterizer: 'gsplat' (CUDA kernels), 'torch' (pure-PyTorch reference, any device), 'auto' (gsplat on CUDA)."""
     instance_feature_dim: int = 6
     """Dimension of the per-Gaussian class-agnostic instance feature (the paper uses 6)."""
-    stop_split_at: int = 10000
-    """Stop densification (split, duplicate, prune, opacity reset) at this step (paper: after 10k steps)."""
+    stop_split_at: int = 15000
+    """Stop densification (split, duplicate, prune, opacity reset) at this step (official code: 15000; the paper says 10k)."""
     densify: bool = True
     """Densify and prune during the RGB stage; False keeps Gaussian i = initial point i (ScanNet protocol)."""
     freeze_coordinates: bool = False
@@ -116,21 +127,57 @@ class OpenInsGaussianModelConfig(SplatfactoModelConfig):
     instance_mean_alpha_threshold: Optional[float] = 0.7
     """Mask means (L_s's target, L_c's input) average only mask pixels with rendered alpha above this (reference); None: all."""
     pseudo_gt_loss_weight: float = 1.0
-    """Weight of the pseudo-ground-truth L1 loss L_p (codebook stages)."""
+    """Weight of the pseudo-ground-truth loss L_p (codebook stages)."""
     coarse_clusters: int = 64
     """k1, the number of coarse (root) clusters."""
     fine_clusters: int = 10
     """k2, the most fine (leaf) clusters per root."""
     adaptive_fine_clusters: bool = True
-    """Give each root as many leaves as the masks it overlaps in a view (capped at k2), as the reference does."""
+    """Give each root leaf slots from the masks it covers (adaptive-k2-rule), capped at k2, as the reference does."""
+    adaptive_k2_rule: Literal["reference", "centres"] = "reference"
+    """Adaptive k2: each root rendered alone vs the pseudo-GT masks, min(count + 1, k2) (reference), or masks under its centres."""
     position_weight: float = 0.5
-    """Weight of the Gaussian centres against the instance features in the coarse k-means (LeRF 0.5)."""
-    kmeans_iters: int = 10
-    """Lloyd iterations per k-means fit."""
-    codebook_update_every: int = 2000
-    """Refit the current codebook level every this many steps during its stage."""
+    """Weight of the Gaussian centres against the instance features in the coarse k-means (LeRF 0.5, teatime 0.1, ScanNet 1)."""
+    codebook_feature_space: Literal["raw", "rendered"] = "raw"
+    """Features the codebook clusters and quantises: the raw instance features (reference) or (normalize(f) + 1) / 2."""
+    codebook_position_units: Literal["source", "scene"] = "source"
+    """Coarse k-means coordinates in the data's own (COLMAP) units, the dataparser undone (reference), or nerfstudio's scene."""
+    kmeans_iters: int = 5
+    """Lloyd iterations per k-means (re)assignment (reference: 5)."""
+    kmeans_init: Literal["random", "kmeans++"] = "random"
+    """First centres of the coarse k-means: random Gaussians (reference) or k-means++."""
+    kmeans_empty_cluster: Literal["zero", "farthest"] = "zero"
+    """A cluster left empty gets its centre at the origin (reference) or is re-seeded at the farthest point."""
+    coarse_update_every: int = 200
+    """Reassign the coarse k-means every this many steps from the coarse stage's start (reference: 200)."""
+    fine_update_every: int = 50
+    """Reassign the current root's leaves every this many steps from the fine stage's start (reference: 50)."""
+    fine_root_every: int = 300
+    """The fine stage works on one root at a time, the next every this many steps (reference: 300); <= 0: all roots at once."""
+    codebook_update_every: Optional[int] = None
+    """If set, reassign both codebook levels every this many steps instead of coarse-update-every / fine-update-every."""
     codebook_seed: int = 0
     """Seed of the k-means initialisations (clustering is deterministic for a seed)."""
+    pseudo_gt_source: Literal["render", "frozen"] = "render"
+    """Pseudo GT: per-view mask means of the continuous render rebuilt at each codebook stage's start (reference), or of frozen stage-1 features."""
+    pseudo_gt_variance: float = 0.006
+    """Pseudo-GT masks whose rendered feature varies more are set to 0 (unless over 0.8 of the view's largest mask); inf: keep all."""
+    pseudo_gt_pixels: Literal["alpha", "masks"] = "alpha"
+    """Coarse L_p over pixels of rendered alpha > 0.7, channel-summed L1 (reference), or over SAM-mask pixels, mean L1 (earlier code)."""
+    pseudo_gt_alpha_threshold: float = 0.7
+    """Alpha above which a pixel is supervised by L_p (reference: 0.7)."""
+    fine_loss: Literal["root_l2", "all_l1"] = "root_l2"
+    """Fine L_p: the current root's Gaussians rendered alone, L2 (reference), or all Gaussians with the coarse L1."""
+    fine_root_min_alpha: float = 0.8
+    """The fine loss skips a view where the current root's alpha never exceeds this (reference: 0.8)."""
+    scale_augmentation: float = 0.5
+    """Probability that a codebook-stage training render multiplies every scale by one U(0, 1) factor (reference: 0.5); 0: off."""
+    coarse_ins_feat_lr_scale: float = 0.1
+    """Multiplies the instance features' learning rate during the coarse stage (reference: 0.0001 = 0.1 x 0.001); 1: no drop."""
+    instance_feature_init: Literal["uniform", "normal"] = "uniform"
+    """Initial instance features: uniform in [0, 1) (reference) or standard normal (earlier code)."""
+    scene_preset: Literal["none", "figurines", "teatime", "ramen", "waldo_kitchen", "scannet"] = "none"
+    """Per-scene settings of the official scripts (SCENE_PRESETS), applied when the model is built; they override those fields."""
     association_threshold: float = 0.2
     """A leaf is matched to its best mask in a view only if IoU x (1 - L1 feature distance) exceeds this."""
     silhouette_threshold: float = 0.8
@@ -165,6 +212,34 @@ class OpenInsGaussianModelConfig(SplatfactoModelConfig):
     """Record wall time per step and peak GPU memory per stage (synchronises CUDA every 100 steps); saved as stage_stats.json."""
 
 
+_LERF_PRESET = {"coarse_clusters": 64, "fine_clusters": 10, "position_weight": 0.5, "smooth_loss_weight": 0.1,
+                "min_views": 5}
+SCENE_PRESETS: Dict[str, Dict[str, object]] = {
+    "none": {},
+    "figurines": dict(_LERF_PRESET),
+    "waldo_kitchen": dict(_LERF_PRESET),
+    "ramen": {**_LERF_PRESET, "smooth_loss_weight": 0.01},
+    "teatime": {**_LERF_PRESET, "coarse_clusters": 32, "position_weight": 0.1},
+    "scannet": {"coarse_clusters": 64, "fine_clusters": 5, "position_weight": 1.0, "smooth_loss_weight": 0.1,
+                "min_views": 2},
+}
+"""Model settings per scene, from the official scripts (``scripts/train_lerf.sh``, ``train_scannet.sh``, the
+occurrence thresholds of ``render_lerf_by_text.py`` / ``eval_scannet.py``); docs/fidelity.md rows 8.x. The rest of
+each scene's protocol (schedule, SAM level, resolution, frozen points on ScanNet) is the method's
+(``openinsgaussian`` / ``openinsgaussian-scannet``)."""
+
+
+def apply_scene_preset(cfg: "OpenInsGaussianModelConfig") -> Dict[str, object]:
+    """Set the fields of ``cfg.scene_preset`` (:data:`SCENE_PRESETS`) on ``cfg``; returns what was set."""
+    name = cfg.scene_preset
+    if name not in SCENE_PRESETS:
+        raise ValueError(f"unknown scene_preset {name!r}: use one of {', '.join(SCENE_PRESETS)}")
+    values = SCENE_PRESETS[name]
+    for key, value in values.items():
+        setattr(cfg, key, value)
+    return dict(values)
+
+
 def _lpips_weights_available() -> bool:
     """Whether torchvision's AlexNet weights (needed by LPIPS) are already on disk."""
     try:
@@ -186,6 +261,9 @@ class OpenInsGaussianModel(SplatfactoModel):
     # ------------------------------------------------------------------------------------------
     def populate_modules(self) -> None:
         cfg = self.config
+        if cfg.scene_preset != "none":
+            preset = apply_scene_preset(cfg)
+            CONSOLE.log(f"Scene preset {cfg.scene_preset}: " + ", ".join(f"{k} = {v}" for k, v in preset.items()))
         if cfg.instance_feature_dim < 2:
             raise ValueError("instance_feature_dim must be at least 2")
         schedule = StageSchedule(cfg.rgb_end_step, cfg.instance_end_step, cfg.coarse_end_step, cfg.fine_end_step)
@@ -193,7 +271,12 @@ class OpenInsGaussianModel(SplatfactoModel):
 
         params = self._initial_gaussians()
         n = params["means"].shape[0]
-        params["ins_feat"] = torch.randn(n, cfg.instance_feature_dim)
+        if cfg.instance_feature_init == "uniform":  # the reference's torch.rand
+            params["ins_feat"] = torch.rand(n, cfg.instance_feature_dim)
+        elif cfg.instance_feature_init == "normal":
+            params["ins_feat"] = torch.randn(n, cfg.instance_feature_dim)
+        else:
+            raise ValueError(f"instance_feature_init must be 'uniform' or 'normal', got {cfg.instance_feature_init!r}")
         self.gauss_params = torch.nn.ParameterDict({k: Parameter(v.float().contiguous()) for k, v in params.items()})
 
         self.camera_optimizer = cfg.camera_optimizer.setup(num_cameras=self.num_train_data, device="cpu")
@@ -249,6 +332,13 @@ class OpenInsGaussianModel(SplatfactoModel):
         # Derived state kept in checkpoints through get_extra_state / set_extra_state.
         self.codebook = None  # TwoLevelCodebook once the coarse stage has run
         self.pgt_features: Optional[Tensor] = None  # [N, C] stage-1 features frozen at the coarse stage
+        # the codebook stages' pseudo ground truth per training view (table [M, C], kept masks [M]) and the stage
+        # it was built for; the fine stage's leaf slots per root and roots occurring per view (adaptive k2)
+        self.pseudo_gt_tables: Optional[List[Tensor]] = None
+        self.pseudo_gt_keep: Optional[List[Tensor]] = None
+        self.pseudo_gt_stage: Optional[str] = None
+        self.fine_slots: Optional[Tensor] = None  # [k1] int64
+        self.root_occurs: Optional[Tensor] = None  # [V, k1] bool
         self.leaf_embeddings: Optional[Tensor] = None  # [L, D] language embedding per leaf
         self.leaf_num_views: Optional[Tensor] = None  # [L]
         self.leaf_valid: Optional[Tensor] = None  # [L] bool
@@ -348,15 +438,38 @@ class OpenInsGaussianModel(SplatfactoModel):
         return (F.normalize(f, dim=-1) + 1.0) / 2.0
 
     def quantized_instance_features(self, feat: Optional[Tensor] = None) -> Tensor:
-        """Rendered instance features replaced by their codebook centres (straight-through). [N, C]"""
-        g = self.rendered_instance_features(feat)
-        if self.codebook is None:
-            return g
-        if self.codebook.has_fine:
-            centers = self.codebook.leaf_centers[self.codebook.leaf_ids]
-        else:
-            centers = self.codebook.coarse_features()[self.codebook.coarse_ids]
+        """Rendered instance features of every Gaussian's codebook centre, straight-through (gradients reach
+        ``ins_feat``): its leaf's once the fine level exists, else its root's. For a raw-space codebook (the
+        reference's ``_ins_feat_q = f - f.detach() + c``) the centre is normalised for the render. [N, C]"""
+        f = self.ins_feat if feat is None else feat
+        book = self.codebook
+        if book is None:
+            return self.rendered_instance_features(f)
+        centers = book.leaf_features() if book.has_fine else book.coarse_features()
+        if book.feature_space == "raw":
+            return self.rendered_instance_features(quantize(f, centers.to(f)))
+        g = self.rendered_instance_features(f)
         return quantize(g, centers.to(g))
+
+    def codebook_features(self) -> Tensor:
+        """The per-Gaussian features the codebook clusters (``codebook_feature_space``), detached. [N, C]"""
+        if self.config.codebook_feature_space == "raw":
+            return self.ins_feat.detach()
+        return self.rendered_instance_features().detach()
+
+    def source_positions(self) -> Tensor:
+        """Gaussian centres for the coarse k-means: in the data's own units (the dataparser's transform and
+        scale undone) for ``codebook_position_units = "source"``, else as trained. [N, 3]"""
+        means = self.means.detach()
+        if self.config.codebook_position_units == "scene":
+            return means
+        meta = self.kwargs.get("metadata") or {}
+        return to_source_frame(means, meta.get("dataparser_transform"), float(meta.get("dataparser_scale", 1.0)))
+
+    def source_scale(self) -> float:
+        """The dataparser's scale (1 without one): scene units per source unit."""
+        meta = self.kwargs.get("metadata") or {}
+        return float(meta.get("dataparser_scale", 1.0))
 
     def _get_downscale_factor(self) -> int:
         # the coarse-to-fine resolution schedule only applies to the RGB stage
@@ -443,6 +556,7 @@ class OpenInsGaussianModel(SplatfactoModel):
         train_geometry: bool = False,
         train_color: bool = False,
         background: Optional[Tensor] = None,
+        scale_factor: float = 1.0,
     ) -> Dict[str, Tensor]:
         """Render RGB and any per-Gaussian channels in one rasterization pass.
 
@@ -456,6 +570,7 @@ class OpenInsGaussianModel(SplatfactoModel):
             train_geometry: let gradients reach means/scales/quats/opacities.
             train_color: let gradients reach the SH coefficients.
             background: [3] background colour for RGB.
+            scale_factor: every Gaussian's scales multiplied by this (the codebook stages' augmentation).
 
         Returns:
             dict with ``rgb`` [H, W, 3] (if asked), ``depth`` [H, W, 1], ``accumulation`` [H, W, 1],
@@ -507,7 +622,7 @@ class OpenInsGaussianModel(SplatfactoModel):
             self.backend,
             means=means,
             quats=quats,
-            scales=torch.exp(scales),
+            scales=torch.exp(scales) * scale_factor if scale_factor != 1.0 else torch.exp(scales),
             opacities=torch.sigmoid(opac).squeeze(-1),
             colors=colors,
             viewmats=viewmat,
@@ -560,22 +675,57 @@ class OpenInsGaussianModel(SplatfactoModel):
                 if self.config.densify and self.info["means2d"].requires_grad:
                     self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step,
                                                     self.info)
-            else:  # geometry and colour are frozen: only the feature channels are rendered
-                if stage == "instance":
-                    channels = {"instance_feature": self.rendered_instance_features()}
-                else:
-                    channels = {"instance_feature": self.quantized_instance_features()}
-                    if self.pgt_features is not None:
-                        channels["pseudo_gt_feature"] = self.pgt_features.to(self.device)
+            elif stage == "instance":  # geometry and colour are frozen: only the feature channels are rendered
+                channels = {"instance_feature": self.rendered_instance_features()}
                 if self._uses_frozen_geometry(camera):
                     out = self.render_frozen(camera, channels)
                 else:
                     out = self.render(camera, channels, rgb=False)
+            else:
+                out = self._codebook_stage_render(camera, stage)
             out.pop("info", None)
         else:
             out = self._get_eval_outputs(camera, stage, background)
         out["background"] = background
         return out  # type: ignore[return-value]
+
+    def _codebook_stage_render(self, camera: Cameras, stage: Stage) -> Dict[str, Tensor]:
+        """The coarse and fine stages' training render (docs/fidelity.md 6.3, 6.4): the quantised features, the
+        scales augmented (:meth:`scale_augmentation_factor`), and in the fine stage only the current root's
+        Gaussians (none where the adaptive k2 found the root absent from the view: an empty render)."""
+        cfg = self.config
+        channels = {"instance_feature": self.quantized_instance_features()}
+        if cfg.pseudo_gt_source == "frozen" and self.pgt_features is not None:
+            channels["pseudo_gt_feature"] = self.pgt_features.to(self.device)
+        factor = self.scale_augmentation_factor()
+        subset = None
+        root = self.fine_root_at(self.step) if stage == "fine" and cfg.fine_loss == "root_l2" else None
+        if root is not None and self.codebook is not None:
+            subset = self.codebook.coarse_ids.to(self.device) == root
+            view = (camera.metadata or {}).get("cam_idx")
+            absent = self.root_occurs is not None and view is not None and not bool(self.root_occurs[int(view), root])
+            if absent or not bool(subset.any()):
+                return self._empty_render(camera, channels)
+        if subset is None and factor == 1.0 and self._uses_frozen_geometry(camera):
+            return self.render_frozen(camera, channels)
+        return self.render(camera, channels, rgb=False, subset=subset, scale_factor=factor)
+
+    def _empty_render(self, camera: Cameras, channels: Dict[str, Tensor]) -> Dict[str, Tensor]:
+        """What a render of no Gaussian gives: zero alpha and channels at the camera's size."""
+        _, _, W, H = self._view(camera)
+        self.last_size = (H, W)
+        out = {"accumulation": torch.zeros(H, W, 1, device=self.device)}
+        for name, values in channels.items():
+            out[name] = torch.zeros(H, W, values.shape[-1], device=self.device)
+        return out
+
+    def scale_augmentation_factor(self) -> float:
+        """The codebook stages' scale augmentation (the reference renderer's ``rescale``): with probability
+        ``scale_augmentation`` a factor drawn from U(0, 1) for every scale of this render, else 1."""
+        p = float(self.config.scale_augmentation)
+        if p <= 0.0 or float(torch.rand(())) >= p:
+            return 1.0
+        return float(torch.rand(()))
 
     def _get_eval_outputs(self, camera: Cameras, stage: Stage, background: Tensor) -> Dict[str, Tensor]:
         """Everything the viewer and ns-eval show: RGB, depth, instance features and, once computed,
@@ -638,12 +788,46 @@ class OpenInsGaussianModel(SplatfactoModel):
                 "smooth_loss": self.config.smooth_loss_weight * ls + zero,
                 "contrast_loss": self.config.contrast_loss_weight * lc + zero,
             }
-        pgt = outputs.get("pseudo_gt_feature")
-        if pgt is None:
-            raise RuntimeError("codebook stage without pseudo-ground-truth features: the coarse stage did not start")
-        pseudo, valid = cb.pseudo_gt_feature_map(pgt.detach(), mask)
-        lp = cb.pseudo_gt_l1_loss(feat, pseudo, valid)
-        return {"pseudo_gt_loss": self.config.pseudo_gt_loss_weight * lp + zero}
+        return self._codebook_loss(stage, feat, mask, outputs, batch, zero)
+
+    def _codebook_loss(self, stage: Stage, feat: Tensor, mask: Tensor, outputs: Dict, batch: Dict,
+                       zero: Tensor) -> Dict[str, Tensor]:
+        """L_p of the coarse and fine stages (docs/fidelity.md 6.3, 6.4): the render of the quantised features
+        against the pseudo ground truth over the pixels of rendered alpha > 0.7, channel-summed L1 (coarse) or,
+        for the current root rendered alone, L2 (fine); a view where that root never reaches alpha 0.8 gives
+        no gradient at all (no optimiser step, as the reference skips the backward)."""
+        cfg = self.config
+        pseudo = self._pseudo_gt_map(outputs, batch, mask)
+        alpha = outputs["accumulation"][..., 0].detach()
+        if stage == "fine" and cfg.fine_loss == "root_l2" and self.fine_root_at(self.step) is not None:
+            if not float(alpha.max()) > cfg.fine_root_min_alpha:
+                return {"pseudo_gt_loss": torch.zeros((), device=feat.device, requires_grad=True)}
+            lp = cb.masked_pixel_loss(feat, pseudo, alpha > cfg.pseudo_gt_alpha_threshold, "l2")
+        elif cfg.pseudo_gt_pixels == "alpha":
+            lp = cb.masked_pixel_loss(feat, pseudo, alpha > cfg.pseudo_gt_alpha_threshold, "l1")
+        elif cfg.pseudo_gt_pixels == "masks":
+            lp = cb.pseudo_gt_l1_loss(feat, pseudo, mask >= 0)
+        else:
+            raise ValueError(f"pseudo_gt_pixels must be 'alpha' or 'masks', got {cfg.pseudo_gt_pixels!r}")
+        return {"pseudo_gt_loss": cfg.pseudo_gt_loss_weight * lp + zero}
+
+    def _pseudo_gt_map(self, outputs: Dict, batch: Dict, mask: Tensor) -> Tensor:
+        """The pseudo ground truth of the batch's view [H, W, C]: its table's rows filled into its masks
+        (``pseudo_gt_source = "render"``), or the per-mask means of the frozen stage-1 features' render."""
+        if self.config.pseudo_gt_source == "frozen":
+            pgt = outputs.get("pseudo_gt_feature")
+            if pgt is None:
+                raise RuntimeError("codebook stage without pseudo-ground-truth features: the coarse stage did not start")
+            return cb.pseudo_gt_feature_map(pgt.detach(), mask)[0]
+        if self.pseudo_gt_tables is None:
+            raise RuntimeError(
+                "codebook stage without a pseudo ground truth: it is built at the stage's start by stage_cb, which the "
+                "openinsgaussian pipeline's codebook callback calls with the training views"
+            )
+        view = batch.get("image_idx")
+        if view is None:
+            raise KeyError("the batch has no 'image_idx': the pseudo ground truth is per training view")
+        return cb.pseudo_gt_from_table(self.pseudo_gt_tables[int(view)].to(mask.device), mask)[0]
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
         """Training metrics (logged as plain numbers): PSNR in the RGB stage, the Gaussian count always."""
@@ -687,6 +871,7 @@ class OpenInsGaussianModel(SplatfactoModel):
         """Before a step: the step and optimisers the model needs, a log line when a stage starts."""
         self.step = step
         self.optimizers = optimizers.optimizers
+        self._set_ins_feat_lr(optimizers, step)
         stage = self.stage_at(step)
         if stage != self._logged_stage:
             if self._logged_stage is not None or step > 0:
@@ -719,83 +904,246 @@ class OpenInsGaussianModel(SplatfactoModel):
             packed=False,
         )
 
-    def stage_cb(self, step: int, fine_k: Optional[Callable[[], Union[int, Tensor]]] = None) -> None:
-        """Starts each stage's one-shot work and refits the codebook periodically (docs/method.md, "Codebook").
+    def stage_cb(self, step: int, fine_k: Optional[Callable[[], Union[int, Tensor]]] = None,
+                 views: Optional[Callable[[], Tuple[Cameras, List[Tensor]]]] = None) -> None:
+        """Starts each stage's one-shot work and reassigns the codebook on the reference's schedule
+        (docs/method.md, "Codebook"; docs/fidelity.md rows 6.x).
+
+        At the first step of the coarse and of the fine stage (or the first step run in them, resuming
+        without it): the pseudo ground truth of every training view (:meth:`build_pseudo_gt`); at the fine
+        stage's start also the leaf slots per root and the first leaves (:meth:`start_fine_codebook`).
+        Then the coarse k-means every ``coarse_update_every`` steps, the current root's leaves every
+        ``fine_update_every`` steps (:meth:`_needs_fit`, :meth:`fine_root_at`).
 
         Args:
             step: the training step about to run.
-            fine_k: returns k2 per root for a fine fit (the adaptive k2, from the masks); default: k2 for all.
+            fine_k: returns k2 per root by the earlier rule (``adaptive_k2_rule = "centres"``).
+            views: returns the training cameras and their mask maps [H, W] (-1 none) at the training
+                resolution, for the pseudo ground truth and the reference's adaptive k2.
         """
+        cfg = self.config
         stage = self.stage_at(step)
         if stage in ("coarse", "fine", "done") and self.pgt_features is None:
-            # the pseudo ground truth: the stage-1 instance features, frozen
+            # the stage-1 instance features, frozen (pseudo_gt_source "frozen", association_mask_feature "pseudo_gt")
             self.pgt_features = self.rendered_instance_features().detach().clone()
+        if stage in ("coarse", "fine") and cfg.pseudo_gt_source == "render" and self.pseudo_gt_stage != stage:
+            self.build_pseudo_gt(views, stage)
         if stage == "coarse":
             if self._needs_fit("coarse", step):
                 self.fit_coarse_codebook(step)
         elif stage in ("fine", "done"):
             if self.codebook is None:
                 self.fit_coarse_codebook(step)
-            if (stage == "fine" and self._needs_fit("fine", step)) or not self.codebook.has_fine:
+            if stage == "fine":
+                if not self.codebook.has_fine:
+                    self.start_fine_codebook(step, fine_k, views)
+                if self._needs_fit("fine", step):
+                    self.fit_fine_codebook(step, root=self.fine_root_at(step))
+            elif not self.codebook.has_fine:  # training ended before the fine stage: every root at once
                 self.fit_fine_codebook(step, fine_k() if fine_k is not None else None)
 
+    def update_interval(self, level: str) -> int:
+        """Steps between two reassignments of a codebook level (``coarse`` or ``fine``)."""
+        cfg = self.config
+        if cfg.codebook_update_every is not None:
+            return max(1, int(cfg.codebook_update_every))
+        return max(1, int(cfg.coarse_update_every if level == "coarse" else cfg.fine_update_every))
+
     def _needs_fit(self, level: str, step: int) -> bool:
+        """Whether ``level`` is reassigned before ``step``. The reference reassigns at iteration i when
+        ``i % freq == 1`` or i is the coarse stage's first; its iteration i is our step i - 1 and its stages
+        start at multiples of ``freq``, so here: ``(step - stage start) % freq == 0``, counted from the stage's
+        first step so that shortened schedules keep the rule."""
         start = self.schedule.start_of("coarse" if level == "coarse" else "fine")
         have = self.codebook is not None and (level == "coarse" or self.codebook.has_fine)
         if not have:
             return True
-        last = self._last_fit_step.get(level)
-        every = max(1, self.config.codebook_update_every)
-        return (step - start) % every == 0 and last != step
+        if self._last_fit_step.get(level) == step:
+            return False
+        return (step - start) % self.update_interval(level) == 0
+
+    def fine_root_at(self, step: int) -> Optional[int]:
+        """The root the fine stage works on at ``step`` (None: all roots, ``fine_root_every <= 0``).
+
+        The reference starts at root 0 and moves to the next at iteration i when
+        ``(i - fine start) % fine_root_every == 0``, wrapping after k1 - 1; with iteration = step + 1 that is
+        ``((step + 1 - fine start) // fine_root_every) % k1``. The move comes one step before that root's first
+        reassignment (as in the reference)."""
+        every = int(self.config.fine_root_every)
+        if every <= 0:
+            return None
+        k1 = self.codebook.num_roots if self.codebook is not None else int(self.config.coarse_clusters)
+        since = max(0, step + 1 - self.schedule.start_of("fine"))
+        return (since // every) % max(1, k1)
+
+    def ins_feat_lr_scale(self, step: int) -> float:
+        """The instance features' learning-rate factor at ``step``: ``coarse_ins_feat_lr_scale`` in the coarse
+        stage (the reference's 0.0001 for iterations start_root < i <= start_leaf), else 1."""
+        return float(self.config.coarse_ins_feat_lr_scale) if self.stage_at(step) == "coarse" else 1.0
+
+    def _set_ins_feat_lr(self, optimizers: Optimizers, step: int) -> None:
+        """Apply :meth:`ins_feat_lr_scale` to the ``ins_feat`` optimiser, relative to its configured rate (kept in
+        its param group as ``oig_base_lr``, so checkpoints carry it). An ``ins_feat`` scheduler owns the rate: then
+        nothing is changed."""
+        opt = optimizers.optimizers.get("ins_feat")
+        if opt is None or "ins_feat" in getattr(optimizers, "schedulers", {}):
+            return
+        scale = self.ins_feat_lr_scale(step)
+        for group in opt.param_groups:
+            base = group.setdefault("oig_base_lr", group["lr"])
+            group["lr"] = base * scale
 
     # ------------------------------------------------------------------------------------------
     # codebook (stage 2)
     # ------------------------------------------------------------------------------------------
     @torch.no_grad()
+    def build_pseudo_gt(self, views: Optional[Callable[[], Tuple[Cameras, List[Tensor]]]], stage: str) -> None:
+        """Every training view's pseudo-GT table (the reference's ``construct_pseudo_ins_feat``): each SAM mask's
+        mean feature in a render of the continuous features ``(normalize(f) + 1) / 2`` of all Gaussians at the
+        training resolution; masks varying more than ``pseudo_gt_variance`` set to 0 (:func:`pseudo_gt_table`)."""
+        got = views() if views is not None else None
+        if not got or not got[1]:
+            raise RuntimeError(
+                "the codebook stages need each training view's masks for their pseudo ground truth: train with the "
+                "openinsgaussian pipeline and datamanager (SAM masks), or pass --pipeline.model.pseudo-gt-source frozen"
+            )
+        cameras, maps = got
+        feat = self.rendered_instance_features().detach()
+        tables, keeps = [], []
+        with _progress(f"Pseudo ground truth ({stage} stage)", len(maps)) as advance:
+            for v, mask_map in enumerate(maps):
+                camera = cameras[v : v + 1].to(self.device)
+                camera.metadata = {"cam_idx": v}
+                channels = {"f": feat}
+                out = self.render_frozen(camera, channels) if self._uses_frozen_geometry(camera) else self.render(
+                    camera, channels, rgb=False)
+                m = mask_map.to(self.device).long()
+                if out["f"].shape[:2] != m.shape:
+                    raise ValueError(f"training view {v}: render {tuple(out['f'].shape[:2])} but mask map "
+                                     f"{tuple(m.shape)}: the mask maps must be at the training resolution")
+                num_masks = int(m.max()) + 1 if m.numel() else 0
+                table, keep = pseudo_gt_table(out["f"], m, max(0, num_masks), self.config.pseudo_gt_variance)
+                tables.append(table)
+                keeps.append(keep)
+                advance()
+        self.pseudo_gt_tables, self.pseudo_gt_keep, self.pseudo_gt_stage = tables, keeps, stage
+        kept, total = sum(int(k.sum()) for k in keeps), sum(int(k.numel()) for k in keeps)
+        CONSOLE.log(f"Pseudo ground truth for the {stage} stage: {len(maps)} views, {kept} of {total} masks kept "
+                    f"(feature variance <= {self.config.pseudo_gt_variance} or large)")
+
+    @torch.no_grad()
+    def fine_slots_per_root(self, fine_k: Optional[Callable[[], Union[int, Tensor]]] = None,
+                            views: Optional[Callable[[], Tuple[Cameras, List[Tensor]]]] = None) -> Union[int, Tensor]:
+        """Leaf slots per root for the fine stage (docs/fidelity.md 6.6): k2 without the adaptive k2; the
+        reference's rule (:func:`~oig_nerfstudio.model.adaptive_k2.root_mask_counts`, which also sets
+        :attr:`root_occurs`), or the earlier rule through ``fine_k``."""
+        cfg = self.config
+        k2 = int(cfg.fine_clusters)
+        self.root_occurs = None
+        if not cfg.adaptive_fine_clusters:
+            return k2
+        if cfg.adaptive_k2_rule == "centres":
+            return fine_k() if fine_k is not None else k2
+        if cfg.adaptive_k2_rule != "reference":
+            raise ValueError(f"adaptive_k2_rule must be 'reference' or 'centres', got {cfg.adaptive_k2_rule!r}")
+        if self.pseudo_gt_stage != "fine":
+            self.build_pseudo_gt(views, "fine")
+        cameras, maps = views()
+        with _progress("Adaptive k2: roots rendered per view", len(maps)) as advance:
+            counts, occurs = adaptive_k2.root_mask_counts(self, cameras, maps, self.pseudo_gt_tables,
+                                                          self.pseudo_gt_keep, self.source_scale(), advance)
+        self.root_occurs = occurs.to(self.device)
+        slots = adaptive_k2.reference_k2_per_root(counts, k2)
+        CONSOLE.log(f"Adaptive k2: {int(slots.sum())} leaf slots over {slots.numel()} roots "
+                    f"(min(masks + 1, {k2}) per root); roots absent from a view: {int((~occurs).sum())} of "
+                    f"{occurs.numel()} (root, view) pairs")
+        return slots
+
+    @torch.no_grad()
+    def start_fine_codebook(self, step: int, fine_k: Optional[Callable[[], Union[int, Tensor]]] = None,
+                            views: Optional[Callable[[], Tuple[Cameras, List[Tensor]]]] = None) -> None:
+        """The fine stage's start: leaf slots per root, then, for the one-root-at-a-time schedule, every slot
+        set to a random Gaussian's feature and every Gaussian on the nearest slot of its root
+        (:func:`init_fine_random`; each root is refitted when its turn comes), else every root fitted at once."""
+        cfg = self.config
+        assert self.codebook is not None
+        slots = self.fine_slots_per_root(fine_k, views)
+        if self.fine_root_at(step) is None:
+            self.fit_fine_codebook(step, slots)
+            return
+        book = self.codebook
+        res = init_fine_random(self.codebook_features(), book.coarse_ids.to(self.device), slots, cfg.fine_clusters,
+                               book.num_roots, seed=cfg.codebook_seed + 1)
+        self.codebook = book.with_fine(res)
+        self.leaf_embeddings = None
+        fine_steps = self.schedule.fine_end - self.schedule.start_of("fine")
+        visited = min(book.num_roots, (fine_steps + 1) // max(1, cfg.fine_root_every) + 1)
+        if visited < book.num_roots:
+            CONSOLE.log(f"[yellow]The fine stage ({fine_steps} steps, a root every {cfg.fine_root_every}) reaches "
+                        f"{visited} of {book.num_roots} roots: the others keep their initial leaves. Pass "
+                        f"--pipeline.model.fine-root-every {max(1, fine_steps // book.num_roots)} to reach every root")
+
+    @torch.no_grad()
     def fit_coarse_codebook(self, step: int) -> None:
-        """k-means over [feature, position_weight * xyz] (k1 roots); warm-started when refitting."""
-        g = self.rendered_instance_features().detach()
+        """k-means over [feature, position_weight * xyz] (k1 roots), the features in ``codebook_feature_space``
+        and the centres in ``codebook_position_units``; warm-started from the previous roots when reassigning."""
+        cfg = self.config
+        g = self.codebook_features()
         init = None
-        if self.codebook is not None and self.codebook.coarse_centers.shape[0] == self.config.coarse_clusters:
-            init = self.codebook.coarse_centers.to(g)
+        book = self.codebook
+        if (book is not None and book.coarse_centers.shape[0] == cfg.coarse_clusters
+                and book.feature_space == cfg.codebook_feature_space):
+            init = book.coarse_centers.to(g)
         res = fit_coarse(
             g,
-            self.means.detach(),
-            k1=self.config.coarse_clusters,
-            pos_weight=self.config.position_weight,
-            iters=self.config.kmeans_iters,
-            seed=self.config.codebook_seed,
+            self.source_positions(),
+            k1=cfg.coarse_clusters,
+            pos_weight=cfg.position_weight,
+            iters=cfg.kmeans_iters,
+            seed=cfg.codebook_seed,
+            init=cfg.kmeans_init,
             init_centers=init,
+            empty=cfg.kmeans_empty_cluster,
         )
-        self.codebook = TwoLevelCodebook.from_coarse(res, self.config.instance_feature_dim, self.config.position_weight)
+        self.codebook = TwoLevelCodebook.from_coarse(res, cfg.instance_feature_dim, cfg.position_weight,
+                                                     feature_space=cfg.codebook_feature_space)
         self._last_fit_step["coarse"] = step
-        LOG.debug("step %d: coarse k-means refit (%d roots)", step, self.codebook.num_roots)
+        LOG.debug("step %d: coarse k-means reassigned (%d roots)", step, self.codebook.num_roots)
         self.leaf_embeddings = None
 
     @torch.no_grad()
-    def fit_fine_codebook(self, step: int, k_per_root: Optional[Union[int, Tensor]] = None) -> None:
-        """k-means on the features inside each root: ``k_per_root`` leaves per root (an int or [num_roots];
-        default k2 for every root; the pipeline passes the adaptive k2 of :mod:`~oig_nerfstudio.model.adaptive_k2`)."""
+    def fit_fine_codebook(self, step: int, k_per_root: Optional[Union[int, Tensor]] = None,
+                          root: Optional[int] = None) -> None:
+        """The fine level: one root's leaves reassigned (``root``, the reference's schedule:
+        :func:`fit_fine_root`), or every root at once with ``k_per_root`` leaves (an int or [num_roots];
+        default k2 for every root)."""
+        cfg = self.config
         assert self.codebook is not None
-        g = self.rendered_instance_features().detach()
-        if k_per_root is None:
-            k_per_root = self.config.fine_clusters
-        init = None
-        if self.codebook.has_fine and self.codebook.fine_centers.shape[1] == self.config.fine_clusters:
-            init = self.codebook.fine_centers.to(g)
-        res = fit_fine(
-            g,
-            self.codebook.coarse_ids,
-            k2_per_root=k_per_root,
-            k2=self.config.fine_clusters,
-            num_roots=self.codebook.num_roots,
-            iters=self.config.kmeans_iters,
-            seed=self.config.codebook_seed,
-            init_centers=init,
-        )
-        self.codebook = self.codebook.with_fine(res)
+        g = self.codebook_features()
+        if root is not None and self.codebook.has_fine:
+            self.codebook = fit_fine_root(self.codebook, g, root, iters=cfg.kmeans_iters,
+                                          empty=cfg.kmeans_empty_cluster)
+        else:
+            if k_per_root is None:
+                k_per_root = cfg.fine_clusters
+            init = None
+            if self.codebook.has_fine and self.codebook.fine_centers.shape[1] == cfg.fine_clusters:
+                init = self.codebook.fine_centers.to(g)
+            res = fit_fine(
+                g,
+                self.codebook.coarse_ids,
+                k2_per_root=k_per_root,
+                k2=cfg.fine_clusters,
+                num_roots=self.codebook.num_roots,
+                iters=cfg.kmeans_iters,
+                seed=cfg.codebook_seed,
+                init=cfg.kmeans_init,
+                init_centers=init,
+                empty=cfg.kmeans_empty_cluster,
+            )
+            self.codebook = self.codebook.with_fine(res)
         self._last_fit_step["fine"] = step
-        LOG.debug("step %d: fine k-means refit (%d leaves)", step, self.codebook.num_leaves)
+        LOG.debug("step %d: fine k-means reassigned (%d leaves)", step, self.codebook.num_leaves)
         self.leaf_embeddings = None
 
     # ------------------------------------------------------------------------------------------
@@ -811,6 +1159,11 @@ class OpenInsGaussianModel(SplatfactoModel):
                 state[name] = value.detach().cpu()
         state["language_info"] = dict(self.language_info)
         state["last_fit_step"] = dict(self._last_fit_step)
+        if self.pseudo_gt_tables is not None:
+            state["pseudo_gt"] = {"stage": self.pseudo_gt_stage, "tables": [t.detach().cpu() for t in self.pseudo_gt_tables],
+                                  "keep": [k.detach().cpu() for k in self.pseudo_gt_keep]}
+        if self.root_occurs is not None:
+            state["root_occurs"] = self.root_occurs.detach().cpu()
         self.stats.close_window()  # a checkpoint holds every step timed so far
         state["stage_stats"] = {k: dict(v) for k, v in self.stats.stages.items()}
         state["stage_notes"] = dict(self.stats.notes)
@@ -838,6 +1191,12 @@ class OpenInsGaussianModel(SplatfactoModel):
             setattr(self, name, None if value is None else value.to(device))
         self.language_info = dict(state.get("language_info", {}))
         self._last_fit_step = dict(state.get("last_fit_step", {}))
+        pgt = state.get("pseudo_gt")
+        self.pseudo_gt_tables = None if pgt is None else [t.to(device) for t in pgt["tables"]]
+        self.pseudo_gt_keep = None if pgt is None else [k.to(device) for k in pgt["keep"]]
+        self.pseudo_gt_stage = None if pgt is None else pgt["stage"]
+        occurs = state.get("root_occurs")
+        self.root_occurs = None if occurs is None else occurs.to(device)
         self.stats.stages = {k: dict(v) for k, v in state.get("stage_stats", {}).items()}
         self.stats.notes = dict(state.get("stage_notes", {}))
         if "strategy_state" in state:

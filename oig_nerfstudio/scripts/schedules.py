@@ -15,12 +15,18 @@ from pathlib import Path
 from typing import List, Optional, Sequence
 
 
-def short_schedule(rgb: int = 200, instance: int = 200, coarse: int = 60, fine: int = 80, every: int = 40) -> List[str]:
+def short_schedule(rgb: int = 200, instance: int = 200, coarse: int = 60, fine: int = 80, every: int = 40,
+                   roots: int = 16) -> List[str]:
     """``ns-train`` arguments for a compressed schedule of the given stage lengths.
 
     The instance stage gets 200 steps: with 120, a leaf of floor Gaussians next to an object kept
     that object's instance features on the tiny test scene on some CPUs (float rounding differs
     between hosts), so the object's query pulled that floor leaf in through the neighbour expansion.
+
+    The codebook follows the reference's schedule with its intervals compressed: the coarse level
+    is reassigned every ``every`` steps; the fine stage works on one of the ``roots`` roots at a
+    time for ``fine // roots`` steps each (the reference: 300 of 20k steps for 64 roots), so that
+    every root is visited, reassigning the current root's leaves at each of its steps.
     """
     e1, e2, e3, e4 = rgb, rgb + instance, rgb + instance + coarse, rgb + instance + coarse + fine
     return [
@@ -34,14 +40,16 @@ def short_schedule(rgb: int = 200, instance: int = 200, coarse: int = 60, fine: 
         "--pipeline.model.stop-split-at", str(max(20, (3 * rgb) // 4)),
         "--pipeline.model.resolution-schedule", str(max(10, rgb // 4)),
         "--pipeline.model.sh-degree-interval", str(max(10, rgb // 4)),
-        "--pipeline.model.codebook-update-every", str(every),
+        "--pipeline.model.coarse-update-every", str(every),
+        "--pipeline.model.fine-update-every", "1",
+        "--pipeline.model.fine-root-every", str(max(1, fine // max(1, roots))),
         "--optimizers.ins-feat.optimizer.lr", "0.02",
         "--optimizers.means.scheduler.max-steps", str(e1),
     ]
 
 
 def synthetic_args(data: Path, output: Path, method: str = "openinsgaussian", min_views: int = 3,
-                   **schedule) -> List[str]:
+                   roots: int = 16, **schedule) -> List[str]:
     """Arguments of a short ``ns-train <method>`` run on a synthetic scene.
 
     ``min_views``: leaves matched in fewer views get no language embedding. The paper's LeRF value
@@ -59,11 +67,11 @@ def synthetic_args(data: Path, output: Path, method: str = "openinsgaussian", mi
         "--steps-per-eval-image", "100000",
         "--steps-per-save", "100000",
         "--pipeline.model.background-color", "white",
-        "--pipeline.model.coarse-clusters", "16",
+        "--pipeline.model.coarse-clusters", str(roots),
         "--pipeline.model.fine-clusters", "3",
         "--pipeline.model.min-views", str(min_views),
         "--pipeline.model.association-downscale", "1",
-        *short_schedule(**schedule),
+        *short_schedule(roots=roots, **schedule),
     ]
 
 
