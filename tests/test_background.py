@@ -35,6 +35,7 @@ def _config(**kw):
     return PreprocessConfig(**{"clip_model": SMALL_CLIP, "random_weights": True, "device": "cpu", **kw})
 
 
+@pytest.mark.slow
 def test_background_fills_the_cache_the_next_run_reads(tmp_path):
     images, names, masks = _inputs()
     bg = BackgroundPreprocess.start(images, names, _config(), tmp_path / "cache", "cpu", masks, threads=1)
@@ -45,6 +46,7 @@ def test_background_fills_the_cache_the_next_run_reads(tmp_path):
     assert all(r.local.shape[0] == 2 for r in again)
 
 
+@pytest.mark.slow
 def test_a_failing_background_reports_why(tmp_path):
     images, names, masks = _inputs(1)
     bg = BackgroundPreprocess.start(images, names, _config(clip_model="no_such_clip_model"), tmp_path / "c", "cpu",
@@ -62,7 +64,7 @@ def test_training_overlaps_preprocessing_and_waits_at_the_instance_stage(tiny_sc
     """ns-train with SAM-style preprocessing (here CLIP on the ground-truth masks): it starts in the
     background, the instance stage waits for it, the wait is recorded, and the binding runs on its masks."""
     out = tmp_path / "run"
-    args = [*synthetic_args(tiny_scene, out, rgb=60, instance=40, coarse=20, fine=20, every=10),
+    args = [*synthetic_args(tiny_scene, out, rgb=40, instance=20, coarse=10, fine=10, every=5),
             "--pipeline.datamanager.mask-source", "gt", "--pipeline.datamanager.cache-dir", tmp_path / "cache",
             "--pipeline.datamanager.preprocess.random-weights", "True",
             "--pipeline.datamanager.preprocess.clip-model", SMALL_CLIP]

@@ -117,6 +117,7 @@ def test_local_features_match_reference(clip, batched_crops):
     assert local_features(img, masks[:0], clip).shape == (0, 640)
 
 
+@pytest.mark.slow
 def test_out_of_memory_on_a_crop_batch_retries_in_halves(clip, monkeypatch):
     """CUDA out of memory is simulated on the CPU: the image encoder raises torch's out-of-memory
     error on more than 2 crops at once. local_features warns, goes on at 4 then 2 crops per batch,
@@ -164,6 +165,7 @@ def test_crop_bucket():
         crop_bucket(0, 64)
 
 
+@pytest.mark.slow
 def test_padded_crop_batches_give_the_same_features(clip, monkeypatch):
     """Padding each batch with blank crops to crop_bucket's size (the default on CUDA) changes only the
     shapes the encoder sees: 7 masks in batches of 4 go in as 4 + (3 and one blank), and the features
@@ -269,6 +271,7 @@ def test_batched_crops_equal_the_per_mask_crops(size):
     assert mask_crops(image, masks[:0], mask_boxes(masks[:0]), size).shape[0] == 0
 
 
+@pytest.mark.slow
 def test_bfloat16_encoder_gives_float32_features_close_to_float32(clip):
     """CLIP under bfloat16 autocast (the CUDA default): float32, unit-norm outputs close to the
     float32 reference's, and differing from them (so the autocast really ran)."""

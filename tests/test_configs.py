@@ -65,6 +65,7 @@ def test_registration_imports_no_heavy_optional_package():
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
+@pytest.mark.slow
 def test_ns_train_help_lists_both_methods(cli):
     proc = cli(["ns-train", "--help"], timeout=300)
     assert "openinsgaussian" in proc.stdout and "openinsgaussian-scannet" in proc.stdout
@@ -85,6 +86,7 @@ def test_checkpoints_hold_no_numpy_scalars():
     assert all(type(x) is float for x in sched.state_dict()["_last_lr"])
 
 
+@pytest.mark.slow
 def test_run_ns_train_reports_a_failed_run_and_a_run_without_config(tmp_path, capsys):
     """The demo's and the benchmarks' ns-train wrapper: a failing run exits naming the exit code and
     keeps the whole output in the log; a run that writes no config.yml is an error, not an IndexError."""

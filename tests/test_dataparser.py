@@ -91,6 +91,7 @@ def test_unknown_backend_is_a_clear_error():
     assert resolve_backend("auto", torch.device("cpu")) == "torch"
 
 
+@pytest.mark.slow
 def test_unknown_backend_on_the_command_line_is_rejected(tiny_scene, tmp_path, cli):
     proc = cli(["ns-train", "openinsgaussian", "--data", str(tiny_scene), "--output-dir", str(tmp_path),
                     "--pipeline.model.rasterizer-backend", "cuda-fast"], check=False, timeout=300)

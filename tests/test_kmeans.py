@@ -79,6 +79,42 @@ def test_empty_cluster_is_reseeded_at_farthest_point_like_reference():
     assert torch.bincount(res.labels, minlength=3).min() > 0  # no cluster stays empty
 
 
+def test_empty_cluster_goes_to_the_origin_by_hand():
+    """The official code's rule (``cluster_assign``: an empty cluster's sum 0 over count ~1e-6 = 0), worked out
+    by hand on four 2-D points, starting from p0 and a far centre (10, 10):
+
+        p0 (0, 0)   p1 (0.2, 0)   p2 (1, 2)   p3 (1.2, 2)
+        iteration 1: all on c0 -> c0 = (0.6, 1.0); c1 empty -> (0, 0)
+        iteration 2: p0, p1 nearer (0, 0) -> c1 = (0.1, 0); p2, p3 -> c0 = (1.1, 2.0); then a fixed point
+    With one iteration the labels are the final assignment to ((0.6, 1), (0, 0)): [1, 1, 0, 0].
+    The farthest-point rule re-seeds c1 at p3 instead and ends with the labels swapped.
+    """
+    x = torch.tensor([[0.0, 0.0], [0.2, 0.0], [1.0, 2.0], [1.2, 2.0]])
+    init = torch.tensor([[0.0, 0.0], [10.0, 10.0]])
+    res = kmeans(x, 2, iters=5, init_centers=init, empty="zero")
+    assert res.labels.tolist() == [1, 1, 0, 0]
+    torch.testing.assert_close(res.centers, torch.tensor([[1.1, 2.0], [0.1, 0.0]]))
+    one = kmeans(x, 2, iters=1, init_centers=init, empty="zero")
+    torch.testing.assert_close(one.centers, torch.tensor([[0.6, 1.0], [0.0, 0.0]]))
+    assert one.labels.tolist() == [1, 1, 0, 0]
+    far = kmeans(x, 2, iters=5, init_centers=init, empty="farthest")
+    assert far.labels.tolist() == [0, 0, 1, 1]
+    ref_centers, ref_labels, _ = kmeans_reference(x.numpy(), init.numpy(), iters=5, empty="zero")
+    assert ref_labels.tolist() == [1, 1, 0, 0]
+    np.testing.assert_allclose(ref_centers, [[1.1, 2.0], [0.1, 0.0]], atol=1e-12)
+
+
+def test_zero_rule_equals_reference_with_far_centres():
+    gen = torch.Generator().manual_seed(7)
+    x = torch.rand(300, 9, generator=gen) + 2.0  # away from the origin: zeroed centres stay empty or capture
+    init = torch.cat([kmeans_init(x, 5, "random", seed=1), torch.full((2, 9), 50.0)])
+    res = kmeans(x, 7, iters=5, init_centers=init, empty="zero")
+    ref_centers, ref_labels, _ = kmeans_reference(x.numpy(), init.numpy(), iters=5, empty="zero")
+    assert np.array_equal(res.labels.numpy(), ref_labels)
+    np.testing.assert_allclose(res.centers.numpy(), ref_centers, rtol=1e-5, atol=1e-5)
+    assert torch.all(res.centers[torch.bincount(res.labels, minlength=7) == 0] == 0)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_deterministic_and_leaves_global_rng_alone(device):
     x, _ = blobs(num_blobs=6, seed=5, device=device)
@@ -127,6 +163,8 @@ def test_bad_inputs_raise():
         kmeans(torch.rand(5, 3), 2, init="kmeans||")
     with pytest.raises(ValueError, match="init_centers"):
         kmeans(torch.rand(5, 3), 2, init_centers=torch.rand(2, 4))
+    with pytest.raises(ValueError, match="empty"):
+        kmeans(torch.rand(5, 3), 2, empty="nearest")
 
 
 # ---- segmented k-means ---------------------------------------------------------------------------
@@ -158,6 +196,23 @@ def test_segmented_equals_per_segment_kmeans_with_same_init():
         ref_centers, ref_labels, _ = kmeans_reference(x[sel].numpy(), init[s, : k[s]].numpy(), iters=25)
         assert np.array_equal(res.labels[sel].numpy(), ref_labels)
     assert torch.all(res.centers[~res.valid] == 0)
+
+
+def test_segmented_zero_rule_per_segment_like_reference():
+    x, segment = segmented_data(seed=4)
+    k = torch.tensor([3, 3, 3])
+    init = torch.zeros(3, 3, 6)
+    for s in range(3):
+        pts = x[segment == s]
+        init[s] = torch.stack([pts[0], pts[1], torch.full((6,), 1e3)])  # slot 2 empty at once: to the origin
+    res = segmented_kmeans(x, segment, k, 3, iters=5, init_centers=init, empty="zero")
+    for s in range(3):
+        sel = segment == s
+        single = kmeans(x[sel], 3, iters=5, init_centers=init[s], empty="zero")
+        assert torch.equal(res.labels[sel], single.labels)
+        ref_centers, ref_labels, _ = kmeans_reference(x[sel].numpy(), init[s].numpy(), iters=5, empty="zero")
+        assert np.array_equal(res.labels[sel].numpy(), ref_labels)
+        np.testing.assert_allclose(res.centers[s].numpy(), ref_centers, rtol=1e-5, atol=1e-5)
 
 
 def test_segmented_empty_cluster_reseeded_per_segment_like_reference():

@@ -62,6 +62,7 @@ def _random_set(rng: np.random.Generator):
     return torch.from_numpy(arr), torch.from_numpy(scores.astype(np.float32))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("thresholds", [(0.8, 0.7, 0.5), (0.5, 0.3, 0.2), (0.95, 0.9, 0.8)])
 def test_vectorised_matches_reference_on_random_sets(thresholds):
     iou_thr, score_thr, inner_thr = thresholds

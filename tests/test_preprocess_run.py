@@ -59,6 +59,7 @@ def _config(**kwargs) -> PreprocessConfig:
     return PreprocessConfig(**settings)
 
 
+@pytest.mark.slow
 def test_real_architectures_end_to_end(real_run, monkeypatch):
     config, image, cache_dir, (feats,), _ = real_run
     assert feats.name == "frame_00001.jpg" and not feats.from_cache
@@ -263,6 +264,7 @@ print(json.dumps([[f.name, f.num_masks] for f in out]))
 """
 
 
+@pytest.mark.slow
 def test_two_processes_on_one_cache_compute_each_entry_once(tmp_path):
     import json
 

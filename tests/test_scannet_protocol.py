@@ -35,10 +35,9 @@ def test_scannet_protocol_resume_and_point_metrics(tmp_path, cli):
     run_dir = sorted((tmp_path / "runs").glob("**/config.yml"))[-1].parent
     ckpts = sorted((run_dir / "nerfstudio_models").glob("*.ckpt"))
     assert ckpts and ckpts[-1].name == f"step-{first - 1:09d}.ckpt"
-    # resume: nerfstudio continues from the checkpoint's step for the remaining iterations
-    a2 = list(args)
-    a2[a2.index("--max-num-iterations") + 1] = str(total - first)
-    proc = cli(["ns-train", *a2, "--load-dir", run_dir / "nerfstudio_models", "--timestamp", "resumed"])
+    # resume with the same command: --max-num-iterations is the schedule's end (an absolute step),
+    # the run continues from the checkpoint's step to it
+    proc = cli(["ns-train", *args, "--load-dir", run_dir / "nerfstudio_models", "--timestamp", "resumed"])
     assert "Language bound" in proc.stdout
     config = sorted((tmp_path / "runs").glob("**/resumed/config.yml"))[-1]
     stats = json.loads((config.parent / "stage_stats.json").read_text())["stages"]

@@ -82,6 +82,7 @@ def reference(tmp_path_factory):
     return cache_dir, _run(cache_dir, 1)
 
 
+@pytest.mark.slow
 def test_two_workers_make_the_same_cache_as_one(reference, tmp_path):
     ref_dir, ref = reference
     out = _run(tmp_path, 2)
@@ -100,6 +101,7 @@ def test_two_workers_make_the_same_cache_as_one(reference, tmp_path):
         assert {k: v for k, v in a.meta.items() if k not in drop} == {k: v for k, v in b.meta.items() if k not in drop}
 
 
+@pytest.mark.slow
 def test_killed_worker_then_rerun_computes_only_the_missing(reference, tmp_path, monkeypatch):
     _, ref = reference
     monkeypatch.setenv(FAULT_ENV, "1:1")  # worker 1 (images 1, 3, 5) dies by SIGKILL after saving one
@@ -124,6 +126,7 @@ def test_killed_worker_then_rerun_computes_only_the_missing(reference, tmp_path,
     assert len(after) == len(NAMES)
 
 
+@pytest.mark.slow
 def test_a_worker_that_raises_reports_its_error(tmp_path):
     # An unknown CLIP model passes every check of the parent and fails in the workers' load_models:
     # a real error raised inside the workers (the hook's ":raise" mode is tested without spawning).
@@ -136,6 +139,7 @@ def test_a_worker_that_raises_reports_its_error(tmp_path):
     assert not list(tmp_path.glob("*.npz"))
 
 
+@pytest.mark.slow
 def test_a_worker_out_of_gpu_memory_names_its_image(tmp_path, monkeypatch):
     """Worker 1 runs out of GPU memory (simulated on the CPU) on its second image: the error names
     that image and the settings that use less memory; what the workers finished is cached."""

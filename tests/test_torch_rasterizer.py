@@ -227,6 +227,7 @@ def test_unknown_options_are_rejected():
         tr.rasterization(means, quats, scales, opac, torch.rand(5, 3), vm, K, 40, 32, camera_model="fisheye")
 
 
+@pytest.mark.slow
 def test_backward_is_bit_reproducible_with_threads(several_torch_threads):
     """Two backward passes give bit-identical gradients on a multi-threaded CPU.
 
