@@ -91,7 +91,8 @@ def _optimizers(schedule_steps: int) -> dict:
 
 
 def lerf_config() -> TrainerConfig:
-    """The LeRF-OVS setting: densification on (stopped at 10k), 70k steps (30k/40k/50k/70k)."""
+    """The LeRF-OVS setting: densification on (stopped at 15k, the official code's), 70k steps (30k/40k/50k/70k);
+    per-scene settings through ``--pipeline.model.scene-preset`` (figurines, teatime, ramen, waldo_kitchen)."""
     model = OpenInsGaussianModelConfig()
     return TrainerConfig(
         method_name="openinsgaussian",

@@ -56,6 +56,22 @@ def test_both_methods_are_registered_and_scannet_is_derived():
     assert lerf.max_num_iterations == 70000 and scannet.max_num_iterations == 90000
 
 
+def test_scannet_config_has_the_scannet_preset_values():
+    """The ScanNet method sets the model fields of the official train_scannet.sh itself (k2 5, pos_weight 1.0,
+    occurrence threshold 2), the same values as the 'scannet' scene preset; LeRF's are the figurines preset's."""
+    from oig_nerfstudio.configs import lerf_config, scannet_config
+    from oig_nerfstudio.model.openinsgaussian import SCENE_PRESETS
+
+    scannet = scannet_config(lerf_config()).pipeline.model
+    lerf = lerf_config().pipeline.model
+    for key, value in SCENE_PRESETS["scannet"].items():
+        assert getattr(scannet, key) == value, key
+    for key, value in SCENE_PRESETS["figurines"].items():
+        assert getattr(lerf, key) == value, key
+    assert lerf.scene_preset == scannet.scene_preset == "none"
+    assert lerf.stop_split_at == 15000
+
+
 def test_registration_imports_no_heavy_optional_package():
     # (cv2 is fine: nerfstudio's own datamanager imports it)
     code = ("import sys, oig_nerfstudio.configs; "

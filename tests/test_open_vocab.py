@@ -116,3 +116,26 @@ def test_visibility_and_scale_filter_in_original_units():
     # fewer than lerf_min_gaussians: no prediction; the earlier rule renders the whole selection
     assert rendered_subset(model, camera, selected, OpenVocabEvalConfig(), scale=0.5) is None
     assert rendered_subset(model, camera, selected, OpenVocabEvalConfig(lerf_selection="all"), scale=0.5) is selected
+
+
+def test_lerf_frames_are_found_in_the_train_and_the_eval_split():
+    """render_lerf_by_text.py renders the labelled frames from the train and the test cameras: the eval's camera
+    table lists both splits, so a labelled frame held out by the LLFF rule (every 8th) is still evaluated."""
+    from oig_nerfstudio.eval.lerf_ovs import match_frames_to_cameras
+    from oig_nerfstudio.eval.open_vocab import _camera_table
+
+    class Split(list):
+        def __init__(self, names):
+            super().__init__(names)
+            self.image_filenames = names
+
+    names = [f"images/frame_{i:05d}.jpg" for i in range(1, 17)]
+    train = Split([n for i, n in enumerate(names) if i % 8 != 0])
+    held_out = Split([n for i, n in enumerate(names) if i % 8 == 0])  # frame_00001, frame_00009
+    dm = SimpleNamespace(train_dataset=train, eval_dataset=held_out, cached_train=[], cached_eval=[])
+    splits, table = _camera_table(dm)
+    assert list(table) == ["train", "eval"] and table["eval"] == held_out.image_filenames
+    cameras, problems = match_frames_to_cameras(["frame_00009.jpg", "frame_00003.jpg"], table)
+    assert cameras == {"frame_00009.jpg": ("eval", 1), "frame_00003.jpg": ("train", 1)} and not problems
+    empty = SimpleNamespace(train_dataset=train, eval_dataset=Split([]), cached_train=[], cached_eval=[])
+    assert list(_camera_table(empty)[1]) == ["train"]

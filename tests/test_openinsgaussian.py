@@ -286,3 +286,10 @@ def test_scene_preset_is_applied_when_the_model_is_built(capsys):
     assert make_model().config.coarse_clusters == 64  # "none" changes nothing
     with pytest.raises(ValueError, match="unknown scene_preset 'kitchen'"):
         O.apply_scene_preset(O.OpenInsGaussianModelConfig(scene_preset="kitchen"))
+
+
+def test_rgb_background_is_black_as_the_reference():
+    m = make_model()
+    assert m.config.background_color == "black"
+    torch.testing.assert_close(m._get_background_color(), torch.zeros(3))
+    assert make_model(background_color="random").config.background_color == "random"

@@ -344,8 +344,8 @@ def evaluate_scannet(pipeline, config: OpenVocabEvalConfig) -> EvalOutcome:
     if problem:
         out.problems.append(f"ScanNet metrics skipped: {problem}")
         return out
+    spelling = _setting(config, "scannet_query_texts")
     if _uses_scannet_lists(config, gt):
-        spelling = _setting(config, "scannet_query_texts")
         lists = {k: S.query_texts(v, spelling) for k, v in S.SCANNET_CLASS_LISTS.items()}
     else:
         lists = {"scene": sorted(set(gt.names.values()))}
@@ -357,9 +357,11 @@ def evaluate_scannet(pipeline, config: OpenVocabEvalConfig) -> EvalOutcome:
             for m in missing:
                 near = [t for t in sorted(table) if S.normalize_class_name(t) == S.normalize_class_name(m)]
                 hints.append(f"{m!r} (the table has {near[0]!r}: the match is exact)" if near else repr(m))
+            other = (", or query NYU40's spellings, the official table's keys: --pipeline.open-vocab-eval."
+                     "scannet-query-texts reference") if spelling == "paper" else ""
             out.problems.append(
                 f"ScanNet {key}-class list skipped: no embedding for {', '.join(hints)} in the text-embedding "
-                f"table; add the text to the table, or choose --pipeline.open-vocab-eval.scannet-query-texts"
+                f"table; add the text to the table{other}"
             )
             del lists[key]
     if not lists:

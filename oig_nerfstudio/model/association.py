@@ -225,7 +225,7 @@ def build_inputs(model, datamanager, progress: bool = True) -> AssociationInputs
     if cfg.association_leaf_feature == "continuous":
         leaf_features = continuous
     elif cfg.association_leaf_feature == "codebook":
-        leaf_features = book.leaf_centers.to(device)[book.leaf_ids.to(device)]
+        leaf_features = book.rendered_leaf_features().to(device)  # per Gaussian
     else:
         raise ValueError(f"association_leaf_feature must be 'continuous' or 'codebook', got {cfg.association_leaf_feature!r}")
     if cfg.association_mask_feature == "final":

@@ -562,7 +562,9 @@ def quantize(feat: Tensor, centers_per_point: Tensor) -> Tensor:
 
 
 def pseudo_gt_feature_map(feat_map: Tensor, mask_map: Tensor) -> Tuple[Tensor, Tensor]:
-    """Pseudo ground truth ``M^p``: every masked pixel filled with its mask's mean feature.
+    """Pseudo ground truth ``M^p`` from one render: every masked pixel filled with its mask's mean feature,
+    no variance filter (the earlier variant, ``pseudo_gt_source = "frozen"``; the reference's is
+    :func:`pseudo_gt_table`).
 
     Args:
         feat_map: the stage-1 render of the instance features. [H, W, C]
@@ -585,7 +587,8 @@ def pseudo_gt_feature_map(feat_map: Tensor, mask_map: Tensor) -> Tuple[Tensor, T
 
 
 def pseudo_gt_l1_loss(pred_map: Tensor, pseudo_map: Tensor, valid: Tensor) -> Tensor:
-    """``L_p = ||M^p - M^c||_1`` as the mean absolute error over valid pixels and channels.
+    """``L_p = ||M^p - M^c||_1`` as the mean absolute error over valid pixels and channels (the earlier variant,
+    ``pseudo_gt_pixels = "masks"``; the reference's is :func:`masked_pixel_loss`).
 
     Args:
         pred_map: render of the quantised features ``M^c``. [H, W, C]

@@ -94,6 +94,8 @@ class OpenInsGaussianModelConfig(SplatfactoModelConfig):
     """Rasterizer: 'gsplat' (CUDA kernels), 'torch' (pure-PyTorch reference, any device), 'auto' (gsplat on CUDA)."""
     instance_feature_dim: int = 6
     """Dimension of the per-Gaussian class-agnostic instance feature (the paper uses 6)."""
+    background_color: Literal["random", "black", "white"] = "black"
+    """Background of the RGB renders: black as the official code trains (white_background off); splatfacto's is random."""
     stop_split_at: int = 15000
     """Stop densification (split, duplicate, prune, opacity reset) at this step (official code: 15000; the paper says 10k)."""
     densify: bool = True
@@ -1116,7 +1118,7 @@ class OpenInsGaussianModel(SplatfactoModel):
                           root: Optional[int] = None) -> None:
         """The fine level: one root's leaves reassigned (``root``, the reference's schedule:
         :func:`fit_fine_root`), or every root at once with ``k_per_root`` leaves (an int or [num_roots];
-        default k2 for every root)."""
+        default: the current slots per root, or k2 for every root before the fine level exists)."""
         cfg = self.config
         assert self.codebook is not None
         g = self.codebook_features()
@@ -1124,8 +1126,9 @@ class OpenInsGaussianModel(SplatfactoModel):
             self.codebook = fit_fine_root(self.codebook, g, root, iters=cfg.kmeans_iters,
                                           empty=cfg.kmeans_empty_cluster)
         else:
-            if k_per_root is None:
-                k_per_root = cfg.fine_clusters
+            if k_per_root is None:  # keep the slots the fine stage started with (the adaptive k2), else k2
+                book = self.codebook
+                k_per_root = book.fine_valid.sum(1).clamp_min(1).long() if book.has_fine else cfg.fine_clusters
             init = None
             if self.codebook.has_fine and self.codebook.fine_centers.shape[1] == cfg.fine_clusters:
                 init = self.codebook.fine_centers.to(g)
