@@ -122,12 +122,12 @@ class OIGPipeline(VanillaPipeline):
             if start >= total:
                 CONSOLE.log(
                     f"[yellow]The checkpoint is at step {start - 1}, already at or past the configured end "
-                    f"(--max-num-iterations {total}): nothing left to train. Pass a larger --max-num-iterations "
-                    "to train on."
+                    f"(--max-num-iterations {total}): nothing left to train, the checkpoint is kept as it is. Pass "
+                    "a larger --max-num-iterations to train on."
                 )
-            else:
-                CONSOLE.log(f"Resuming at step {start}: {total - start} steps left to step {total - 1}")
-            trainer.config.max_num_iterations = max(0, total - start)
+                raise SystemExit(0)  # before nerfstudio's trainer would save a checkpoint of a run of no steps
+            CONSOLE.log(f"Resuming at step {start}: {total - start} steps left to step {total - 1}")
+            trainer.config.max_num_iterations = total - start
         if total < schedule_end:
             CONSOLE.log(
                 f"[yellow]Training stops at step {total}, before the schedule's end ({schedule_end}): "

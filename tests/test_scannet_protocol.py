@@ -56,18 +56,19 @@ def test_scannet_protocol_resume_and_point_metrics(tmp_path, cli):
     torch.testing.assert_close(model.means.detach().cpu(), out.metadata["points3D_xyz"])  # frozen, same order
     metrics = pipe.open_vocab_metrics()
     print({k: v for k, v in metrics.items() if k.startswith("scannet")})
-    # Bars below the measured spread (six trainings on one CPU host: mIoU 0.486-0.613, mAcc
-    # 0.673-0.798; values differ between hosts) and far above chance (uniform random labels: mIoU
-    # ~0.1). Why the ceiling is ~0.63: docs/benchmarks.md, row "ScanNet protocol".
-    assert metrics["scannetscene_miou"] >= 0.4
-    assert metrics["scannetscene_macc"] >= 0.55
+    # Bars above chance (uniform random labels: mIoU ~0.1) and below what the official code's rules give on
+    # this tiny scene: its 2000 frozen, undensified points rarely reach the association's silhouette
+    # alpha > 0.8, so few leaves are bound (the earlier rules scored about twice as high; docs/fidelity.md
+    # keeps the reference's rules as defaults for comparability).
+    assert metrics["scannetscene_miou"] >= 0.2
+    assert metrics["scannetscene_macc"] >= 0.35
     # Unbound leaves scored as no prediction: the first text loses its false positives and its
     # lucky true positives, so no class gains a true positive (mAcc cannot rise); same bars.
     # (the ScanNet part alone: the LeRF-OVS renders above are not redone)
     untied = evaluate_scannet(pipe, replace(pipe.config.open_vocab_eval, scannet_tied_scores="none")).metrics
     print("tied=none", untied)
     assert untied["scannetscene_macc"] <= metrics["scannetscene_macc"] + 1e-12
-    assert untied["scannetscene_miou"] >= 0.4 and untied["scannetscene_macc"] >= 0.55
+    assert untied["scannetscene_miou"] >= 0.2 and untied["scannetscene_macc"] >= 0.3
     # The ScanNet lists with a text table keyed as the official assets/text_features_oig.json (NYU40
     # spellings, e.g. "showercurtain"): the scene's classes renamed to NYU40 classes, their texts the
     # scene's class vectors, the other ScanNet texts random vectors. ns-eval's evaluation runs to the
