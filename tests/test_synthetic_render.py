@@ -12,13 +12,7 @@ import torch
 from oig_nerfstudio.synthetic.render import CATALOGUE, SHAPES, SceneObject, SyntheticScene, trace_rays
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_torch_thread():
-    """Tiny tensors: one torch thread avoids OpenMP stalls on busy, shared CPUs."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tiny tensors: one thread (see conftest)
 
 
 def _inside(obj: SceneObject, p: torch.Tensor) -> torch.Tensor:

@@ -32,13 +32,7 @@ from oig_nerfstudio.synthetic.scene import (
 CORRUPT = 0.1
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_torch_thread():
-    """Tiny tensors: one torch thread avoids OpenMP stalls on busy, shared CPUs."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tiny tensors: one thread (see conftest)
 
 
 def _make(tmp: Path, **kw) -> Path:

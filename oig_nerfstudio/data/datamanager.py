@@ -165,9 +165,8 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
                 CONSOLE.log(f"[yellow]{err}\n[yellow]Preprocessing the missing images here instead")
         cached = self.cached_train  # loads and undistorts the images, updating the cameras
         data = Path(self.config.dataparser.data)
-        source = self.config.mask_source
-        if source == "auto":
-            source = "langsplat" if (data / self.config.language_features_dir).is_dir() else "sam"
+        source = self._resolve_source()
+        if self.config.mask_source == "auto":
             CONSOLE.log(f"Mask source: {source} (auto: {'found' if source == 'langsplat' else 'no'} "
                         f"{self.config.language_features_dir}/ in {data})")
         self.mask_source = source
