@@ -41,7 +41,13 @@
 #   densified*+      430  peak memory at a densified Gaussian count: RGB to step 10000 (densification's end),
 #                         then instance 300, coarse 200, fine 200 steps
 #   fox*             150  fox photographs, RGB only, 3000 steps from a random start, then ns-eval PSNR / SSIM
-#   all                   every part above, in that order (about 2400 s: split it over several calls)
+#   e2e*+            all  the DEFAULT schedule (70k steps) end to end, preprocessing included (random-weight SAM ViT-H
+#                         run and dropped, CLIP on the scene's ground-truth masks; overlapped with the RGB stage):
+#                         takes whatever the call has left, then stops with SIGTERM (a checkpoint); the next call with
+#                         `e2e` on the same warm machine resumes it, until the language is bound. Each segment's wall
+#                         time goes to e2e_<name>_segments.txt. E2E_NAME (default e2e) names the run, E2E_ARGS adds
+#                         ns-train arguments (e.g. E2E_NAME=e2e_seq E2E_ARGS="--pipeline.datamanager.overlap-preprocessing False")
+#   all                   every part above but e2e, in that order (about 2400 s: split it over several calls)
 #
 # Environment it expects (relative paths are from the repository root):
 #   - python3 with torch and CUDA (PYTHON overrides the interpreter). If WHEELS (default .whl/) holds wheels,
@@ -91,9 +97,9 @@ ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded inst
            association train splatfacto stages uncached densified fox)
 declare -A ALLOW=([kmeans]=40 [query]=30 [nms]=50 [preprocess]=150 [sam_decoder]=40 [preprocess_worst]=90
                   [sharded]=120 [instance_losses]=40 [parity]=120 [tiny]=180 [scene]=150 [association]=120
-                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [densified]=430 [fox]=150)
-NEEDS_GSPLAT=" parity tiny association train splatfacto stages uncached densified fox "
-NEEDS_SCENE=" association train splatfacto stages uncached densified "
+                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [densified]=430 [fox]=150 [e2e]=100000)
+NEEDS_GSPLAT=" parity tiny association train splatfacto stages uncached densified fox e2e "
+NEEDS_SCENE=" association train splatfacto stages uncached densified e2e "
 NEEDS_FOX=" preprocess preprocess_worst sharded fox "
 
 usage() { sed -n '2,/^set -u/p' "$0" | sed '$d' | sed 's/^# \{0,1\}//'; }
@@ -146,7 +152,8 @@ step() {
   echo "== [$SECONDS s] $PART/$name (timeout $t s): $(printf "%q " "$@")" | tee -a "$R/steps.log"
   [[ -n $DRY_RUN ]] && return 0
   local log=$LOGS/$name.log rc
-  timeout -k 5 "$t" "$@" > "$log" 2>&1; rc=$?
+  [[ -n ${APPEND_LOG:-} && -f $log ]] && mv "$log" "$log.prev"
+  timeout -k "${KILL_AFTER:-5}" "$t" "$@" > "$log" 2>&1; rc=$?
   tail -c 200000 "$log" > "$R/$PART/$name.log"
   tail -n 3 "$log"
   echo "   [$SECONDS s] $PART/$name exit $rc" | tee -a "$R/steps.log"
@@ -326,12 +333,42 @@ part_fox() {
   step 0 fox_eval ns-eval --load-config "$fcfg" --output-path "$R/$PART/fox_eval.json"
 }
 
+# the default schedule end to end, resumed across calls (see the part's line at the top)
+part_e2e() {
+  local name=${E2E_NAME:-e2e} run=$WORK/runs_${E2E_NAME:-e2e}
+  local seg=$WORK/${name}_segments.txt ckpt args=() extra=()
+  read -r -a extra <<< "${E2E_ARGS:-}"
+  if [[ -f $run/.done ]]; then note "$name: already finished (delete $run to run it again)"; cp "$seg" "$R/$PART/" 2>/dev/null; return 0; fi
+  ckpt=$(find "$run" -name nerfstudio_models -type d 2>/dev/null | head -1)
+  [[ -n $ckpt ]] && compgen -G "$ckpt/*.ckpt" > /dev/null && args=(--load-dir "$ckpt")
+  local t0=$SECONDS
+  # SIGTERM 40 s before the call's deadline: the step ends, a checkpoint is written, ns-train exits 143
+  PART_END=$(( DEADLINE - 40 )) KILL_AFTER=60 APPEND_LOG=1 step 0 "$name" ns-train openinsgaussian --data "$SCENE_DIR" \
+    --output-dir "$run" --experiment-name "$name" --timestamp run --vis tensorboard \
+    --steps-per-eval-image 1000000 --steps-per-eval-all-images 1000000 --pipeline.model.background-color white \
+    --pipeline.datamanager.mask-source gt --pipeline.datamanager.cache-dir "$WORK/cache_$name" \
+    --pipeline.datamanager.preprocess.random-weights True --pipeline.datamanager.preprocess.sam-with-given-masks True \
+    "${extra[@]}" "${args[@]}"
+  local rc=$?
+  [[ -n $DRY_RUN ]] && return 0
+  echo "segment $(( $(wc -l < "$seg" 2>/dev/null || echo 0) + 1 )): $(( SECONDS - t0 )) s wall, exit $rc, resumed ${args[*]:+yes}" >> "$seg"
+  (( rc == 0 )) && touch "$run/.done"
+  cp "$seg" "$R/$PART/"
+  cp "$(find "$run" -name stage_stats.json | head -1)" "$R/$PART/stage_stats_$name.json" 2>/dev/null
+  cp "$(find "$run" -name config.yml | head -1)" "$R/$PART/config_$name.yml" 2>/dev/null
+  grep -aE "Language bound|Masks ready|Background preprocessing|Preprocessing|Checkpoint|step [0-9]+|Stage" "$LOGS/$name.log" \
+    | tail -30 > "$R/$PART/${name}_summary.txt"
+  console_steps "$name"
+  nvidia-smi --query-gpu=memory.used,memory.total --format=csv >> "$R/$PART/${name}_summary.txt" 2>/dev/null
+  return $(( rc == 143 ? 0 : rc ))
+}
+
 dry_scene=""
 scene_ready() { if [[ -n $DRY_RUN ]]; then [[ -n $dry_scene ]]; else [[ -f $SCENE_DIR/.complete ]]; fi; }
 
 # ---- the plan, then the parts ---------------------------------------------------------------------
 total=0
-for p in "${parts[@]}"; do total=$(( total + ALLOW[$p] )); done
+for p in "${parts[@]}"; do [[ $p == e2e ]] || total=$(( total + ALLOW[$p] )); done
 note "budget $BUDGET s (parts until $DEADLINE s); parts: ${parts[*]}; their allowances add up to $total s"
 (( total > DEADLINE )) && note "the allowances exceed the budget: the last parts will be cut short or skipped"
 

@@ -133,6 +133,29 @@ def test_given_masks_skip_sam(models, tmp_path):
         preprocess_images([make_image()], ["a"], _config(), None, models=clip_only, masks=[given[:10]])
 
 
+def test_sam_with_given_masks_runs_sam_and_keeps_the_given_masks(models, monkeypatch):
+    """The benchmarks' full-cost mode: SAM runs on every image, its masks are dropped, the entry equals
+    the given-mask one (same cache key), and without a SAM generator the mode says what to do."""
+    calls = []
+    original = SamMaskGenerator.masks_for_level
+    monkeypatch.setattr(SamMaskGenerator, "masks_for_level",
+                        lambda self, image, level: calls.append(image.shape) or original(self, image, level))
+    given = -np.ones((90, 120), dtype=np.int64)
+    given[10:40, 10:50] = 3
+    (plain,) = preprocess_images([make_image()], ["a"], _config(), None, models=models, masks=[given])
+    assert calls == []
+    (full,) = preprocess_images([make_image()], ["a"], _config(sam_with_given_masks=True), None, models=models,
+                                masks=[given])
+    assert len(calls) == 1
+    assert torch.equal(full.mask_map, plain.mask_map) and torch.equal(full.local, plain.local)
+    assert per_image.cache_settings(_config(sam_with_given_masks=True)) == per_image.cache_settings(_config())
+    assert per_image.needs_sam(_config(sam_with_given_masks=True), given_masks=True)
+    assert not per_image.needs_sam(_config(), given_masks=True) and per_image.needs_sam(_config(), given_masks=False)
+    with pytest.raises(ValueError, match="SAM generator"):
+        preprocess_images([make_image()], ["a"], _config(sam_with_given_masks=True), None,
+                          models=PreprocessModels(sam=None, clip=models.clip), masks=[given])
+
+
 def test_out_of_memory_names_the_image_and_keeps_the_finished_ones(models, tmp_path, monkeypatch):
     """CUDA out of memory is simulated on the CPU in the context features of the second image:
     preprocessing stops with an error that names that image and the settings that use less

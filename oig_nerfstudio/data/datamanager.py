@@ -46,7 +46,7 @@ from oig_nerfstudio.data.dataparser import OIGDataParserConfig
 from oig_nerfstudio.data.gt_masks import MASK_BACKGROUND, read_gt_masks
 from oig_nerfstudio.data.langsplat_io import read_langsplat
 from oig_nerfstudio.preprocess.clip_features import fuse_features
-from oig_nerfstudio.preprocess.per_image import PreprocessConfig
+from oig_nerfstudio.preprocess.per_image import PreprocessConfig, needs_sam
 from oig_nerfstudio.preprocess.background import (
     GPU_MEMORY_NEEDED_GB,
     BackgroundPreprocess,
@@ -144,7 +144,7 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         data = Path(self.config.dataparser.data)
         names = [Path(p).stem for p in self.train_dataset.image_filenames]
         images, cfg, cache_dir, given = self._preprocess_inputs(data, names, self.cached_train, source)
-        check_weights(cfg, sam=given is None)  # missing weights stop the run now, not at the instance stage
+        check_weights(cfg, sam=needs_sam(cfg, given is not None))  # missing weights stop the run now, not at the instance stage
         threads = max(1, (os.cpu_count() or 2) // 2) if torch.device(self.device).type != "cuda" else 0
         self._background = BackgroundPreprocess.start(images, names, cfg, cache_dir, self.device, given, threads)
         CONSOLE.log(f"Preprocessing {len(images)} images in the background while the RGB stage trains")

@@ -91,13 +91,15 @@ class PreprocessConfig:
     """Compute F_context (one trunk pass per image); needs a convolutional CLIP. False for local-only (alpha = 0) models."""
     random_weights: bool = False
     """Random SAM and CLIP weights (seeded) instead of pretrained ones: for tests and benchmarks only."""
+    sam_with_given_masks: bool = False
+    """With given masks (mask source gt): run SAM's mask generation anyway and drop its masks, so a benchmark pays preprocessing's full cost."""
     device: Optional[str] = None
     """Device of the models (cuda if available when None); preprocess_images' device argument overrides it."""
     num_workers: int = 0
     """Preprocessing worker processes: 0 = one per visible GPU (one in-process worker on CPU or a single GPU); >1 shards the images over that many processes (GPUs round-robin, or CPU threads split)."""
 
 
-NOT_KEYED = ("clip_batch_size", "compute_local", "compute_context", "device", "num_workers")
+NOT_KEYED = ("clip_batch_size", "compute_local", "compute_context", "device", "num_workers", "sam_with_given_masks")
 """PreprocessConfig fields that are not part of the cache key: they do not change any cached value
 (compute_local/compute_context decide which values exist; an entry lacking a needed one is recomputed)."""
 NOT_KEYED_SAM = ("points_per_batch",)
@@ -205,6 +207,11 @@ def resolve_device(device: Optional[Union[str, torch.device]], config: Preproces
     if chosen.type == "cuda" and not torch.cuda.is_available():
         raise RuntimeError(f"device {chosen} was asked for but CUDA is not available here; use device='cpu'")
     return chosen
+
+
+def needs_sam(config: PreprocessConfig, given_masks: bool) -> bool:
+    """Whether preprocessing builds SAM: without given masks, or with ``sam_with_given_masks``."""
+    return not given_masks or bool(config.sam_with_given_masks)
 
 
 def load_models(
@@ -357,6 +364,10 @@ def compute_image_features(
         n_given = int(kept.numel())
         masks = id_map[None] == torch.arange(n_given, device=device, dtype=id_map.dtype)[:, None, None]
         scores = torch.ones(n_given)
+        if config.sam_with_given_masks:  # the benchmarks' full cost: SAM runs, its masks are dropped
+            if models.sam is None:
+                raise ValueError("sam_with_given_masks needs a SAM generator: build the models with load_models(config)")
+            models.sam.masks_for_level(small, config.level)
     n = int(kept.numel())
     local = context = None
     if config.compute_local or config.compute_context:
@@ -479,6 +490,7 @@ __all__ = [
     "CODE_VERSION",
     "ImageFeatures",
     "NOT_KEYED",
+    "needs_sam",
     "NOT_KEYED_SAM",
     "PreprocessConfig",
     "PreprocessModels",

@@ -37,6 +37,7 @@ from oig_nerfstudio.preprocess.per_image import (
     compute_entry,
     features_from_entry,
     load_models,
+    needs_sam,
     out_of_memory_error,
     progress_bar,
     resolve_device,
@@ -209,9 +210,9 @@ def _compute(
                     pass  # another process finished it between the lookup and the lock
                 else:
                     if models is None:  # built only once some image is really computed here
-                        models = load_models(config, device, sam=not given_masks)
+                        models = load_models(config, device, sam=needs_sam(config, given_masks))
                     if not checked:
-                        check_models_match(config, models, need_sam=not given_masks)
+                        check_models_match(config, models, need_sam=needs_sam(config, given_masks))
                         checked = True
                     try:
                         entry = compute_entry(arr, config, models, settings, start, given)

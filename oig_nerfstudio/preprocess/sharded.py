@@ -70,6 +70,7 @@ from oig_nerfstudio.preprocess.per_image import (
     compute_entry,
     features_from_entry,
     load_models,
+    needs_sam,
     out_of_memory_error,
     progress_bar,
     resolve_device,
@@ -225,7 +226,7 @@ def _worker(shard: _Shard, conn: Any) -> None:
             torch.cuda.set_device(device)
         fault = _fault_hook(shard.rank)
         fault(0)
-        models = load_models(shard.config, device, sam=shard.masks is None)
+        models = load_models(shard.config, device, sam=needs_sam(shard.config, shard.masks is not None))
         cache = FeatureCache(shard.cache_dir)
         images = _unpack(shard.pixels, shard.image_shapes)
         given = _unpack(shard.masks, shard.mask_shapes) if shard.masks is not None else [None] * len(images)
