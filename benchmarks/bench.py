@@ -344,7 +344,10 @@ def bench_association_gt(a):
     from oig_nerfstudio.data.gt_masks import MASK_BACKGROUND, read_gt_masks
     from oig_nerfstudio.model import association as A
     from oig_nerfstudio.model.kmeans import segmented_kmeans
+    from oig_nerfstudio.model.openinsgaussian import OpenInsGaussianModelConfig
     from oig_nerfstudio.model.rendering import get_viewmat
+
+    defaults = OpenInsGaussianModelConfig()  # the model's association rules (silhouette alpha, score threshold)
 
     dev = "cuda" if torch.cuda.is_available() else "cpu"
     scene = Path(a.scene)
@@ -391,8 +394,8 @@ def bench_association_gt(a):
         scales=torch.full((N, 3), a.scale, device=dev), opacities=torch.full((N,), 0.9, device=dev),
         leaf_ids=leaf_ids, leaf_features=leaf_feat[leaf_ids], viewmats=get_viewmat(cams.camera_to_worlds), Ks=Ks,
         sizes=torch.tensor([[W, H]] * V, device=dev), mask_maps=mask_maps, mask_areas=areas,
-        mask_features=inst_feat[None].expand(V, M, 6).contiguous(), num_leaves=L, silhouette_threshold=0.5,
-        score_threshold=0.2)
+        mask_features=inst_feat[None].expand(V, M, 6).contiguous(), num_leaves=L,
+        silhouette_threshold=defaults.silhouette_threshold, score_threshold=defaults.association_threshold)
     backend = "gsplat" if dev == "cuda" else "torch"
     A.associate_fast(backend, inputs, batch_pixels=a.batch_pixels)  # warm-up
     fast = A.associate_fast(backend, inputs, batch_pixels=a.batch_pixels)
