@@ -1,0 +1,289 @@
+"""The coarse and fine codebook stages' schedule (docs/method.md, "Codebook"; docs/fidelity.md rows 6.x).
+
+:class:`CodebookStages` is the part of :class:`~oig_nerfstudio.model.openinsgaussian.OpenInsGaussianModel`
+that decides, step by step, what the two codebook stages do besides the training render and L_p:
+
+- at each stage's start, the pseudo ground truth of every training view (:meth:`CodebookStages.build_pseudo_gt`)
+  and, for the fine stage, the leaf slots per root (the adaptive k2) and the first leaves;
+- the reassignments on the reference's schedule: the coarse k-means every ``coarse_update_every`` steps, the
+  current root's leaves every ``fine_update_every`` steps, one root after the other (``fine_root_every``);
+- the instance features' learning-rate drop in the coarse stage.
+
+The k-means and the codebook itself are :mod:`~oig_nerfstudio.model.codebook` and
+:mod:`~oig_nerfstudio.model.kmeans`; the pipeline calls :meth:`CodebookStages.stage_cb` before every step.
+The methods use the model's config, schedule, features and renderer (the model class mixes this in).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Callable, List, Optional, Tuple, Union
+
+import torch
+from torch import Tensor
+
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.engine.optimizers import Optimizers
+from nerfstudio.utils.rich_utils import CONSOLE
+
+from oig_nerfstudio.model import adaptive_k2
+from oig_nerfstudio.model.association import _progress
+from oig_nerfstudio.model.codebook import (
+    TwoLevelCodebook,
+    fit_coarse,
+    fit_fine,
+    fit_fine_root,
+    init_fine_random,
+    pseudo_gt_table,
+)
+
+LOG = logging.getLogger(__name__)
+
+ViewsFn = Callable[[], Tuple[Cameras, List[Tensor]]]
+"""Returns the training cameras and their mask maps [H, W] (-1 none) at the training resolution."""
+FineKFn = Callable[[], Union[int, Tensor]]
+"""Returns k2 per root by the earlier rule (``adaptive_k2_rule = "centres"``)."""
+
+
+class CodebookStages:
+    """The codebook stages' per-step work, mixed into the OpenInsGaussian model."""
+
+    def stage_cb(self, step: int, fine_k: Optional[FineKFn] = None,
+                 views: Optional[ViewsFn] = None) -> None:
+        """Starts each stage's one-shot work and reassigns the codebook on the reference's schedule
+        (docs/method.md, "Codebook"; docs/fidelity.md rows 6.x).
+
+        At the first step of the coarse and of the fine stage (or the first step run in them, resuming
+        without it): the pseudo ground truth of every training view (:meth:`build_pseudo_gt`); at the fine
+        stage's start also the leaf slots per root and the first leaves (:meth:`start_fine_codebook`).
+        Then the coarse k-means every ``coarse_update_every`` steps, the current root's leaves every
+        ``fine_update_every`` steps (:meth:`_needs_fit`, :meth:`fine_root_at`).
+
+        Args:
+            step: the training step about to run.
+            fine_k: returns k2 per root by the earlier rule (``adaptive_k2_rule = "centres"``).
+            views: returns the training cameras and their mask maps [H, W] (-1 none) at the training
+                resolution, for the pseudo ground truth and the reference's adaptive k2.
+        """
+        cfg = self.config
+        stage = self.stage_at(step)
+        if stage in ("coarse", "fine", "done") and self.pgt_features is None:
+            # the stage-1 instance features, frozen (pseudo_gt_source "frozen", association_mask_feature "pseudo_gt")
+            self.pgt_features = self.rendered_instance_features().detach().clone()
+        if stage in ("coarse", "fine") and cfg.pseudo_gt_source == "render" and self.pseudo_gt_stage != stage:
+            self.build_pseudo_gt(views, stage)
+        if stage == "coarse":
+            if self._needs_fit("coarse", step):
+                self.fit_coarse_codebook(step)
+        elif stage in ("fine", "done"):
+            if self.codebook is None:
+                self.fit_coarse_codebook(step)
+            if stage == "fine":
+                if not self.codebook.has_fine:
+                    self.start_fine_codebook(step, fine_k, views)
+                if self._needs_fit("fine", step):
+                    self.fit_fine_codebook(step, root=self.fine_root_at(step))
+            elif not self.codebook.has_fine:  # training ended before the fine stage: every root at once
+                self.fit_fine_codebook(step, fine_k() if fine_k is not None else None)
+
+    def update_interval(self, level: str) -> int:
+        """Steps between two reassignments of a codebook level (``coarse`` or ``fine``)."""
+        cfg = self.config
+        if cfg.codebook_update_every is not None:
+            return max(1, int(cfg.codebook_update_every))
+        return max(1, int(cfg.coarse_update_every if level == "coarse" else cfg.fine_update_every))
+
+    def _needs_fit(self, level: str, step: int) -> bool:
+        """Whether ``level`` is reassigned before ``step``. The reference reassigns at iteration i when
+        ``i % freq == 1`` or i is the coarse stage's first; its iteration i is our step i - 1 and its stages
+        start at multiples of ``freq``, so here: ``(step - stage start) % freq == 0``, counted from the stage's
+        first step so that shortened schedules keep the rule."""
+        start = self.schedule.start_of("coarse" if level == "coarse" else "fine")
+        have = self.codebook is not None and (level == "coarse" or self.codebook.has_fine)
+        if not have:
+            return True
+        if self._last_fit_step.get(level) == step:
+            return False
+        return (step - start) % self.update_interval(level) == 0
+
+    def fine_root_at(self, step: int) -> Optional[int]:
+        """The root the fine stage works on at ``step`` (None: all roots, ``fine_root_every <= 0``).
+
+        The reference starts at root 0 and moves to the next at iteration i when
+        ``(i - fine start) % fine_root_every == 0``, wrapping after k1 - 1; with iteration = step + 1 that is
+        ``((step + 1 - fine start) // fine_root_every) % k1``. The move comes one step before that root's first
+        reassignment (as in the reference)."""
+        every = int(self.config.fine_root_every)
+        if every <= 0:
+            return None
+        k1 = self.codebook.num_roots if self.codebook is not None else int(self.config.coarse_clusters)
+        since = max(0, step + 1 - self.schedule.start_of("fine"))
+        return (since // every) % max(1, k1)
+
+    def ins_feat_lr_scale(self, step: int) -> float:
+        """The instance features' learning-rate factor at ``step``: ``coarse_ins_feat_lr_scale`` in the coarse
+        stage (the reference's 0.0001 for iterations start_root < i <= start_leaf), else 1."""
+        return float(self.config.coarse_ins_feat_lr_scale) if self.stage_at(step) == "coarse" else 1.0
+
+    def _set_ins_feat_lr(self, optimizers: Optimizers, step: int) -> None:
+        """Apply :meth:`ins_feat_lr_scale` to the ``ins_feat`` optimiser, relative to its configured rate (kept in
+        its param group as ``oig_base_lr``, so checkpoints carry it). An ``ins_feat`` scheduler owns the rate: then
+        nothing is changed."""
+        opt = optimizers.optimizers.get("ins_feat")
+        if opt is None or "ins_feat" in getattr(optimizers, "schedulers", {}):
+            return
+        scale = self.ins_feat_lr_scale(step)
+        for group in opt.param_groups:
+            base = group.setdefault("oig_base_lr", group["lr"])
+            group["lr"] = base * scale
+
+    @torch.no_grad()
+    def build_pseudo_gt(self, views: Optional[ViewsFn], stage: str) -> None:
+        """Every training view's pseudo-GT table (the reference's ``construct_pseudo_ins_feat``): each SAM mask's
+        mean feature in a render of the continuous features ``(normalize(f) + 1) / 2`` of all Gaussians at the
+        training resolution; masks varying more than ``pseudo_gt_variance`` set to 0 (:func:`pseudo_gt_table`)."""
+        got = views() if views is not None else None
+        if not got or not got[1]:
+            raise RuntimeError(
+                "the codebook stages need each training view's masks for their pseudo ground truth: train with the "
+                "openinsgaussian pipeline and datamanager (SAM masks), or pass --pipeline.model.pseudo-gt-source frozen"
+            )
+        cameras, maps = got
+        feat = self.rendered_instance_features().detach()
+        tables, keeps = [], []
+        with _progress(f"Pseudo ground truth ({stage} stage)", len(maps)) as advance:
+            for v, mask_map in enumerate(maps):
+                camera = cameras[v : v + 1].to(self.device)
+                camera.metadata = {"cam_idx": v}
+                channels = {"f": feat}
+                out = self.render_frozen(camera, channels) if self._uses_frozen_geometry(camera) else self.render(
+                    camera, channels, rgb=False)
+                m = mask_map.to(self.device).long()
+                if out["f"].shape[:2] != m.shape:
+                    raise ValueError(f"training view {v}: render {tuple(out['f'].shape[:2])} but mask map "
+                                     f"{tuple(m.shape)}: the mask maps must be at the training resolution")
+                num_masks = int(m.max()) + 1 if m.numel() else 0
+                table, keep = pseudo_gt_table(out["f"], m, max(0, num_masks), self.config.pseudo_gt_variance)
+                tables.append(table)
+                keeps.append(keep)
+                advance()
+        self.pseudo_gt_tables, self.pseudo_gt_keep, self.pseudo_gt_stage = tables, keeps, stage
+        kept, total = sum(int(k.sum()) for k in keeps), sum(int(k.numel()) for k in keeps)
+        CONSOLE.log(f"Pseudo ground truth for the {stage} stage: {len(maps)} views, {kept} of {total} masks kept "
+                    f"(feature variance <= {self.config.pseudo_gt_variance} or large)")
+
+    @torch.no_grad()
+    def fine_slots_per_root(self, fine_k: Optional[FineKFn] = None,
+                            views: Optional[ViewsFn] = None) -> Union[int, Tensor]:
+        """Leaf slots per root for the fine stage (docs/fidelity.md 6.6): k2 without the adaptive k2; the
+        reference's rule (:func:`~oig_nerfstudio.model.adaptive_k2.root_mask_counts`, which also sets
+        :attr:`root_occurs`), or the earlier rule through ``fine_k``."""
+        cfg = self.config
+        k2 = int(cfg.fine_clusters)
+        self.root_occurs = None
+        if not cfg.adaptive_fine_clusters:
+            return k2
+        if cfg.adaptive_k2_rule == "centres":
+            return fine_k() if fine_k is not None else k2
+        if cfg.adaptive_k2_rule != "reference":
+            raise ValueError(f"adaptive_k2_rule must be 'reference' or 'centres', got {cfg.adaptive_k2_rule!r}")
+        if self.pseudo_gt_stage != "fine":
+            self.build_pseudo_gt(views, "fine")
+        cameras, maps = views()
+        with _progress("Adaptive k2: roots rendered per view", len(maps)) as advance:
+            counts, occurs = adaptive_k2.root_mask_counts(self, cameras, maps, self.pseudo_gt_tables,
+                                                          self.pseudo_gt_keep, self.source_scale(), advance)
+        self.root_occurs = occurs.to(self.device)
+        slots = adaptive_k2.reference_k2_per_root(counts, k2)
+        CONSOLE.log(f"Adaptive k2: {int(slots.sum())} leaf slots over {slots.numel()} roots "
+                    f"(min(masks + 1, {k2}) per root); roots absent from a view: {int((~occurs).sum())} of "
+                    f"{occurs.numel()} (root, view) pairs")
+        return slots
+
+    @torch.no_grad()
+    def start_fine_codebook(self, step: int, fine_k: Optional[FineKFn] = None,
+                            views: Optional[ViewsFn] = None) -> None:
+        """The fine stage's start: leaf slots per root, then, for the one-root-at-a-time schedule, every slot
+        set to a random Gaussian's feature and every Gaussian on the nearest slot of its root
+        (:func:`init_fine_random`; each root is refitted when its turn comes), else every root fitted at once."""
+        cfg = self.config
+        assert self.codebook is not None
+        slots = self.fine_slots_per_root(fine_k, views)
+        if self.fine_root_at(step) is None:
+            self.fit_fine_codebook(step, slots)
+            return
+        book = self.codebook
+        res = init_fine_random(self.codebook_features(), book.coarse_ids.to(self.device), slots, cfg.fine_clusters,
+                               book.num_roots, seed=cfg.codebook_seed + 1)
+        self.codebook = book.with_fine(res)
+        self.leaf_embeddings = None
+        fine_steps = self.schedule.fine_end - self.schedule.start_of("fine")
+        visited = min(book.num_roots, (fine_steps + 1) // max(1, cfg.fine_root_every) + 1)
+        if visited < book.num_roots:
+            CONSOLE.log(f"[yellow]The fine stage ({fine_steps} steps, a root every {cfg.fine_root_every}) reaches "
+                        f"{visited} of {book.num_roots} roots: the others keep their initial leaves. Pass "
+                        f"--pipeline.model.fine-root-every {max(1, fine_steps // book.num_roots)} to reach every root")
+
+    @torch.no_grad()
+    def fit_coarse_codebook(self, step: int) -> None:
+        """k-means over [feature, position_weight * xyz] (k1 roots), the features in ``codebook_feature_space``
+        and the centres in ``codebook_position_units``; warm-started from the previous roots when reassigning."""
+        cfg = self.config
+        g = self.codebook_features()
+        init = None
+        book = self.codebook
+        if (book is not None and book.coarse_centers.shape[0] == cfg.coarse_clusters
+                and book.feature_space == cfg.codebook_feature_space):
+            init = book.coarse_centers.to(g)
+        res = fit_coarse(
+            g,
+            self.source_positions(),
+            k1=cfg.coarse_clusters,
+            pos_weight=cfg.position_weight,
+            iters=cfg.kmeans_iters,
+            seed=cfg.codebook_seed,
+            init=cfg.kmeans_init,
+            init_centers=init,
+            empty=cfg.kmeans_empty_cluster,
+        )
+        self.codebook = TwoLevelCodebook.from_coarse(res, cfg.instance_feature_dim, cfg.position_weight,
+                                                     feature_space=cfg.codebook_feature_space)
+        self._last_fit_step["coarse"] = step
+        LOG.debug("step %d: coarse k-means reassigned (%d roots)", step, self.codebook.num_roots)
+        self.leaf_embeddings = None
+
+    @torch.no_grad()
+    def fit_fine_codebook(self, step: int, k_per_root: Optional[Union[int, Tensor]] = None,
+                          root: Optional[int] = None) -> None:
+        """The fine level: one root's leaves reassigned (``root``, the reference's schedule:
+        :func:`fit_fine_root`), or every root at once with ``k_per_root`` leaves (an int or [num_roots];
+        default: the current slots per root, or k2 for every root before the fine level exists)."""
+        cfg = self.config
+        assert self.codebook is not None
+        g = self.codebook_features()
+        if root is not None and self.codebook.has_fine:
+            self.codebook = fit_fine_root(self.codebook, g, root, iters=cfg.kmeans_iters,
+                                          empty=cfg.kmeans_empty_cluster)
+        else:
+            if k_per_root is None:  # keep the slots the fine stage started with (the adaptive k2), else k2
+                book = self.codebook
+                k_per_root = book.fine_valid.sum(1).clamp_min(1).long() if book.has_fine else cfg.fine_clusters
+            init = None
+            if self.codebook.has_fine and self.codebook.fine_centers.shape[1] == cfg.fine_clusters:
+                init = self.codebook.fine_centers.to(g)
+            res = fit_fine(
+                g,
+                self.codebook.coarse_ids,
+                k2_per_root=k_per_root,
+                k2=cfg.fine_clusters,
+                num_roots=self.codebook.num_roots,
+                iters=cfg.kmeans_iters,
+                seed=cfg.codebook_seed,
+                init=cfg.kmeans_init,
+                init_centers=init,
+                empty=cfg.kmeans_empty_cluster,
+            )
+            self.codebook = self.codebook.with_fine(res)
+        self._last_fit_step["fine"] = step
+        LOG.debug("step %d: fine k-means reassigned (%d leaves)", step, self.codebook.num_leaves)
+        self.leaf_embeddings = None
