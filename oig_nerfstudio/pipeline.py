@@ -14,7 +14,8 @@ Training callbacks added here (the model's own are in
 
 ``ns-eval --load-config .../config.yml`` reports, next to nerfstudio's RGB metrics (PSNR, SSIM,
 LPIPS where its weights exist), the LeRF-OVS metrics ``lerf_ovs_miou``, ``lerf_ovs_macc@0.25``,
-``lerf_ovs_macc@0.5`` with the per-frame, per-query IoUs (``per_query``), and, where per-point
+``lerf_ovs_macc@0.5`` with the per-frame, per-query IoUs (``per_query``), the same under ``*_whole``
+keys for the whole-object selection (beyond the reference, see :mod:`oig_nerfstudio.eval.open_vocab`), and, where per-point
 ground truth exists and Gaussian i is initial point i, the ScanNet point-level ``scannet*_miou`` /
 ``scannet*_macc``. ``--render-output-path`` also saves predicted and ground-truth masks side by side.
 Problems with the labels (malformed files, frames without a camera, categories without a text
@@ -36,7 +37,12 @@ from nerfstudio.utils import writer
 from nerfstudio.utils.rich_utils import CONSOLE
 from torch import Tensor
 
-from oig_nerfstudio.eval.open_vocab import OpenVocabEvalConfig, evaluate_lerf_ovs, evaluate_scannet
+from oig_nerfstudio.eval.open_vocab import (
+    OpenVocabEvalConfig,
+    evaluate_lerf_ovs,
+    evaluate_lerf_ovs_whole,
+    evaluate_scannet,
+)
 from oig_nerfstudio.model.adaptive_k2 import fine_k_per_root
 from oig_nerfstudio.model.language import bind_language
 
@@ -253,6 +259,10 @@ class OIGPipeline(VanillaPipeline):
             res = evaluate_lerf_ovs(self, cfg, output_path)
             metrics.update(res.metrics)
             problems += res.problems
+            if getattr(cfg, "whole_objects", True) and res.metrics:  # beyond the reference: the *_whole keys
+                res = evaluate_lerf_ovs_whole(self, cfg)
+                metrics.update(res.metrics)
+                problems += res.problems
         if cfg.scannet:
             res = evaluate_scannet(self, cfg)
             metrics.update(res.metrics)

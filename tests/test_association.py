@@ -9,9 +9,11 @@ import torch
 from oig_nerfstudio.model import association as A
 
 
-def test_fast_path_matches_reference(trained_pipeline):
+@pytest.mark.parametrize("overlap", ["iou", "coverage"])
+def test_fast_path_matches_reference(trained_pipeline, overlap):
     model, dm = trained_pipeline.model, trained_pipeline.datamanager
     inputs = A.build_inputs(model, dm, progress=False)
+    inputs.overlap = overlap
     ref = A.associate_reference(model.backend, inputs, progress=False)
     fast = A.associate_fast(model.backend, inputs, views_per_group=7, batch_pixels=1 << 14, keep_renders=True,
                             progress=False)
@@ -21,6 +23,11 @@ def test_fast_path_matches_reference(trained_pipeline):
     assert torch.equal(fast.view_index, ref.view_index)
     assert torch.equal(fast.mask_index, ref.mask_index)
     torch.testing.assert_close(fast.score, ref.score, atol=1e-4, rtol=0)
+    # the record of every rendered pair, matched or not, agrees too
+    assert torch.equal(fast.pair_leaf, ref.pair_leaf) and torch.equal(fast.pair_view, ref.pair_view)
+    assert torch.equal(fast.pair_silhouette, ref.pair_silhouette)
+    torch.testing.assert_close(fast.pair_best_score, ref.pair_best_score, atol=1e-4, rtol=0)
+    assert fast.pair_leaf.numel() == fast.num_pairs_rendered
     # every crop equals the leaf-only full-image render, and nothing of the leaf lies outside the crop
     checked = 0
     for leaf, view, x0, y0, alpha, feat in fast.renders[:: max(1, len(fast.renders) // 40)]:
@@ -74,6 +81,51 @@ def test_score_threshold_and_empty_silhouettes():
     assert abs(float(score[1]) - 2 / 3) < 1e-6
     # pair 2: IoU 1 / 19 ~ 0.053 < 0.2 -> no match
     assert abs(float(score[2]) - 1 / 19) < 1e-6
+
+
+def test_coverage_overlap_lets_a_fragment_match_its_object():
+    """A leaf of 10 silhouette pixels lying wholly inside a mask of 100: IoU 0.1 (under the threshold
+    0.2, no match), coverage 1 (a match with score 1 - L1); a leaf half inside scores 0.5 x (1 - L1)."""
+    base = dict(mask_areas=torch.tensor([[100, 6]]), mask_features=torch.tensor([[[0.5, 0.5], [0.0, 0.0]]]))
+    views = torch.tensor([0, 0])
+    inter = torch.tensor([[10.0, 0.0], [5.0, 0.0]])
+    sil = torch.tensor([10, 10])
+    feat = torch.tensor([[0.5, 0.5], [0.55, 0.5]])  # L1 distance 0 and 0.05
+    best, score = A.score_pairs(_inputs(**base), views, inter, sil, feat)
+    assert best.tolist() == [-1, -1]
+    torch.testing.assert_close(score, torch.tensor([0.1, 5 / 105 * 0.95]))
+    best, score = A.score_pairs(_inputs(overlap="coverage", **base), views, inter, sil, feat)
+    assert best.tolist() == [0, 0]
+    torch.testing.assert_close(score, torch.tensor([1.0, 0.5 * 0.95]))
+    with pytest.raises(ValueError, match="overlap"):
+        A.score_pairs(_inputs(overlap="dice", **base), views, inter, sil, feat)
+
+
+def test_leaf_outcomes_say_why_a_leaf_is_unbound():
+    """Six leaves, one per outcome: empty, never rendered, rendered without silhouette, silhouettes but no
+    score above the threshold, matched in 1 view (< min_views 2), matched in 2 views."""
+    res = A.AssociationResult(
+        leaf_index=torch.tensor([4, 5, 5]), view_index=torch.tensor([0, 0, 1]), mask_index=torch.tensor([0, 0, 1]),
+        score=torch.tensor([0.5, 0.6, 0.7]), seconds=0.0,
+        pair_leaf=torch.tensor([2, 3, 3, 4, 5, 5]), pair_view=torch.tensor([0, 0, 1, 0, 0, 1]),
+        pair_silhouette=torch.tensor([0, 5, 6, 9, 9, 9]), pair_best_score=torch.tensor([-1, 0.1, 0.15, 0.5, 0.6, 0.7]))
+    sizes = torch.tensor([0, 12, 12, 12, 12, 12])
+    assert A.leaf_outcomes(res, sizes, min_views=2) == [
+        "empty", "never_visible", "no_silhouette", "below_threshold", "few_views", "bound"]
+    assert A.leaf_outcomes(res, sizes, min_views=1)[4] == "bound"
+    with pytest.raises(ValueError, match="rendered-pair"):
+        A.leaf_outcomes(A.AssociationResult(res.leaf_index, res.view_index, res.mask_index, res.score, 0.0), sizes, 2)
+
+
+@pytest.mark.parametrize("path", ["reference", "fast"])
+def test_both_paths_record_every_rendered_pair(path):
+    """The hand-made scene: leaves 1 and 2 rendered (leaf 0 skipped), each matched with silhouette > 0."""
+    inputs = _hand_scene()
+    run = A.associate_reference if path == "reference" else A.associate_fast
+    res = run("torch", inputs, progress=False)
+    assert res.pair_leaf.tolist() == [1, 2] and res.pair_view.tolist() == [0, 0]
+    assert bool((res.pair_silhouette > 0).all())
+    torch.testing.assert_close(res.pair_best_score, torch.ones(2))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -18,6 +18,7 @@ from oig_nerfstudio.query.field import (
     QueryError,
     TextEncoder,
     label_points,
+    language_neighbours,
     leaf_mean_features,
     query_leaves,
     reference_leaf_numbers,
@@ -122,6 +123,29 @@ def test_leaf_numbers_and_raw_centres():
     ids = torch.tensor([0, 0, 2, 2])
     torch.testing.assert_close(leaf_mean_features(feats, ids, 4),
                                torch.tensor([[2.0, 3.0], [0.0, 0.0], [8.5, 3.5], [0.0, 0.0]]))
+
+
+def test_language_expansion_selects_every_leaf_with_the_best_ones_language():
+    """Five leaves: 0, 2 and 3 bound to one object's language (2 and 3 at cosines 0.98 and 0.8 with 0's),
+    1 to another object's, 4 unbound. The text is closest to leaf 0; at 0.9 the expansion adds leaf 2,
+    at 0.7 leaves 2 and 3, never 1 (cosine 0) or the unbound leaf 4; off, the best leaf alone."""
+    a, b = unit(1.0), unit(0.0, 1.0)
+    c2 = unit(0.98, (1 - 0.98 ** 2) ** 0.5)
+    c3 = unit(0.8, 0.0, 0.6)
+    emb = torch.stack([a, b, c2, c3, torch.zeros(D)])
+    valid = torch.tensor([True, True, True, True, False])
+    leaf_ids = torch.tensor([0, 0, 1, 2, 3, 4])
+    text = unit(1.0, 0.0, 0.0, 0.3)
+    off = query_leaves(text, emb, valid, leaf_ids, neighbours=False)
+    assert off.selected_leaves.tolist() == [0]
+    res = query_leaves(text, emb, valid, leaf_ids, neighbours=False, config=QueryConfig(language_expansion=0.9))
+    assert res.best_leaf == 0 and res.selected_leaves.tolist() == [0, 2]
+    assert res.selected.tolist() == [True, True, False, True, False, False]
+    res = query_leaves(text, emb, valid, leaf_ids, neighbours=False, config=QueryConfig(language_expansion=0.7))
+    assert res.selected_leaves.tolist() == [0, 2, 3]
+    assert language_neighbours(emb, valid, 4, 0.5).numel() == 0  # an unbound best leaf has no language
+    with pytest.raises(QueryError, match="cosine"):
+        language_neighbours(emb, valid, 0, 1.5)
 
 
 def test_query_errors():

@@ -139,3 +139,61 @@ def test_lerf_frames_are_found_in_the_train_and_the_eval_split():
     assert cameras == {"frame_00009.jpg": ("eval", 1), "frame_00003.jpg": ("train", 1)} and not problems
     empty = SimpleNamespace(train_dataset=train, eval_dataset=Split([]), cached_train=[], cached_eval=[])
     assert list(_camera_table(empty)[1]) == ["train"]
+
+
+def test_whole_object_keys_rebind_with_coverage_and_restore_the_models_binding(monkeypatch):
+    """The *_whole keys: language rebound with the coverage overlap for the eval (the model's IoU binding
+    restored afterwards, also its config), queries with the language expansion; the keys get _whole."""
+    from oig_nerfstudio.eval import open_vocab as OV
+
+    emb = torch.eye(3)
+    model = SimpleNamespace(leaf_embeddings=emb, leaf_num_views=torch.tensor([5, 5, 5]),
+                            leaf_valid=torch.ones(3, dtype=torch.bool), query_state=None, codebook=object(),
+                            language_info={"aggregation": "mean", "association_overlap": "iou"},
+                            config=SimpleNamespace(association_overlap="iou"))
+    pipe = SimpleNamespace(model=model, datamanager=object())
+    seen = {}
+
+    def fake_bind(m, dm, aggregation=None):
+        seen["bind"] = (m.config.association_overlap, aggregation)
+        m.leaf_embeddings = torch.zeros(3, 3)
+        m.language_info = {"aggregation": aggregation, "association_overlap": m.config.association_overlap}
+
+    def fake_eval(p, config, output_path=None):
+        seen["eval"] = (config.query.language_expansion, float(p.model.leaf_embeddings.sum()))
+        return OV.EvalOutcome(metrics={"lerf_ovs_miou": 0.5, "lerf_ovs_macc@0.25": 1.0, "per_query": []},
+                              problems=["a problem"])
+
+    monkeypatch.setattr(OV, "bind_language", fake_bind)
+    monkeypatch.setattr(OV, "evaluate_lerf_ovs", fake_eval)
+    out = OV.evaluate_lerf_ovs_whole(pipe, OpenVocabEvalConfig())
+    assert seen["bind"] == ("coverage", "mean") and seen["eval"] == (0.9, 0.0)  # evaluated on the rebound language
+    assert out.metrics == {"lerf_ovs_miou_whole": 0.5, "lerf_ovs_macc@0.25_whole": 1.0, "lerf_ovs_per_query_whole": []}
+    assert out.problems == ["whole-object selection: a problem"]
+    assert model.leaf_embeddings is emb and model.config.association_overlap == "iou"
+    assert model.language_info["association_overlap"] == "iou"
+    # a rebinding that fails (no masks, say) is a message, and the model's binding stays
+    def failing_bind(m, dm, aggregation=None):
+        m.leaf_embeddings = torch.zeros(3, 3)
+        raise RuntimeError("no masks")
+
+    monkeypatch.setattr(OV, "bind_language", failing_bind)
+    out = OV.evaluate_lerf_ovs_whole(pipe, OpenVocabEvalConfig())
+    assert out.metrics == {} and "no masks" in out.problems[0] and model.leaf_embeddings is emb
+    # a model already bound with the coverage overlap is evaluated as it is
+    seen.clear()
+    model.language_info["association_overlap"] = "coverage"
+    OV.evaluate_lerf_ovs_whole(pipe, OpenVocabEvalConfig())
+    assert "bind" not in seen and seen["eval"] == (0.9, 3.0)
+
+
+def test_whole_object_keys_on_a_trained_synthetic_scene(trained_pipeline):
+    """ns-eval's standard keys stay the reference's, and the *_whole keys sit beside them (SYNTHETIC scene,
+    stand-in embeddings); the model's own binding is unchanged afterwards."""
+    model = trained_pipeline.model
+    before = model.leaf_embeddings.clone()
+    metrics = trained_pipeline.open_vocab_metrics()
+    for key in ("lerf_ovs_miou", "lerf_ovs_macc@0.25"):
+        assert key in metrics and key + "_whole" in metrics
+        assert 0.0 <= metrics[key + "_whole"] <= 1.0
+    assert torch.equal(model.leaf_embeddings, before)

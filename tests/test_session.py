@@ -43,3 +43,23 @@ def test_session_uses_raw_centres_and_reference_numbers():
     session.config = QueryConfig.earlier()
     assert session.query("thing").selected_leaves.tolist() == [0, 1]
     assert session.query("thing", neighbours=False).selected_leaves.tolist() == [0]
+
+
+def test_default_rule_is_whole_objects_only_for_a_coverage_bound_model():
+    """A model bound with the IoU (or before the option existed) gets the reference rule; one bound with the
+    coverage overlap the whole-object rule: leaf 2 (cosine 0.98 with leaf 0's language) and leaf 3 (0.96)
+    join through the language expansion although the reference rule leaves them out."""
+    from oig_nerfstudio.query.session import default_query_config
+
+    enc = TextEncoder(table={"thing": torch.tensor([1.0, 0.0])})
+    model = stub_model()
+    assert QuerySession(model, enc).config == QueryConfig()
+    model.language_info = {"association_overlap": "iou"}
+    assert default_query_config(model) == QueryConfig()
+    early = QuerySession(model, enc)  # made before the binding (the viewer's): follows the model's binding
+    model.language_info = {"association_overlap": "coverage"}
+    assert early.config == QueryConfig.whole_objects()
+    session = QuerySession(model, enc)
+    assert session.config == QueryConfig.whole_objects() and session.config.language_expansion == 0.9
+    assert session.query("thing").selected_leaves.tolist() == [0, 1, 2, 3]
+    assert QuerySession(model, enc, QueryConfig()).query("thing").selected_leaves.tolist() == [0, 1]

@@ -131,6 +131,29 @@ def test_objects_distinct_non_overlapping_and_visible(ns_scene):
     assert ((area >= 20).mean(1) >= 0.9).all(), area
 
 
+def test_object_scale_shrinks_objects_in_place(tmp_path):
+    """object_scale 0.5: every object keeps its centre and yaw with half its dimensions, the masks shrink,
+    and every object is still visible; scale 1 is the default scene."""
+    from oig_nerfstudio.synthetic.scene import scale_objects
+
+    base = build_scene(8, seed=2)
+    small = scale_objects(base, 0.5)
+    assert scale_objects(base, 1.0) is base
+    for a, b in zip(base.objects, small.objects):
+        assert a.center == b.center and a.yaw == b.yaw and a.name == b.name
+        assert b.dims == pytest.approx(tuple(0.5 * x for x in a.dims))
+    assert small.layout_radius < base.layout_radius
+    big = np.load(_make(tmp_path / "big", num_objects=8, seed=2, num_views=4) / "gt_masks.npz")["masks"]
+    out = _make(tmp_path / "small", num_objects=8, seed=2, num_views=4, object_scale=0.5)
+    masks = np.load(out / "gt_masks.npz")["masks"]
+    assert load_scene_config(out).object_scale == 0.5
+    objects_big, objects_small = ((big > 0) & (big < 255)).sum(), ((masks > 0) & (masks < 255)).sum()
+    assert objects_small < 0.6 * objects_big
+    assert all(((masks == k).sum() > 0) for k in range(1, 9))
+    with pytest.raises(ValueError, match="object_scale"):
+        SyntheticSceneConfig(output=tmp_path / "x", object_scale=0.0)
+
+
 def test_rerender_from_transforms_reproduces_masks(ns_scene):
     """Rendering the rebuilt synthetic scene from the cameras parsed out of transforms.json gives gt_masks."""
     cfg = load_scene_config(ns_scene)

@@ -19,6 +19,13 @@ A text the text-embedding table lacks, or any other query problem, becomes a mes
 ``EvalOutcome.problems`` (``open_vocab_problems`` in ns-eval's output); what can still be evaluated
 is.
 
+Beyond the reference, ``whole_objects`` also reports the whole-object selection under the same keys
+with ``_whole`` appended (``lerf_ovs_miou_whole``, ``lerf_ovs_macc@0.25_whole``, ...): language bound
+with the coverage overlap (a fragment leaf inherits its object's language; rebound for the eval when
+the model's binding used the IoU, then the model's own binding is restored) and queries expanded over
+the leaves whose language is close to the best leaf's (``whole_query``). The standard keys stay the
+reference's.
+
 ``selector`` gives the baselines that a working pipeline must beat: ``random_leaf`` answers every
 query with a random bound leaf (seeded), ``shuffled`` permutes the language embeddings among the
 leaves before answering (the binding is broken, the segmentation intact).
@@ -26,9 +33,11 @@ leaves before answering (the binding is broken, the segmentation intact).
 
 from __future__ import annotations
 
+import dataclasses
+from contextlib import contextmanager
 from dataclasses import MISSING, dataclass, field
 from pathlib import Path
-from typing import Dict, List, Literal, Optional
+from typing import Dict, Iterator, List, Literal, Optional
 
 import numpy as np
 import torch
@@ -37,6 +46,7 @@ from torch import Tensor
 from oig_nerfstudio.eval import lerf_ovs as L
 from oig_nerfstudio.eval import scannet as S
 from oig_nerfstudio.model import rendering
+from oig_nerfstudio.model.language import bind_language, language_overlap
 from oig_nerfstudio.query.field import QueryConfig, QueryError
 from oig_nerfstudio.query.session import QuerySession
 
@@ -69,6 +79,12 @@ class OpenVocabEvalConfig:
     """Reference filter: no prediction when fewer Gaussians remain after the outlier removal (reference: 10)."""
     lerf_near_plane: float = 0.2
     """Visibility: a Gaussian is visible beyond this depth (original units; the reference rasterizer's near plane) with its footprint on the image."""
+    whole_objects: bool = True
+    """Also report the whole-object selection (beyond the reference) under the *_whole keys, e.g. lerf_ovs_miou_whole."""
+    whole_overlap: Literal["iou", "coverage"] = "coverage"
+    """Association overlap of the *_whole keys' binding (coverage: fragments inherit their object's language); rebound for the eval if the model's differs."""
+    whole_query: QueryConfig = field(default_factory=lambda: QueryConfig.whole_objects())
+    """How a *_whole query picks its leaves (default: the reference rule plus the language expansion)."""
     scannet: bool = True
     """Report ScanNet point-level mIoU / mAcc when per-point ground truth is found and Gaussian i = point i."""
     scannet_labels: Optional[Path] = None
@@ -295,6 +311,47 @@ def evaluate_lerf_ovs(pipeline, config: OpenVocabEvalConfig, output_path: Option
         return out
     summary = L.lerf_ovs_summary(ious)
     out.metrics.update(summary)
+    return out
+
+
+WHOLE_SUFFIX = "_whole"
+"""Appended to the LeRF-OVS keys of the whole-object selection."""
+
+
+@contextmanager
+def language_bound_with(pipeline, overlap: str) -> Iterator[None]:
+    """The pipeline's model with language bound by the association ``overlap`` inside the block: rebound
+    (same aggregation) when its binding used another overlap, its own binding restored afterwards."""
+    model = pipeline.model
+    if model.leaf_embeddings is None or model.codebook is None or language_overlap(model) == overlap:
+        yield
+        return
+    saved = {k: getattr(model, k) for k in ("leaf_embeddings", "leaf_num_views", "leaf_valid", "query_state")}
+    info = dict(model.language_info)
+    before = model.config.association_overlap
+    model.config.association_overlap = overlap
+    try:
+        bind_language(model, pipeline.datamanager, aggregation=info.get("aggregation"))
+        yield
+    finally:
+        model.config.association_overlap = before
+        for k, v in saved.items():
+            setattr(model, k, v)
+        model.language_info = info
+
+
+@torch.no_grad()
+def evaluate_lerf_ovs_whole(pipeline, config: OpenVocabEvalConfig, output_path: Optional[Path] = None) -> EvalOutcome:
+    """LeRF-OVS numbers of the whole-object selection, under the ``_whole`` keys (see module docstring)."""
+    whole = dataclasses.replace(config, query=_setting(config, "whole_query"))
+    try:
+        with language_bound_with(pipeline, _setting(config, "whole_overlap")):
+            res = evaluate_lerf_ovs(pipeline, whole, output_path)
+    except (RuntimeError, ValueError, OSError) as err:  # LanguageBindingError, no masks, ...: a message, not a crash
+        return EvalOutcome(problems=[f"whole-object selection skipped: the language could not be rebound ({err})"])
+    out = EvalOutcome(problems=[f"whole-object selection: {p}" for p in res.problems])
+    for k, v in res.metrics.items():
+        out.metrics[(k if k.startswith("lerf_ovs") else f"lerf_ovs_{k}") + WHOLE_SUFFIX] = v
     return out
 
 

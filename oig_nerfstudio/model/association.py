@@ -25,6 +25,15 @@ OpenGaussian's / OpenInsGaussian's ``train.py``):
   are never matched, which is what lets the feature term veto occluded or unrelated masks;
 - the best mask is the leaf's match in that view when S > ``association_threshold`` (0.2).
 
+Beyond the reference, ``overlap="coverage"`` (``association_overlap``) replaces the IoU by the share
+of the leaf's silhouette inside the mask, ``|sil & B^j| / |sil|``: a leaf that is one fragment of an
+object (a small part of the object's mask, so a small IoU) then still scores high against its
+object's mask and inherits the object's language. Both paths compute it from the same
+intersections, so they agree for either overlap.
+
+Every rendered (leaf, view) pair's silhouette size and best score (matched or not) are kept on the
+result, so :func:`leaf_outcomes` can say why a leaf got no language.
+
 Two implementations compute exactly the same thing:
 
 - :func:`associate_reference`: per view, one projection for the visibility, then one
@@ -71,7 +80,8 @@ class AssociationInputs:
     (width, height), mask_maps [V,H,W] int64 (-1 none, padded with -1), mask_areas [V, M] (pixels
     per mask), mask_features [V, M, C] (P^j), num_leaves; mask_keep [V, M] bool (masks that may be
     matched; None: all), min_visible (visible Gaussians a pair needs), unpremultiply (divide the
-    leaf's summed feature by its summed alpha instead of its pixel count: not the reference).
+    leaf's summed feature by its summed alpha instead of its pixel count: not the reference),
+    overlap ("iou", the reference, or "coverage": the share of the silhouette inside the mask).
     """
 
     means: Tensor
@@ -93,6 +103,7 @@ class AssociationInputs:
     mask_keep: Optional[Tensor] = None
     min_visible: int = MIN_VISIBLE
     unpremultiply: bool = False
+    overlap: str = "iou"
 
     @property
     def width(self) -> int:
@@ -105,7 +116,12 @@ class AssociationInputs:
 
 @dataclass
 class AssociationResult:
-    """Matched (leaf, view, mask) triples with their scores; ``seconds`` is the time taken."""
+    """Matched (leaf, view, mask) triples with their scores; ``seconds`` is the time taken.
+
+    ``pair_*``: every rendered (leaf, view) pair, matched or not, sorted by (leaf, view): its leaf,
+    view, silhouette pixels and best score over the usable masks (-1 when none is usable). ``overlap``:
+    the overlap term the scores used.
+    """
 
     leaf_index: Tensor
     view_index: Tensor
@@ -114,6 +130,15 @@ class AssociationResult:
     seconds: float
     num_pairs_rendered: int = 0
     num_calls: int = 0
+    pair_leaf: Optional[Tensor] = None
+    pair_view: Optional[Tensor] = None
+    pair_silhouette: Optional[Tensor] = None
+    pair_best_score: Optional[Tensor] = None
+    overlap: str = "iou"
+
+
+OVERLAPS = ("iou", "coverage")
+"""Overlap terms of the score: the reference's IoU, or the share of the leaf's silhouette inside the mask."""
 
 
 @contextmanager
@@ -269,6 +294,7 @@ def build_inputs(model, datamanager, progress: bool = True) -> AssociationInputs
         mask_keep=mask_keep,
         min_visible=int(cfg.association_min_visible),
         unpremultiply=bool(cfg.association_unpremultiply),
+        overlap=str(getattr(cfg, "association_overlap", "iou")),
     )
 
 
@@ -279,6 +305,9 @@ def score_pairs(
     inputs: AssociationInputs, views: Tensor, inter: Tensor, sil_area: Tensor, leaf_feat: Tensor
 ) -> Tuple[Tensor, Tensor]:
     """S_ij for B (leaf, view) pairs against every mask of their view; best mask and its score.
+
+    The overlap term is the IoU (reference) or, with ``inputs.overlap == "coverage"``, the share of
+    the silhouette inside the mask, ``inter / sil_area``.
 
     Args:
         views: view of each pair. [B]
@@ -291,10 +320,15 @@ def score_pairs(
         pixels or dropped by ``mask_keep`` score -1.
     """
     area = inputs.mask_areas[views].to(inter.dtype)  # [B, M]
-    union = sil_area[:, None].to(inter.dtype) + area - inter
-    iou = inter / union.clamp_min(1)
+    if inputs.overlap == "iou":
+        union = sil_area[:, None].to(inter.dtype) + area - inter
+        overlap = inter / union.clamp_min(1)
+    elif inputs.overlap == "coverage":
+        overlap = inter / sil_area[:, None].to(inter.dtype).clamp_min(1)
+    else:
+        raise ValueError(f"association overlap must be one of {OVERLAPS}, got {inputs.overlap!r}")
     dist = (leaf_feat[:, None, :] - inputs.mask_features[views]).abs().sum(-1)  # L1 distance of the mean features
-    score = iou * (1.0 - dist)
+    score = overlap * (1.0 - dist)
     usable = area > 0
     if inputs.mask_keep is not None:
         usable = usable & inputs.mask_keep[views]
@@ -370,6 +404,7 @@ def associate_reference(backend: str, inputs: AssociationInputs, progress: bool 
     M = inputs.mask_areas.shape[1]
     L, V = inputs.num_leaves, inputs.viewmats.shape[0]
     leaves, views, masks, scores = [], [], [], []
+    p_leaf, p_view, p_sil, p_score = [], [], [], []
     calls = 0
     with _progress("Association (reference): views", V, progress) as advance:
         for view in range(V):
@@ -387,6 +422,10 @@ def associate_reference(backend: str, inputs: AssociationInputs, progress: bool 
                                                          inputs.silhouette_threshold, M, inputs.unpremultiply)
                 v = torch.tensor([view], device=alpha.device)
                 best, score = score_pairs(inputs, v, inter, sil_area, leaf_feat)
+                p_leaf.append(leaf)
+                p_view.append(view)
+                p_sil.append(int(sil_area[0]))
+                p_score.append(float(score[0]))
                 if int(best[0]) >= 0:
                     leaves.append(leaf)
                     views.append(view)
@@ -403,6 +442,11 @@ def associate_reference(backend: str, inputs: AssociationInputs, progress: bool 
         time.perf_counter() - t0,
         num_pairs_rendered=calls,
         num_calls=calls,
+        pair_leaf=torch.tensor(p_leaf, dtype=torch.long, device=device),
+        pair_view=torch.tensor(p_view, dtype=torch.long, device=device),
+        pair_silhouette=torch.tensor(p_sil, dtype=torch.long, device=device),
+        pair_best_score=torch.tensor(p_score, dtype=torch.float32, device=device),
+        overlap=inputs.overlap,
     ))
 
 
@@ -489,6 +533,7 @@ def associate_fast(
     M = inputs.mask_areas.shape[1]
     W, H = inputs.width, inputs.height
     out_leaf, out_view, out_mask, out_score = [], [], [], []
+    all_leaf, all_view, all_sil, all_score = [], [], [], []
     kept: List = []
     n_pairs = n_calls = 0
     with _progress("Association: views", V, progress) as advance:
@@ -556,6 +601,10 @@ def associate_fast(
                                                              inputs.unpremultiply)
                     best, score = score_pairs(inputs, gview, inter, sil_area, leaf_feat)
                     ok = best >= 0
+                    all_leaf.append(pairs.leaf[sel])
+                    all_view.append(gview)
+                    all_sil.append(sil_area.long())
+                    all_score.append(score.float())
                     out_leaf.append(pairs.leaf[sel][ok])
                     out_view.append(gview[ok])
                     out_mask.append(best[ok])
@@ -578,6 +627,11 @@ def associate_fast(
         time.perf_counter() - t0,
         num_pairs_rendered=n_pairs,
         num_calls=n_calls,
+        pair_leaf=cat(all_leaf, torch.long),
+        pair_view=cat(all_view, torch.long),
+        pair_silhouette=cat(all_sil, torch.long),
+        pair_best_score=cat(all_score, torch.float32),
+        overlap=inputs.overlap,
     )
     if keep_renders:
         res.renders = kept  # type: ignore[attr-defined]
@@ -585,7 +639,12 @@ def associate_fast(
 
 
 def _sorted(res: AssociationResult) -> AssociationResult:
-    """Order matches by (leaf, view), the reference's order."""
+    """Order matches, and the rendered pairs, by (leaf, view), the reference's order."""
+    if res.pair_leaf is not None and res.pair_leaf.numel():
+        key = res.pair_leaf * (int(res.pair_view.max()) + 1) + res.pair_view
+        order = torch.argsort(key)
+        res.pair_leaf, res.pair_view = res.pair_leaf[order], res.pair_view[order]
+        res.pair_silhouette, res.pair_best_score = res.pair_silhouette[order], res.pair_best_score[order]
     if res.leaf_index.numel() == 0:
         return res
     key = res.leaf_index * (int(res.view_index.max()) + 1) + res.view_index
@@ -593,6 +652,48 @@ def _sorted(res: AssociationResult) -> AssociationResult:
     res.leaf_index, res.view_index = res.leaf_index[order], res.view_index[order]
     res.mask_index, res.score = res.mask_index[order], res.score[order]
     return res
+
+
+LEAF_OUTCOMES = ("bound", "empty", "never_visible", "no_silhouette", "below_threshold", "few_views")
+"""Why a leaf has (or lacks) language, in the order :func:`leaf_outcomes` tests them."""
+
+
+def leaf_outcomes(res: AssociationResult, leaf_sizes: Tensor, min_views: int) -> List[str]:
+    """Why each leaf got language or not, one of :data:`LEAF_OUTCOMES` per leaf.
+
+    ``empty``: no Gaussians; ``never_visible``: no view with ``min_visible`` visible Gaussians (no
+    pair rendered); ``no_silhouette``: rendered, but its alpha never exceeds the silhouette
+    threshold; ``below_threshold``: silhouettes, but no view's best score above the association
+    threshold; ``few_views``: matched, in fewer than ``min_views`` views; ``bound``: matched in at
+    least ``min_views`` views.
+
+    Args:
+        res: an association with its rendered pairs (``pair_*``, both paths record them).
+        leaf_sizes: Gaussians per leaf. [L]
+        min_views: the binding's ``min_views``.
+    """
+    if res.pair_leaf is None:
+        raise ValueError("this association result has no rendered-pair record: run associate_fast / associate_reference")
+    L = int(leaf_sizes.numel())
+    dev = leaf_sizes.device
+    rendered = torch.bincount(res.pair_leaf.to(dev), minlength=L)[:L]
+    with_sil = torch.bincount(res.pair_leaf.to(dev)[res.pair_silhouette.to(dev) > 0], minlength=L)[:L]
+    matched = torch.bincount(res.leaf_index.to(dev), minlength=L)[:L]
+    out = []
+    for i in range(L):
+        if int(leaf_sizes[i]) == 0:
+            out.append("empty")
+        elif int(rendered[i]) == 0:
+            out.append("never_visible")
+        elif int(with_sil[i]) == 0:
+            out.append("no_silhouette")
+        elif int(matched[i]) == 0:
+            out.append("below_threshold")
+        elif int(matched[i]) < int(min_views):
+            out.append("few_views")
+        else:
+            out.append("bound")
+    return out
 
 
 def associate_leaves(model, datamanager, fast: bool = True, inputs: Optional[AssociationInputs] = None) -> AssociationResult:

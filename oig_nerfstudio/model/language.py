@@ -83,6 +83,7 @@ def bind_language(model, datamanager, aggregation: Optional[str] = None, fast: b
         "num_matches": int(assoc.leaf_index.numel()),
         "association_seconds": float(assoc.seconds),
         "association_path": "fast" if fast else "reference",
+        "association_overlap": str(getattr(assoc, "overlap", "iou")),
     }
     CONSOLE.log(
         f"Language bound ({method}): {model.language_info['num_bound_leaves']} of {model.codebook.num_leaves} leaves "
@@ -91,6 +92,12 @@ def bind_language(model, datamanager, aggregation: Optional[str] = None, fast: b
     )
     warn_if_nothing_bound(model.config, int(assoc.leaf_index.numel()), int(res.valid.sum()))
     return model.language_info
+
+
+def language_overlap(model) -> str:
+    """The association overlap ("iou" or "coverage") the model's current language was bound with; a binding
+    recorded before the option existed used the IoU."""
+    return str(getattr(model, "language_info", {}).get("association_overlap", "iou"))
 
 
 def warn_if_nothing_bound(cfg, num_matches: int, num_bound: int) -> None:

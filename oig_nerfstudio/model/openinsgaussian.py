@@ -185,6 +185,8 @@ class OpenInsGaussianModelConfig(SplatfactoModelConfig):
     """Mask feature P^j from the end-of-training render of the continuous features (reference) or of the stage-1 pseudo-GT ones."""
     association_mask_variance: float = 0.006
     """Drop masks whose P^j render varies more (channel-mean variance over the mask) unless over 0.8 of the view's largest; inf: keep all."""
+    association_overlap: Literal["iou", "coverage"] = "iou"
+    """Overlap term of the association score: IoU with the mask (reference) or the share of the leaf's silhouette inside it (whole objects)."""
     association_batch_pixels: int = 1 << 25
     """Pixels rendered per batch of (leaf, view) crops in the association fast path (memory bound)."""
     aggregation: Literal["attention", "mean"] = "attention"

@@ -11,6 +11,8 @@
   best leaves, a candidate joins the best one when the L2 distance between their leaf centres in
   the raw (unnormalised) instance-feature space is below 0.9 and its leaf number (root * k2 +
   slot) is below the best one's + k2 (the reference's signed condition, see ``neighbour_id_rule``);
+  beyond the reference, ``language_expansion`` also selects every bound leaf whose language is close
+  to the best leaf's (the other fragments of its object, :func:`language_neighbours`);
 - :func:`label_points` labels every Gaussian with the best of a list of texts (ScanNet protocol).
 
 Negative texts (optional) make a query relative: a leaf's score becomes its similarity to the query
@@ -126,6 +128,8 @@ class QueryConfig:
     """Leaf-number condition (number = root * k2 + slot): 'reference' keeps number - best's < k2, 'same_root', or 'none'."""
     unbound_leaves: Literal["zero", "excluded"] = "zero"
     """Leaves without language (fewer than min_views views): score 0 like the reference's zeroed features, or never selected."""
+    language_expansion: Optional[float] = None
+    """Beyond the reference: also select every bound leaf whose language embedding has cosine >= this with the best leaf's; None: off."""
 
     @classmethod
     def earlier(cls) -> "QueryConfig":
@@ -133,6 +137,12 @@ class QueryConfig:
         distance 0.1, no leaf-number condition, unbound leaves never selected."""
         return cls(neighbour_distance=0.1, neighbour_metric="mean_abs", neighbour_centers="codebook",
                    neighbour_id_rule="none", unbound_leaves="excluded")
+
+    @classmethod
+    def whole_objects(cls, min_cosine: float = 0.9) -> "QueryConfig":
+        """The whole-object selection (beyond the reference): the reference rule, plus every bound leaf
+        whose language has cosine >= ``min_cosine`` with the best leaf's (its object's other fragments)."""
+        return cls(language_expansion=min_cosine)
 
 
 @dataclass
@@ -195,6 +205,8 @@ def query_leaves(
     one's root and of lower-numbered roots passes, of the next root only slots below the best's,
     of later roots none; the official code's condition, marked TODO there), ``"same_root"``:
     ``number // slots_per_root`` equal, ``"none"``: no condition.
+    With ``config.language_expansion`` set, every bound leaf whose language embedding has at least
+    that cosine with the best leaf's joins too, whatever ``neighbours`` says (:func:`language_neighbours`).
 
     Args:
         text_embedding: unit text embedding. [D]
@@ -237,6 +249,8 @@ def query_leaves(
     if neighbours and leaf_centers is not None:
         selected = torch.unique(torch.cat([selected, _neighbours(scores, valid, best, leaf_centers, cfg,
                                                                  leaf_numbers, slots_per_root)]))
+    if cfg.language_expansion is not None:
+        selected = torch.unique(torch.cat([selected, language_neighbours(emb, valid, best, cfg.language_expansion)]))
     ids = leaf_ids.to(emb.device)
     sel_mask = torch.isin(ids, selected)
     bound = scores[valid]
@@ -270,6 +284,26 @@ def _neighbours(scores: Tensor, valid: Tensor, best: int, centers: Tensor, cfg: 
         else:
             raise QueryError(f"neighbour_id_rule must be 'reference', 'same_root' or 'none', got {cfg.neighbour_id_rule!r}")
     return cand[ok]
+
+
+def language_neighbours(leaf_embeddings: Tensor, leaf_valid: Tensor, best: int, min_cosine: float) -> Tensor:
+    """Bound leaves whose language embedding has cosine >= ``min_cosine`` with leaf ``best``'s (beyond the
+    reference): the other fragments of the best leaf's object, which inherited its language. [k]
+
+    Args:
+        leaf_embeddings: unit language embedding per leaf (0 when unbound). [L, D]
+        leaf_valid: leaves with a bound embedding. [L] bool
+        best: the query's best leaf (an unbound best leaf has no language neighbours).
+        min_cosine: in [-1, 1].
+    """
+    if not -1.0 <= float(min_cosine) <= 1.0:
+        raise QueryError(f"language_expansion must be a cosine in [-1, 1], got {min_cosine}")
+    valid = leaf_valid.to(leaf_embeddings.device)
+    if not bool(valid[best]):
+        return torch.zeros(0, dtype=torch.long, device=leaf_embeddings.device)
+    emb = F.normalize(leaf_embeddings.float(), dim=-1)
+    cos = emb @ emb[best]
+    return torch.nonzero(valid & (cos >= float(min_cosine))).squeeze(1)
 
 
 def label_points(text_embeddings: Tensor, leaf_embeddings: Tensor, leaf_valid: Tensor, leaf_ids: Tensor) -> Tensor:

@@ -49,18 +49,37 @@ def encoder_for_model(model, data_dir: Optional[Path] = None, table: Optional[Pa
                                  random_weights=pre.random_weights, checkpoint=pre.clip_checkpoint)
 
 
+def default_query_config(model) -> QueryConfig:
+    """The query side's default rule for a model: :meth:`QueryConfig.whole_objects` (the reference rule plus
+    the language expansion, beyond the reference) when its language was bound with the coverage overlap
+    (``--pipeline.model.association-overlap coverage``), whose fragment leaves carry their object's
+    language; else the reference's :class:`QueryConfig`. ``ns-eval`` sets its own rule."""
+    info = getattr(model, "language_info", None) or {}
+    return QueryConfig.whole_objects() if info.get("association_overlap") == "coverage" else QueryConfig()
+
+
 class QuerySession:
     """Answers text queries on one trained model and keeps the active one on ``model.query_state``.
 
-    ``config`` (a :class:`~oig_nerfstudio.query.field.QueryConfig`, default the reference's rule)
-    says how a query picks its leaves; it may be replaced at any time.
+    ``config`` (a :class:`~oig_nerfstudio.query.field.QueryConfig`) says how a query picks its leaves;
+    it may be replaced at any time. Default (:func:`default_query_config`): the reference's rule, or
+    the whole-object selection when the model's language was bound with the coverage overlap.
     """
 
     def __init__(self, model, encoder: TextEncoder, config: Optional[QueryConfig] = None):
         self.model = model
         self.encoder = encoder
-        self.config = config if config is not None else QueryConfig()
+        self._config = config
         self.result: Optional[QueryResult] = None
+
+    @property
+    def config(self) -> QueryConfig:
+        """The rule in use: the one set, else :func:`default_query_config` of the model's current binding."""
+        return self._config if self._config is not None else default_query_config(self.model)
+
+    @config.setter
+    def config(self, config: Optional[QueryConfig]) -> None:
+        self._config = config
 
     @classmethod
     def for_model(cls, model, data_dir: Optional[Path] = None, table: Optional[Path] = None,

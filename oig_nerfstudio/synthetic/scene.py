@@ -49,6 +49,7 @@ levels) uses a different class's vector instead.
 Example::
 
     oig-synthetic --output data/synthetic                    # tiny: 24 views at 96x72, quick on a CPU
+    oig-synthetic --output data/small --num-objects 8 --object-scale 0.5   # many small objects
     oig-synthetic --output data/synthetic_big --num-views 200 --width 1920 --height 1080 \\
         --num-points 300000 --embedding-dim 640 --layout colmap --image-format jpg --device cuda
 """
@@ -98,6 +99,8 @@ class SyntheticSceneConfig:
     """Folder to write the scene into (created; must be empty unless --overwrite)."""
     num_objects: int = 4
     """Number of objects K (1-8), each a different shape and class."""
+    object_scale: float = 1.0
+    """Size factor of every object, positions kept (0.5 with 8 objects: a layout of many small objects)."""
     num_views: int = 24
     """Number of camera views on a ring/hemisphere band around the objects."""
     width: int = 96
@@ -151,6 +154,8 @@ class SyntheticSceneConfig:
                 problems.append(f"{name}={getattr(self, name)}: must be a positive integer.")
         if self.width < 8 or self.height < 8:
             problems.append(f"image size {self.width}x{self.height}: use at least 8x8 pixels.")
+        if not (0.05 <= self.object_scale <= 1.5):
+            problems.append(f"object_scale={self.object_scale}: choose 0.05 to 1.5 (objects must not overlap).")
         if self.embedding_dim < 2:
             problems.append(f"embedding_dim={self.embedding_dim}: use at least 2 (64 for tests, 640 like CLIP).")
         if not (self.embedding_noise >= 0 and math.isfinite(self.embedding_noise)):
@@ -418,9 +423,28 @@ def stand_in_context(
 # ----------------------------------------------------------------------------------------------
 
 
+def scale_objects(scene: SyntheticScene, factor: float) -> SyntheticScene:
+    """The scene with every object's size multiplied by ``factor``, its centre and yaw kept (1: unchanged).
+
+    Footprints only shrink for ``factor`` < 1, so objects still never overlap; the layout radius,
+    floor size and look-at height follow the new sizes. A factor above 1 is checked for overlaps.
+    """
+    if factor == 1.0:
+        return scene
+    objects = [dataclasses.replace(o, dims=tuple(float(x * factor) for x in o.dims)) for o in scene.objects]
+    for i, a in enumerate(objects):
+        for b in objects[:i]:
+            if math.dist(a.center, b.center) <= a.footprint + b.footprint:
+                raise ValueError(f"object_scale={factor}: {a.name} and {b.name} would overlap; choose a smaller scale.")
+    layout_radius = max(math.hypot(*o.center) + o.footprint for o in objects)
+    mean_h = float(np.mean([o.height for o in objects]))
+    return dataclasses.replace(scene, objects=objects, floor_half_size=layout_radius + 1.0,
+                               layout_radius=layout_radius, look_at=(0.0, 0.0, 0.4 * mean_h))
+
+
 def scene_cameras(config: SyntheticSceneConfig, scene: Optional[SyntheticScene] = None):
     """The scene and its cameras: (scene, c2w_gl [V, 4, 4] float64 OpenGL axes, K [3, 3] float64)."""
-    scene = scene or build_scene(config.num_objects, config.seed)
+    scene = scene or scale_objects(build_scene(config.num_objects, config.seed), config.object_scale)
     c2w_gl, K = make_cameras(scene, config.num_views, config.width, config.height, config.seed)
     return scene, c2w_gl, K
 
