@@ -35,7 +35,7 @@
 #                         frame time with a query (bench.py viewer)
 #   splatfacto*+      90  stock splatfacto on the same scene, 1000 steps (the speed baseline of `train`)
 #   stages*+         260  all four stages at full resolution in one run (RGB 300, instance 300, coarse 200, fine 200),
-#                         then stock splatfacto at full resolution, 300 steps; console step times of both
+#                         then stock splatfacto at full resolution, 300 steps (STAGES_SPLATFACTO=0: not); console step times
 #   uncached*+       170  the same four stages without the frozen-geometry cache (--pipeline.model.frozen-geometry-cache-gb 0),
 #                         the baseline of the cached instance, coarse and fine steps of `stages`
 #   densified*+      430  peak memory at a densified Gaussian count: RGB to step 10000 (densification's end),
@@ -310,7 +310,7 @@ part_train() {
 part_splatfacto() { train_splatfacto 0 splatfacto 1000; }
 part_stages() {
   train_oig 170 stages "${STAGES_ARGS[@]}"
-  train_splatfacto 0 splatfacto_full_res 300 --pipeline.model.num-downscales 0
+  [[ ${STAGES_SPLATFACTO:-1} == 0 ]] || train_splatfacto 0 splatfacto_full_res 300 --pipeline.model.num-downscales 0
 }
 STAGES_ARGS=(--pipeline.model.num-downscales 0 --pipeline.model.rgb-end-step 300 --pipeline.model.instance-end-step 600
              --pipeline.model.coarse-end-step 800 --pipeline.model.fine-end-step 1000 --max-num-iterations 1000
