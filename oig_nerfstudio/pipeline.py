@@ -14,10 +14,10 @@ Training callbacks added here (the model's own are in
 
 ``ns-eval --load-config .../config.yml`` reports, next to nerfstudio's RGB metrics (PSNR, SSIM,
 LPIPS where its weights exist), the LeRF-OVS metrics ``lerf_ovs_miou``, ``lerf_ovs_macc@0.25``,
-``lerf_ovs_macc@0.5`` with the per-frame, per-query IoUs (``per_query``), the same under ``*_whole``
-keys for the whole-object selection (beyond the reference, see :mod:`oig_nerfstudio.eval.open_vocab`), and, where per-point
+``lerf_ovs_macc@0.5`` with the per-frame, per-query IoUs (``per_query``), and, where per-point
 ground truth exists and Gaussian i is initial point i, the ScanNet point-level ``scannet*_miou`` /
-``scannet*_macc``. ``--render-output-path`` also saves predicted and ground-truth masks side by side.
+``scannet*_macc``; both again under ``*_whole`` keys for the whole-object selection (beyond the
+reference, see :mod:`oig_nerfstudio.eval.open_vocab`). ``--render-output-path`` also saves predicted and ground-truth masks side by side.
 Problems with the labels (malformed files, frames without a camera, categories without a text
 embedding) are printed and listed under ``open_vocab_problems``; the rest still evaluates.
 """
@@ -40,8 +40,8 @@ from torch import Tensor
 from oig_nerfstudio.eval.open_vocab import (
     OpenVocabEvalConfig,
     evaluate_lerf_ovs,
-    evaluate_lerf_ovs_whole,
     evaluate_scannet,
+    evaluate_whole_objects,
 )
 from oig_nerfstudio.model.adaptive_k2 import fine_k_per_root
 from oig_nerfstudio.model.language import bind_language
@@ -259,12 +259,14 @@ class OIGPipeline(VanillaPipeline):
             res = evaluate_lerf_ovs(self, cfg, output_path)
             metrics.update(res.metrics)
             problems += res.problems
-            if getattr(cfg, "whole_objects", True) and res.metrics:  # beyond the reference: the *_whole keys
-                res = evaluate_lerf_ovs_whole(self, cfg)
-                metrics.update(res.metrics)
-                problems += res.problems
         if cfg.scannet:
             res = evaluate_scannet(self, cfg)
+            metrics.update(res.metrics)
+            problems += res.problems
+        lerf_done = any(k.startswith("lerf_ovs") for k in metrics)
+        scannet_done = any(k.startswith("scannet") for k in metrics)
+        if getattr(cfg, "whole_objects", True) and (lerf_done or scannet_done):  # beyond the reference: *_whole keys
+            res = evaluate_whole_objects(self, cfg, lerf=lerf_done, scannet=scannet_done)
             metrics.update(res.metrics)
             problems += res.problems
         for p in problems:

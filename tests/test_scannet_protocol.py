@@ -87,6 +87,11 @@ def test_scannet_protocol_resume_and_point_metrics(tmp_path, cli):
     cli(["ns-eval", "--load-config", config, "--output-path", tmp_path / "eval.json"])
     results = json.loads((tmp_path / "eval.json").read_text())["results"]
     assert results["lerf_ovs_num_queries"] > 0 and "scannetscene_miou" in results
+    # the whole-object keys: language rebound by coverage, so the floor's fragment leaves get the floor's
+    # language (the reference binds almost none of them) and the point labels improve
+    assert "lerf_ovs_miou_whole" in results
+    assert results["scannetscene_miou_whole"] > results["scannetscene_miou"]
+    assert results["scannetscene_miou_whole"] >= 0.5
 
 
 def _scannet_named_scene(scene, out):

@@ -23,8 +23,9 @@ Beyond the reference, ``whole_objects`` also reports the whole-object selection 
 with ``_whole`` appended (``lerf_ovs_miou_whole``, ``lerf_ovs_macc@0.25_whole``, ...): language bound
 with the coverage overlap (a fragment leaf inherits its object's language; rebound for the eval when
 the model's binding used the IoU, then the model's own binding is restored) and queries expanded over
-the leaves whose language is close to the best leaf's (``whole_query``). The standard keys stay the
-reference's.
+the leaves whose language is close to the best leaf's (``whole_query``); the ScanNet point labels
+likewise (``scannetscene_miou_whole``, ...), through the same rebinding
+(:func:`evaluate_whole_objects`). The standard keys stay the reference's.
 
 ``selector`` gives the baselines that a working pipeline must beat: ``random_leaf`` answers every
 query with a random bound leaf (seeded), ``shuffled`` permutes the language embeddings among the
@@ -80,8 +81,8 @@ class OpenVocabEvalConfig:
     lerf_near_plane: float = 0.2
     """Visibility: a Gaussian is visible beyond this depth (original units; the reference rasterizer's near plane) with its footprint on the image."""
     whole_objects: bool = True
-    """Also report the whole-object selection (beyond the reference) under the *_whole keys, e.g. lerf_ovs_miou_whole."""
-    whole_overlap: Literal["iou", "coverage"] = "coverage"
+    """Also report the whole-object selection (beyond the reference) under the *_whole keys, e.g. lerf_ovs_miou_whole, scannetscene_miou_whole."""
+    whole_overlap: Literal["iou", "coverage", "visible_coverage"] = "coverage"
     """Association overlap of the *_whole keys' binding (coverage: fragments inherit their object's language); rebound for the eval if the model's differs."""
     whole_query: QueryConfig = field(default_factory=lambda: QueryConfig.whole_objects())
     """How a *_whole query picks its leaves (default: the reference rule plus the language expansion)."""
@@ -354,6 +355,29 @@ def evaluate_lerf_ovs_whole(pipeline, config: OpenVocabEvalConfig, output_path: 
         out.metrics[(k if k.startswith("lerf_ovs") else f"lerf_ovs_{k}") + WHOLE_SUFFIX] = v
     return out
 
+
+
+@torch.no_grad()
+def evaluate_whole_objects(pipeline, config: OpenVocabEvalConfig, lerf: bool = True, scannet: bool = True) -> EvalOutcome:
+    """The ``_whole`` keys of both protocols with one rebinding: LeRF-OVS (``whole_query``'s selection) and the
+    ScanNet point labels (``scannet*_miou_whole``, ``scannet*_macc_whole``: every Gaussian labelled through
+    its leaf's language bound with ``whole_overlap``), beyond the reference (see module docstring)."""
+    whole = dataclasses.replace(config, query=_setting(config, "whole_query"))
+    out = EvalOutcome()
+    try:
+        with language_bound_with(pipeline, _setting(config, "whole_overlap")):
+            for run, evaluate in ((lerf, lambda: evaluate_lerf_ovs(pipeline, whole)),
+                                  (scannet, lambda: evaluate_scannet(pipeline, config))):
+                if not run:
+                    continue
+                res = evaluate()
+                out.problems += [f"whole-object selection: {p}" for p in res.problems]
+                for k, v in res.metrics.items():
+                    name = k if k.startswith(("lerf_ovs", "scannet")) else f"lerf_ovs_{k}"
+                    out.metrics[name + WHOLE_SUFFIX] = v
+    except (RuntimeError, ValueError, OSError) as err:  # LanguageBindingError, no masks, ...: a message, not a crash
+        out.problems.append(f"whole-object selection skipped: the language could not be rebound ({err})")
+    return out
 
 def _save_png(path: Path, image: np.ndarray) -> None:
     from PIL import Image
