@@ -9,11 +9,13 @@ k2 10; a compressed schedule from ``oig_nerfstudio.scripts.schedules``); a train
 mask embeddings replaced by a wrong class's vector: its images and masks are identical, so it reuses
 the clean scene's checkpoint and only the language binding changes. The association of a checkpoint
 is computed once per overlap and kept beside its config (``association_iou.pt``,
-``association_coverage.pt``). The variants: ``reference`` (IoU association, the reference query rule),
-``coverage`` (``association_overlap`` coverage), ``expand`` (``QueryConfig.language_expansion`` 0.9),
-``whole`` (both, what ``ns-eval`` reports under the ``*_whole`` keys), each bound with attention (and
-mean where it matters: the reference and whole rows, every row of a corrupted scene). Then each
-selection is measured:
+``association_coverage.pt``, ``association_visible_coverage.pt``). The variants: ``reference`` (IoU
+association, the reference query rule), ``coverage`` (``association_overlap`` coverage), ``expand``
+(``QueryConfig.language_expansion`` 0.9), ``whole`` (both, what ``ns-eval`` reports under the ``*_whole``
+keys), ``whole_visible`` (the visible_coverage overlap, a silhouette pixel counting only where the leaf is
+visible in the full scene, plus the expansion), each bound with attention (and mean where it matters:
+the reference and whole rows, every row of a corrupted scene). ``--variants`` measures only some of
+them; rows already in the json are kept and not measured again. Then each selection is measured:
 
 - LeRF-OVS mIoU and mAcc@0.25 of the objects' queries (the synthetic scene's label/ polygons, the eval's
   reference per-view filters, as ``ns-eval`` computes them, except ``--min-gaussians``: the reference
@@ -49,7 +51,10 @@ VARIANTS = {
     "coverage": ("coverage", None),
     "expand": ("iou", 0.9),
     "whole": ("coverage", 0.9),
+    "whole_visible": ("visible_coverage", 0.9),
 }
+BOTH_AGGREGATIONS = ("reference", "whole", "whole_visible")
+"""Variants bound with mean aggregation too (and the only ones measured on a corrupted scene)."""
 
 
 def scene_folder(out: Path, layout: str, seed: int, corrupt: float) -> Path:
@@ -140,7 +145,8 @@ def oracle_rows(pipe, labels, names, eval_kw: Dict) -> Dict:
             "iou_per_category": per_category(ev.metrics)}
 
 
-def measure(pipe, scene: Path, min_views: int, cache_dir: Path, corrupt: float, eval_kw: Dict) -> List[Dict]:
+def measure(pipe, scene: Path, min_views: int, cache_dir: Path, corrupt: float, eval_kw: Dict,
+            variants: List[str], oracle: bool = True) -> List[Dict]:
     import torch
 
     from oig_nerfstudio.eval.open_vocab import OpenVocabEvalConfig, evaluate_lerf_ovs
@@ -160,7 +166,7 @@ def measure(pipe, scene: Path, min_views: int, cache_dir: Path, corrupt: float, 
     sizes = torch.bincount(leaf_ids, minlength=L)
     inputs = None
     assoc = {}
-    for overlap in ("iou", "coverage"):
+    for overlap in sorted({VARIANTS[v][0] for v in variants}):
         cache = cache_dir / f"association_{overlap}.pt"
         if inputs is None and not cache.exists():
             inputs = A.build_inputs(model, dm, progress=False)
@@ -169,10 +175,11 @@ def measure(pipe, scene: Path, min_views: int, cache_dir: Path, corrupt: float, 
     leaf_major.index_put_((leaf_ids, labels), torch.ones(labels.numel()), accumulate=True)
     leaf_instance = leaf_major.argmax(1)
     rows = []
-    if corrupt == 0:
+    if corrupt == 0 and oracle:
         rows.append({"variant": ORACLE, "aggregation": "-", **oracle_rows(pipe, labels, names, eval_kw)})
-    for variant, (overlap, expansion) in VARIANTS.items():
-        if corrupt > 0 and variant not in ("reference", "whole"):
+    for variant in variants:
+        overlap, expansion = VARIANTS[variant]
+        if corrupt > 0 and variant not in BOTH_AGGREGATIONS:
             continue
         outcomes = A.leaf_outcomes(assoc[overlap], sizes, min_views)
         reasons: Dict[str, int] = {}
@@ -187,7 +194,7 @@ def measure(pipe, scene: Path, min_views: int, cache_dir: Path, corrupt: float, 
         for i, o in enumerate(outcomes):
             if sizes[i] and int(leaf_instance[i]) == 0:
                 floor_reasons[o] = floor_reasons.get(o, 0) + 1
-        for aggregation in (("attention", "mean") if corrupt > 0 or variant in ("reference", "whole")
+        for aggregation in (("attention", "mean") if corrupt > 0 or variant in BOTH_AGGREGATIONS
                             else ("attention",)):
             bind_language(model, dm, aggregation=aggregation, association=assoc[overlap])
             valid = model.leaf_valid.cpu()
@@ -229,17 +236,18 @@ def measure(pipe, scene: Path, min_views: int, cache_dir: Path, corrupt: float, 
 
 
 def print_table(results: List[Dict]) -> None:
-    head = (f"{'layout':6} {'seed':>4} {'corr':>4} {'variant':9} {'aggr':9} {'mIoU':>5} {'mAcc':>5} {'share':>5} "
+    head = (f"{'layout':6} {'seed':>4} {'corr':>4} {'variant':13} {'aggr':9} {'mIoU':>5} {'mAcc':>5} {'share':>5} "
             f"{'min':>5} {'pur':>5} {'bound':>9} {'floor':>5}  unbound reasons")
     print(head)
     print("-" * len(head))
-    for r in sorted(results, key=lambda r: (r["layout"], r["seed"], r["corrupt"])):  # stable: variants keep their order
+    order = {v: i for i, v in enumerate([ORACLE, *VARIANTS])}
+    for r in sorted(results, key=lambda r: (r["layout"], r["seed"], r["corrupt"], order.get(r["variant"], 99))):
         if r["variant"] == ORACLE:
-            print(f"{r['layout']:6} {r['seed']:>4} {r['corrupt']:>4.2f} {r['variant']:9} {'GT Gaussians':9} "
+            print(f"{r['layout']:6} {r['seed']:>4} {r['corrupt']:>4.2f} {r['variant']:13} {'GT Gaussians':9} "
                   f"{r['miou'] or 0:5.3f} {r['macc@0.25'] or 0:5.3f}")
             continue
         reasons = ", ".join(f"{k} {v}" for k, v in sorted(r["unbound_reasons"].items()) if k != "bound")
-        print(f"{r['layout']:6} {r['seed']:>4} {r['corrupt']:>4.2f} {r['variant']:9} {r['aggregation']:9} "
+        print(f"{r['layout']:6} {r['seed']:>4} {r['corrupt']:>4.2f} {r['variant']:13} {r['aggregation']:9} "
               f"{r['miou'] or 0:5.3f} {r['macc@0.25'] or 0:5.3f} {r['median_selection_share']:5.3f} "
               f"{r['min_selection_share']:5.3f} {r['median_purity']:5.3f} "
               f"{r['num_bound_leaves']:>4}/{r['num_leaves']:<4} {r['floor_bound_share'] or 0:5.3f}  {reasons}")
@@ -260,12 +268,14 @@ def main() -> None:
     ap.add_argument("--min-gaussians", type=int, default=10,
                     help="the eval's lerf_min_gaussians (reference 100, sized for real scenes of 1e5-1e6 Gaussians; "
                          "a synthetic object here has 50-500)")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS),
+                    help="the variants to measure (rows already in the json are kept)")
     ap.add_argument("--train-only", action="store_true", help="train the missing runs, measure nothing")
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
     path = a.out / "whole_objects.json"
     results = json.loads(path.read_text())["results"] if path.exists() else []
-    done = {(r["layout"], r["seed"], r["corrupt"]) for r in results}
+    done = {(r["layout"], r["seed"], r["corrupt"], r["variant"]) for r in results}
     for layout in a.layouts:
         for seed in a.seeds:
             t = time.perf_counter()
@@ -274,12 +284,14 @@ def main() -> None:
             if a.train_only:
                 continue
             for corrupt in a.corrupt:
-                if (layout, seed, corrupt) in done:
+                todo = [v for v in a.variants if (layout, seed, corrupt, v) not in done]
+                oracle = (layout, seed, corrupt, ORACLE) not in done
+                if not todo and not (oracle and corrupt == 0):
                     continue
                 scene = make_scene(a, layout, seed, corrupt)
                 pipe = load_pipeline(config, scene)
                 eval_kw = {"lerf_min_gaussians": a.min_gaussians}
-                for row in measure(pipe, scene, a.min_views, config.parent, corrupt, eval_kw):
+                for row in measure(pipe, scene, a.min_views, config.parent, corrupt, eval_kw, todo, oracle):
                     results.append({"layout": layout, "seed": seed, "corrupt": corrupt, **row})
                 path.write_text(json.dumps({"synthetic": True, "note": "stand-in embeddings, not CLIP features",
                                             "args": {k: str(v) for k, v in vars(a).items()}, "results": results},

@@ -9,7 +9,7 @@ import torch
 from oig_nerfstudio.model import association as A
 
 
-@pytest.mark.parametrize("overlap", ["iou", "coverage"])
+@pytest.mark.parametrize("overlap", ["iou", "coverage", "visible_coverage"])
 def test_fast_path_matches_reference(trained_pipeline, overlap):
     model, dm = trained_pipeline.model, trained_pipeline.datamanager
     inputs = A.build_inputs(model, dm, progress=False)
@@ -280,6 +280,115 @@ def test_leaves_with_fewer_than_10_visible_gaussians_are_skipped(path):
     assert res.num_pairs_rendered == 2
     res = run(_hand_scene(min_visible=9))
     assert res.leaf_index.tolist() == [0, 1, 2] and res.mask_index.tolist() == [0, 1, 2]
+
+
+def _occluded_scene() -> A.AssociationInputs:
+    """A 32 x 32 view from the origin along +z and two leaves of 10 stacked Gaussians each, features 0:
+    leaf 0 at depth 2 (opaque, the object), leaf 1 smaller at depth 3, straight behind it (hidden). One
+    mask, the object's: leaf 0's silhouette. Rendered alone, leaf 1's silhouette lies inside the mask."""
+    means = torch.cat([torch.tensor([0.0, 0.0, 2.0]).repeat(10, 1), torch.tensor([0.0, 0.0, 3.0]).repeat(10, 1)])
+    scales = torch.cat([torch.full((10, 3), 0.1), torch.full((10, 3), 0.05)])
+    N = means.shape[0]
+    K = torch.tensor([[[32.0, 0.0, 16.0], [0.0, 32.0, 16.0], [0.0, 0.0, 1.0]]])
+    inputs = A.AssociationInputs(
+        means=means, quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]]).repeat(N, 1), scales=scales,
+        opacities=torch.full((N,), 0.9), leaf_ids=torch.tensor([0] * 10 + [1] * 10), leaf_features=torch.zeros(N, 2),
+        viewmats=torch.eye(4)[None], Ks=K, sizes=torch.tensor([[32, 32]]),
+        mask_maps=torch.full((1, 32, 32), -1, dtype=torch.long), mask_areas=torch.zeros(1, 1, dtype=torch.long),
+        mask_features=torch.zeros(1, 1, 2), num_leaves=2, silhouette_threshold=0.8, score_threshold=0.2)
+    front, _ = A.render_leaf_reference("torch", inputs, 0, 0)
+    behind, _ = A.render_leaf_reference("torch", inputs, 1, 0)
+    inputs.mask_maps[0][front > 0.8] = 0
+    inputs.mask_areas = torch.bincount(inputs.mask_maps[0][inputs.mask_maps[0] >= 0], minlength=1)[None]
+    assert int((behind > 0.8).sum()) > 0 and bool((inputs.mask_maps[0][behind > 0.8] == 0).all())
+    return inputs
+
+
+@pytest.mark.parametrize("path", ["reference", "fast"])
+def test_visible_coverage_does_not_bind_a_hidden_leaf(path):
+    """coverage binds the hidden leaf 1 to the object's mask (its alone-render lies inside it); visible_coverage
+    counts only the pixels where the leaf is visible in the full scene, so leaf 1 (none) stays unmatched and
+    the visible leaf 0 still matches with score 1."""
+    def run(overlap):
+        inputs = _occluded_scene()
+        inputs.overlap = overlap
+        if path == "reference":
+            return A.associate_reference("torch", inputs, progress=False)
+        return A.associate_fast("torch", inputs, progress=False)
+
+    res = run("coverage")
+    assert res.leaf_index.tolist() == [0, 1] and res.mask_index.tolist() == [0, 0]
+    torch.testing.assert_close(res.score, torch.ones(2))
+    res = run("visible_coverage")
+    assert res.leaf_index.tolist() == [0] and res.mask_index.tolist() == [0]
+    torch.testing.assert_close(res.score, torch.ones(1))
+    assert res.pair_leaf.tolist() == [0, 1] and float(res.pair_best_score[1]) <= 0  # rendered, nothing visible
+    assert res.overlap == "visible_coverage"
+
+
+@pytest.mark.parametrize("overlap", ["iou", "coverage", "visible_coverage"])
+def test_fast_path_matches_reference_on_a_cluttered_random_scene(overlap):
+    """Random Gaussians in 6 leaves at depths 1.5-4 (so leaves occlude each other), 3 views of 32 x 24 and
+    masks from the full scene's most opaque leaf per pixel: both paths give the same matches and scores."""
+    g = torch.Generator().manual_seed(0)
+    N, L, V, W, H = 120, 6, 3, 32, 24
+    leaf_ids = torch.arange(N) % L
+    leaf_colour = torch.rand(L, 2, generator=g) * 0.2
+    centres = torch.rand(L, 3, generator=g) * torch.tensor([1.2, 1.0, 2.5]) + torch.tensor([-0.6, -0.5, 1.5])
+    means = centres[leaf_ids] + 0.15 * torch.randn(N, 3, generator=g)
+    viewmats = torch.eye(4).repeat(V, 1, 1)
+    viewmats[:, 0, 3] = torch.tensor([0.0, 0.15, -0.15])
+    K = torch.tensor([[27.0, 0.0, 16.0], [0.0, 27.0, 12.0], [0.0, 0.0, 1.0]]).repeat(V, 1, 1)
+    inputs = A.AssociationInputs(
+        means=means, quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]]).repeat(N, 1),
+        scales=0.03 + 0.05 * torch.rand(N, 3, generator=g), opacities=0.5 + 0.5 * torch.rand(N, generator=g),
+        leaf_ids=leaf_ids, leaf_features=leaf_colour[leaf_ids],
+        viewmats=viewmats, Ks=K, sizes=torch.tensor([[W, H]] * V),
+        mask_maps=torch.full((V, H, W), -1, dtype=torch.long), mask_areas=torch.zeros(V, L, dtype=torch.long),
+        mask_features=torch.zeros(V, L, 2), num_leaves=L, silhouette_threshold=0.8, score_threshold=0.2,
+        min_visible=5, overlap=overlap)
+    for v in range(V):  # mask j: the pixels where leaf j is the nearest leaf with alpha > 0.5 (alone)
+        best = torch.full((H, W), float("inf"))
+        colors = torch.cat([inputs.leaf_features, A.camera_depths(inputs, v)[:, None]], 1)
+        for leaf in range(L):
+            alpha, render = A.render_leaf_reference("torch", inputs, leaf, v, colors=colors)
+            depth = render[..., 2] / alpha.clamp_min(1e-12)
+            take = (alpha > 0.5) & (depth < best)
+            best = torch.where(take, depth, best)
+            inputs.mask_maps[v][take] = leaf
+        inputs.mask_areas[v] = torch.bincount(inputs.mask_maps[v][inputs.mask_maps[v] >= 0], minlength=L)
+        inputs.mask_features[v] = leaf_colour
+    ref = A.associate_reference("torch", inputs, progress=False)
+    fast = A.associate_fast("torch", inputs, views_per_group=2, batch_pixels=1 << 11, progress=False)
+    assert ref.leaf_index.numel() >= 5
+    assert torch.equal(fast.leaf_index, ref.leaf_index) and torch.equal(fast.view_index, ref.view_index)
+    assert torch.equal(fast.mask_index, ref.mask_index)
+    torch.testing.assert_close(fast.score, ref.score, atol=1e-4, rtol=0)
+    assert torch.equal(fast.pair_silhouette, ref.pair_silhouette)
+    torch.testing.assert_close(fast.pair_best_score, ref.pair_best_score, atol=1e-4, rtol=0)
+
+
+def test_scene_depth_and_visible_pixels():
+    """The full scene's expected depth is the front leaf's where it is opaque; the hidden leaf's pixels are
+    not visible, the front leaf's are, and a 5% tolerance keeps a leaf just behind the surface visible."""
+    inputs = _occluded_scene()
+    depth = A.scene_depth("torch", inputs, 0)
+    assert abs(float(depth[16, 16]) - 2.0) < 0.05
+    colors = torch.cat([inputs.leaf_features, A.camera_depths(inputs, 0)[:, None]], 1)
+    for leaf, seen in ((0, True), (1, False)):
+        alpha, render = A.render_leaf_reference("torch", inputs, leaf, 0, colors=colors)
+        vis = A.visible_pixels(alpha, render[..., 2], depth, 0.05)
+        assert bool(vis[16, 16]) is seen
+    one = torch.ones(1)
+    assert bool(A.visible_pixels(one, one * 2.08, one * 2.0, 0.05))
+    assert not bool(A.visible_pixels(one, one * 2.12, one * 2.0, 0.05))
+
+
+def test_visible_coverage_needs_the_visible_area():
+    base = dict(mask_areas=torch.tensor([[10]]), mask_features=torch.zeros(1, 1, 2))
+    with pytest.raises(ValueError, match="visible_area"):
+        A.score_pairs(_inputs(overlap="visible_coverage", **base), torch.tensor([0]), torch.tensor([[5.0]]),
+                      torch.tensor([10]), torch.zeros(1, 2))
 
 
 def test_visible_gaussians_is_radius_above_zero():

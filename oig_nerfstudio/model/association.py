@@ -28,8 +28,15 @@ OpenGaussian's / OpenInsGaussian's ``train.py``):
 Beyond the reference, ``overlap="coverage"`` (``association_overlap``) replaces the IoU by the share
 of the leaf's silhouette inside the mask, ``|sil & B^j| / |sil|``: a leaf that is one fragment of an
 object (a small part of the object's mask, so a small IoU) then still scores high against its
-object's mask and inherits the object's language. Both paths compute it from the same
-intersections, so they agree for either overlap.
+object's mask and inherits the object's language. ``overlap="visible_coverage"`` is the same share
+counted only over the silhouette pixels where the leaf is actually visible in the full scene: the
+leaf's alone-render gives its expected depth (alpha-weighted, divided by its alpha), one render of all
+Gaussians per view gives the scene's, and a silhouette pixel counts when the leaf's depth there is at
+most ``visibility_tolerance`` (relative, default 5%) behind the scene's; the score is
+``|visible sil & B^j| / |visible sil|`` times the same feature term (the leaf's mean feature over its
+whole silhouette), and a leaf with no visible silhouette pixel in a view is unmatched there. A floor
+patch hidden behind an object then no longer "covers" the object's mask. Both paths compute every
+overlap from the same intersections, so they agree for each of them.
 
 Every rendered (leaf, view) pair's silhouette size and best score (matched or not) are kept on the
 result, so :func:`leaf_outcomes` can say why a leaf got no language.
@@ -68,6 +75,8 @@ MASK_VARIANCE = 0.006
 """Masks whose rendered feature varies more over their pixels are dropped (reference: 0.006)."""
 LARGE_MASK_RATIO = 0.8
 """Masks with more than this fraction of the view's largest mask's pixels are kept whatever their variance."""
+VISIBILITY_TOLERANCE = 0.05
+"""visible_coverage: a silhouette pixel counts when the leaf's depth is at most this fraction behind the scene's."""
 
 
 @dataclass
@@ -81,7 +90,10 @@ class AssociationInputs:
     per mask), mask_features [V, M, C] (P^j), num_leaves; mask_keep [V, M] bool (masks that may be
     matched; None: all), min_visible (visible Gaussians a pair needs), unpremultiply (divide the
     leaf's summed feature by its summed alpha instead of its pixel count: not the reference),
-    overlap ("iou", the reference, or "coverage": the share of the silhouette inside the mask).
+    overlap ("iou", the reference, "coverage": the share of the silhouette inside the mask, or
+    "visible_coverage": that share over the silhouette pixels visible in the full scene),
+    visibility_tolerance (visible_coverage: how far, relative to the scene's depth, the leaf's depth
+    may lie behind it).
     """
 
     means: Tensor
@@ -104,6 +116,7 @@ class AssociationInputs:
     min_visible: int = MIN_VISIBLE
     unpremultiply: bool = False
     overlap: str = "iou"
+    visibility_tolerance: float = VISIBILITY_TOLERANCE
 
     @property
     def width(self) -> int:
@@ -137,8 +150,9 @@ class AssociationResult:
     overlap: str = "iou"
 
 
-OVERLAPS = ("iou", "coverage")
-"""Overlap terms of the score: the reference's IoU, or the share of the leaf's silhouette inside the mask."""
+OVERLAPS = ("iou", "coverage", "visible_coverage")
+"""Overlap terms of the score: the reference's IoU, the share of the leaf's silhouette inside the mask, or
+that share over the silhouette pixels where the leaf is visible in the full scene."""
 
 
 @contextmanager
@@ -295,6 +309,7 @@ def build_inputs(model, datamanager, progress: bool = True) -> AssociationInputs
         min_visible=int(cfg.association_min_visible),
         unpremultiply=bool(cfg.association_unpremultiply),
         overlap=str(getattr(cfg, "association_overlap", "iou")),
+        visibility_tolerance=float(getattr(cfg, "association_visibility_tolerance", VISIBILITY_TOLERANCE)),
     )
 
 
@@ -302,18 +317,22 @@ def build_inputs(model, datamanager, progress: bool = True) -> AssociationInputs
 # scoring, shared by both paths
 # ----------------------------------------------------------------------------------------------
 def score_pairs(
-    inputs: AssociationInputs, views: Tensor, inter: Tensor, sil_area: Tensor, leaf_feat: Tensor
+    inputs: AssociationInputs, views: Tensor, inter: Tensor, sil_area: Tensor, leaf_feat: Tensor,
+    visible_area: Optional[Tensor] = None,
 ) -> Tuple[Tensor, Tensor]:
     """S_ij for B (leaf, view) pairs against every mask of their view; best mask and its score.
 
     The overlap term is the IoU (reference) or, with ``inputs.overlap == "coverage"``, the share of
-    the silhouette inside the mask, ``inter / sil_area``.
+    the silhouette inside the mask, ``inter / sil_area``; with ``"visible_coverage"``, ``inter`` counts
+    the visible silhouette pixels only and the share is ``inter / visible_area`` (a pair without a
+    visible silhouette pixel is unmatched).
 
     Args:
         views: view of each pair. [B]
         inter: silhouette/mask intersections. [B, M]
         sil_area: silhouette pixels. [B]
         leaf_feat: the leaf's mean rendered feature over its silhouette. [B, C]
+        visible_area: visible silhouette pixels (:func:`visible_pixels`), needed by visible_coverage. [B]
 
     Returns:
         best mask [B] (-1 when no mask scores above the threshold) and its score [B]; masks without
@@ -325,6 +344,10 @@ def score_pairs(
         overlap = inter / union.clamp_min(1)
     elif inputs.overlap == "coverage":
         overlap = inter / sil_area[:, None].to(inter.dtype).clamp_min(1)
+    elif inputs.overlap == "visible_coverage":
+        if visible_area is None:
+            raise ValueError("the visible_coverage overlap needs visible_area (the visible silhouette pixels per pair)")
+        overlap = inter / visible_area[:, None].to(inter.dtype).clamp_min(1)
     else:
         raise ValueError(f"association overlap must be one of {OVERLAPS}, got {inputs.overlap!r}")
     dist = (leaf_feat[:, None, :] - inputs.mask_features[views]).abs().sum(-1)  # L1 distance of the mean features
@@ -335,15 +358,19 @@ def score_pairs(
     score = torch.where(usable, score, torch.full_like(score, -1.0))
     best_score, best = score.max(dim=1)
     ok = (best_score > inputs.score_threshold) & (sil_area > 0)
+    if inputs.overlap == "visible_coverage":
+        ok = ok & (visible_area > 0)
     return torch.where(ok, best, torch.full_like(best, -1)), best_score
 
 
 def _pair_stats(alpha: Tensor, feat: Tensor, ids: Tensor, valid: Tensor, thr: float, M: int,
-                unpremultiply: bool = False):
+                unpremultiply: bool = False, visible: Optional[Tensor] = None):
     """Per-image statistics of B renders. alpha [B,h,w], feat [B,h,w,C] (premultiplied), ids [B,h,w]
     (-1 none), valid [B,h,w] (pixel inside the camera image) -> inter [B,M], sil_area [B], leaf_feat
     [B,C]: the summed feature over the silhouette divided by its pixel count (the reference), or by its
-    summed alpha (``unpremultiply``)."""
+    summed alpha (``unpremultiply``). ``visible`` [B,h,w] bool (:func:`visible_pixels`): ``inter``
+    counts only the silhouette pixels where the leaf is visible (``sil_area`` and ``leaf_feat`` stay
+    over the whole silhouette)."""
     B = alpha.shape[0]
     sil = (alpha > thr) & valid
     sil_area = sil.flatten(1).sum(1)
@@ -353,6 +380,8 @@ def _pair_stats(alpha: Tensor, feat: Tensor, ids: Tensor, valid: Tensor, thr: fl
     else:
         leaf_feat = f_sum / sil_area.clamp_min(1).to(f_sum.dtype)[:, None]
     hit = sil & (ids >= 0)
+    if visible is not None:
+        hit = hit & visible
     key = (torch.arange(B, device=alpha.device)[:, None, None] * M + ids.clamp_min(0))[hit]
     inter = torch.bincount(key, minlength=B * M).reshape(B, M).to(alpha.dtype)
     return inter, sil_area, leaf_feat
@@ -370,14 +399,50 @@ def visible_gaussians(backend: str, inputs: AssociationInputs, view: int) -> Ten
     return proj.radii[0] > 0
 
 
+def camera_depths(inputs: AssociationInputs, view: int) -> Tensor:
+    """Every Gaussian's depth in one view (camera-space z of its mean, as the projection's). [N]"""
+    vm = inputs.viewmats[view]
+    return inputs.means @ vm[2, :3] + vm[2, 3]
+
+
+@torch.no_grad()
+def scene_depth(backend: str, inputs: AssociationInputs, view: int) -> Tensor:
+    """Expected depth of the full scene (all Gaussians, alpha-weighted, divided by the alpha) in one view
+    at the view's size. [H, W] (0 where nothing is rendered)"""
+    W, H = int(inputs.sizes[view, 0]), int(inputs.sizes[view, 1])
+    render, alpha, _ = rendering.rasterization(
+        backend,
+        means=inputs.means,
+        quats=inputs.quats,
+        scales=inputs.scales,
+        opacities=inputs.opacities,
+        colors=camera_depths(inputs, view)[:, None],
+        viewmats=inputs.viewmats[view : view + 1],
+        Ks=inputs.Ks[view : view + 1],
+        width=W,
+        height=H,
+        packed=False,
+        rasterize_mode=inputs.rasterize_mode,
+    )
+    return render[0, ..., 0] / alpha[0, ..., 0].clamp_min(1e-12)
+
+
+def visible_pixels(alpha: Tensor, depth_sum: Tensor, scene: Tensor, tolerance: float) -> Tensor:
+    """Pixels where a leaf rendered alone is visible in the full scene: its expected depth
+    (``depth_sum / alpha``) at most ``tolerance`` x the scene's depth behind the scene's. All [..., h, w]."""
+    return depth_sum / alpha.clamp_min(1e-12) <= scene * (1.0 + tolerance)
+
+
 @torch.no_grad()
 def render_leaf_reference(backend: str, inputs: AssociationInputs, leaf: int, view: int,
-                          subset: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+                          subset: Optional[Tensor] = None, colors: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
     """The leaf rendered alone in one view at the view's size: alpha [H, W] and feature [H, W, C].
-    ``subset`` [N] bool: only the leaf's Gaussians in it (the visible ones, as the reference renders)."""
+    ``subset`` [N] bool: only the leaf's Gaussians in it (the visible ones, as the reference renders).
+    ``colors`` [N, D]: composite these per-Gaussian values instead of ``inputs.leaf_features``."""
     sel = inputs.leaf_ids == leaf
     if subset is not None:
         sel = sel & subset
+    colors = inputs.leaf_features if colors is None else colors
     W, H = int(inputs.sizes[view, 0]), int(inputs.sizes[view, 1])
     render, alpha, _ = rendering.rasterization(
         backend,
@@ -385,7 +450,7 @@ def render_leaf_reference(backend: str, inputs: AssociationInputs, leaf: int, vi
         quats=inputs.quats[sel],
         scales=inputs.scales[sel],
         opacities=inputs.opacities[sel],
-        colors=inputs.leaf_features[sel],
+        colors=colors[sel],
         viewmats=inputs.viewmats[view : view + 1],
         Ks=inputs.Ks[view : view + 1],
         width=W,
@@ -403,25 +468,40 @@ def associate_reference(backend: str, inputs: AssociationInputs, progress: bool 
     t0 = time.perf_counter()
     M = inputs.mask_areas.shape[1]
     L, V = inputs.num_leaves, inputs.viewmats.shape[0]
+    C = inputs.leaf_features.shape[1]
+    with_depth = inputs.overlap == "visible_coverage"
     leaves, views, masks, scores = [], [], [], []
     p_leaf, p_view, p_sil, p_score = [], [], [], []
     calls = 0
     with _progress("Association (reference): views", V, progress) as advance:
         for view in range(V):
             visible = visible_gaussians(backend, inputs, view)
+            if with_depth:  # the leaf's own depth as one more channel of its alone-render
+                scene = scene_depth(backend, inputs, view)
+                colors = torch.cat([inputs.leaf_features, camera_depths(inputs, view)[:, None]], 1)
             for leaf in range(L):
                 subset = (inputs.leaf_ids == leaf) & visible
                 if int(subset.sum()) < inputs.min_visible:
                     continue  # the reference's `filter_idx.sum() < 10: continue`
-                alpha, feat = render_leaf_reference(backend, inputs, leaf, view, subset=subset)
+                if with_depth:
+                    alpha, render = render_leaf_reference(backend, inputs, leaf, view, subset=subset, colors=colors)
+                    feat, seen = render[..., :C], visible_pixels(alpha, render[..., C], scene,
+                                                                 inputs.visibility_tolerance)[None]
+                else:
+                    alpha, feat = render_leaf_reference(backend, inputs, leaf, view, subset=subset)
+                    seen = None
                 calls += 1
                 H, W = alpha.shape
                 ids = inputs.mask_maps[view, :H, :W]
                 valid = torch.ones_like(ids, dtype=torch.bool)
                 inter, sil_area, leaf_feat = _pair_stats(alpha[None], feat[None], ids[None], valid[None],
-                                                         inputs.silhouette_threshold, M, inputs.unpremultiply)
+                                                         inputs.silhouette_threshold, M, inputs.unpremultiply,
+                                                         visible=seen)
+                seen_area = None
+                if seen is not None:
+                    seen_area = ((alpha[None] > inputs.silhouette_threshold) & seen).flatten(1).sum(1)
                 v = torch.tensor([view], device=alpha.device)
-                best, score = score_pairs(inputs, v, inter, sil_area, leaf_feat)
+                best, score = score_pairs(inputs, v, inter, sil_area, leaf_feat, visible_area=seen_area)
                 p_leaf.append(leaf)
                 p_view.append(view)
                 p_sil.append(int(sil_area[0]))
@@ -536,6 +616,10 @@ def associate_fast(
     all_leaf, all_view, all_sil, all_score = [], [], [], []
     kept: List = []
     n_pairs = n_calls = 0
+    C = inputs.leaf_features.shape[1]
+    with_depth = inputs.overlap == "visible_coverage"
+    # visible_coverage: the world position as 3 more channels; the alpha-weighted camera depth is linear in it
+    colors = torch.cat([inputs.leaf_features, inputs.means], 1) if with_depth else inputs.leaf_features
     with _progress("Association: views", V, progress) as advance:
         for v0 in range(0, V, views_per_group):
             vs = torch.arange(v0, min(V, v0 + views_per_group), device=device)
@@ -552,6 +636,11 @@ def associate_fast(
                 rasterize_mode=inputs.rasterize_mode,
             )
             pairs = _visible_pairs(proj, inputs.leaf_ids, inputs.num_leaves, tile, inputs.min_visible)
+            if with_depth:
+                scene = torch.zeros(vs.numel(), H, W, device=device)
+                for i, view in enumerate(vs.tolist()):
+                    d = scene_depth(backend, inputs, view)
+                    scene[i, : d.shape[0], : d.shape[1]] = d
             P = pairs.leaf.numel()
             n_pairs += P
             ext = (pairs.tile_max - pairs.tile_min).clamp_min(1)  # crop size in tiles
@@ -577,7 +666,7 @@ def associate_fast(
                     render, alpha = rendering.rasterize_subsets(
                         backend,
                         proj,
-                        inputs.leaf_features,
+                        colors,
                         image_camera=pairs.view[sel],
                         entry_image=entry_image,
                         entry_gaussian=pairs.entry_gaussian[entry],
@@ -597,9 +686,19 @@ def associate_fast(
                     ]
                     ids = torch.where(inside, ids, torch.full_like(ids, -1))
                     a = alpha[..., 0]
+                    seen = seen_area = None
+                    if with_depth:
+                        position = render[..., C:]  # alpha-weighted world position [B, ch, cw, 3]
+                        vm = inputs.viewmats[gview]
+                        depth_sum = (position * vm[:, None, None, 2, :3]).sum(-1) + vm[:, 2, 3, None, None] * a
+                        crop = scene[pairs.view[sel][:, None, None], ys.clamp_max(H - 1)[:, :, None],
+                                     xs.clamp_max(W - 1)[:, None, :]]
+                        seen = visible_pixels(a, depth_sum, crop, inputs.visibility_tolerance) & inside
+                        seen_area = ((a > inputs.silhouette_threshold) & seen).flatten(1).sum(1)
+                        render = render[..., :C]
                     inter, sil_area, leaf_feat = _pair_stats(a, render, ids, inside, inputs.silhouette_threshold, M,
-                                                             inputs.unpremultiply)
-                    best, score = score_pairs(inputs, gview, inter, sil_area, leaf_feat)
+                                                             inputs.unpremultiply, visible=seen)
+                    best, score = score_pairs(inputs, gview, inter, sil_area, leaf_feat, visible_area=seen_area)
                     ok = best >= 0
                     all_leaf.append(pairs.leaf[sel])
                     all_view.append(gview)

@@ -185,8 +185,10 @@ class OpenInsGaussianModelConfig(SplatfactoModelConfig):
     """Mask feature P^j from the end-of-training render of the continuous features (reference) or of the stage-1 pseudo-GT ones."""
     association_mask_variance: float = 0.006
     """Drop masks whose P^j render varies more (channel-mean variance over the mask) unless over 0.8 of the view's largest; inf: keep all."""
-    association_overlap: Literal["iou", "coverage"] = "iou"
-    """Overlap term of the association score: IoU with the mask (reference) or the share of the leaf's silhouette inside it (whole objects)."""
+    association_overlap: Literal["iou", "coverage", "visible_coverage"] = "iou"
+    """Overlap term of the association score: IoU with the mask (reference), the share of the leaf's silhouette inside it (whole objects), or that share over the silhouette pixels where the leaf is visible in the full scene."""
+    association_visibility_tolerance: float = 0.05
+    """visible_coverage: a silhouette pixel counts as visible when the leaf's depth is at most this fraction behind the full scene's depth there."""
     association_batch_pixels: int = 1 << 25
     """Pixels rendered per batch of (leaf, view) crops in the association fast path (memory bound)."""
     aggregation: Literal["attention", "mean"] = "attention"
