@@ -63,3 +63,5 @@ def test_default_rule_is_whole_objects_only_for_a_coverage_bound_model():
     assert session.config == QueryConfig.whole_objects() and session.config.language_expansion == 0.9
     assert session.query("thing").selected_leaves.tolist() == [0, 1, 2, 3]
     assert QuerySession(model, enc, QueryConfig()).query("thing").selected_leaves.tolist() == [0, 1]
+    model.language_info = {"association_overlap": "visible_coverage"}
+    assert default_query_config(model) == QueryConfig.whole_objects()

@@ -51,11 +51,12 @@ def encoder_for_model(model, data_dir: Optional[Path] = None, table: Optional[Pa
 
 def default_query_config(model) -> QueryConfig:
     """The query side's default rule for a model: :meth:`QueryConfig.whole_objects` (the reference rule plus
-    the language expansion, beyond the reference) when its language was bound with the coverage overlap
-    (``--pipeline.model.association-overlap coverage``), whose fragment leaves carry their object's
+    the language expansion, beyond the reference) when its language was bound with a coverage overlap
+    (``--pipeline.model.association-overlap coverage`` or ``visible_coverage``), whose fragment leaves carry their object's
     language; else the reference's :class:`QueryConfig`. ``ns-eval`` sets its own rule."""
     info = getattr(model, "language_info", None) or {}
-    return QueryConfig.whole_objects() if info.get("association_overlap") == "coverage" else QueryConfig()
+    whole = info.get("association_overlap") in ("coverage", "visible_coverage")
+    return QueryConfig.whole_objects() if whole else QueryConfig()
 
 
 class QuerySession:
