@@ -405,26 +405,29 @@ def camera_depths(inputs: AssociationInputs, view: int) -> Tensor:
     return inputs.means @ vm[2, :3] + vm[2, 3]
 
 
+def _render_view(backend: str, inputs: AssociationInputs, view: int, colors: Tensor,
+                 sel: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+    """Composite per-Gaussian ``colors`` [N, D] of the Gaussians in ``sel`` ([N] bool; all when None) in one
+    view at the view's size: render [H, W, D] and alpha [H, W]."""
+    if sel is not None:
+        means, quats, scales, opacities, colors = (inputs.means[sel], inputs.quats[sel], inputs.scales[sel],
+                                                   inputs.opacities[sel], colors[sel])
+    else:
+        means, quats, scales, opacities = inputs.means, inputs.quats, inputs.scales, inputs.opacities
+    W, H = int(inputs.sizes[view, 0]), int(inputs.sizes[view, 1])
+    render, alpha, _ = rendering.rasterization(
+        backend, means=means, quats=quats, scales=scales, opacities=opacities, colors=colors,
+        viewmats=inputs.viewmats[view : view + 1], Ks=inputs.Ks[view : view + 1], width=W, height=H,
+        packed=False, rasterize_mode=inputs.rasterize_mode)
+    return render[0], alpha[0, ..., 0]
+
+
 @torch.no_grad()
 def scene_depth(backend: str, inputs: AssociationInputs, view: int) -> Tensor:
     """Expected depth of the full scene (all Gaussians, alpha-weighted, divided by the alpha) in one view
     at the view's size. [H, W] (0 where nothing is rendered)"""
-    W, H = int(inputs.sizes[view, 0]), int(inputs.sizes[view, 1])
-    render, alpha, _ = rendering.rasterization(
-        backend,
-        means=inputs.means,
-        quats=inputs.quats,
-        scales=inputs.scales,
-        opacities=inputs.opacities,
-        colors=camera_depths(inputs, view)[:, None],
-        viewmats=inputs.viewmats[view : view + 1],
-        Ks=inputs.Ks[view : view + 1],
-        width=W,
-        height=H,
-        packed=False,
-        rasterize_mode=inputs.rasterize_mode,
-    )
-    return render[0, ..., 0] / alpha[0, ..., 0].clamp_min(1e-12)
+    render, alpha = _render_view(backend, inputs, view, camera_depths(inputs, view)[:, None])
+    return render[..., 0] / alpha.clamp_min(1e-12)
 
 
 def visible_pixels(alpha: Tensor, depth_sum: Tensor, scene: Tensor, tolerance: float) -> Tensor:
@@ -443,22 +446,8 @@ def render_leaf_reference(backend: str, inputs: AssociationInputs, leaf: int, vi
     if subset is not None:
         sel = sel & subset
     colors = inputs.leaf_features if colors is None else colors
-    W, H = int(inputs.sizes[view, 0]), int(inputs.sizes[view, 1])
-    render, alpha, _ = rendering.rasterization(
-        backend,
-        means=inputs.means[sel],
-        quats=inputs.quats[sel],
-        scales=inputs.scales[sel],
-        opacities=inputs.opacities[sel],
-        colors=colors[sel],
-        viewmats=inputs.viewmats[view : view + 1],
-        Ks=inputs.Ks[view : view + 1],
-        width=W,
-        height=H,
-        packed=False,
-        rasterize_mode=inputs.rasterize_mode,
-    )
-    return alpha[0, ..., 0], render[0]
+    render, alpha = _render_view(backend, inputs, view, colors, sel)
+    return alpha, render
 
 
 @torch.no_grad()
