@@ -1,21 +1,28 @@
-"""Does the floor get language? The ScanNet point-level protocol per class, reference binding vs coverage.
+"""Do the floor and the walls get language? ScanNet point-level protocol per class, reference vs coverage binding.
 
 SYNTHETIC scenes with stand-in embeddings (one vector per class plus noise): the figures say whether
-the binding recovers a known answer, not how it does on real scenes. The synthetic scenes have a
-floor and no walls, so the floor is the large background class measured here.
+the binding recovers a known answer, not how it does on real scenes. By default the synthetic scenes
+have a floor and no walls, so the floor is the large background class measured here; with
+``--walls`` they also have walls (``oig-synthetic --walls``: one instance "wall" on the floor's
+edges, seen from inside), a second large background class and a ScanNet class of its own, measured
+next to the floor.
 
-Each seed's scene (``oig-synthetic`` in the COLMAP layout, the default 4 objects on a floor) is trained
-once with ``ns-train openinsgaussian-scannet`` (the ScanNet protocol: frozen initial points, Gaussian i =
-point i; the compressed schedule of ``oig_nerfstudio.scripts.schedules``, min-views 2, full resolution;
-the tests' settings); a trained run found under ``--out`` is reused. Then the point-level evaluation
-(``evaluate_scannet``: every Gaussian labelled by the best class text of its leaf) runs with the language
-bound by each association overlap: ``iou`` (the reference's, what ns-eval's ``scannet*`` keys report) and
-``coverage`` (``--pipeline.model.association-overlap coverage``, what the ``*_whole`` LeRF-OVS keys use),
-rebinding the same checkpoint. Printed and written to ``<out>/scannet_floor.json``: per seed and overlap,
-the scene mIoU / mAcc, each class's IoU (the floor's first), and the share of the floor's Gaussians whose
-leaf is bound.
+Each seed's scene (``oig-synthetic`` in the COLMAP layout, the default 4 objects on a floor, with
+``--walls`` also walls) is trained once with ``ns-train openinsgaussian-scannet`` (the ScanNet
+protocol: frozen initial points, Gaussian i = point i; the compressed schedule of
+``oig_nerfstudio.scripts.schedules``, min-views 2, full resolution; the tests' settings); a trained run
+found under ``--out`` is reused. Then the point-level evaluation (``evaluate_scannet``: every Gaussian
+labelled by the best class text of its leaf) runs with the language bound by each association
+overlap: ``iou`` (the reference's, what ns-eval's ``scannet*`` keys report) and ``coverage``
+(``--pipeline.model.association-overlap coverage``, what the ``*_whole`` LeRF-OVS keys use), rebinding
+the same checkpoint. Printed and written to ``<out>/scannet_floor.json`` (``<out>/scannet_floor_walls.json``
+with ``--walls``): per seed and overlap, the scene mIoU / mAcc, each class's IoU (the floor's first,
+then the wall's), the share of the floor's Gaussians whose leaf is bound and, with walls, the same
+share of the wall's Gaussians. Scenes and runs with walls live in their own folders
+(``scene_s<seed>_walls``, ``runs_s<seed>_walls``), beside those without.
 
     python benchmarks/scannet_floor.py --out /tmp/scannet_floor --seeds 0 1 2
+    python benchmarks/scannet_floor.py --out /tmp/scannet_floor --seeds 0 1 2 --walls
 """
 
 from __future__ import annotations
@@ -60,6 +67,8 @@ def measure(config: Path) -> dict:
     gt = S.load_scannet_gt(data / "points3D_labels.npy", num_gaussians=model.num_points)
     floor_id = next(k for k, v in gt.names.items() if v == "floor")
     floor = torch.from_numpy(np.asarray(gt.labels) == floor_id)
+    wall_id = next((k for k, v in gt.names.items() if v == "wall"), None)  # scenes made with --walls
+    wall = None if wall_id is None else torch.from_numpy(np.asarray(gt.labels) == wall_id)
     out = {}
     for overlap in ("iou", "coverage"):
         with language_bound_with(pipe, overlap):
@@ -72,6 +81,7 @@ def measure(config: Path) -> dict:
                 "macc": res.metrics.get("scannetscene_macc"),
                 "per_class_iou": detail,
                 "floor_gaussians_in_bound_leaves": float(bound[floor].float().mean()),
+                "wall_gaussians_in_bound_leaves": None if wall is None else float(bound[wall].float().mean()),
                 "bound_leaves": int(model.leaf_valid.sum()),
                 "leaves": int(model.leaf_valid.numel()),
                 "problems": res.problems,
@@ -100,31 +110,39 @@ def _per_class(pipe) -> dict:
     r = S.evaluate_point_labels(scores, gt, class_lists={"scene": texts}, score_texts=texts,
                                 tied=cfg.scannet_tied_scores)["scene"]
     per = r["per_class_iou"]
-    return {k: float(per[k]) for k in sorted(per, key=lambda n: (n != "floor", n))} | {"_num_points": int(np.asarray(r["num_points"]))}
+    order = {"floor": 0, "wall": 1}
+    return ({k: float(per[k]) for k in sorted(per, key=lambda n: (order.get(n, 2), n))}
+            | {"_num_points": int(np.asarray(r["num_points"]))})
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, required=True, help="folder for the scenes, the runs and scannet_floor.json")
+    ap.add_argument("--out", type=Path, required=True, help="folder for the scenes, the runs and scannet_floor.json (_walls.json with --walls)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="scene seeds")
+    ap.add_argument("--walls", action="store_true",
+                    help="scenes with walls (oig-synthetic --walls), in their own _walls folders; also reports the wall")
     a = ap.parse_args()
+    suffix = "_walls" if a.walls else ""
     from oig_nerfstudio.synthetic.scene import SyntheticSceneConfig, make_synthetic_scene
 
     results = {}
     for seed in a.seeds:
-        scene = a.out / f"scene_s{seed}"
+        scene = a.out / f"scene_s{seed}{suffix}"
         if not (scene / "points3D_labels.npy").exists():
             make_synthetic_scene(SyntheticSceneConfig(output=scene, layout="colmap", image_format="jpg", seed=seed,
-                                                      progress=False, overwrite=True))
-        config = train(scene, a.out / f"runs_s{seed}")
+                                                      walls=a.walls, progress=False, overwrite=True))
+        config = train(scene, a.out / f"runs_s{seed}{suffix}")
         results[seed] = measure(config)
         for overlap, r in results[seed].items():
             classes = ", ".join(f"{k} {v:.3f}" for k, v in r["per_class_iou"].items() if not k.startswith("_"))
+            wall = r["wall_gaussians_in_bound_leaves"]
+            wall = "" if wall is None else f", wall Gaussians in bound leaves {wall:.3f}"
             print(f"seed {seed} {overlap:8}: scene mIoU {r['miou']:.3f} mAcc {r['macc']:.3f} | floor Gaussians in bound "
-                  f"leaves {r['floor_gaussians_in_bound_leaves']:.3f}, bound {r['bound_leaves']} of {r['leaves']} | {classes}",
-                  flush=True)
+                  f"leaves {r['floor_gaussians_in_bound_leaves']:.3f}{wall}, bound {r['bound_leaves']} of {r['leaves']} "
+                  f"| {classes}", flush=True)
     a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "scannet_floor.json").write_text(json.dumps({"synthetic": True, "results": results}, indent=1))
+    (a.out / f"scannet_floor{suffix}.json").write_text(
+        json.dumps({"synthetic": True, "walls": a.walls, "results": results}, indent=1))
 
 
 if __name__ == "__main__":

@@ -96,8 +96,8 @@ def test_scannet_protocol_resume_and_point_metrics(tmp_path, cli):
 
 def _scannet_named_scene(scene, out):
     """The synthetic scene's per-point labels with its classes renamed to NYU40 classes (floor stays
-    floor; objects become chair, table, showercurtain, bathtub, ...), and a text table keyed by the
-    official ScanNet query texts."""
+    floor, a wall stays wall; objects become chair, table, showercurtain, bathtub, ...), and a text table
+    keyed by the official ScanNet query texts."""
     import numpy as np
 
     from oig_nerfstudio.eval.scannet import NYU40_LABELS, SCANNET19, query_texts
@@ -109,7 +109,7 @@ def _scannet_named_scene(scene, out):
     nyu_id = {v: k for k, v in NYU40_LABELS.items()}
     mapping, table = {}, {}
     for inst in instances:
-        nyu = "floor" if inst["id"] == 0 else objects[(inst["id"] - 1) % len(objects)]
+        nyu = inst["name"] if inst["name"] in ("floor", "wall") else objects[(inst["id"] - 1) % len(objects)]
         mapping[inst["id"]] = nyu_id[nyu]
         table[nyu] = names[inst["name"]]
     ids = np.load(scene / "points3D_labels.npy")

@@ -74,3 +74,46 @@ def test_ray_caster_matches_marching_reference(shape):
     both = got_hit & ref_hit
     assert torch.allclose(hits.t[both], ref_t[both], atol=2 * step)
     assert (hits.part[got_hit] >= 0).all() and (hits.part[~got_hit] == -1).all()
+
+
+def test_walls_are_back_face_culled():
+    """Walls are seen only from inside the floor square: a ray from outside passes the near wall and hits
+    the object or the far wall behind it, a ray from inside hits the wall ahead, and the walls are striped."""
+    from oig_nerfstudio.synthetic.render import WALL_COLORS, add_walls
+
+    e = CATALOGUE["sphere"]
+    ball = SceneObject(1, e.name, "sphere", e.color, e.pattern, center=(0.0, 0.0), yaw=0.0, dims=(0.2,))
+    scene = add_walls(SyntheticScene(objects=[ball], floor_half_size=1.0, layout_radius=0.2), height=1.0)
+    assert scene.wall_id == 2 and scene.names == ["floor", "red ball", "wall"] and scene.surface_ids == (0, 2)
+    origins = torch.tensor(
+        [
+            [3.0, 0.5, 0.5],  # outside, towards -x: through the near wall x = 1 onto the far wall x = -1
+            [3.0, 0.0, 0.2],  # outside, towards the ball behind the near wall
+            [0.0, 0.5, 0.5],  # inside, towards +x: the wall x = 1 ahead
+            [3.0, 0.5, 0.5],  # outside, away from the room: nothing
+            [3.0, 0.5, 1.5],  # outside, above the walls: nothing
+            [2.5, 2.5, 0.5],  # outside a corner, diagonally through it: the opposite corner's walls
+            [0.3, -3.0, 0.5],  # outside, towards +y: the far wall y = 1
+        ],
+        dtype=torch.float64,
+    )
+    dirs = torch.tensor(
+        [[-1, 0, 0], [-1, 0, 0], [1, 0, 0], [1, 0, 0], [-1, 0, 0], [-1, -0.9, 0], [0, 1, 0]], dtype=torch.float64
+    )
+    hits = trace_rays(scene, origins, dirs)
+    assert hits.instance.tolist() == [2, 1, 2, -1, -1, 2, 2]
+    expected_t = torch.tensor([4.0, 2.8, 1.0, math.inf, math.inf, 3.5, 4.0], dtype=torch.float64)
+    assert torch.allclose(hits.t, expected_t)
+    assert torch.allclose(hits.points[0], torch.tensor([-1.0, 0.5, 0.5], dtype=torch.float64))
+    assert (hits.part[hits.instance == 2] == 0).all()
+
+    # vertical stripes of the two wall colours along the far wall x = -1 (one shading: one normal)
+    ys = torch.linspace(-0.95, 0.95, 40, dtype=torch.float64)
+    o = torch.stack([torch.full_like(ys, 3.0), ys, torch.full_like(ys, 0.4)], -1)
+    far = trace_rays(scene, o, torch.tensor([[-1.0, 0, 0]], dtype=torch.float64).expand_as(o))
+    keep = far.instance == 2
+    assert keep.sum() > 30
+    colours = torch.unique((far.rgb[keep] * 255).round(), dim=0)
+    assert len(colours) == 2
+    ratio = colours / torch.tensor(WALL_COLORS, dtype=torch.float64).flip(0)
+    assert torch.allclose(ratio, ratio[:1, :1].expand_as(ratio), atol=0.02)

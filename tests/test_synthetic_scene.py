@@ -8,6 +8,7 @@ features must describe the same scene, and nerfstudio's own dataparsers must rea
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -428,3 +429,84 @@ def test_cli_refuses_an_unwritable_or_non_empty_output_before_generating(tmp_pat
             scene.main()
         assert needle in str(err.value.code)
     assert not (tmp_path / "full" / "images").exists()
+
+
+@pytest.fixture(scope="module")
+def walls_scene(tmp_path_factory) -> Path:
+    """A tiny synthetic scene with walls (COLMAP layout, 10 % corrupted embeddings)."""
+    return _make(tmp_path_factory.mktemp("walls"), walls=True, layout="colmap", corrupt_fraction=CORRUPT,
+                 num_views=8, width=64, height=48, num_points=2000)
+
+
+def test_walls_are_one_instance_in_every_output(walls_scene):
+    """With --walls the wall is instance K+1 "wall" consistently: instance maps (re-rendered from the
+    config), instances.json, text_embeddings.json, seed points on the wall planes and their labels, the
+    LangSplat levels (whole at level s, like the floor), corrupted rows and no LeRF-OVS polygon."""
+    from oig_nerfstudio.synthetic.ground_truth import gaussian_labels
+
+    cfg = load_scene_config(walls_scene)
+    K, wall = cfg.num_objects, cfg.num_objects + 1
+    assert cfg.walls
+    inst = json.loads((walls_scene / "instances.json").read_text())
+    assert [i["id"] for i in inst] == list(range(K + 2)) and inst[0]["name"] == "floor"
+    assert inst[wall]["name"] == "wall" and inst[wall]["shape"] == "walls"
+    half, height = inst[wall]["dims"]
+    assert height > max(i["dims"][-1] for i in inst[1:wall])  # above every object
+    text = json.loads((walls_scene / "text_embeddings.json").read_text())
+    assert list(text) == [i["name"] for i in inst] and "wall" in text
+
+    masks = np.load(walls_scene / "gt_masks.npz")["masks"]
+    scene, c2w_gl, K_ = scene_cameras(cfg)
+    assert scene.has_walls and scene.wall_id == wall and scene.names[wall] == "wall"
+    r = render_views(scene, opengl_to_opencv(c2w_gl).float(), K_.float(), cfg.width, cfg.height)
+    assert np.array_equal(torch.where(r.instance >= 0, r.instance, 255).numpy(), masks)
+    assert ((masks == wall).reshape(len(masks), -1).mean(1) > 0.05).all()  # the wall is in every view
+    assert set(np.unique(masks)) <= set(range(K + 2)) | {255}
+
+    xyz, _, _ = _read_ply(walls_scene / "points3D.ply")
+    labels = np.load(walls_scene / "points3D_labels.npy")
+    assert set(np.unique(labels)) == set(range(K + 2))
+    on_wall = xyz[labels == wall]
+    assert np.allclose(np.abs(on_wall[:, :2]).max(1), half, atol=1e-4)
+    assert (on_wall[:, 2] >= -1e-4).all() and (on_wall[:, 2] <= height + 1e-4).all()
+    assert (np.abs(xyz[labels != wall][:, :2]).max(1) < half - 1e-4).mean() > 0.99
+    means = torch.from_numpy(on_wall[:50] + 1e-3).float()  # Gaussians at the wall take the wall's id
+    assert (gaussian_labels(means, walls_scene, torch.eye(4)[:3], 1.0) == wall).all()
+
+    classes, vecs = list(text), np.array(list(text.values()), np.float32)
+    corrupted = json.loads((walls_scene / "language_features" / "corrupted.json").read_text())
+    assert len(corrupted["corrupted"]) == round(CORRUPT * corrupted["num_rows"])
+    assert any(c["true_class"] == "wall" for c in corrupted["corrupted"])
+    assert any(c["assigned_class"] == "wall" for c in corrupted["corrupted"])
+    bad = {(c["frame"], c["row"]): classes.index(c["assigned_class"]) for c in corrupted["corrupted"]}
+    names = [f"frame_{i:05d}" for i in range(cfg.num_views)]
+    for v, stem in enumerate(names):
+        s = np.load(walls_scene / "language_features" / f"{stem}_s.npy").astype(np.int64)
+        f = np.load(walls_scene / "language_features" / f"{stem}_f.npy")
+        for level in range(4):  # every level, s included, has the whole wall as one mask
+            rows = np.unique(s[level][masks[v] == wall])
+            assert len(rows) == 1 and rows[0] >= 0
+            assert np.array_equal(s[level] == rows[0], masks[v] == wall)
+            assert int(np.argmax(vecs @ f[rows[0]])) == bad.get((stem, int(rows[0])), wall)
+    for path in (walls_scene / "label").glob("*.json"):
+        cats = {o["category"] for o in json.loads(path.read_text())["objects"]}
+        assert cats and not cats & {"floor", "wall"}
+
+
+def test_walls_do_not_hide_anything(walls_scene):
+    """The walls are behind everything: the cameras are those of the scene without walls, every object and
+    floor pixel is unchanged, the wall only replaces background, and it fills a fair share of each view."""
+    cfg = load_scene_config(walls_scene)
+    bare = dataclasses.replace(cfg, walls=False)
+    scene, c2w_gl, K = scene_cameras(bare)
+    assert not scene.has_walls and torch.equal(c2w_gl, scene_cameras(cfg)[1])
+    half = scene_cameras(cfg)[0].floor_half_size
+    assert (c2w_gl[:, :2, 3].abs().amax(1) > half).any()  # some cameras stand outside the walls
+    r = render_views(scene, opengl_to_opencv(c2w_gl).float(), K.float(), cfg.width, cfg.height).instance.numpy()
+    masks = np.load(walls_scene / "gt_masks.npz")["masks"].astype(np.int64)
+    wall = cfg.num_objects + 1
+    for k in range(cfg.num_objects + 1):  # floor and objects: the same pixels
+        assert np.array_equal(masks == k, r == k), k
+        assert (masks == k).sum() > 0
+    assert (r[masks == wall] == -1).all()
+    assert (masks == wall).mean() > 0.15

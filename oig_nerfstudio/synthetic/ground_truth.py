@@ -36,6 +36,9 @@ class ClusterQuality:
 def gaussian_labels(means: Tensor, data_dir: Path, transform: Tensor, scale: float, chunk: int = 4096) -> Tensor:
     """Instance label of every Gaussian: the label of its nearest seed point. [N] int64
 
+    Labels are the scene's instance ids (0 floor, 1..K objects, K + 1 wall in a scene with walls,
+    whose seed points cover the walls too), so wall Gaussians get the wall's id.
+
     Args:
         means: Gaussian centres in the dataparser frame. [N, 3]
         data_dir: the synthetic scene (points3D.ply, points3D_labels.npy).

@@ -8,6 +8,12 @@ no anti-aliasing), so images, instance masks and depth maps agree pixel for pixe
 World frame (shared by every output layout): z up, the floor is the plane z = 0, lengths in
 scene units (about a metre), the objects stand on a ring around the origin.
 
+Optional walls (:func:`add_walls`) stand on the floor's four edges, the planes |x| = floor_half_size
+and |y| = floor_half_size. They are back-face culled, a "dollhouse" cut-away: a wall is hit only on
+its inner side, i.e. where a ray leaves the floor's square, so it never hides anything on the floor,
+whether the camera stands inside or outside the square; a camera outside sees the far walls behind
+the objects through the near wall.
+
 Camera convention of the public functions: ``camtoworlds`` are OpenCV camera-to-world matrices
 (x right, y down, camera looks along +z) and ``Ks`` pinhole intrinsics, as in gsplat. Pixel
 (row i, column j) is sampled at the continuous image point (j + 0.5, i + 0.5), which is
@@ -17,6 +23,7 @@ component of 1, so the hit distance ``t`` is the z-depth.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -45,6 +52,8 @@ SHAPES: Tuple[str, ...] = (
 MAX_OBJECTS = len(SHAPES)
 
 FLOOR_NAME = "floor"
+WALL_NAME = "wall"
+"""Class name of the walls: all four walls are one instance, id K + 1."""
 BACKGROUND_ID = -1
 """Instance / part id of rays that hit nothing (written as 255 in uint8 masks)."""
 
@@ -79,6 +88,12 @@ FLOOR_COLORS = ((176, 172, 164), (112, 110, 106))
 """Light / dark squares of the floor checker (RGB)."""
 FLOOR_CELL = 0.25
 """Side of one floor checker square (scene units)."""
+WALL_COLORS = ((168, 184, 208), (104, 118, 148))
+"""Light / dark vertical stripes of the walls (RGB): blue-grey, unlike the floor's neutral greys and every object."""
+WALL_STRIPE = 0.2
+"""Width of one wall stripe (scene units)."""
+WALL_HEIGHT_FACTOR = 2.5
+"""Default wall height: this many times the tallest object."""
 LIGHT_DIR = (0.45, 0.3, 1.0)
 """Direction towards the light (normalised at use)."""
 AMBIENT, DIFFUSE = 0.35, 0.65
@@ -132,18 +147,48 @@ class SceneObject:
 
 @dataclass
 class SyntheticScene:
-    """Floor plus K objects (instance ids 1..K; the floor is id 0)."""
+    """Floor plus K objects (instance ids 1..K; the floor is id 0), and optionally walls (id K + 1)."""
 
     objects: List[SceneObject]
     floor_half_size: float
     layout_radius: float
     """Radius of a disk about the origin that contains every object's footprint."""
     look_at: Tuple[float, float, float] = (0.0, 0.0, 0.2)
+    wall_height: float = 0.0
+    """Height of the walls on the floor's edges (0: no walls)."""
+
+    @property
+    def has_walls(self) -> bool:
+        """Whether the scene has walls."""
+        return self.wall_height > 0
+
+    @property
+    def wall_id(self) -> int:
+        """Instance id of the walls, K + 1 (only meaningful when ``has_walls``)."""
+        return len(self.objects) + 1
+
+    @property
+    def surface_ids(self) -> Tuple[int, ...]:
+        """Instance ids of the room's surfaces (floor, and walls if any): whole, unlabelled, sparsely seeded."""
+        return (0, self.wall_id) if self.has_walls else (0,)
 
     @property
     def names(self) -> List[str]:
-        """Class name per instance id: [floor, object 1, ..., object K]."""
-        return [FLOOR_NAME] + [o.name for o in self.objects]
+        """Class name per instance id: [floor, object 1, ..., object K] (+ [wall] with walls)."""
+        return [FLOOR_NAME] + [o.name for o in self.objects] + ([WALL_NAME] if self.has_walls else [])
+
+
+def add_walls(scene: SyntheticScene, height: Optional[float] = None) -> SyntheticScene:
+    """The scene with walls on the floor's edges, ``height`` high (default WALL_HEIGHT_FACTOR x the tallest object).
+
+    The default stands well above the objects and the cameras' look-at point, so in most views the far
+    walls fill the view behind the objects and the floor up to the image's top edge, as in a room.
+    """
+    if height is None:
+        height = WALL_HEIGHT_FACTOR * max(o.height for o in scene.objects)
+    if not (height > 0 and math.isfinite(height)):
+        raise ValueError(f"wall height {height}: must be a finite number > 0.")
+    return dataclasses.replace(scene, wall_height=float(height))
 
 
 def build_scene(num_objects: int, seed: int) -> SyntheticScene:
@@ -500,17 +545,38 @@ class RayHits:
     t: Tensor
     """[N] hit distance along the ray (inf where nothing is hit)."""
     instance: Tensor
-    """[N] int64 instance id: 0 floor, 1..K objects, -1 background."""
+    """[N] int64 instance id: 0 floor, 1..K objects, K + 1 walls (if any), -1 background."""
     part: Tensor
-    """[N] int64 sub-part: 0 lower half (or the whole floor), 1 upper half, -1 background."""
+    """[N] int64 sub-part: 0 lower half (or the whole floor / walls), 1 upper half, -1 background."""
     rgb: Tensor
     """[N, 3] shaded colour in [0, 1] (sky colour on background rays)."""
     points: Tensor
     """[N, 3] world hit points (zeros on background rays)."""
 
 
+def _intersect_walls(o: Tensor, d: Tensor, half: float, height: float) -> Tuple[Tensor, Tensor]:
+    """Inner sides of the four walls |x| = half, |y| = half, 0 <= z <= height (back faces culled).
+
+    A wall is hit only by a ray travelling outwards through it (where it leaves the square), and its
+    normal is the inward one, the side that is seen.
+    """
+    cands = []
+    for axis in (0, 1):
+        other = 1 - axis
+        for sign in (1.0, -1.0):
+            da = d[:, axis]
+            outward = sign * da > 1e-12
+            t = (sign * half - o[:, axis]) / torch.where(outward, da, torch.full_like(da, sign))
+            p = o + t.clamp_min(0)[:, None] * d
+            ok = outward & (p[:, other].abs() <= half) & (p[:, 2] >= 0) & (p[:, 2] <= height)
+            n = torch.zeros(3, device=o.device, dtype=o.dtype)
+            n[axis] = -sign
+            cands.append((t.masked_fill(~ok, _INF), n.expand_as(o)))
+    return _nearest(*cands)
+
+
 def trace_rays(scene: SyntheticScene, origins: Tensor, directions: Tensor) -> RayHits:
-    """Cast rays against the floor and every object; keep the nearest hit.
+    """Cast rays against the floor, the walls (if any) and every object; keep the nearest hit.
 
     Args:
         origins: [N, 3] world ray origins; directions: [N, 3] (any positive length).
@@ -530,6 +596,12 @@ def trace_rays(scene: SyntheticScene, origins: Tensor, directions: Tensor) -> Ra
     closer = t_floor < best_t
     best_t, best_id = torch.where(closer, t_floor, best_t), best_id.masked_fill(closer, 0)
     best_n[closer] = best_n.new_tensor([0.0, 0.0, 1.0])
+
+    if scene.has_walls:
+        t_wall, n_wall = _intersect_walls(origins, directions, scene.floor_half_size, scene.wall_height)
+        closer = t_wall < best_t
+        best_t, best_id = torch.where(closer, t_wall, best_t), best_id.masked_fill(closer, scene.wall_id)
+        best_n = torch.where(closer[:, None], n_wall, best_n)
 
     for obj in scene.objects:
         # Only rays that meet the object's bounding sphere are intersected exactly.
@@ -554,6 +626,12 @@ def trace_rays(scene: SyntheticScene, origins: Tensor, directions: Tensor) -> Ra
     cell = (torch.floor(points[sel, 0] / FLOOR_CELL) + torch.floor(points[sel, 1] / FLOOR_CELL)).long() % 2
     albedo[sel] = torch.tensor(FLOOR_COLORS, device=dev, dtype=dt)[cell] / 255.0
     part[sel] = 0
+    if scene.has_walls:  # vertical stripes along each wall's horizontal coordinate
+        sel = best_id == scene.wall_id
+        along = torch.where(best_n[sel, 0].abs() > 0.5, points[sel, 1], points[sel, 0])
+        stripe = torch.floor(along / WALL_STRIPE).long() % 2
+        albedo[sel] = torch.tensor(WALL_COLORS, device=dev, dtype=dt)[stripe] / 255.0
+        part[sel] = 0
     for obj in scene.objects:
         sel = best_id == obj.instance_id
         centre = origins.new_tensor([obj.center[0], obj.center[1], 0.0])
@@ -580,9 +658,9 @@ class SceneRender:
     depth: Tensor
     """[V, H, W] camera z-depth (inf on background)."""
     instance: Tensor
-    """[V, H, W] int64: 0 floor, 1..K objects, -1 background."""
+    """[V, H, W] int64: 0 floor, 1..K objects, K + 1 walls (if any), -1 background."""
     part: Tensor
-    """[V, H, W] int64: 0 lower half / floor, 1 upper half, -1 background."""
+    """[V, H, W] int64: 0 lower half / floor / walls, 1 upper half, -1 background."""
 
 
 @contextmanager
@@ -627,7 +705,7 @@ def render_views(scene: SyntheticScene, camtoworlds: Tensor, Ks: Tensor, width: 
 
 
 FLOOR_POINT_ACCEPT = 0.3
-"""Share of floor hits kept when sampling seed points, so objects get denser points than the floor."""
+"""Share of floor (and wall) hits kept when sampling seed points, so objects get denser points than the surfaces."""
 
 
 def sample_surface_points(
@@ -642,8 +720,9 @@ def sample_surface_points(
     """Points on surfaces the cameras see, like an SfM point cloud with known labels.
 
     Rays through uniformly random sub-pixel positions of random views are cast; hits are kept
-    (floor hits with probability FLOOR_POINT_ACCEPT) until ``num_points`` are collected. Random
-    numbers come from numpy, so the result does not depend on the device.
+    (floor and wall hits with probability FLOOR_POINT_ACCEPT) until ``num_points`` are collected, so
+    each surface gets points in proportion to the image area it covers. Random numbers come from
+    numpy, so the result does not depend on the device.
 
     Args:
         camtoworlds: [V, 4, 4] OpenCV camera-to-world; Ks: [V, 3, 3] or [3, 3].
@@ -664,7 +743,10 @@ def sample_surface_points(
         with _exact_matmul():
             origins, directions = camera_rays(camtoworlds[view], Ks[view], width, height, pix[:, None])
             hits = trace_rays(scene, origins[:, 0], directions[:, 0])
-        keep = (hits.instance > 0) | ((hits.instance == 0) & keep_floor)
+        surface = hits.instance == 0
+        if scene.has_walls:
+            surface |= hits.instance == scene.wall_id
+        keep = ((hits.instance >= 0) & ~surface) | (surface & keep_floor)
         xyz.append(hits.points[keep])
         rgb.append(hits.rgb[keep])
         labels.append(hits.instance[keep])
@@ -688,6 +770,8 @@ __all__ = [
     "SceneObject",
     "SceneRender",
     "SyntheticScene",
+    "WALL_NAME",
+    "add_walls",
     "build_scene",
     "camera_rays",
     "look_at_opengl",

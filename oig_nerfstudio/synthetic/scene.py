@@ -1,15 +1,23 @@
 """Synthetic scenes with known ground truth, so the whole pipeline runs offline.
 
-A scene is a textured checker floor and K objects of distinct analytic shapes, ray-cast exactly
-(:mod:`oig_nerfstudio.synthetic.render`). It is written in the formats the real pipeline
-reads, with stand-in language features: **the embeddings are NOT CLIP features**, they are one
-random unit vector per class plus noise, and the text-embedding table holds the clean vectors.
+A scene is a textured checker floor and K objects of distinct analytic shapes, optionally with
+walls (``--walls``), ray-cast exactly (:mod:`oig_nerfstudio.synthetic.render`). It is written in
+the formats the real pipeline reads, with stand-in language features: **the embeddings are NOT CLIP
+features**, they are one random unit vector per class plus noise, and the text-embedding table
+holds the clean vectors.
 
 Classes (``instances.json``; ids fixed per scene, names usable as text queries): id 0 is
 "floor"; objects 1..K are K of: "red ball" (sphere), "blue box", "green cylinder", "yellow cone",
-"purple egg" (ellipsoid), "orange capsule", "cyan pyramid", "pink hexagonal prism".
+"purple egg" (ellipsoid), "orange capsule", "cyan pyramid", "pink hexagonal prism"; with
+``--walls``, id K + 1 is "wall": the four walls together, one instance. Floor and objects keep
+their ids either way; without walls, every file but scene.json (whose config records ``walls``) is
+what it would be without the option.
 
 World frame: z up, floor plane z = 0, objects on a ring about the origin; every file uses it.
+Walls stand on the floor square's edges (|x| = |y| = floor half size), ``render.WALL_HEIGHT_FACTOR``
+times the tallest object high, with vertical blue-grey stripes; they are seen only from the inside
+(back faces culled, a "dollhouse" cut-away), so the near wall never hides the objects and the far
+walls fill the view behind them.
 
 Output layout (``<output>/``)::
 
@@ -21,14 +29,17 @@ Output layout (``<output>/``)::
     sparse/0/images.txt           world-to-camera (OpenCV axes), qw qx qy qz tx ty tz, empty 2-D tracks,
     sparse/0/points3D.txt         the seed points (error 0, empty tracks)
     points3D.ply                  binary little-endian x y z (float) red green blue (uchar): points on
-                                  surfaces the cameras see, shaded colour
-    points3D_labels.npy           int32 [N] instance id per point, same order
+                                  surfaces the cameras see (the floor and the walls sparser than the
+                                  objects), shaded colour
+    points3D_labels.npy           int32 [N] instance id per point, same order (the ScanNet protocol's GT)
     instances.json                [{"id", "name", "shape", "color", "center", "yaw", "dims"}], id 0 = floor
+                                  (shape "plane", dims [half size]); walls: id K + 1, shape "walls",
+                                  dims [half size, height], colour the stripes' mean
     gt_masks.npz                  masks uint8 [V, H, W] (instance id; 255 = background), names [V] file names
                                   (read by :mod:`oig_nerfstudio.data.gt_masks`)
     label/frame_00000.json        every label_every-th frame, LeRF-OVS format: info{height, width, name},
                                   objects[{category, bbox [x1, y1, x2, y2], segmentation [[x, y], ...]}]
-                                  (one entry per connected piece of an object's mask; no floor)
+                                  (one entry per connected piece of an object's mask; no floor, no wall)
     language_features/frame_00000_s.npy  int16 [4, H, W] LangSplat levels (default, s, m, l); -1 = no mask;
                                   ids are global rows of _f.npy (level s ids start after default's, ...)
     language_features/frame_00000_f.npy  float32 [total masks, D] unit stand-in embeddings
@@ -37,19 +48,21 @@ Output layout (``<output>/``)::
                                   corrupted rows included), context = never corrupted but blended
                                   with the view's other classes (``context_mix``)
     language_features/corrupted.json     which rows got a wrong class's vector
-    text_embeddings.json          {class name: clean unit vector}, "floor" included
+    text_embeddings.json          {class name: clean unit vector}, "floor" (and "wall") included
     scene.json                    the config, "synthetic": true and the stand-in-embedding note
 
-Mask levels: default = l = m = the GT instance masks (floor included); s = sub-parts: each object
-split at half its height into a lower and an upper part (the floor stays whole), so the level choice
-matters. Each mask row's embedding is its class vector plus Gaussian noise of expected norm
-``embedding_noise``, renormalised; a ``corrupt_fraction`` share of all rows (chosen exactly, over all
-levels) uses a different class's vector instead.
+Mask levels: default = l = m = the GT instance masks (floor and wall included); s = sub-parts:
+each object split at half its height into a lower and an upper part (the floor and the wall stay
+whole), so the level choice matters. Each mask row's embedding is its class vector plus Gaussian
+noise of expected norm ``embedding_noise``, renormalised; a ``corrupt_fraction`` share of all rows
+(chosen exactly, over all levels) uses a different class's vector instead (any other class, the
+floor and the wall included, and wall rows are corrupted like any other).
 
 Example::
 
     oig-synthetic --output data/synthetic                    # tiny: 24 views at 96x72, quick on a CPU
     oig-synthetic --output data/small --num-objects 8 --object-scale 0.5   # many small objects
+    oig-synthetic --output data/room --walls --layout colmap                # a floor, walls and 4 objects
     oig-synthetic --output data/synthetic_big --num-views 200 --width 1920 --height 1080 \\
         --num-points 300000 --embedding-dim 640 --layout colmap --image-format jpg --device cuda
 """
@@ -74,7 +87,10 @@ from oig_nerfstudio.synthetic.render import (
     FLOOR_COLORS,
     FLOOR_NAME,
     MAX_OBJECTS,
+    WALL_COLORS,
+    WALL_NAME,
     SyntheticScene,
+    add_walls,
     build_scene,
     make_cameras,
     opengl_to_opencv,
@@ -89,6 +105,10 @@ _RAYS_PER_CHUNK = 1 << 21
 _MAX_PENDING_WRITES = 16
 FLOOR_COLOR_MEAN = tuple(int(round((a + b) / 2)) for a, b in zip(*FLOOR_COLORS))
 """Mean albedo of the floor checker, recorded as the floor's colour in instances.json."""
+WALL_COLOR_MEAN = tuple(int(round((a + b) / 2)) for a, b in zip(*WALL_COLORS))
+"""Mean albedo of the wall stripes, recorded as the wall's colour in instances.json."""
+UNLABELLED_CLASSES = (FLOOR_NAME, WALL_NAME)
+"""Classes that get no LeRF-OVS label polygon: the room's surfaces, not objects."""
 
 
 @dataclass
@@ -101,6 +121,8 @@ class SyntheticSceneConfig:
     """Number of objects K (1-8), each a different shape and class."""
     object_scale: float = 1.0
     """Size factor of every object, positions kept (0.5 with 8 objects: a layout of many small objects)."""
+    walls: bool = False
+    """Add walls on the floor's edges (one instance "wall", id K+1; seen from inside only, never hiding the objects)."""
     num_views: int = 24
     """Number of camera views on a ring/hemisphere band around the objects."""
     width: int = 96
@@ -311,10 +333,13 @@ def mask_polygons(mask: np.ndarray, min_area: int) -> List[np.ndarray]:
 
 
 def lerf_label(instance_map: np.ndarray, names: Sequence[str], image_name: str, min_area: int) -> Dict[str, Any]:
-    """LeRF-OVS label dict for one frame; instance_map: [H, W] ids (0 floor, 1..K objects, else background)."""
+    """LeRF-OVS label dict for one frame; instance_map: [H, W] ids (0 floor, 1..K objects, K + 1 wall if
+    any, else background). The floor and the wall (UNLABELLED_CLASSES) get no polygons."""
     h, w = instance_map.shape
     objects = []
-    for inst in range(1, len(names)):
+    for inst in range(len(names)):
+        if names[inst] in UNLABELLED_CLASSES:
+            continue
         for poly in mask_polygons(instance_map == inst, min_area):
             x1, y1 = poly.min(0)
             x2, y2 = poly.max(0)
@@ -339,20 +364,21 @@ def class_vectors(num_classes: int, dim: int, seed: int) -> np.ndarray:
 
 
 def langsplat_levels(
-    instance: torch.Tensor, part: torch.Tensor, num_instances: int
+    instance: torch.Tensor, part: torch.Tensor, num_instances: int, whole: Sequence[int] = (0,)
 ) -> Tuple[torch.Tensor, List[Tuple[str, int, int]]]:
     """LangSplat-style seg maps for one view.
 
     Args:
         instance: [H, W] int64 instance ids (-1 background); part: [H, W] 0 lower / 1 upper (-1 background).
-        num_instances: K + 1 (floor included).
+        num_instances: K + 1 (floor included), K + 2 with walls.
+        whole: ids that stay whole at level s (their part is always 0): the floor, and the wall if any.
     Returns:
         seg: [4, H, W] int64 global row ids (-1 = no mask), levels (default, s, m, l).
         rows: per row of _f.npy, (level, instance id, part) with part -1 for a whole-instance mask.
     """
     dev = instance.device
     present = torch.bincount(instance[instance >= 0].flatten(), minlength=num_instances) > 0
-    # Sub-parts: index 2 * instance + part; the floor's single part is its "lower" slot.
+    # Sub-parts: index 2 * instance + part; the floor's (and wall's) single part is its "lower" slot.
     sub = torch.where(instance >= 0, 2 * instance + part, torch.full_like(instance, -1))
     sub_present = torch.bincount(sub[sub >= 0].flatten(), minlength=2 * num_instances) > 0
     seg, rows, offset = [], [], 0
@@ -368,8 +394,8 @@ def langsplat_levels(
         for k in ids.tolist():
             if level != "s":
                 rows.append((level, k, -1))
-            else:  # the floor has a single sub-part: the whole floor
-                rows.append((level, k // 2, k % 2 if k // 2 > 0 else -1))
+            else:  # the floor (and the wall) has a single sub-part: the whole surface
+                rows.append((level, k // 2, k % 2 if k // 2 not in whole else -1))
         offset += len(ids)
     return torch.stack(seg), rows
 
@@ -443,8 +469,14 @@ def scale_objects(scene: SyntheticScene, factor: float) -> SyntheticScene:
 
 
 def scene_cameras(config: SyntheticSceneConfig, scene: Optional[SyntheticScene] = None):
-    """The scene and its cameras: (scene, c2w_gl [V, 4, 4] float64 OpenGL axes, K [3, 3] float64)."""
-    scene = scene or scale_objects(build_scene(config.num_objects, config.seed), config.object_scale)
+    """The scene and its cameras: (scene, c2w_gl [V, 4, 4] float64 OpenGL axes, K [3, 3] float64).
+
+    The cameras depend on the objects only, so a scene's cameras are the same with and without walls.
+    """
+    if scene is None:
+        scene = scale_objects(build_scene(config.num_objects, config.seed), config.object_scale)
+        if config.walls:
+            scene = add_walls(scene)
     c2w_gl, K = make_cameras(scene, config.num_views, config.width, config.height, config.seed)
     return scene, c2w_gl, K
 
@@ -568,7 +600,7 @@ def _render_and_write_views(
             rgb = (r.rgb * 255).round().to(torch.uint8).cpu().numpy()
             masks[chunk] = torch.where(r.instance >= 0, r.instance, MASK_BACKGROUND).to(torch.uint8).cpu().numpy()
             for j in range(len(rgb)):
-                seg, rows = langsplat_levels(r.instance[j], r.part[j], len(scene.names))
+                seg, rows = langsplat_levels(r.instance[j], r.part[j], len(scene.names), scene.surface_ids)
                 row_meta.append(rows)
                 pending.append(pool.submit(write_view, start + j, rgb[j], seg.to(torch.int16).cpu().numpy()))
                 while len(pending) > _MAX_PENDING_WRITES:  # bound the memory held by queued views
@@ -652,6 +684,18 @@ def _write_scene_metadata(
         }
         for o in scene.objects
     ]
+    if scene.has_walls:
+        instances.append(
+            {
+                "id": scene.wall_id,
+                "name": WALL_NAME,
+                "shape": "walls",
+                "color": list(WALL_COLOR_MEAN),
+                "center": [0.0, 0.0],
+                "yaw": 0.0,
+                "dims": [scene.floor_half_size, scene.wall_height],
+            }
+        )
     (out / "instances.json").write_text(json.dumps(instances, indent=1))
     meta = {
         "synthetic": True,
