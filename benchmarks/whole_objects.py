@@ -13,7 +13,9 @@ is computed once per overlap and kept beside its config (``association_iou.pt``,
 association, the reference query rule), ``coverage`` (``association_overlap`` coverage), ``expand``
 (``QueryConfig.language_expansion`` 0.9), ``whole`` (both, what ``ns-eval`` reports under the ``*_whole``
 keys), ``whole_visible`` (the visible_coverage overlap, a silhouette pixel counting only where the leaf is
-visible in the full scene, plus the expansion), each bound with attention (and mean where it matters:
+visible in the full scene, plus the expansion), ``whole_consistent`` (whole, then the mask-consistent
+selection: ``QueryConfig.mask_consistency`` 0.3, votes at the centre pixel), ``whole_consistent_r1``
+(the same with 0.5 and votes within 1 pixel, ``mask_vote_radius`` 1), each bound with attention (and mean where it matters:
 the reference and whole rows, every row of a corrupted scene). ``--variants`` measures only some of
 them; rows already in the json are kept and not measured again. Then each selection is measured:
 
@@ -46,14 +48,16 @@ LAYOUTS = {"ring": dict(num_objects=4, object_scale=1.0), "small": dict(num_obje
 ORACLE = "oracle"
 """The ceiling row: each query answered with exactly its object's ground-truth Gaussians."""
 VARIANTS = {
-    # name: (association overlap, query expansion by language cosine)
-    "reference": ("iou", None),
-    "coverage": ("coverage", None),
-    "expand": ("iou", 0.9),
-    "whole": ("coverage", 0.9),
-    "whole_visible": ("visible_coverage", 0.9),
+    # name: (association overlap, query expansion by language cosine, (mask consistency, vote radius))
+    "reference": ("iou", None, None),
+    "coverage": ("coverage", None, None),
+    "expand": ("iou", 0.9, None),
+    "whole": ("coverage", 0.9, None),
+    "whole_visible": ("visible_coverage", 0.9, None),
+    "whole_consistent": ("coverage", 0.9, (0.3, 0)),
+    "whole_consistent_r1": ("coverage", 0.9, (0.5, 1)),
 }
-BOTH_AGGREGATIONS = ("reference", "whole", "whole_visible")
+BOTH_AGGREGATIONS = ("reference", "whole", "whole_visible", "whole_consistent", "whole_consistent_r1")
 """Variants bound with mean aggregation too (and the only ones measured on a corrupted scene)."""
 
 
@@ -178,7 +182,8 @@ def measure(pipe, scene: Path, min_views: int, cache_dir: Path, corrupt: float, 
     if corrupt == 0 and oracle:
         rows.append({"variant": ORACLE, "aggregation": "-", **oracle_rows(pipe, labels, names, eval_kw)})
     for variant in variants:
-        overlap, expansion = VARIANTS[variant]
+        overlap, expansion, votes = VARIANTS[variant]
+        consistency, vote_radius = votes if votes else (None, 0)
         if corrupt > 0 and variant not in BOTH_AGGREGATIONS:
             continue
         outcomes = A.leaf_outcomes(assoc[overlap], sizes, min_views)
@@ -196,10 +201,14 @@ def measure(pipe, scene: Path, min_views: int, cache_dir: Path, corrupt: float, 
                 floor_reasons[o] = floor_reasons.get(o, 0) + 1
         for aggregation in (("attention", "mean") if corrupt > 0 or variant in BOTH_AGGREGATIONS
                             else ("attention",)):
-            bind_language(model, dm, aggregation=aggregation, association=assoc[overlap])
+            model.config.mask_vote_radius = vote_radius
+            if consistency is not None and inputs is None:
+                inputs = A.build_inputs(model, dm, progress=False)  # the mask votes read them
+            bind_language(model, dm, aggregation=aggregation, association=assoc[overlap], inputs=inputs,
+                          mask_votes=consistency is not None)
             valid = model.leaf_valid.cpu()
             bound_g = valid[leaf_ids]
-            qcfg = QueryConfig(language_expansion=expansion)
+            qcfg = QueryConfig(language_expansion=expansion, mask_consistency=consistency)
             session = QuerySession.for_model(model, data_dir=scene)
             session.config = qcfg
             per_object = {}
@@ -218,6 +227,7 @@ def measure(pipe, scene: Path, min_views: int, cache_dir: Path, corrupt: float, 
             ev = evaluate_lerf_ovs(pipe, OpenVocabEvalConfig(query=qcfg, **eval_kw))
             rows.append({
                 "variant": variant, "overlap": overlap, "language_expansion": expansion, "aggregation": aggregation,
+                "mask_consistency": consistency, "mask_vote_radius": vote_radius if consistency is not None else None,
                 "miou": ev.metrics.get("lerf_ovs_miou"), "macc@0.25": ev.metrics.get("lerf_ovs_macc@0.25"),
                 "num_queries": ev.metrics.get("lerf_ovs_num_queries"), "problems": ev.problems,
                 "iou_per_category": per_category(ev.metrics),

@@ -65,3 +65,29 @@ def test_default_rule_is_whole_objects_only_for_a_coverage_bound_model():
     assert QuerySession(model, enc, QueryConfig()).query("thing").selected_leaves.tolist() == [0, 1]
     model.language_info = {"association_overlap": "visible_coverage"}
     assert default_query_config(model) == QueryConfig.whole_objects()
+
+
+def test_mask_consistency_drops_the_gaussians_outside_their_leafs_masks():
+    """Votes [visible, inside] per Gaussian: Gaussian 1 (leaf 0) was seen in 4 views and inside its leaf's
+    mask in 1, so mask_consistency 0.5 drops it; Gaussian 3 (leaf 1) inside in 1 of 1 view stays. The leaves
+    selected are unchanged. A model without votes is not filtered, with a warning."""
+    import warnings
+
+    import pytest
+
+    enc = TextEncoder(table={"thing": torch.tensor([1.0, 0.0])})
+    model = stub_model()
+    model.gaussian_mask_votes = torch.tensor([[4, 4], [4, 1], [0, 0], [1, 1], [0, 0], [0, 0], [0, 0], [0, 0]],
+                                             dtype=torch.int32)
+    plain = QuerySession(model, enc).query("thing")
+    assert plain.selected.tolist() == [True] * 4 + [False] * 4
+    session = QuerySession(model, enc, QueryConfig(mask_consistency=0.5))
+    res = session.query("thing")
+    assert res.selected_leaves.tolist() == [0, 1]
+    assert res.selected.tolist() == [True, False, True, True] + [False] * 4
+    model.gaussian_mask_votes = None
+    with pytest.warns(RuntimeWarning, match="without mask votes"):
+        assert session.query("thing").selected.tolist() == plain.selected.tolist()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # said once per session
+        session.query("thing")

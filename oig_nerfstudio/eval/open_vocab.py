@@ -327,7 +327,8 @@ def language_bound_with(pipeline, overlap: str) -> Iterator[None]:
     if model.leaf_embeddings is None or model.codebook is None or language_overlap(model) == overlap:
         yield
         return
-    saved = {k: getattr(model, k) for k in ("leaf_embeddings", "leaf_num_views", "leaf_valid", "query_state")}
+    saved = {k: getattr(model, k, None) for k in ("leaf_embeddings", "leaf_num_views", "leaf_valid",
+                                              "gaussian_mask_votes", "query_state")}
     info = dict(model.language_info)
     before = model.config.association_overlap
     model.config.association_overlap = overlap

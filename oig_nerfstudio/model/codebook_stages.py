@@ -217,6 +217,7 @@ class CodebookStages:
                                book.num_roots, seed=cfg.codebook_seed + 1)
         self.codebook = book.with_fine(res)
         self.leaf_embeddings = None
+        self.gaussian_mask_votes = None
         fine_steps = self.schedule.fine_end - self.schedule.start_of("fine")
         visited = min(book.num_roots, (fine_steps + 1) // max(1, cfg.fine_root_every) + 1)
         if visited < book.num_roots:
@@ -251,6 +252,7 @@ class CodebookStages:
         self._last_fit_step["coarse"] = step
         LOG.debug("step %d: coarse k-means reassigned (%d roots)", step, self.codebook.num_roots)
         self.leaf_embeddings = None
+        self.gaussian_mask_votes = None
 
     @torch.no_grad()
     def fit_fine_codebook(self, step: int, k_per_root: Optional[Union[int, Tensor]] = None,
@@ -287,3 +289,4 @@ class CodebookStages:
         self._last_fit_step["fine"] = step
         LOG.debug("step %d: fine k-means reassigned (%d leaves)", step, self.codebook.num_leaves)
         self.leaf_embeddings = None
+        self.gaussian_mask_votes = None

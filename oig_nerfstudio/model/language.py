@@ -20,7 +20,7 @@ import torch
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from oig_nerfstudio.model.aggregation import aggregate_leaves
-from oig_nerfstudio.model.association import AssociationResult, associate_leaves
+from oig_nerfstudio.model.association import AssociationInputs, AssociationResult, associate_leaves, build_inputs, gaussian_mask_votes
 
 
 class LanguageBindingError(RuntimeError):
@@ -29,7 +29,8 @@ class LanguageBindingError(RuntimeError):
 
 @torch.no_grad()
 def bind_language(model, datamanager, aggregation: Optional[str] = None, fast: bool = True,
-                  association: Optional[AssociationResult] = None) -> Dict:
+                  association: Optional[AssociationResult] = None, inputs: Optional[AssociationInputs] = None,
+                  mask_votes: Optional[bool] = None) -> Dict:
     """Associate leaves with masks in every training view, then aggregate their embeddings.
 
     Args:
@@ -39,6 +40,9 @@ def bind_language(model, datamanager, aggregation: Optional[str] = None, fast: b
         fast: use the batched association path (False: the per-leaf, per-view reference).
         association: a precomputed association to reuse (the segmentation is fixed: ablations over
             the aggregation or the feature fusion associate once).
+        inputs: the association's inputs, when already built (the mask votes read them).
+        mask_votes: record the per-Gaussian mask votes (``model.gaussian_mask_votes``, read by the
+            mask-consistent selection); default: the model config's ``mask_votes``.
 
     Returns:
         a summary (leaves, matched views, timings), also stored as ``model.language_info``.
@@ -48,13 +52,19 @@ def bind_language(model, datamanager, aggregation: Optional[str] = None, fast: b
     if not model.codebook.has_fine:
         model.fit_fine_codebook(model.step)
     assoc = association
-    if assoc is None:
-        was_training = model.training
-        model.eval()
-        try:
-            assoc = associate_leaves(model, datamanager, fast=fast)
-        finally:
-            model.train(was_training)
+    votes = model.config.mask_votes if mask_votes is None else mask_votes
+    was_training = model.training
+    model.eval()
+    try:
+        if inputs is None and (assoc is None or votes):
+            inputs = build_inputs(model, datamanager)
+        if assoc is None:
+            assoc = associate_leaves(model, datamanager, fast=fast, inputs=inputs)
+        model.gaussian_mask_votes = (
+            gaussian_mask_votes(model.backend, inputs, assoc, radius=int(model.config.mask_vote_radius)) if votes else None
+        )
+    finally:
+        model.train(was_training)
     feats = datamanager.mask_embeddings(assoc.view_index, assoc.mask_index).to(model.device).float()
     if feats.numel() and not bool(torch.isfinite(feats).all()):
         raise LanguageBindingError(
@@ -84,6 +94,7 @@ def bind_language(model, datamanager, aggregation: Optional[str] = None, fast: b
         "association_seconds": float(assoc.seconds),
         "association_path": "fast" if fast else "reference",
         "association_overlap": str(getattr(assoc, "overlap", "iou")),
+        "mask_votes": bool(votes),
     }
     CONSOLE.log(
         f"Language bound ({method}): {model.language_info['num_bound_leaves']} of {model.codebook.num_leaves} leaves "

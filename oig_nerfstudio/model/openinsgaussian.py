@@ -189,6 +189,10 @@ class OpenInsGaussianModelConfig(SplatfactoModelConfig):
     """Overlap term of the association score: IoU with the mask (reference), the share of the leaf's silhouette inside it (whole objects), or that share over the silhouette pixels where the leaf is visible in the full scene."""
     association_visibility_tolerance: float = 0.05
     """visible_coverage: a silhouette pixel counts as visible when the leaf's depth is at most this fraction behind the full scene's depth there."""
+    mask_votes: bool = True
+    """At binding, also record per Gaussian how often its centre lies in its leaf's matched masks (the mask-consistent selection; one scene render per view)."""
+    mask_vote_radius: int = 0
+    """Mask votes: a centre counts as inside its leaf's mask when a pixel within this many pixels (association resolution) belongs to it."""
     association_batch_pixels: int = 1 << 25
     """Pixels rendered per batch of (leaf, view) crops in the association fast path (memory bound)."""
     aggregation: Literal["attention", "mean"] = "attention"
@@ -337,6 +341,7 @@ class OpenInsGaussianModel(CodebookStages, SplatfactoModel):
         self.leaf_embeddings: Optional[Tensor] = None  # [L, D] language embedding per leaf
         self.leaf_num_views: Optional[Tensor] = None  # [L]
         self.leaf_valid: Optional[Tensor] = None  # [L] bool
+        self.gaussian_mask_votes: Optional[Tensor] = None  # [N, 2] int32 (association.MASK_VOTE_COLUMNS)
         self.language_info: Dict = {}
         self._last_fit_step: Dict[str, int] = {}
         self.query_state = None  # set by oig_nerfstudio.query when a text query is active
@@ -906,7 +911,7 @@ class OpenInsGaussianModel(CodebookStages, SplatfactoModel):
         state: Dict = {"version": EXTRA_STATE_VERSION}
         if self.codebook is not None:
             state["codebook"] = {k: v.detach().cpu() for k, v in self.codebook.state_dict().items()}
-        for name in ("pgt_features", "leaf_embeddings", "leaf_num_views", "leaf_valid"):
+        for name in ("pgt_features", "leaf_embeddings", "leaf_num_views", "leaf_valid", "gaussian_mask_votes"):
             value = getattr(self, name)
             if value is not None:
                 state[name] = value.detach().cpu()
@@ -939,7 +944,7 @@ class OpenInsGaussianModel(CodebookStages, SplatfactoModel):
         self.codebook = None
         if "codebook" in state:
             self.codebook = TwoLevelCodebook.from_state_dict(state["codebook"]).to(device)
-        for name in ("pgt_features", "leaf_embeddings", "leaf_num_views", "leaf_valid"):
+        for name in ("pgt_features", "leaf_embeddings", "leaf_num_views", "leaf_valid", "gaussian_mask_votes"):
             value = state.get(name)
             setattr(self, name, None if value is None else value.to(device))
         self.language_info = dict(state.get("language_info", {}))

@@ -130,6 +130,10 @@ class QueryConfig:
     """Leaves without language (fewer than min_views views): score 0 like the reference's zeroed features, or never selected."""
     language_expansion: Optional[float] = None
     """Beyond the reference: also select every bound leaf whose language embedding has cosine >= this with the best leaf's; None: off."""
+    mask_consistency: Optional[float] = None
+    """Beyond the reference: drop a selected Gaussian whose centre lies in its leaf's matched masks in under this share of the views that see it; None: off."""
+    mask_consistency_min_views: int = 2
+    """Mask consistency: only Gaussians seen (centre visible, leaf matched) in at least this many views can be dropped."""
 
     @classmethod
     def earlier(cls) -> "QueryConfig":
@@ -143,6 +147,20 @@ class QueryConfig:
         """The whole-object selection (beyond the reference): the reference rule, plus every bound leaf
         whose language has cosine >= ``min_cosine`` with the best leaf's (its object's other fragments)."""
         return cls(language_expansion=min_cosine)
+
+
+def mask_consistent(selected: Tensor, votes: Optional[Tensor], min_share: Optional[float], min_views: int = 2) -> Tensor:
+    """``selected`` [N] bool without the Gaussians that are inconsistent with their leaf's masks: seen in at
+    least ``min_views`` views (``votes`` [N, 2]: visible, inside; from
+    :func:`oig_nerfstudio.model.association.gaussian_mask_votes`) and inside the matched mask in under
+    ``min_share`` of them. Unchanged when ``min_share`` or ``votes`` is None."""
+    if min_share is None or votes is None:
+        return selected
+    if votes.shape[0] != selected.shape[0]:
+        raise ValueError(f"mask votes for {votes.shape[0]} Gaussians, selection of {selected.shape[0]}: rebind the language")
+    v = votes.to(selected.device)
+    seen, inside = v[:, 0].float(), v[:, 1].float()
+    return selected & ~((seen >= min_views) & (inside < min_share * seen))
 
 
 @dataclass

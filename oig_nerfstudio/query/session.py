@@ -8,6 +8,7 @@ and synthetic scenes), else the text tower of the open_clip model that made the 
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -23,6 +24,7 @@ from oig_nerfstudio.query.field import (
     TextEncoder,
     label_points,
     leaf_mean_features,
+    mask_consistent,
     query_leaves,
     reference_leaf_numbers,
 )
@@ -72,6 +74,7 @@ class QuerySession:
         self.encoder = encoder
         self._config = config
         self.result: Optional[QueryResult] = None
+        self._warned_votes = False
 
     @property
     def config(self) -> QueryConfig:
@@ -135,6 +138,16 @@ class QuerySession:
             extra = torch.nonzero(rel >= threshold).squeeze(1)
             res.selected_leaves = torch.unique(torch.cat([res.selected_leaves, extra]))
             res.selected = torch.isin(book.leaf_ids.to(m.device), res.selected_leaves)
+        if cfg.mask_consistency is not None:
+            votes = getattr(m, "gaussian_mask_votes", None)
+            if votes is None or votes.shape[0] != res.selected.shape[0]:
+                if not self._warned_votes:
+                    warnings.warn("mask_consistency is set but this model's language was bound without mask votes "
+                                  "(an older checkpoint, or --pipeline.model.mask-votes False): selections are not "
+                                  "filtered; rebind the language (ns-eval does) to use it", RuntimeWarning, stacklevel=2)
+                    self._warned_votes = True
+            else:
+                res.selected = mask_consistent(res.selected, votes, cfg.mask_consistency, cfg.mask_consistency_min_views)
         return res
 
     def set_query(self, text: str, negatives: Sequence[str] = (), neighbours: Optional[bool] = None,
