@@ -9,7 +9,7 @@ from oig_nerfstudio.model import language as L
 
 def _keep_language(model):
     """The model's language state, to put back after a test rebinds it (the pipeline is session-wide)."""
-    names = ("leaf_embeddings", "leaf_num_views", "leaf_valid", "language_info")
+    names = ("leaf_embeddings", "leaf_num_views", "leaf_valid", "language_info", "gaussian_mask_votes")
     return {n: getattr(model, n) for n in names}
 
 
@@ -69,6 +69,25 @@ def test_binding_reuses_a_given_association(trained_pipeline):
         L.bind_language(model, dm, aggregation="mean")
         torch.testing.assert_close(model.leaf_embeddings, reused)
         assert model.language_info["aggregation"] == "mean"
+    finally:
+        for n, v in kept.items():
+            setattr(model, n, v)
+
+
+def test_binding_records_the_mask_votes_unless_told_not_to(trained_pipeline):
+    """The binding stores every Gaussian's mask votes (visible, inside; inside <= visible, some of each) for the
+    mask-consistent selection, records that it did, and stores none with ``mask_votes=False``."""
+    model, dm = trained_pipeline.model, trained_pipeline.datamanager
+    kept = _keep_language(model)
+    try:
+        info = L.bind_language(model, dm, mask_votes=True)
+        votes = model.gaussian_mask_votes
+        assert info["mask_votes"] is True
+        assert votes.shape == (model.num_points, 2) and votes.dtype == torch.int32
+        assert bool((votes[:, 1] <= votes[:, 0]).all()) and bool((votes >= 0).all())
+        assert int(votes[:, 1].sum()) > 0 and int((votes[:, 0] > votes[:, 1]).sum()) > 0
+        info = L.bind_language(model, dm, mask_votes=False)
+        assert info["mask_votes"] is False and model.gaussian_mask_votes is None
     finally:
         for n, v in kept.items():
             setattr(model, n, v)

@@ -86,7 +86,7 @@ def test_sigterm_saves_and_resume_equals_the_uninterrupted_run(tiny_scene, tmp_p
     for k in keys:
         assert torch.equal(a[k], b[k]), k
     ea, eb = a["_model._extra_state"], b["_model._extra_state"]
-    for name in ("leaf_embeddings", "leaf_valid", "leaf_num_views"):
+    for name in ("leaf_embeddings", "leaf_valid", "leaf_num_views", "gaussian_mask_votes"):
         assert torch.equal(ea[name], eb[name]), name
     for k, v in ea["codebook"].items():
         assert torch.equal(v, eb["codebook"][k]), k

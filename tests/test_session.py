@@ -28,7 +28,7 @@ def stub_model():
     )
     return SimpleNamespace(codebook=book, leaf_embeddings=emb, leaf_valid=torch.ones(4, dtype=torch.bool),
                            ins_feat=raw, device=torch.device("cpu"), config=SimpleNamespace(query_neighbours=True),
-                           query_state=None)
+                           query_state=None, gaussian_mask_votes=torch.zeros(8, 2, dtype=torch.int32))  # seen nowhere
 
 
 def test_session_uses_raw_centres_and_reference_numbers():
@@ -61,6 +61,7 @@ def test_default_rule_is_whole_objects_only_for_a_coverage_bound_model():
     assert early.config == QueryConfig.whole_objects()
     session = QuerySession(model, enc)
     assert session.config == QueryConfig.whole_objects() and session.config.language_expansion == 0.9
+    assert session.config.mask_consistency == 0.3
     assert session.query("thing").selected_leaves.tolist() == [0, 1, 2, 3]
     assert QuerySession(model, enc, QueryConfig()).query("thing").selected_leaves.tolist() == [0, 1]
     model.language_info = {"association_overlap": "visible_coverage"}

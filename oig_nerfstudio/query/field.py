@@ -143,10 +143,12 @@ class QueryConfig:
                    neighbour_id_rule="none", unbound_leaves="excluded")
 
     @classmethod
-    def whole_objects(cls, min_cosine: float = 0.9) -> "QueryConfig":
+    def whole_objects(cls, min_cosine: float = 0.9, mask_consistency: Optional[float] = 0.3) -> "QueryConfig":
         """The whole-object selection (beyond the reference): the reference rule, plus every bound leaf
-        whose language has cosine >= ``min_cosine`` with the best leaf's (its object's other fragments)."""
-        return cls(language_expansion=min_cosine)
+        whose language has cosine >= ``min_cosine`` with the best leaf's (its object's other fragments),
+        without the Gaussians inside their leaf's matched masks in under ``mask_consistency`` of the views
+        that see them (the floor around a small object that shares its leaf; None: keep them)."""
+        return cls(language_expansion=min_cosine, mask_consistency=mask_consistency)
 
 
 def mask_consistent(selected: Tensor, votes: Optional[Tensor], min_share: Optional[float], min_views: int = 2) -> Tensor:
