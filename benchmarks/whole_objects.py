@@ -85,7 +85,7 @@ def trained_config(a, layout: str, seed: int) -> Path:
     if done:
         return done[-1].parent.parent / "config.yml"
     scene = make_scene(a, layout, seed, 0.0)
-    args = synthetic_args(scene, runs, min_views=a.min_views, roots=64, fine=a.fine)
+    args = synthetic_args(scene, runs, min_views=a.min_views, roots=64, fine=a.fine, rgb=a.rgb)
     args[args.index("--pipeline.model.fine-clusters") + 1] = "10"  # the default k2
     return run_ns_train(args, runs, log=runs.parent / "train.log")
 
@@ -274,6 +274,7 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=32)
     ap.add_argument("--points", type=int, default=3000)
     ap.add_argument("--fine", type=int, default=128, help="fine-stage steps (2 per root with k1 64)")
+    ap.add_argument("--rgb", type=int, default=200, help="RGB-stage steps (longer: sharper geometry, a higher ceiling)")
     ap.add_argument("--min-views", type=int, default=3)
     ap.add_argument("--min-gaussians", type=int, default=10,
                     help="the eval's lerf_min_gaussians (reference 100, sized for real scenes of 1e5-1e6 Gaussians; "
