@@ -15,7 +15,8 @@ association, the reference query rule), ``coverage`` (``association_overlap`` co
 keys), ``whole_visible`` (the visible_coverage overlap, a silhouette pixel counting only where the leaf is
 visible in the full scene, plus the expansion), ``whole_consistent`` (whole, then the mask-consistent
 selection: ``QueryConfig.mask_consistency`` 0.3, votes at the centre pixel), ``whole_consistent_r1``
-(the same with 0.5 and votes within 1 pixel, ``mask_vote_radius`` 1), each bound with attention (and mean where it matters:
+(the same with 0.5 and votes within 1 pixel, ``mask_vote_radius`` 1), ``whole_visible_consistent``
+(whole_visible, then the mask-consistent selection at 0.3), each bound with attention (and mean where it matters:
 the reference and whole rows, every row of a corrupted scene). ``--variants`` measures only some of
 them; rows already in the json are kept and not measured again. Then each selection is measured:
 
@@ -56,8 +57,10 @@ VARIANTS = {
     "whole_visible": ("visible_coverage", 0.9, None),
     "whole_consistent": ("coverage", 0.9, (0.3, 0)),
     "whole_consistent_r1": ("coverage", 0.9, (0.5, 1)),
+    "whole_visible_consistent": ("visible_coverage", 0.9, (0.3, 0)),
 }
-BOTH_AGGREGATIONS = ("reference", "whole", "whole_visible", "whole_consistent", "whole_consistent_r1")
+BOTH_AGGREGATIONS = ("reference", "whole", "whole_visible", "whole_consistent", "whole_consistent_r1",
+                     "whole_visible_consistent")
 """Variants bound with mean aggregation too (and the only ones measured on a corrupted scene)."""
 
 
