@@ -20,7 +20,13 @@ import torch
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from oig_nerfstudio.model.aggregation import aggregate_leaves
-from oig_nerfstudio.model.association import AssociationInputs, AssociationResult, associate_leaves, build_inputs, gaussian_mask_votes
+from oig_nerfstudio.model.association import (
+    AssociationInputs,
+    AssociationResult,
+    associate_leaves,
+    build_inputs,
+    gaussian_mask_votes,
+)
 
 
 class LanguageBindingError(RuntimeError):

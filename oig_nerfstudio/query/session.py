@@ -144,7 +144,8 @@ class QuerySession:
                 if not self._warned_votes:
                     warnings.warn("mask_consistency is set but this model's language was bound without mask votes "
                                   "(an older checkpoint, or --pipeline.model.mask-votes False): selections are not "
-                                  "filtered; rebind the language (ns-eval does) to use it", RuntimeWarning, stacklevel=2)
+                                  "filtered; bind the language again (oig_nerfstudio.model.language.bind_language, or retrain) "
+                                  "to record them", RuntimeWarning, stacklevel=2)
                     self._warned_votes = True
             else:
                 res.selected = mask_consistent(res.selected, votes, cfg.mask_consistency, cfg.mask_consistency_min_views)
