@@ -792,9 +792,9 @@ MASK_VOTE_COLUMNS = ("visible", "inside")
 and those of them where the centre lies in the leaf's matched mask."""
 
 
-def _centre_pixels(inputs: AssociationInputs, view: int) -> Tuple[Tensor, Tensor, Tensor]:
-    """Every Gaussian's centre in one view: pixel column and row (floor of the projected position) and
-    whether it is in front of the camera and inside the view. [N] each"""
+def _centre_pixels(inputs: AssociationInputs, view: int) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Every Gaussian's centre in one view: pixel column and row (floor of the projected position), camera
+    depth, and whether it is in front of the camera and inside the view. [N] each"""
     W, H = int(inputs.sizes[view, 0]), int(inputs.sizes[view, 1])
     vm, K = inputs.viewmats[view], inputs.Ks[view]
     cam = inputs.means @ vm[:3, :3].T + vm[:3, 3]
@@ -803,7 +803,7 @@ def _centre_pixels(inputs: AssociationInputs, view: int) -> Tuple[Tensor, Tensor
     x = torch.floor(K[0, 0] * cam[:, 0] / zs + K[0, 2])
     y = torch.floor(K[1, 1] * cam[:, 1] / zs + K[1, 2])
     inside = (z > 0) & (x >= 0) & (x < W) & (y >= 0) & (y < H)
-    return x.clamp(0, W - 1).long(), y.clamp(0, H - 1).long(), inside
+    return x.clamp(0, W - 1).long(), y.clamp(0, H - 1).long(), z, inside
 
 
 @torch.no_grad()
@@ -829,10 +829,10 @@ def gaussian_mask_votes(backend: str, inputs: AssociationInputs, res: Associatio
             matched = torch.full((inputs.num_leaves,), -1, dtype=torch.long, device=dev)
             matched[res.leaf_index.to(dev)[sel]] = res.mask_index.to(dev)[sel].long()
             target = matched[leaf_ids]
-            x, y, in_view = _centre_pixels(inputs, v)
+            x, y, z, in_view = _centre_pixels(inputs, v)
             depth = scene_depth(backend, inputs, v)
             d = depth[y, x]
-            visible = (target >= 0) & in_view & (d > 0) & (camera_depths(inputs, v) <= d * (1.0 + inputs.visibility_tolerance))
+            visible = (target >= 0) & in_view & (d > 0) & (z <= d * (1.0 + inputs.visibility_tolerance))
             H, W = depth.shape
             hit = torch.zeros(N, dtype=torch.bool, device=dev)
             for dy in range(-radius, radius + 1):
