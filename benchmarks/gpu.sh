@@ -47,7 +47,12 @@
 #                         `e2e` on the same warm machine resumes it, until the language is bound. Each segment's wall
 #                         time goes to e2e_<name>_segments.txt. E2E_NAME (default e2e) names the run, E2E_ARGS adds
 #                         ns-train arguments (e.g. E2E_NAME=e2e_seq E2E_ARGS="--pipeline.datamanager.overlap-preprocessing False")
-#   all                   every part above but e2e, in that order (about 2400 s: split it over several calls)
+#   whole*           all  the whole-object benchmark (benchmarks/whole_objects.py --out $WORK/$WHOLE_NAME $WHOLE_ARGS):
+#                         takes whatever the call has left; trained runs and measured rows are kept, so the next call
+#                         with `whole` on the same warm machine goes on where this one stopped. WHOLE_NAME (default
+#                         whole) names the output folder, WHOLE_ARGS the script's arguments
+#                         (e.g. WHOLE_ARGS="--width 192 --height 144 --rgb 800 --layouts small ring --corrupt 0")
+#   all                   every part above but e2e and whole, in that order (about 2400 s: split it over several calls)
 #
 # Environment it expects (relative paths are from the repository root):
 #   - python3 with torch and CUDA (PYTHON overrides the interpreter). If WHEELS (default .whl/) holds wheels,
@@ -97,8 +102,8 @@ ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded inst
            association train splatfacto stages uncached densified fox)
 declare -A ALLOW=([kmeans]=40 [query]=30 [nms]=50 [preprocess]=150 [sam_decoder]=40 [preprocess_worst]=90
                   [sharded]=120 [instance_losses]=40 [parity]=120 [tiny]=180 [scene]=150 [association]=120
-                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [densified]=430 [fox]=150 [e2e]=100000)
-NEEDS_GSPLAT=" parity tiny association train splatfacto stages uncached densified fox e2e "
+                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000)
+NEEDS_GSPLAT=" parity tiny association train splatfacto stages uncached densified fox e2e whole "
 NEEDS_SCENE=" association train splatfacto stages uncached densified e2e "
 NEEDS_FOX=" preprocess preprocess_worst sharded fox "
 
@@ -363,12 +368,27 @@ part_e2e() {
   return $(( rc == 143 ? 0 : rc ))
 }
 
+# the whole-object benchmark, resumed across calls (see the part's line at the top)
+part_whole() {
+  local name=${WHOLE_NAME:-whole} args=()
+  local out=$WORK/$name
+  read -r -a args <<< "${WHOLE_ARGS:-}"
+  # SIGTERM 30 s before the call's deadline: a training in progress saves a checkpoint (and is trained again next
+  # time); the rows measured so far are already in whole_objects.json
+  PART_END=$(( DEADLINE - 30 )) KILL_AFTER=20 APPEND_LOG=1 step 0 "$name" $PY benchmarks/whole_objects.py --out "$out" "${args[@]}"
+  local rc=$?
+  [[ -n $DRY_RUN ]] && return 0
+  cp "$out/whole_objects.json" "$R/$PART/whole_objects_$name.json" 2>/dev/null
+  grep -a "trained run" "$LOGS/$name.log" > "$R/$PART/${name}_training.txt" 2>/dev/null
+  return $rc
+}
+
 dry_scene=""
 scene_ready() { if [[ -n $DRY_RUN ]]; then [[ -n $dry_scene ]]; else [[ -f $SCENE_DIR/.complete ]]; fi; }
 
 # ---- the plan, then the parts ---------------------------------------------------------------------
 total=0
-for p in "${parts[@]}"; do [[ $p == e2e ]] || total=$(( total + ALLOW[$p] )); done
+for p in "${parts[@]}"; do [[ $p == e2e || $p == whole ]] || total=$(( total + ALLOW[$p] )); done
 note "budget $BUDGET s (parts until $DEADLINE s); parts: ${parts[*]}; their allowances add up to $total s"
 (( total > DEADLINE )) && note "the allowances exceed the budget: the last parts will be cut short or skipped"
 

@@ -5,7 +5,8 @@ selection recovers a known answer, not how it does on real scenes.
 
 Each scene (seed, object layout) is generated and trained ONCE with the default cluster counts (k1 64,
 k2 10; a compressed schedule from ``oig_nerfstudio.scripts.schedules``); a trained run found under
-``--out`` is reused. A corrupted variant (``--corrupt 0.25``) is the same scene with a quarter of its
+``--out`` (marked ``.trained`` once its ``ns-train`` finished) is reused, and one cut short is trained
+again. A corrupted variant (``--corrupt 0.25``) is the same scene with a quarter of its
 mask embeddings replaced by a wrong class's vector: its images and masks are identical, so it reuses
 the clean scene's checkpoint and only the language binding changes. The association of a checkpoint
 is computed once per overlap and kept beside its config (``association_iou.pt``,
@@ -40,12 +41,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import statistics
 import time
 from pathlib import Path
 from typing import Dict, List
 
 LAYOUTS = {"ring": dict(num_objects=4, object_scale=1.0), "small": dict(num_objects=8, object_scale=0.5)}
+TRAINED = ".trained"
+"""Written beside a run's config.yml once its ns-train finished: only such runs are reused."""
 ORACLE = "oracle"
 """The ceiling row: each query answered with exactly its object's ground-truth Gaussians."""
 VARIANTS = {
@@ -84,13 +88,17 @@ def trained_config(a, layout: str, seed: int) -> Path:
     from oig_nerfstudio.scripts.schedules import run_ns_train, synthetic_args
 
     runs = a.out / f"{layout}_s{seed}" / "runs"
-    done = sorted(runs.glob("**/nerfstudio_models/*.ckpt"))
+    done = sorted(runs.glob(f"**/{TRAINED}"))
     if done:
-        return done[-1].parent.parent / "config.yml"
+        return done[-1].parent / "config.yml"
+    if runs.exists():  # a run cut short (an interrupt saves a checkpoint mid-schedule): train it again
+        shutil.rmtree(runs)
     scene = make_scene(a, layout, seed, 0.0)
     args = synthetic_args(scene, runs, min_views=a.min_views, roots=64, fine=a.fine, rgb=a.rgb)
     args[args.index("--pipeline.model.fine-clusters") + 1] = "10"  # the default k2
-    return run_ns_train(args, runs, log=runs.parent / "train.log")
+    config = run_ns_train(args, runs, log=runs.parent / "train.log")
+    (config.parent / TRAINED).touch()
+    return config
 
 
 def load_pipeline(config: Path, data: Path):
