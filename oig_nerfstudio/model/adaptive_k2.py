@@ -5,7 +5,8 @@ Two rules (``--pipeline.model.adaptive-k2-rule``; docs/fidelity.md row 6.6):
 - ``reference``, the official code's (``train.py`` ``construct_pseudo_ins_feat(mode="leaf")``),
   at the fine stage's start: in every training view, each root is rendered alone from its visible
   Gaussians whose three scales are below 0.5 (source units), when it has at least 100 of them and
-  its alpha exceeds 0.8 somewhere (:func:`root_mask_counts`). Its silhouette is alpha > 0.9; the
+  its alpha exceeds 0.8 somewhere (:func:`root_mask_counts_fast`, the library's; the per-root, per-view
+  reference :func:`root_mask_counts`, as the official code loops). Its silhouette is alpha > 0.9; the
   pseudo-GT masks covered by it for more than 0.2 of their own area are candidates, kept when the
   mask's pseudo feature and the root's mean rendered feature over the covered pixels differ by
   less than 0.9 (L1) and 0.5 (L2); more than 10 kept count as 10 (:func:`masks_in_root`). A root
@@ -28,6 +29,7 @@ import torch
 from torch import Tensor
 
 from oig_nerfstudio.model import rendering
+from oig_nerfstudio.model.association import crop_batches, visible_pairs
 from oig_nerfstudio.model.codebook import TwoLevelCodebook, adaptive_k2_per_root, count_masks_per_root
 from oig_nerfstudio.model.rendering import get_viewmat
 
@@ -188,7 +190,9 @@ def _visible(model, camera, means: Tensor, quats: Tensor, scales: Tensor, opacit
 def root_mask_counts(model, cameras, mask_maps: Sequence[Tensor], tables: Sequence[Tensor],
                      keeps: Sequence[Tensor], source_scale: float = 1.0,
                      progress: Optional[object] = None) -> Tuple[Tensor, Tensor]:
-    """The reference's per-root mask counts and per-view root occurrence (module docstring).
+    """The reference's per-root mask counts and per-view root occurrence (module docstring): each root
+    rendered alone in each view, one rasterization per (root, view) as the official code does; slow and
+    obviously right, kept as the tests' reference for :func:`root_mask_counts_fast`.
 
     Args:
         model: the model (its Gaussians, coarse codebook and continuous features are read).
@@ -234,4 +238,100 @@ def root_mask_counts(model, cameras, mask_maps: Sequence[Tensor], tables: Sequen
                 counts[r] = max(int(counts[r]), n)
         if progress is not None:
             progress(1)
+    return counts, occurs
+
+
+@torch.no_grad()
+def root_mask_counts_fast(model, cameras, mask_maps: Sequence[Tensor], tables: Sequence[Tensor],
+                          keeps: Sequence[Tensor], source_scale: float = 1.0, progress: Optional[object] = None,
+                          views_per_group: int = 16, batch_pixels: int = 1 << 24,
+                          tile: int = 16) -> Tuple[Tensor, Tensor]:
+    """:func:`root_mask_counts`, batched: the same counts and occurrences.
+
+    The views of a group (of one image size) are projected once; every (root, view) pair with at least
+    :data:`ROOT_MIN_GAUSSIANS` visible small Gaussians is rendered as a crop covering the tiles its
+    Gaussians touch, many crops per rasterization call, each compositing only its own root
+    (:func:`oig_nerfstudio.model.rendering.rasterize_subsets`, the association's machinery); the
+    reference's test (:func:`masks_in_root`) then runs on all crops of a call at once, with each mask's
+    area taken over its whole view. Arguments and result as :func:`root_mask_counts`, plus the batching:
+    ``views_per_group`` cameras projected together, ``batch_pixels`` crop pixels per rasterization call.
+    """
+    book: TwoLevelCodebook = model.codebook
+    device = model.device
+    k1 = book.num_roots
+    V = len(mask_maps)
+    p = model.gauss_params
+    means, quats = p["means"].detach(), p["quats"].detach()
+    scales = torch.exp(p["scales"].detach())
+    opac = torch.sigmoid(p["opacities"].detach()).squeeze(-1)
+    feat = model.rendered_instance_features().detach()
+    small = (scales / float(source_scale) < ROOT_MAX_SCALE).all(dim=1)
+    groups = torch.where(small, book.coarse_ids.to(device), torch.full_like(book.coarse_ids.to(device), k1))
+    counts = torch.ones(k1, dtype=torch.long)
+    occurs = torch.zeros(V, k1, dtype=torch.bool)
+    views = []
+    for v in range(V):
+        camera = cameras[v : v + 1].to(device)
+        camera.metadata = {"cam_idx": v}
+        viewmat, K, W, H = model._view(camera)
+        if tuple(mask_maps[v].shape) != (H, W):
+            raise ValueError(f"view {v}: the render is {(H, W)} but its mask map {tuple(mask_maps[v].shape)}: "
+                             "the mask maps must be at the training resolution")
+        views.append((viewmat[0], K[0], W, H))
+    v0 = 0
+    while v0 < V:
+        W, H = views[v0][2], views[v0][3]
+        v1 = v0 + 1
+        while v1 < V and v1 - v0 < views_per_group and views[v1][2:] == (W, H):
+            v1 += 1
+        vs = list(range(v0, v1))
+        proj = rendering.project(model.backend, means, quats, scales, opac,
+                                 torch.stack([views[v][0] for v in vs]), torch.stack([views[v][1] for v in vs]),
+                                 W, H, rasterize_mode=model.config.rasterize_mode)
+        pairs = visible_pairs(proj, groups, k1 + 1, tile, ROOT_MIN_GAUSSIANS)
+        real = torch.nonzero(pairs.leaf < k1).squeeze(1)
+        maps = torch.stack([mask_maps[v].to(device).long() for v in vs])  # [G, H, W]
+        M = max([int(tables[v].shape[0]) for v in vs] + [1])
+        table = torch.zeros(len(vs), M, feat.shape[1], device=device)
+        keep = torch.zeros(len(vs), M, dtype=torch.bool, device=device)
+        area = torch.zeros(len(vs), M, device=device)
+        for i, v in enumerate(vs):
+            m = int(tables[v].shape[0])
+            table[i, :m] = tables[v].to(device, table.dtype)
+            keep[i, :m] = keeps[v].to(device)
+            ids = maps[i][maps[i] >= 0]
+            area[i, :m] = torch.bincount(ids, minlength=m)[:m].to(area.dtype)
+        batches = crop_batches(pairs, real, tile, batch_pixels) if real.numel() else []
+        for sel, entry_image, entry_gaussian, offset, cw, ch in batches:
+            B = sel.numel()
+            render, alpha = rendering.rasterize_subsets(
+                model.backend, proj, feat, image_camera=pairs.view[sel], entry_image=entry_image,
+                entry_gaussian=entry_gaussian, image_offset=offset, width=cw, height=ch, tile_size=tile)
+            ys = offset[:, 1, None] + torch.arange(ch, device=device)[None]
+            xs = offset[:, 0, None] + torch.arange(cw, device=device)[None]
+            inside = (ys[:, :, None] < H) & (xs[:, None, :] < W)
+            g = pairs.view[sel]  # view within the group
+            ids = maps[g[:, None, None], ys.clamp_max(H - 1)[:, :, None], xs.clamp_max(W - 1)[:, None, :]]
+            a = alpha[..., 0] * inside
+            seen = a.flatten(1).amax(1) > ROOT_MIN_ALPHA  # [B]
+            # masks_in_root over every crop at once
+            hit = (a > ROOT_SILHOUETTE) & (ids >= 0) & (ids < M)
+            img, yy, xx = torch.nonzero(hit, as_tuple=True)
+            key = img * M + ids[img, yy, xx]
+            inter = torch.bincount(key, minlength=B * M).view(B, M).to(render.dtype)
+            fsum = render.new_zeros(B * M, render.shape[-1]).index_add_(0, key, render[img, yy, xx])
+            mean = fsum.view(B, M, -1) / inter.clamp_min(1)[..., None]
+            cover = inter / (area[g] + 1e-6)
+            d = table[g] - mean
+            kept = keep[g] & (cover > MIN_COVER) & (d.abs().sum(-1) < MAX_L1) & (d.square().sum(-1).sqrt() < MAX_L2)
+            got = kept.sum(1).clamp(max=MAX_MASKS).cpu()
+            ok = (seen.cpu() & (got > 0)).nonzero().squeeze(1)
+            roots = pairs.leaf[sel].cpu()
+            gv = torch.tensor(vs)[g.cpu()]
+            occurs[gv[ok], roots[ok]] = True
+            counts.scatter_reduce_(0, roots[ok], got[ok], reduce="amax")
+        if progress is not None:
+            for _ in vs:
+                progress(1)
+        v0 = v1
     return counts, occurs

@@ -523,7 +523,7 @@ def associate_reference(backend: str, inputs: AssociationInputs, progress: bool 
 # fast path: shared projection, tile-aligned crops, many crops per call
 # ----------------------------------------------------------------------------------------------
 @dataclass
-class _Pairs:
+class VisiblePairs:
     """(leaf, view) pairs of a group of views with enough visible Gaussians, and their entries."""
 
     leaf: Tensor  # [P]
@@ -536,8 +536,8 @@ class _Pairs:
     pair_count: Tensor  # [P] visible Gaussians of the pair
 
 
-def _visible_pairs(proj: rendering.Projection, leaf_ids: Tensor, num_leaves: int, tile: int,
-                   min_visible: int = 1) -> _Pairs:
+def visible_pairs(proj: rendering.Projection, leaf_ids: Tensor, num_leaves: int, tile: int,
+                   min_visible: int = 1) -> VisiblePairs:
     """The (leaf, view) pairs with at least ``min_visible`` visible Gaussians (radius > 0) and their crops."""
     C = proj.radii.shape[0]
     device = proj.radii.device
@@ -563,7 +563,7 @@ def _visible_pairs(proj: rendering.Projection, leaf_ids: Tensor, num_leaves: int
     )
     start = torch.cumsum(counts, 0) - counts
     keep = torch.nonzero(counts >= min_visible).squeeze(1)  # the reference's `filter_idx.sum() < 10: continue`
-    return _Pairs(
+    return VisiblePairs(
         leaf=(uniq // C)[keep],
         view=(uniq % C)[keep],
         tile_min=pmin.long()[keep],
@@ -573,6 +573,35 @@ def _visible_pairs(proj: rendering.Projection, leaf_ids: Tensor, num_leaves: int
         pair_start=start[keep],
         pair_count=counts[keep],
     )
+
+
+def crop_batches(pairs: VisiblePairs, idx: Tensor, tile: int,
+                 batch_pixels: int) -> Iterator[Tuple[Tensor, Tensor, Tensor, Tensor, int, int]]:
+    """The pairs ``idx`` as batches of crops for :func:`~oig_nerfstudio.model.rendering.rasterize_subsets`.
+
+    Pairs are bucketed by crop size (powers of two in tiles) so that a batch shares one canvas size, and a
+    batch holds at most ``batch_pixels`` crop pixels (at least one pair). Yields ``(sel, entry_image,
+    entry_gaussian, offset, width, height)``: the batch's pairs [B], each entry's image in the batch and
+    Gaussian, each crop's top-left pixel (x, y) [B, 2], and the canvas size.
+    """
+    device = idx.device
+    ext = (pairs.tile_max[idx] - pairs.tile_min[idx]).clamp_min(1)  # crop size in tiles
+    bucket = torch.ceil(torch.log2(ext.float())).long()
+    bkey = bucket[:, 0] * 64 + bucket[:, 1]
+    for b in torch.unique(bkey).tolist():
+        part = torch.nonzero(bkey == b).squeeze(1)
+        cw = int(ext[part, 0].max()) * tile
+        ch = int(ext[part, 1].max()) * tile
+        per_call = max(1, batch_pixels // (cw * ch))
+        for s in range(0, part.numel(), per_call):
+            sel = idx[part[s : s + per_call]]
+            counts = pairs.pair_count[sel]
+            entry_image = torch.repeat_interleave(torch.arange(sel.numel(), device=device), counts)
+            local = torch.arange(int(counts.sum()), device=device) - torch.repeat_interleave(
+                torch.cumsum(counts, 0) - counts, counts
+            )
+            entry = torch.repeat_interleave(pairs.pair_start[sel], counts) + local
+            yield sel, entry_image, pairs.entry_gaussian[entry], pairs.tile_min[sel] * tile, cw, ch
 
 
 @torch.no_grad()
@@ -624,7 +653,7 @@ def associate_fast(
                 H,
                 rasterize_mode=inputs.rasterize_mode,
             )
-            pairs = _visible_pairs(proj, inputs.leaf_ids, inputs.num_leaves, tile, inputs.min_visible)
+            pairs = visible_pairs(proj, inputs.leaf_ids, inputs.num_leaves, tile, inputs.min_visible)
             if with_depth:
                 scene = torch.zeros(vs.numel(), H, W, device=device)
                 for i, view in enumerate(vs.tolist()):
@@ -632,33 +661,19 @@ def associate_fast(
                     scene[i, : d.shape[0], : d.shape[1]] = d
             P = pairs.leaf.numel()
             n_pairs += P
-            ext = (pairs.tile_max - pairs.tile_min).clamp_min(1)  # crop size in tiles
-            # bucket pairs by crop size (powers of two in tiles) so a batch shares one canvas size
-            bucket = torch.ceil(torch.log2(ext.float())).long()
-            bkey = bucket[:, 0] * 64 + bucket[:, 1]
-            for b in (torch.unique(bkey).tolist() if P else []):
-                idx = torch.nonzero(bkey == b).squeeze(1)
-                cw = int(ext[idx, 0].max()) * tile
-                ch = int(ext[idx, 1].max()) * tile
-                per_call = max(1, batch_pixels // (cw * ch))
-                for s in range(0, idx.numel(), per_call):
-                    sel = idx[s : s + per_call]
+            if P:
+                for sel, entry_image, entry_gaussian, offset, cw, ch in crop_batches(
+                    pairs, torch.arange(P, device=device), tile, batch_pixels
+                ):
                     B = sel.numel()
                     n_calls += 1
-                    counts = pairs.pair_count[sel]
-                    entry_image = torch.repeat_interleave(torch.arange(B, device=device), counts)
-                    local = torch.arange(int(counts.sum()), device=device) - torch.repeat_interleave(
-                        torch.cumsum(counts, 0) - counts, counts
-                    )
-                    entry = torch.repeat_interleave(pairs.pair_start[sel], counts) + local
-                    offset = pairs.tile_min[sel] * tile  # [B, 2] pixels (x, y)
                     render, alpha = rendering.rasterize_subsets(
                         backend,
                         proj,
                         colors,
                         image_camera=pairs.view[sel],
                         entry_image=entry_image,
-                        entry_gaussian=pairs.entry_gaussian[entry],
+                        entry_gaussian=entry_gaussian,
                         image_offset=offset,
                         width=cw,
                         height=ch,

@@ -176,8 +176,9 @@ class CodebookStages:
     def fine_slots_per_root(self, fine_k: Optional[FineKFn] = None,
                             views: Optional[ViewsFn] = None) -> Union[int, Tensor]:
         """Leaf slots per root for the fine stage (docs/fidelity.md 6.6): k2 without the adaptive k2; the
-        reference's rule (:func:`~oig_nerfstudio.model.adaptive_k2.root_mask_counts`, which also sets
-        :attr:`root_occurs`), or the earlier rule through ``fine_k``."""
+        reference's rule (:func:`~oig_nerfstudio.model.adaptive_k2.root_mask_counts_fast`, equal to the per-root
+        loop :func:`~oig_nerfstudio.model.adaptive_k2.root_mask_counts`; it also sets :attr:`root_occurs`), or
+        the earlier rule through ``fine_k``."""
         cfg = self.config
         k2 = int(cfg.fine_clusters)
         self.root_occurs = None
@@ -191,8 +192,8 @@ class CodebookStages:
             self.build_pseudo_gt(views, "fine")
         cameras, maps = views()
         with _progress("Adaptive k2: roots rendered per view", len(maps)) as advance:
-            counts, occurs = adaptive_k2.root_mask_counts(self, cameras, maps, self.pseudo_gt_tables,
-                                                          self.pseudo_gt_keep, self.source_scale(), advance)
+            counts, occurs = adaptive_k2.root_mask_counts_fast(self, cameras, maps, self.pseudo_gt_tables,
+                                                               self.pseudo_gt_keep, self.source_scale(), advance)
         self.root_occurs = occurs.to(self.device)
         slots = adaptive_k2.reference_k2_per_root(counts, k2)
         CONSOLE.log(f"Adaptive k2: {int(slots.sum())} leaf slots over {slots.numel()} roots "
