@@ -7,6 +7,7 @@
     python benchmarks/bench.py sam_decoder --out DIR [--prompts 64 256 --precisions float32 bfloat16]
     python benchmarks/bench.py association --out DIR --config <config.yml> [--reference-leaves 16]
     python benchmarks/bench.py viewer --out DIR --config <config.yml> --text "red ball"
+    python benchmarks/bench.py adaptive_k2 --out DIR --config <config.yml>
 
 Timings use CUDA synchronisation (median of repeats after warm-up). Scenes made by ``oig-synthetic``
 are SYNTHETIC with stand-in embeddings; real photographs (the fox capture) are used with random
@@ -475,6 +476,35 @@ def bench_instance_losses(a):
         "max_abs_grad_difference_sorted": float((feat.grad - g_sorted).abs().max())})
 
 
+def bench_adaptive_k2(a):
+    """The fine stage's start on a trained run: the reference's per-root mask counts, the per-(root, view) loop
+    against the batched path (the library's), and whether they agree."""
+    from oig_nerfstudio.model import adaptive_k2 as K
+
+    pipe = _load(a.config)
+    model = pipe.model
+    cameras, maps = pipe.training_views()
+    if not maps:
+        raise SystemExit(f"{a.config}: the run has no training mask maps (mask source none?)")
+    model.build_pseudo_gt(pipe.training_views, "fine")
+    args = (model, cameras, maps, model.pseudo_gt_tables, model.pseudo_gt_keep, model.source_scale())
+    K.root_mask_counts_fast(*args)  # warm-up (lazy loads, kernels)
+    sync()
+    t0 = time.perf_counter()
+    fast = K.root_mask_counts_fast(*args)
+    sync()
+    t_fast = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ref = K.root_mask_counts(*args)
+    sync()
+    t_ref = time.perf_counter() - t0
+    save(a.out, "adaptive_k2", {
+        "views": len(maps), "roots": int(model.codebook.num_roots), "gaussians": int(model.num_points),
+        "resolution": list(maps[0].shape), "reference_s": t_ref, "fast_s": t_fast, "speedup": t_ref / t_fast,
+        "same_counts": bool(torch.equal(fast[0], ref[0])), "same_occurrences": bool(torch.equal(fast[1], ref[1])),
+        "roots_occurring": int(fast[1].any(0).sum()), "max_count": int(fast[0].max())})
+
+
 def bench_viewer(a):
     from oig_nerfstudio.query.session import QuerySession
 
@@ -495,7 +525,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     for name in ("kmeans", "query", "nms", "preprocess", "sam_decoder", "association", "association_gt", "viewer",
-                 "instance_losses"):
+                 "instance_losses", "adaptive_k2"):
         p = sub.add_parser(name)
         p.add_argument("--out", type=Path, required=True)
         if name == "kmeans":
@@ -522,7 +552,7 @@ def main():
             p.add_argument("--prompts", type=int, nargs="+", default=[64, 256])
             p.add_argument("--precisions", nargs="+", default=["float32", "bfloat16"])
             p.add_argument("--repeat", type=int, default=10, help="timed repeats on CUDA (one on the CPU)")
-        if name in ("association", "viewer"):
+        if name in ("association", "viewer", "adaptive_k2"):
             p.add_argument("--config", type=Path, required=True)
         if name == "association":
             p.add_argument("--reference-leaves", type=int, default=16)

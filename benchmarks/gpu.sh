@@ -34,7 +34,8 @@
 #                         steps): stage_stats.json (ms per step, peak memory), language binding; then the viewer's
 #                         frame time with a query (bench.py viewer)
 #   splatfacto*+      90  stock splatfacto on the same scene, 1000 steps (the speed baseline of `train`)
-#   stages*+         260  all four stages at full resolution in one run (RGB 300, instance 300, coarse 200, fine 200),
+#   stages*+         260  all four stages at full resolution in one run (RGB 300, instance 300, coarse 200, fine 200), the
+#                         adaptive k2's root counts on its checkpoint, per-root loop vs batched (bench.py adaptive_k2),
 #                         then stock splatfacto at full resolution, 300 steps (STAGES_SPLATFACTO=0: not); console step times
 #   uncached*+       170  the same four stages without the frozen-geometry cache (--pipeline.model.frozen-geometry-cache-gb 0),
 #                         the baseline of the cached instance, coarse and fine steps of `stages`
@@ -315,6 +316,7 @@ part_train() {
 part_splatfacto() { train_splatfacto 0 splatfacto 1000; }
 part_stages() {
   train_oig 170 stages "${STAGES_ARGS[@]}"
+  if [[ -n $cfg ]]; then step 90 adaptive_k2 $B adaptive_k2 --out "$R/$PART" --config "$cfg"; fi
   [[ ${STAGES_SPLATFACTO:-1} == 0 ]] || train_splatfacto 0 splatfacto_full_res 300 --pipeline.model.num-downscales 0
 }
 STAGES_ARGS=(--pipeline.model.num-downscales 0 --pipeline.model.rgb-end-step 300 --pipeline.model.instance-end-step 600
