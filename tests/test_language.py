@@ -91,3 +91,23 @@ def test_binding_records_the_mask_votes_unless_told_not_to(trained_pipeline):
     finally:
         for n, v in kept.items():
             setattr(model, n, v)
+
+
+def test_binding_with_the_core_rescue_records_it_and_only_adds_matches(trained_pipeline):
+    """With ``association_rescue`` the binding tries every below-threshold leaf and records how many it tried and
+    rescued; it only adds matches, so every leaf bound without it stays bound; without it nothing is recorded."""
+    model, dm = trained_pipeline.model, trained_pipeline.datamanager
+    kept = _keep_language(model)
+    try:
+        L.bind_language(model, dm)
+        plain = model.leaf_valid.clone()
+        assert model.language_info["association_rescue"] is None
+        model.config.association_rescue = True
+        info = L.bind_language(model, dm)
+        got = info["association_rescue"]
+        assert set(got) == {"leaves_tried", "leaves_rescued"} and 0 <= got["leaves_rescued"] <= got["leaves_tried"]
+        assert bool((model.leaf_valid | ~plain).all())
+    finally:
+        model.config.association_rescue = False
+        for n, v in kept.items():
+            setattr(model, n, v)

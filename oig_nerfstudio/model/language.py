@@ -14,6 +14,7 @@ The results live on the model (``leaf_embeddings``, ``leaf_num_views``, ``leaf_v
 from __future__ import annotations
 
 import warnings
+from dataclasses import replace
 from typing import Dict, Optional
 
 import torch
@@ -26,6 +27,7 @@ from oig_nerfstudio.model.association import (
     associate_leaves,
     build_inputs,
     gaussian_mask_votes,
+    rescue_cores,
 )
 
 
@@ -59,13 +61,18 @@ def bind_language(model, datamanager, aggregation: Optional[str] = None, fast: b
         model.fit_fine_codebook(model.step)
     assoc = association
     votes = model.config.mask_votes if mask_votes is None else mask_votes
+    rescue = bool(model.config.association_rescue)
+    rescued = None
     was_training = model.training
     model.eval()
     try:
-        if inputs is None and (assoc is None or votes):
+        if inputs is None and (assoc is None or votes or rescue):
             inputs = build_inputs(model, datamanager)
         if assoc is None:
             assoc = associate_leaves(model, datamanager, fast=fast, inputs=inputs)
+        if rescue:
+            overlap = str(getattr(assoc, "overlap", inputs.overlap))
+            assoc, rescued = rescue_cores(model.backend, replace(inputs, overlap=overlap), assoc, model.config.min_views)
         model.gaussian_mask_votes = (
             gaussian_mask_votes(model.backend, inputs, assoc, radius=int(model.config.mask_vote_radius)) if votes else None
         )
@@ -101,6 +108,7 @@ def bind_language(model, datamanager, aggregation: Optional[str] = None, fast: b
         "association_path": "fast" if fast else "reference",
         "association_overlap": str(getattr(assoc, "overlap", "iou")),
         "mask_votes": bool(votes),
+        "association_rescue": rescued,
     }
     CONSOLE.log(
         f"Language bound ({method}): {model.language_info['num_bound_leaves']} of {model.codebook.num_leaves} leaves "

@@ -193,6 +193,8 @@ class OpenInsGaussianModelConfig(SplatfactoModelConfig):
     """At binding, also record per Gaussian how often its centre lies in its leaf's matched masks (the mask-consistent selection; one scene render per view)."""
     mask_vote_radius: int = 0
     """Mask votes: a centre counts as inside its leaf's mask when a pixel within this many pixels (association resolution) belongs to it."""
+    association_rescue: bool = False
+    """Beyond the reference: a leaf under the association threshold in every view is associated again by its core (its Gaussians inside its best masks); pair with the mask-consistent selection."""
     association_batch_pixels: int = 1 << 25
     """Pixels rendered per batch of (leaf, view) crops in the association fast path (memory bound)."""
     aggregation: Literal["attention", "mean"] = "attention"
