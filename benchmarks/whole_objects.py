@@ -17,7 +17,9 @@ keys), ``whole_visible`` (the visible_coverage overlap, a silhouette pixel count
 visible in the full scene, plus the expansion), ``whole_consistent`` (whole, then the mask-consistent
 selection: ``QueryConfig.mask_consistency`` 0.3, votes at the centre pixel), ``whole_consistent_r1``
 (the same with 0.5 and votes within 1 pixel, ``mask_vote_radius`` 1), ``whole_visible_consistent``
-(whole_visible, then the mask-consistent selection at 0.3), each bound with attention (and mean where it matters:
+(whole_visible, then the mask-consistent selection at 0.3), ``whole_consistent_rescue`` (whole_consistent
+bound with ``association_rescue``: a leaf under the threshold in every view is associated again by its core,
+:func:`oig_nerfstudio.model.association.rescue_cores`), each bound with attention (and mean where it matters:
 the reference and whole rows, every row of a corrupted scene). ``--variants`` measures only some of
 them; rows already in the json are kept and not measured again. Then each selection is measured:
 
@@ -62,9 +64,12 @@ VARIANTS = {
     "whole_consistent": ("coverage", 0.9, (0.3, 0)),
     "whole_consistent_r1": ("coverage", 0.9, (0.5, 1)),
     "whole_visible_consistent": ("visible_coverage", 0.9, (0.3, 0)),
+    "whole_consistent_rescue": ("coverage", 0.9, (0.3, 0)),
 }
+RESCUE = ("whole_consistent_rescue",)
+"""Variants bound with ``association_rescue`` (a leaf under the threshold in every view associated again by its core)."""
 BOTH_AGGREGATIONS = ("reference", "whole", "whole_visible", "whole_consistent", "whole_consistent_r1",
-                     "whole_visible_consistent")
+                     "whole_visible_consistent", "whole_consistent_rescue")
 """Variants bound with mean aggregation too (and the only ones measured on a corrupted scene)."""
 
 
@@ -213,6 +218,7 @@ def measure(pipe, scene: Path, min_views: int, cache_dir: Path, corrupt: float, 
         for aggregation in (("attention", "mean") if corrupt > 0 or variant in BOTH_AGGREGATIONS
                             else ("attention",)):
             model.config.mask_vote_radius = vote_radius
+            model.config.association_rescue = variant in RESCUE
             if consistency is not None and inputs is None:
                 inputs = A.build_inputs(model, dm, progress=False)  # the mask votes read them
             bind_language(model, dm, aggregation=aggregation, association=assoc[overlap], inputs=inputs,
@@ -239,6 +245,7 @@ def measure(pipe, scene: Path, min_views: int, cache_dir: Path, corrupt: float, 
             rows.append({
                 "variant": variant, "overlap": overlap, "language_expansion": expansion, "aggregation": aggregation,
                 "mask_consistency": consistency, "mask_vote_radius": vote_radius if consistency is not None else None,
+                "association_rescue": model.language_info.get("association_rescue"),
                 "miou": ev.metrics.get("lerf_ovs_miou"), "macc@0.25": ev.metrics.get("lerf_ovs_macc@0.25"),
                 "num_queries": ev.metrics.get("lerf_ovs_num_queries"), "problems": ev.problems,
                 "iou_per_category": per_category(ev.metrics),
