@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from oig_nerfstudio.model import rendering
-from oig_nerfstudio.model.association import crop_batches, visible_pairs
+from oig_nerfstudio.model.association import crop_batches, crop_mask_ids, visible_pairs
 from oig_nerfstudio.model.codebook import TwoLevelCodebook, adaptive_k2_per_root, count_masks_per_root
 from oig_nerfstudio.model.rendering import get_viewmat
 
@@ -266,7 +266,8 @@ def root_mask_counts_fast(model, cameras, mask_maps: Sequence[Tensor], tables: S
     opac = torch.sigmoid(p["opacities"].detach()).squeeze(-1)
     feat = model.rendered_instance_features().detach()
     small = (scales / float(source_scale) < ROOT_MAX_SCALE).all(dim=1)
-    groups = torch.where(small, book.coarse_ids.to(device), torch.full_like(book.coarse_ids.to(device), k1))
+    roots = book.coarse_ids.to(device)
+    groups = torch.where(small, roots, torch.full_like(roots, k1))  # k1: not rendered (a scale too large)
     counts = torch.ones(k1, dtype=torch.long)
     occurs = torch.zeros(V, k1, dtype=torch.bool)
     views = []
@@ -291,6 +292,7 @@ def root_mask_counts_fast(model, cameras, mask_maps: Sequence[Tensor], tables: S
         pairs = visible_pairs(proj, groups, k1 + 1, tile, ROOT_MIN_GAUSSIANS)
         real = torch.nonzero(pairs.leaf < k1).squeeze(1)
         maps = torch.stack([mask_maps[v].to(device).long() for v in vs])  # [G, H, W]
+        size = torch.tensor([[W, H]], device=device)
         M = max([int(tables[v].shape[0]) for v in vs] + [1])
         table = torch.zeros(len(vs), M, feat.shape[1], device=device)
         keep = torch.zeros(len(vs), M, dtype=torch.bool, device=device)
@@ -307,11 +309,8 @@ def root_mask_counts_fast(model, cameras, mask_maps: Sequence[Tensor], tables: S
             render, alpha = rendering.rasterize_subsets(
                 model.backend, proj, feat, image_camera=pairs.view[sel], entry_image=entry_image,
                 entry_gaussian=entry_gaussian, image_offset=offset, width=cw, height=ch, tile_size=tile)
-            ys = offset[:, 1, None] + torch.arange(ch, device=device)[None]
-            xs = offset[:, 0, None] + torch.arange(cw, device=device)[None]
-            inside = (ys[:, :, None] < H) & (xs[:, None, :] < W)
             g = pairs.view[sel]  # view within the group
-            ids = maps[g[:, None, None], ys.clamp_max(H - 1)[:, :, None], xs.clamp_max(W - 1)[:, None, :]]
+            _, _, inside, ids = crop_mask_ids(maps, g, offset, cw, ch, size.expand(B, 2))
             a = alpha[..., 0] * inside
             seen = a.flatten(1).amax(1) > ROOT_MIN_ALPHA  # [B]
             # masks_in_root over every crop at once
@@ -326,10 +325,10 @@ def root_mask_counts_fast(model, cameras, mask_maps: Sequence[Tensor], tables: S
             kept = keep[g] & (cover > MIN_COVER) & (d.abs().sum(-1) < MAX_L1) & (d.square().sum(-1).sqrt() < MAX_L2)
             got = kept.sum(1).clamp(max=MAX_MASKS).cpu()
             ok = (seen.cpu() & (got > 0)).nonzero().squeeze(1)
-            roots = pairs.leaf[sel].cpu()
+            pair_roots = pairs.leaf[sel].cpu()
             gv = torch.tensor(vs)[g.cpu()]
-            occurs[gv[ok], roots[ok]] = True
-            counts.scatter_reduce_(0, roots[ok], got[ok], reduce="amax")
+            occurs[gv[ok], pair_roots[ok]] = True
+            counts.scatter_reduce_(0, pair_roots[ok], got[ok], reduce="amax")
         if progress is not None:
             for _ in vs:
                 progress(1)

@@ -537,7 +537,7 @@ class VisiblePairs:
 
 
 def visible_pairs(proj: rendering.Projection, leaf_ids: Tensor, num_leaves: int, tile: int,
-                   min_visible: int = 1) -> VisiblePairs:
+                  min_visible: int = 1) -> VisiblePairs:
     """The (leaf, view) pairs with at least ``min_visible`` visible Gaussians (radius > 0) and their crops."""
     C = proj.radii.shape[0]
     device = proj.radii.device
@@ -602,6 +602,28 @@ def crop_batches(pairs: VisiblePairs, idx: Tensor, tile: int,
             )
             entry = torch.repeat_interleave(pairs.pair_start[sel], counts) + local
             yield sel, entry_image, pairs.entry_gaussian[entry], pairs.tile_min[sel] * tile, cw, ch
+
+
+def crop_mask_ids(mask_maps: Tensor, maps: Tensor, offset: Tensor, width: int, height: int,
+                  sizes: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The mask ids under B crops of ``width`` x ``height`` pixels.
+
+    Args:
+        mask_maps: mask id per pixel, -1 none, padded with -1. [V, H, W]
+        maps: the mask map of each crop. [B]
+        offset: each crop's top-left pixel (x, y). [B, 2]
+        sizes: each crop's view size (width, height). [B, 2]
+
+    Returns:
+        the crops' rows [B, h] and columns [B, w] in their views, which crop pixels lie inside their view
+        [B, h, w], and the mask id under each crop pixel (-1 outside the view). [B, h, w]
+    """
+    H, W = mask_maps.shape[1:]
+    ys = offset[:, 1, None] + torch.arange(height, device=offset.device)[None]
+    xs = offset[:, 0, None] + torch.arange(width, device=offset.device)[None]
+    inside = (ys[:, :, None] < sizes[:, 1, None, None]) & (xs[:, None, :] < sizes[:, 0, None, None])
+    ids = mask_maps[maps[:, None, None], ys.clamp_max(H - 1)[:, :, None], xs.clamp_max(W - 1)[:, None, :]]
+    return ys, xs, inside, torch.where(inside, ids, torch.full_like(ids, -1))
 
 
 @torch.no_grad()
@@ -680,15 +702,7 @@ def associate_fast(
                         tile_size=tile,
                     )
                     gview = vs[pairs.view[sel]]  # global view index
-                    ys = offset[:, 1, None] + torch.arange(ch, device=device)[None]  # [B, ch]
-                    xs = offset[:, 0, None] + torch.arange(cw, device=device)[None]  # [B, cw]
-                    inside = (ys[:, :, None] < inputs.sizes[gview, 1, None, None]) & (
-                        xs[:, None, :] < inputs.sizes[gview, 0, None, None]
-                    )
-                    ids = inputs.mask_maps[
-                        gview[:, None, None], ys.clamp_max(H - 1)[:, :, None], xs.clamp_max(W - 1)[:, None, :]
-                    ]
-                    ids = torch.where(inside, ids, torch.full_like(ids, -1))
+                    ys, xs, inside, ids = crop_mask_ids(inputs.mask_maps, gview, offset, cw, ch, inputs.sizes[gview])
                     a = alpha[..., 0]
                     seen = seen_area = None
                     if with_depth:
@@ -962,7 +976,6 @@ def rescue_cores(backend: str, inputs: AssociationInputs, res: AssociationResult
         score=torch.cat([res.score, again.score[take].to(res.score.device)]),
     )
     return _sorted(merged), info
-
 
 
 def associate_leaves(model, datamanager, fast: bool = True, inputs: Optional[AssociationInputs] = None) -> AssociationResult:
