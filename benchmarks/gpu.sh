@@ -24,6 +24,8 @@
 #   preprocess_worst  90  preprocessing with every SAM candidate passing the filters (bench.py preprocess --all-pass)
 #   sharded          120  sharded preprocessing of 12 fox images, 1 vs 2 worker processes (sharded_preprocess.py)
 #   instance_losses   40  instance-stage losses of one 1080x1920 view, forward + backward (bench.py instance_losses)
+#   cudatests*       240  every test file with CUDA cases (skipped on the CPU): aggregation, codebook, kmeans, instance
+#                         losses, frozen geometry, gsplat parity, dataparser (pytest -q; junit XML kept)
 #   parity*          120  the torch rasterizer against gsplat's kernels (tests/test_gsplat_parity.py, error report), and
 #                         the frozen-geometry cache against the uncached render on gsplat (tests/test_frozen_geometry.py)
 #   tiny*            180  the tiny synthetic scene end to end: leaf purity, coverage, queries (synthetic_e2e.py)
@@ -39,6 +41,10 @@
 #                         then stock splatfacto at full resolution, 300 steps (STAGES_SPLATFACTO=0: not); console step times
 #   uncached*+       170  the same four stages without the frozen-geometry cache (--pipeline.model.frozen-geometry-cache-gb 0),
 #                         the baseline of the cached instance, coarse and fine steps of `stages`
+#   profile*+        300  torch.profiler windows in every stage of the `stages` schedule (benchmarks/profile_stages.py):
+#                         wall ms per step, GPU busy time, CPU/GPU ms per part of a step, synchronisations, launches
+#   floor*+          300  the raw gsplat loop (benchmarks/raw_gsplat_loop.py) then our RGB stage, FLOOR_STEPS (default 2000)
+#                         steps each at full resolution on the same scene, one after the other: the RGB step's ratio
 #   densified*+      430  peak memory at a densified Gaussian count: RGB to step 10000 (densification's end),
 #                         then instance 300, coarse 200, fine 200 steps
 #   fox*             150  fox photographs, RGB only, 3000 steps from a random start, then ns-eval PSNR / SSIM
@@ -99,13 +105,13 @@ ASSOC_DOWNSCALE=${ASSOC_DOWNSCALE:-2}
 QUIET_PREPROCESS=${QUIET_PREPROCESS:-}
 B="$PY benchmarks/bench.py"
 
-ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded instance_losses parity tiny scene
-           association train splatfacto stages uncached densified fox)
+ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded instance_losses cudatests parity tiny scene
+           association train splatfacto stages uncached profile floor densified fox)
 declare -A ALLOW=([kmeans]=40 [query]=30 [nms]=50 [preprocess]=150 [sam_decoder]=40 [preprocess_worst]=90
                   [sharded]=120 [instance_losses]=40 [parity]=120 [tiny]=180 [scene]=150 [association]=120
-                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000)
-NEEDS_GSPLAT=" parity tiny association train splatfacto stages uncached densified fox e2e whole "
-NEEDS_SCENE=" association train splatfacto stages uncached densified e2e "
+                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=240 [profile]=300 [floor]=300 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000)
+NEEDS_GSPLAT=" cudatests parity tiny association train splatfacto stages uncached profile floor densified fox e2e whole "
+NEEDS_SCENE=" association train splatfacto stages uncached profile floor densified e2e "
 NEEDS_FOX=" preprocess preprocess_worst sharded fox "
 
 usage() { sed -n '2,/^set -u/p' "$0" | sed '$d' | sed 's/^# \{0,1\}//'; }
@@ -258,6 +264,11 @@ part_parity() {
   OIG_PARITY_REPORT=$R/$PART/parity.jsonl step 0 parity "$PY" -m pytest -q -p no:cacheprovider tests/test_gsplat_parity.py \
     tests/test_frozen_geometry.py
 }
+part_cudatests() {
+  step 0 cudatests "$PY" -m pytest -q -p no:cacheprovider --junitxml="$R/$PART/junit.xml" tests/test_aggregation.py \
+    tests/test_codebook.py tests/test_kmeans.py tests/test_instance_losses.py tests/test_frozen_geometry.py \
+    tests/test_gsplat_parity.py tests/test_dataparser.py
+}
 part_tiny() {
   run_setup rm -rf "$WORK/tiny"
   step 0 tiny $PY benchmarks/synthetic_e2e.py --out "$WORK/tiny" --device cuda; local rc=$?
@@ -323,6 +334,22 @@ STAGES_ARGS=(--pipeline.model.num-downscales 0 --pipeline.model.rgb-end-step 300
              --pipeline.model.coarse-end-step 800 --pipeline.model.fine-end-step 1000 --max-num-iterations 1000
              --pipeline.model.codebook-update-every 100 --optimizers.ins-feat.optimizer.lr 0.02)
 part_uncached() { train_oig 0 stages_uncached "${STAGES_ARGS[@]}" --pipeline.model.frozen-geometry-cache-gb 0; }
+part_profile() {
+  run_setup rm -rf "$WORK/runs_profile"
+  step 0 profile $PY benchmarks/profile_stages.py --out "$R/$PART" --windows 200 450 650 850 --steps 20 --trace -- \
+    openinsgaussian --data "$SCENE_DIR" --output-dir "$WORK/runs_profile" --vis tensorboard \
+    --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.model.background-color white "${STAGES_ARGS[@]}" \
+    ${PROFILE_ARGS:-}
+  local rc=$?
+  [[ -n $DRY_RUN ]] || cp "$(find "$WORK/runs_profile" -name stage_stats.json | head -1)" "$R/$PART/stage_stats_profile.json" 2>/dev/null
+  return $rc
+}
+part_floor() {
+  local n=${FLOOR_STEPS:-2000}
+  step 150 raw_loop $PY benchmarks/raw_gsplat_loop.py --data "$SCENE_DIR" --steps "$n" --out "$R/$PART"
+  train_oig 0 floor_rgb --pipeline.datamanager.mask-source none --pipeline.model.num-downscales 0 \
+    --pipeline.model.rgb-end-step "$n" --max-num-iterations "$n" --optimizers.means.scheduler.max-steps "$n"
+}
 part_densified() {
   train_oig 0 densified --pipeline.model.rgb-end-step 10000 --pipeline.model.instance-end-step 10300 \
     --pipeline.model.coarse-end-step 10500 --pipeline.model.fine-end-step 10700 --max-num-iterations 10700 \
