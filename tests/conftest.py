@@ -6,6 +6,7 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,8 +15,11 @@ import pytest
 
 
 def run_cli(args, timeout=1800, check=True):
-    """Run a console command of this environment (ns-train, ns-eval, oig-*) and return the result."""
+    """Run a console command of this environment (ns-train, ns-eval, oig-*) and return the result: the one beside
+    this Python (a venv), else the one on PATH (a `pip install --target` environment puts them elsewhere)."""
     exe = Path(sys.executable).parent / args[0]
+    if not exe.exists() and shutil.which(args[0]):
+        exe = Path(shutil.which(args[0]))
     proc = subprocess.run([str(exe), *map(str, args[1:])], capture_output=True, text=True, timeout=timeout)
     if check and proc.returncode != 0:
         raise AssertionError(f"{' '.join(map(str, args))} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-6000:]}")
