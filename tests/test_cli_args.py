@@ -1,4 +1,4 @@
-"""Tests of oig_nerfstudio.scripts.cli_args: repeatable list options, and the commands' early checks.
+"""Tests of oig_nerfstudio.cli_args: repeatable list options, and the commands' early checks.
 
 The early checks run every command (oig-query, oig-export, oig-ablate, oig-demo) in a subprocess with
 ``-X importtime``: a bad path must fail with a message naming it, before torch or nerfstudio is imported.
@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from oig_nerfstudio.scripts.ablate import AblateCommand
-from oig_nerfstudio.scripts.cli_args import (
+from oig_nerfstudio.cli_args import (
     CommandError,
     list_flags,
     merge_repeated_flags,
@@ -58,7 +58,7 @@ def test_every_command_with_a_list_option_parses_with_repeatable_flags():
     """A command module whose config has a list/tuple field must parse with cli_args.parse (tyro.cli
     alone keeps only the last occurrence of a repeated flag)."""
     modules = [f"oig_nerfstudio.scripts.{p.stem}" for p in sorted((ROOT / "oig_nerfstudio" / "scripts").glob("*.py"))
-               if p.stem not in ("__init__", "cli_args")] + ["oig_nerfstudio.synthetic.scene"]
+               if p.stem != "__init__"] + ["oig_nerfstudio.synthetic.scene"]
     checked = []
     for name in modules:
         module = importlib.import_module(name)
@@ -138,6 +138,6 @@ def test_commands_refuse_bad_paths_before_importing_torch(tmp_path):
         code, message, imported = _run_early(module, args, tmp_path)
         assert code != 0, (module, args)
         assert needle in message, (module, args, message[-2000:])
-        assert "oig_nerfstudio.scripts.cli_args" in imported  # importtime saw the run
+        assert "oig_nerfstudio.cli_args" in imported  # importtime saw the run
         heavy = sorted(imported & {"torch", "nerfstudio", "numpy"})
         assert not heavy, (module, args, heavy)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Tuple
 
-from oig_nerfstudio.scripts.cli_args import CommandError, parse, require_file, require_writable_file
+from oig_nerfstudio.cli_args import CommandError, parse, require_file, require_writable_file
 
 AGGREGATIONS = ("mean", "attention")
 """The aggregations the language binding knows."""

@@ -20,7 +20,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from oig_nerfstudio.scripts.cli_args import CommandError, parse, require_writable_folder
+from oig_nerfstudio.cli_args import CommandError, parse, require_writable_folder
 
 
 @dataclass

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Literal, Optional
 
-from oig_nerfstudio.scripts.cli_args import CommandError, parse, require_file, require_writable_file
+from oig_nerfstudio.cli_args import CommandError, parse, require_file, require_writable_file
 
 
 @dataclass

@@ -81,8 +81,8 @@ from typing import Any, Dict, List, Literal, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
+from oig_nerfstudio.cli_args import CommandError, parse, require_writable_folder
 from oig_nerfstudio.data.gt_masks import MASK_BACKGROUND
-from oig_nerfstudio.scripts.cli_args import CommandError, parse, require_writable_folder
 from oig_nerfstudio.synthetic.render import (
     FLOOR_COLORS,
     FLOOR_NAME,

@@ -1,7 +1,9 @@
 """Argument parsing and early path checks shared by the command-line front ends.
 
 Light on purpose (the standard library and tyro only): the commands parse and check their
-arguments with these before importing torch or nerfstudio, so a typo fails at once.
+arguments with these before importing torch or nerfstudio, so a typo fails at once. It imports
+nothing of the package, so every layer may use it: the commands of ``oig_nerfstudio.scripts`` and
+the synthetic generator's ``oig-synthetic`` (:mod:`oig_nerfstudio.synthetic.scene`).
 
 - :func:`parse`: ``tyro.cli`` where a list or tuple option may be repeated and the values add up:
   ``--text a --text b`` is ``--text a b`` (tyro alone keeps the last occurrence only). A repeated
