@@ -19,7 +19,7 @@ selection: ``QueryConfig.mask_consistency`` 0.3, votes at the centre pixel), ``w
 (the same with 0.5 and votes within 1 pixel, ``mask_vote_radius`` 1), ``whole_visible_consistent``
 (whole_visible, then the mask-consistent selection at 0.3), ``whole_consistent_rescue`` (whole_consistent
 bound with ``association_rescue``: a leaf under the threshold in every view is associated again by its core,
-:func:`oig_nerfstudio.model.association.rescue_cores`), each bound with attention (and mean where it matters:
+:func:`oig_nerfstudio.model.rescue.rescue_cores`), each bound with attention (and mean where it matters:
 the reference and whole rows, every row of a corrupted scene). ``--variants`` measures only some of
 them; rows already in the json are kept and not measured again. Then each selection is measured:
 

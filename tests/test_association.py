@@ -1,14 +1,18 @@
 """3D-2D association: the batched fast path against the per-leaf, per-view reference, and against
 ground truth, on a trained SYNTHETIC scene (stand-in embeddings; masks are the GT instance masks); the
-official code's rules (silhouette alpha > 0.8, premultiplied leaf feature, mask variance filter, leaves
-with fewer than 10 visible Gaussians skipped) on small hand-made cases."""
-
-import math
+official code's rules (silhouette alpha > 0.8, premultiplied leaf feature, dropped masks never matched,
+leaves with fewer than 10 visible Gaussians skipped) on small hand-made cases. The mask statistics, the
+reference path alone, the mask votes and the core rescue have their own files (test_mask_statistics.py,
+test_association_reference.py, test_mask_votes.py, test_rescue.py)."""
 
 import pytest
 import torch
 
+from association_scenes import cluttered_scene, hand_scene
+
 from oig_nerfstudio.model import association as A
+from oig_nerfstudio.model import association_reference as R
+from oig_nerfstudio.model import mask_statistics as MS
 
 
 @pytest.mark.parametrize("overlap", ["iou", "coverage", "visible_coverage"])
@@ -16,7 +20,7 @@ def test_fast_path_matches_reference(trained_pipeline, overlap):
     model, dm = trained_pipeline.model, trained_pipeline.datamanager
     inputs = A.build_inputs(model, dm, progress=False)
     inputs.overlap = overlap
-    ref = A.associate_reference(model.backend, inputs, progress=False)
+    ref = R.associate_reference(model.backend, inputs, progress=False)
     fast = A.associate_fast(model.backend, inputs, views_per_group=7, batch_pixels=1 << 14, keep_renders=True,
                             progress=False)
     assert ref.leaf_index.numel() > 20
@@ -33,7 +37,7 @@ def test_fast_path_matches_reference(trained_pipeline, overlap):
     # every crop equals the leaf-only full-image render, and nothing of the leaf lies outside the crop
     checked = 0
     for leaf, view, x0, y0, alpha, feat in fast.renders[:: max(1, len(fast.renders) // 40)]:
-        full_a, full_f = A.render_leaf_reference(model.backend, inputs, leaf, view)
+        full_a, full_f = R.render_leaf_reference(model.backend, inputs, leaf, view)
         h, w = min(alpha.shape[0], full_a.shape[0] - y0), min(alpha.shape[1], full_a.shape[1] - x0)
         torch.testing.assert_close(alpha[:h, :w], full_a[y0 : y0 + h, x0 : x0 + w].cpu(), atol=1e-4, rtol=0)
         torch.testing.assert_close(feat[:h, :w], full_f[y0 : y0 + h, x0 : x0 + w].cpu(), atol=1e-4, rtol=0)
@@ -122,8 +126,8 @@ def test_leaf_outcomes_say_why_a_leaf_is_unbound():
 @pytest.mark.parametrize("path", ["reference", "fast"])
 def test_both_paths_record_every_rendered_pair(path):
     """The hand-made scene: leaves 1 and 2 rendered (leaf 0 skipped), each matched with silhouette > 0."""
-    inputs = _hand_scene()
-    run = A.associate_reference if path == "reference" else A.associate_fast
+    inputs = hand_scene()
+    run = R.associate_reference if path == "reference" else A.associate_fast
     res = run("torch", inputs, progress=False)
     assert res.pair_leaf.tolist() == [1, 2] and res.pair_view.tolist() == [0, 0]
     assert bool((res.pair_silhouette > 0).all())
@@ -153,7 +157,7 @@ def test_defaults_follow_the_reference():
     assert cfg.association_min_visible == 10 and cfg.association_mask_variance == 0.006
     assert cfg.association_leaf_feature == "continuous" and cfg.association_mask_feature == "final"
     assert cfg.association_unpremultiply is False and cfg.association_threshold == 0.2
-    assert A.LARGE_MASK_RATIO == 0.8
+    assert MS.LARGE_MASK_RATIO == 0.8
 
 
 def test_silhouette_threshold_and_premultiplied_leaf_feature():
@@ -171,40 +175,14 @@ def test_silhouette_threshold_and_premultiplied_leaf_feature():
     feat = torch.tensor([[[[0.425], [0.45], [0.75], [0.0]]]])
     ids = torch.tensor([[[0, 0, 0, 1]]])
     valid = torch.ones_like(ids, dtype=torch.bool)
-    inter, sil, leaf = A._pair_stats(alpha, feat, ids, valid, 0.8, 2)
+    inter, sil, leaf = A.pair_stats(alpha, feat, ids, valid, 0.8, 2)
     assert sil.tolist() == [2] and inter.tolist() == [[2.0, 0.0]]
     assert float(leaf[0, 0]) == pytest.approx(0.4375)
-    _, _, leaf_u = A._pair_stats(alpha, feat, ids, valid, 0.8, 2, unpremultiply=True)
+    _, _, leaf_u = A.pair_stats(alpha, feat, ids, valid, 0.8, 2, unpremultiply=True)
     assert float(leaf_u[0, 0]) == pytest.approx(0.5)
     # at the old threshold 0.5 the 0.75 pixel was in
-    _, sil_old, _ = A._pair_stats(alpha, feat, ids, valid, 0.5, 2)
+    _, sil_old, _ = A.pair_stats(alpha, feat, ids, valid, 0.5, 2)
     assert sil_old.tolist() == [3]
-
-
-def test_mask_variance_is_the_channel_mean_and_filters_masks():
-    """The reference's mask variance: per channel over the mask's pixels (population), then the MEAN over
-    channels; masks above 0.006 are dropped unless larger than 0.8 x the view's largest mask.
-
-    C = 2, a 1 x 12 row:
-        mask 0, 2 px: ch0 {0.0, 0.2}, ch1 {0.5, 0.5}: variances 0.01 and 0 -> mean 0.005 <= 0.006: kept
-                      (the SUM over channels, 0.01, would have dropped it)
-        mask 1, 2 px: ch0 {0.0, 0.2}, ch1 {0.0, 0.2}: 0.01 and 0.01 -> 0.01 > 0.006: dropped
-        mask 2, 8 px: ch0 four 0.0 and four 0.4 (variance 0.04), ch1 0.3 -> 0.02 > 0.006, but 8 px is the
-                      largest mask (8 > 0.8 x 8 = 6.4): kept
-        mask 3, no pixel: never kept
-    """
-    ch0 = [0.0, 0.2, 0.0, 0.2] + [0.0] * 4 + [0.4] * 4
-    ch1 = [0.5, 0.5, 0.0, 0.2] + [0.3] * 8
-    feat = torch.tensor([ch0, ch1]).T.reshape(1, 12, 2)
-    mask = torch.tensor([[0, 0, 1, 1] + [2] * 8])
-    means, var, counts = A.mask_feature_statistics(feat, mask, 4)
-    torch.testing.assert_close(means, torch.tensor([[0.1, 0.5], [0.1, 0.1], [0.2, 0.3], [0.0, 0.0]]))
-    torch.testing.assert_close(var, torch.tensor([0.005, 0.01, 0.02, 0.0]))
-    assert counts.tolist() == [2, 2, 8, 0]
-    assert A.keep_masks(var, counts).tolist() == [True, False, True, False]
-    # mask 2 is no longer large when a 11-pixel mask exists (8 < 0.8 x 11 = 8.8): dropped too
-    assert A.keep_masks(var, torch.tensor([2, 2, 8, 11])).tolist() == [True, False, False, True]
-    assert A.keep_masks(var, counts, max_variance=float("inf")).tolist() == [True, True, True, False]
 
 
 def test_dropped_masks_are_never_matched():
@@ -229,58 +207,20 @@ def test_dropped_masks_are_never_matched():
     torch.testing.assert_close(score, torch.tensor([0.0, 0.35625]))
 
 
-def _hand_scene(min_visible: int = A.MIN_VISIBLE) -> A.AssociationInputs:
-    """A 32 x 32 view from the origin along +z (OpenCV axes) and three leaves of stacked Gaussians:
-
-    - leaf 0: 10 Gaussians at (-0.25, -0.25, 2), one of them moved behind the camera: 9 visible;
-    - leaf 1: 10 Gaussians at (0.25, -0.25, 2): 10 visible;
-    - leaf 2: 11 Gaussians at (0, 0.3, 2), one of them behind the camera: 10 visible.
-
-    Each leaf's mask is its own silhouette (alpha > 0.8 of the leaf rendered alone) and features are 0,
-    so a leaf that is not skipped matches its mask with IoU 1 and score exactly 1.
-    """
-    centres = {0: (-0.25, -0.25, 2.0), 1: (0.25, -0.25, 2.0), 2: (0.0, 0.3, 2.0)}
-    sizes = {0: 10, 1: 10, 2: 11}
-    means, leaf_ids = [], []
-    for leaf, n in sizes.items():
-        pts = torch.tensor(centres[leaf]).repeat(n, 1)
-        if leaf in (0, 2):
-            pts[0] = torch.tensor([0.0, 0.0, -2.0])  # behind the camera: radius 0
-        means.append(pts)
-        leaf_ids += [leaf] * n
-    means = torch.cat(means)
-    N = means.shape[0]
-    K = torch.tensor([[[32.0, 0.0, 16.0], [0.0, 32.0, 16.0], [0.0, 0.0, 1.0]]])
-    inputs = A.AssociationInputs(
-        means=means, quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]]).repeat(N, 1), scales=torch.full((N, 3), 0.05),
-        opacities=torch.full((N,), 0.9), leaf_ids=torch.tensor(leaf_ids), leaf_features=torch.zeros(N, 2),
-        viewmats=torch.eye(4)[None], Ks=K, sizes=torch.tensor([[32, 32]]),
-        mask_maps=torch.full((1, 32, 32), -1, dtype=torch.long), mask_areas=torch.zeros(1, 3, dtype=torch.long),
-        mask_features=torch.zeros(1, 3, 2), num_leaves=3, silhouette_threshold=0.8, score_threshold=0.2,
-        min_visible=min_visible)
-    for leaf in range(3):
-        alpha, _ = A.render_leaf_reference("torch", inputs, leaf, 0)
-        assert int((inputs.mask_maps[0][alpha > 0.8] >= 0).sum()) == 0  # silhouettes do not overlap
-        inputs.mask_maps[0][alpha > 0.8] = leaf
-    inputs.mask_areas = torch.bincount(inputs.mask_maps[0][inputs.mask_maps[0] >= 0], minlength=3)[None]
-    assert bool((inputs.mask_areas > 0).all())
-    return inputs
-
-
 @pytest.mark.parametrize("path", ["reference", "fast"])
 def test_leaves_with_fewer_than_10_visible_gaussians_are_skipped(path):
     """Leaf 0 has 9 visible Gaussians (of 10): skipped although its mask fits it exactly; leaves 1 and 2
     have 10 visible (leaf 2 of 11): matched to their masks with score 1. With min_visible 9 leaf 0 matches."""
     def run(inputs):
         if path == "reference":
-            return A.associate_reference("torch", inputs, progress=False)
+            return R.associate_reference("torch", inputs, progress=False)
         return A.associate_fast("torch", inputs, progress=False)
 
-    res = run(_hand_scene())
+    res = run(hand_scene())
     assert res.leaf_index.tolist() == [1, 2] and res.mask_index.tolist() == [1, 2]
     torch.testing.assert_close(res.score, torch.ones(2))
     assert res.num_pairs_rendered == 2
-    res = run(_hand_scene(min_visible=9))
+    res = run(hand_scene(min_visible=9))
     assert res.leaf_index.tolist() == [0, 1, 2] and res.mask_index.tolist() == [0, 1, 2]
 
 
@@ -298,8 +238,8 @@ def _occluded_scene() -> A.AssociationInputs:
         viewmats=torch.eye(4)[None], Ks=K, sizes=torch.tensor([[32, 32]]),
         mask_maps=torch.full((1, 32, 32), -1, dtype=torch.long), mask_areas=torch.zeros(1, 1, dtype=torch.long),
         mask_features=torch.zeros(1, 1, 2), num_leaves=2, silhouette_threshold=0.8, score_threshold=0.2)
-    front, _ = A.render_leaf_reference("torch", inputs, 0, 0)
-    behind, _ = A.render_leaf_reference("torch", inputs, 1, 0)
+    front, _ = R.render_leaf_reference("torch", inputs, 0, 0)
+    behind, _ = R.render_leaf_reference("torch", inputs, 1, 0)
     inputs.mask_maps[0][front > 0.8] = 0
     inputs.mask_areas = torch.bincount(inputs.mask_maps[0][inputs.mask_maps[0] >= 0], minlength=1)[None]
     assert int((behind > 0.8).sum()) > 0 and bool((inputs.mask_maps[0][behind > 0.8] == 0).all())
@@ -315,7 +255,7 @@ def test_visible_coverage_does_not_bind_a_hidden_leaf(path):
         inputs = _occluded_scene()
         inputs.overlap = overlap
         if path == "reference":
-            return A.associate_reference("torch", inputs, progress=False)
+            return R.associate_reference("torch", inputs, progress=False)
         return A.associate_fast("torch", inputs, progress=False)
 
     res = run("coverage")
@@ -328,45 +268,11 @@ def test_visible_coverage_does_not_bind_a_hidden_leaf(path):
     assert res.overlap == "visible_coverage"
 
 
-def _cluttered_scene(overlap: str) -> A.AssociationInputs:
-    """Random Gaussians in 6 leaves at depths 1.5-4 (so leaves occlude each other), 3 views of 32 x 24 and
-    masks from the full scene's most opaque leaf per pixel."""
-    g = torch.Generator().manual_seed(0)
-    N, L, V, W, H = 120, 6, 3, 32, 24
-    leaf_ids = torch.arange(N) % L
-    leaf_colour = torch.rand(L, 2, generator=g) * 0.2
-    centres = torch.rand(L, 3, generator=g) * torch.tensor([1.2, 1.0, 2.5]) + torch.tensor([-0.6, -0.5, 1.5])
-    means = centres[leaf_ids] + 0.15 * torch.randn(N, 3, generator=g)
-    viewmats = torch.eye(4).repeat(V, 1, 1)
-    viewmats[:, 0, 3] = torch.tensor([0.0, 0.15, -0.15])
-    K = torch.tensor([[27.0, 0.0, 16.0], [0.0, 27.0, 12.0], [0.0, 0.0, 1.0]]).repeat(V, 1, 1)
-    inputs = A.AssociationInputs(
-        means=means, quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]]).repeat(N, 1),
-        scales=0.03 + 0.05 * torch.rand(N, 3, generator=g), opacities=0.5 + 0.5 * torch.rand(N, generator=g),
-        leaf_ids=leaf_ids, leaf_features=leaf_colour[leaf_ids],
-        viewmats=viewmats, Ks=K, sizes=torch.tensor([[W, H]] * V),
-        mask_maps=torch.full((V, H, W), -1, dtype=torch.long), mask_areas=torch.zeros(V, L, dtype=torch.long),
-        mask_features=torch.zeros(V, L, 2), num_leaves=L, silhouette_threshold=0.8, score_threshold=0.2,
-        min_visible=5, overlap=overlap)
-    for v in range(V):  # mask j: the pixels where leaf j is the nearest leaf with alpha > 0.5 (alone)
-        best = torch.full((H, W), float("inf"))
-        colors = torch.cat([inputs.leaf_features, A.camera_depths(inputs, v)[:, None]], 1)
-        for leaf in range(L):
-            alpha, render = A.render_leaf_reference("torch", inputs, leaf, v, colors=colors)
-            depth = render[..., 2] / alpha.clamp_min(1e-12)
-            take = (alpha > 0.5) & (depth < best)
-            best = torch.where(take, depth, best)
-            inputs.mask_maps[v][take] = leaf
-        inputs.mask_areas[v] = torch.bincount(inputs.mask_maps[v][inputs.mask_maps[v] >= 0], minlength=L)
-        inputs.mask_features[v] = leaf_colour
-    return inputs
-
-
 @pytest.mark.parametrize("overlap", ["iou", "coverage", "visible_coverage"])
 def test_fast_path_matches_reference_on_a_cluttered_random_scene(overlap):
     """On the cluttered random scene both paths give the same matches and scores."""
-    inputs = _cluttered_scene(overlap)
-    ref = A.associate_reference("torch", inputs, progress=False)
+    inputs = cluttered_scene(overlap)
+    ref = R.associate_reference("torch", inputs, progress=False)
     fast = A.associate_fast("torch", inputs, views_per_group=2, batch_pixels=1 << 11, progress=False)
     assert ref.leaf_index.numel() >= 5
     assert torch.equal(fast.leaf_index, ref.leaf_index) and torch.equal(fast.view_index, ref.view_index)
@@ -384,7 +290,7 @@ def test_scene_depth_and_visible_pixels():
     assert abs(float(depth[16, 16]) - 2.0) < 0.05
     colors = torch.cat([inputs.leaf_features, A.camera_depths(inputs, 0)[:, None]], 1)
     for leaf, seen in ((0, True), (1, False)):
-        alpha, render = A.render_leaf_reference("torch", inputs, leaf, 0, colors=colors)
+        alpha, render = R.render_leaf_reference("torch", inputs, leaf, 0, colors=colors)
         vis = A.visible_pixels(alpha, render[..., 2], depth, 0.05)
         assert bool(vis[16, 16]) is seen
     one = torch.ones(1)
@@ -397,13 +303,6 @@ def test_visible_coverage_needs_the_visible_area():
     with pytest.raises(ValueError, match="visible_area"):
         A.score_pairs(_inputs(overlap="visible_coverage", **base), torch.tensor([0]), torch.tensor([[5.0]]),
                       torch.tensor([10]), torch.zeros(1, 2))
-
-
-def test_visible_gaussians_is_radius_above_zero():
-    inputs = _hand_scene()
-    visible = A.visible_gaussians("torch", inputs, 0)
-    per_leaf = torch.bincount(inputs.leaf_ids[visible], minlength=3)
-    assert per_leaf.tolist() == [9, 10, 10]
 
 
 def test_build_inputs_reads_the_continuous_features_and_their_final_render(trained_pipeline):
@@ -424,115 +323,8 @@ def test_build_inputs_reads_the_continuous_features_and_their_final_render(train
     finally:
         model.train(was)
     M = inputs.mask_areas.shape[1]
-    means, var, counts = A.mask_feature_statistics(f, inputs.mask_maps[v], M)
+    means, var, counts = MS.mask_feature_statistics(f, inputs.mask_maps[v], M)
     torch.testing.assert_close(inputs.mask_features[v], means)
     assert torch.equal(inputs.mask_areas[v], counts)
-    assert torch.equal(inputs.mask_keep[v], A.keep_masks(var, counts, 0.006))
+    assert torch.equal(inputs.mask_keep[v], MS.keep_masks(var, counts, 0.006))
     assert inputs.min_visible == 10 and inputs.silhouette_threshold == 0.8
-
-
-@pytest.mark.parametrize("radius", [0, 1])
-def test_mask_votes_match_their_reference_on_a_cluttered_random_scene(radius):
-    """The per-Gaussian mask votes (vectorised per view) equal the one-Gaussian-at-a-time reference."""
-    inputs = _cluttered_scene("coverage")
-    res = A.associate_fast("torch", inputs, progress=False)
-    fast = A.gaussian_mask_votes("torch", inputs, res, radius=radius, progress=False)
-    ref = A.gaussian_mask_votes_reference("torch", inputs, res, radius=radius)
-    assert fast.shape == (inputs.means.shape[0], 2) and fast.dtype == torch.int32
-    assert int(fast[:, 0].sum()) > 50 and 0 < int(fast[:, 1].sum()) < int(fast[:, 0].sum())
-    assert torch.equal(fast, ref)
-    assert bool((fast[:, 1] <= fast[:, 0]).all())
-
-
-def test_mask_votes_flag_a_gaussian_outside_its_leafs_mask():
-    """Leaf 0 is an object (10 stacked Gaussians) plus one Gaussian of the floor beside it; the one mask is the
-    object's silhouette. Leaf 0 matches it; the object's Gaussians are visible and inside it, the floor one is
-    visible and outside, and the hidden leaf 1 (matched by coverage) is behind the object: seen nowhere. The
-    mask-consistent selection of leaf 0 keeps the object's Gaussians only."""
-    from oig_nerfstudio.query.field import mask_consistent
-
-    means = torch.cat([torch.tensor([0.0, 0.0, 2.0]).repeat(10, 1), torch.tensor([[0.35, 0.3, 2.0]]),
-                       torch.tensor([0.0, 0.0, 3.0]).repeat(10, 1)])
-    scales = torch.cat([torch.full((10, 3), 0.1), torch.full((1, 3), 0.02), torch.full((10, 3), 0.05)])
-    N = means.shape[0]
-    leaf_ids = torch.tensor([0] * 11 + [1] * 10)
-    inputs = A.AssociationInputs(
-        means=means, quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]]).repeat(N, 1), scales=scales,
-        opacities=torch.full((N,), 0.9), leaf_ids=leaf_ids, leaf_features=torch.zeros(N, 2),
-        viewmats=torch.eye(4)[None], Ks=torch.tensor([[[32.0, 0.0, 16.0], [0.0, 32.0, 16.0], [0.0, 0.0, 1.0]]]),
-        sizes=torch.tensor([[32, 32]]), mask_maps=torch.full((1, 32, 32), -1, dtype=torch.long),
-        mask_areas=torch.zeros(1, 1, dtype=torch.long), mask_features=torch.zeros(1, 1, 2), num_leaves=2,
-        silhouette_threshold=0.8, score_threshold=0.2, min_visible=5, overlap="coverage")
-    obj = torch.zeros(N, dtype=torch.bool)
-    obj[:10] = True
-    alpha, _ = A.render_leaf_reference("torch", inputs, 0, 0, subset=obj)
-    inputs.mask_maps[0][alpha > 0.8] = 0
-    inputs.mask_areas = torch.bincount(inputs.mask_maps[0][inputs.mask_maps[0] >= 0], minlength=1)[None]
-    res = A.associate_reference("torch", inputs, progress=False)
-    assert res.leaf_index.tolist() == [0, 1] and res.mask_index.tolist() == [0, 0]
-    votes = A.gaussian_mask_votes("torch", inputs, res, progress=False)
-    assert votes[:10].tolist() == [[1, 1]] * 10
-    assert votes[10].tolist() == [1, 0]
-    assert votes[11:].tolist() == [[0, 0]] * 10
-    assert torch.equal(votes, A.gaussian_mask_votes_reference("torch", inputs, res))
-    leaf0 = leaf_ids == 0
-    kept = mask_consistent(leaf0, votes, 0.5, min_views=1)
-    assert torch.equal(kept, obj)
-    assert torch.equal(mask_consistent(leaf0, votes, 0.5, min_views=2), leaf0)  # seen once: too little evidence
-    assert torch.equal(mask_consistent(leaf0, votes, None), leaf0)
-    assert torch.equal(mask_consistent(leaf0, None, 0.5), leaf0)
-    with pytest.raises(ValueError, match="rebind"):
-        mask_consistent(leaf0, votes[:5], 0.5)
-
-
-def _bled_leaf_inputs():
-    """SYNTHETIC: leaf 0 is an object (10 stacked Gaussians at the centre) plus a ring of 24 floor Gaussians
-    around it at the same depth, which took the object's features; three views a little apart; each view's one
-    mask is the object's silhouette alone. The ring makes the leaf's silhouette several times the mask, so
-    its coverage stays under the threshold in every view."""
-    angles = torch.arange(24) * (2 * math.pi / 24)
-    ring = torch.stack([0.4 * torch.cos(angles), 0.4 * torch.sin(angles), torch.full((24,), 2.0)], 1)
-    means = torch.cat([torch.tensor([0.0, 0.0, 2.0]).repeat(10, 1), ring])
-    scales = torch.cat([torch.full((10, 3), 0.08), torch.full((24, 3), 0.08)])
-    N = means.shape[0]
-    viewmats = torch.eye(4).repeat(3, 1, 1)
-    viewmats[:, 0, 3] = torch.tensor([0.0, 0.05, -0.05])
-    inputs = A.AssociationInputs(
-        means=means, quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]]).repeat(N, 1), scales=scales,
-        opacities=torch.full((N,), 0.9), leaf_ids=torch.zeros(N, dtype=torch.long), leaf_features=torch.zeros(N, 2),
-        viewmats=viewmats, Ks=torch.tensor([[32.0, 0.0, 16.0], [0.0, 32.0, 16.0], [0.0, 0.0, 1.0]]).repeat(3, 1, 1),
-        sizes=torch.tensor([[32, 32]] * 3), mask_maps=torch.full((3, 32, 32), -1, dtype=torch.long),
-        mask_areas=torch.zeros(3, 1, dtype=torch.long), mask_features=torch.zeros(3, 1, 2), num_leaves=1,
-        silhouette_threshold=0.8, score_threshold=0.2, min_visible=5, overlap="coverage")
-    obj = torch.arange(N) < 10
-    for v in range(3):
-        alpha, _ = A.render_leaf_reference("torch", inputs, 0, v, subset=obj)
-        inputs.mask_maps[v][alpha > 0.8] = 0
-    inputs.mask_areas = (inputs.mask_maps == 0).flatten(1).sum(1, keepdim=True)
-    return inputs, obj
-
-
-def test_core_rescue_binds_a_leaf_that_floor_gaussians_keep_under_the_threshold():
-    """The bled leaf is matched nowhere (below the threshold in all three views); its core, the Gaussians inside
-    its best mask in at least half of the views that see them, is the object, which matches the mask in every
-    view: the leaf gets those matches, and its mask votes then leave the ring out of a mask-consistent
-    selection. With a share above 1 no core exists and nothing is added."""
-    from oig_nerfstudio.query.field import mask_consistent
-
-    inputs, obj = _bled_leaf_inputs()
-    base = A.associate_reference("torch", inputs, progress=False)
-    assert base.leaf_index.numel() == 0
-    assert A.leaf_outcomes(base, torch.tensor([34]), 2) == ["below_threshold"]
-    assert float(base.pair_best_score.max()) < 0.2
-    got, info = A.rescue_cores("torch", inputs, base, min_views=2)
-    assert info == {"leaves_tried": 1, "leaves_rescued": 1}
-    assert got.leaf_index.tolist() == [0, 0, 0] and got.view_index.tolist() == [0, 1, 2]
-    assert got.mask_index.tolist() == [0, 0, 0] and bool((got.score > 0.8).all())
-    assert A.leaf_outcomes(got, torch.tensor([34]), 2) == ["bound"]
-    votes = A.gaussian_mask_votes("torch", inputs, got, progress=False)
-    assert torch.equal(mask_consistent(torch.ones(34, dtype=torch.bool), votes, 0.3), obj)
-    none, info = A.rescue_cores("torch", inputs, base, min_views=2, share=1.01)
-    assert none.leaf_index.numel() == 0 and info == {"leaves_tried": 1, "leaves_rescued": 0}
-    inputs.overlap = "visible_coverage"
-    with pytest.raises(ValueError, match="visible_coverage"):
-        A.rescue_cores("torch", inputs, base, min_views=2)

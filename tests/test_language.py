@@ -63,7 +63,7 @@ def test_binding_reuses_a_given_association(trained_pipeline):
     model, dm = trained_pipeline.model, trained_pipeline.datamanager
     kept = _keep_language(model)
     try:
-        assoc = A.associate_leaves(model, dm, fast=True)
+        assoc = L.associate_leaves(model, dm, fast=True)
         L.bind_language(model, dm, aggregation="mean", association=assoc)
         reused = model.leaf_embeddings.clone()
         L.bind_language(model, dm, aggregation="mean")

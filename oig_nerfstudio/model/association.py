@@ -43,24 +43,32 @@ result, so :func:`leaf_outcomes` can say why a leaf got no language.
 
 Two implementations compute exactly the same thing:
 
-- :func:`associate_reference`: per view, one projection for the visibility, then one
-  ``rasterization`` call per visible leaf, as the reference does; slow and obviously right, kept
-  as the tests' reference;
-- :func:`associate_fast`: all Gaussians are projected once per group of views, then every (leaf,
+- :func:`~oig_nerfstudio.model.association_reference.associate_reference`: per view, one projection
+  for the visibility, then one ``rasterization`` call per visible leaf, as the reference does; slow
+  and obviously right, kept as the tests' reference;
+- :func:`associate_fast` (here): all Gaussians are projected once per group of views, then every (leaf,
   view) pair with enough visible Gaussians is rendered as a *crop* covering only the tiles its
   Gaussians touch, many crops per rasterization call, each crop compositing only its own leaf's
   Gaussians. Crops are aligned to the 16-px tile grid and offsets are integers, so each crop
   composites exactly like the full-image, leaf-only render (a test checks this to 1e-4). Views of
   one group are projected at the group's largest size: give the views one size (as datasets do)
   for the two paths to agree on visibility.
+
+What lives where: this module holds the inputs and the result, the score, the scene depth and
+visibility, and the fast path; the per-mask statistics and the mask filter (shared with the codebook's
+pseudo ground truth) are :mod:`~oig_nerfstudio.model.mask_statistics`; the per-leaf reference is
+:mod:`~oig_nerfstudio.model.association_reference`; the per-Gaussian mask votes are
+:mod:`~oig_nerfstudio.model.mask_votes`; the core rescue is :mod:`~oig_nerfstudio.model.rescue`; and
+:func:`~oig_nerfstudio.model.language.associate_leaves`, the entry point that picks a path for a trained
+model, is in :mod:`~oig_nerfstudio.model.language`.
 """
 
 from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, replace
-from typing import Dict, Iterator, List, Optional, Tuple
+from dataclasses import dataclass
+from typing import Iterator, List, Optional, Tuple
 
 import torch
 from nerfstudio.utils.rich_utils import CONSOLE
@@ -68,13 +76,10 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from torch import Tensor
 
 from oig_nerfstudio.model import rendering
+from oig_nerfstudio.model.mask_statistics import keep_masks, mask_feature_statistics
 
 MIN_VISIBLE = 10
 """A (leaf, view) pair is skipped when fewer of the leaf's Gaussians are visible (reference: 10)."""
-MASK_VARIANCE = 0.006
-"""Masks whose rendered feature varies more over their pixels are dropped (reference: 0.006)."""
-LARGE_MASK_RATIO = 0.8
-"""Masks with more than this fraction of the view's largest mask's pixels are kept whatever their variance."""
 VISIBILITY_TOLERANCE = 0.05
 """visible_coverage: a silhouette pixel counts when the leaf's depth is at most this fraction behind the scene's."""
 
@@ -176,53 +181,6 @@ def downscale_mask_map(mask_map: Tensor, factor: int, height: int, width: int) -
     h, w = min(height, mask_map.shape[0]), min(width, mask_map.shape[1])
     out[:h, :w] = mask_map[:h, :w].long()
     return out
-
-
-def mask_feature_statistics(feat: Tensor, mask_map: Tensor, num_masks: int) -> Tuple[Tensor, Tensor, Tensor]:
-    """Mean feature, feature variance and pixel count of every mask of one view.
-
-    The variance is the reference's (``mask_feature_mean(..., return_var=True)``): per channel, the
-    mean squared deviation from the mask's mean over its pixels (population variance), then the
-    mean over the channels (not the sum).
-
-    Args:
-        feat: rendered feature map. [H, W, C]
-        mask_map: mask id per pixel, -1 none. [H, W] int64
-        num_masks: M, ids run 0..M-1.
-
-    Returns:
-        means [M, C], variances [M], pixel counts [M] int64 (0, 0, 0 for masks without pixels).
-    """
-    ok = mask_map >= 0
-    ids = mask_map[ok].long()
-    f = feat[ok]
-    C = feat.shape[-1]
-    counts = torch.bincount(ids, minlength=num_masks)[:num_masks]
-    n = counts.clamp_min(1).to(f.dtype)[:, None]
-    means = f.new_zeros(num_masks, C).index_add_(0, ids, f) / n
-    squared = f.new_zeros(num_masks, C).index_add_(0, ids, (f - means[ids]).square())
-    return means, (squared / n).mean(dim=1), counts
-
-
-def keep_masks(variances: Tensor, counts: Tensor, max_variance: float = MASK_VARIANCE,
-               large_ratio: float = LARGE_MASK_RATIO) -> Tensor:
-    """Masks of one view the association may match (the reference's pseudo-label filter).
-
-    A mask is dropped when its feature variance exceeds ``max_variance`` (a mask spanning several
-    objects in the render: probably a wrong segmentation), unless it has more than
-    ``large_ratio`` x the pixels of the view's largest mask. Masks without pixels are never kept.
-
-    Args:
-        variances: [M] from :func:`mask_feature_statistics`.
-        counts: [M] pixels per mask.
-
-    Returns:
-        [M] bool.
-    """
-    if counts.numel() == 0:
-        return torch.zeros(0, dtype=torch.bool, device=counts.device)
-    large = counts.to(torch.float64) > large_ratio * float(counts.max())
-    return (counts > 0) & (~(variances > max_variance) | large)
 
 
 @torch.no_grad()
@@ -363,8 +321,8 @@ def score_pairs(
     return torch.where(ok, best, torch.full_like(best, -1)), best_score
 
 
-def _pair_stats(alpha: Tensor, feat: Tensor, ids: Tensor, valid: Tensor, thr: float, M: int,
-                unpremultiply: bool = False, visible: Optional[Tensor] = None):
+def pair_stats(alpha: Tensor, feat: Tensor, ids: Tensor, valid: Tensor, thr: float, M: int,
+               unpremultiply: bool = False, visible: Optional[Tensor] = None):
     """Per-image statistics of B renders. alpha [B,h,w], feat [B,h,w,C] (premultiplied), ids [B,h,w]
     (-1 none), valid [B,h,w] (pixel inside the camera image) -> inter [B,M], sil_area [B], leaf_feat
     [B,C]: the summed feature over the silhouette divided by its pixel count (the reference), or by its
@@ -388,25 +346,16 @@ def _pair_stats(alpha: Tensor, feat: Tensor, ids: Tensor, valid: Tensor, thr: fl
 
 
 # ----------------------------------------------------------------------------------------------
-# reference: one rasterization call per (leaf, view)
+# scene depth and visibility, shared by both paths and the mask votes
 # ----------------------------------------------------------------------------------------------
-def visible_gaussians(backend: str, inputs: AssociationInputs, view: int) -> Tensor:
-    """Gaussians visible in one view at the view's size: projected radius > 0. [N] bool"""
-    W, H = int(inputs.sizes[view, 0]), int(inputs.sizes[view, 1])
-    proj = rendering.project(backend, inputs.means, inputs.quats, inputs.scales, inputs.opacities,
-                             inputs.viewmats[view : view + 1], inputs.Ks[view : view + 1], W, H,
-                             rasterize_mode=inputs.rasterize_mode)
-    return proj.radii[0] > 0
-
-
 def camera_depths(inputs: AssociationInputs, view: int) -> Tensor:
     """Every Gaussian's depth in one view (camera-space z of its mean, as the projection's). [N]"""
     vm = inputs.viewmats[view]
     return inputs.means @ vm[2, :3] + vm[2, 3]
 
 
-def _render_view(backend: str, inputs: AssociationInputs, view: int, colors: Tensor,
-                 sel: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+def render_view(backend: str, inputs: AssociationInputs, view: int, colors: Tensor,
+                sel: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
     """Composite per-Gaussian ``colors`` [N, D] of the Gaussians in ``sel`` ([N] bool; all when None) in one
     view at the view's size: render [H, W, D] and alpha [H, W]."""
     if sel is not None:
@@ -426,7 +375,7 @@ def _render_view(backend: str, inputs: AssociationInputs, view: int, colors: Ten
 def scene_depth(backend: str, inputs: AssociationInputs, view: int) -> Tensor:
     """Expected depth of the full scene (all Gaussians, alpha-weighted, divided by the alpha) in one view
     at the view's size. [H, W] (0 where nothing is rendered)"""
-    render, alpha = _render_view(backend, inputs, view, camera_depths(inputs, view)[:, None])
+    render, alpha = render_view(backend, inputs, view, camera_depths(inputs, view)[:, None])
     return render[..., 0] / alpha.clamp_min(1e-12)
 
 
@@ -434,89 +383,6 @@ def visible_pixels(alpha: Tensor, depth_sum: Tensor, scene: Tensor, tolerance: f
     """Pixels where a leaf rendered alone is visible in the full scene: its expected depth
     (``depth_sum / alpha``) at most ``tolerance`` x the scene's depth behind the scene's. All [..., h, w]."""
     return depth_sum / alpha.clamp_min(1e-12) <= scene * (1.0 + tolerance)
-
-
-@torch.no_grad()
-def render_leaf_reference(backend: str, inputs: AssociationInputs, leaf: int, view: int,
-                          subset: Optional[Tensor] = None, colors: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
-    """The leaf rendered alone in one view at the view's size: alpha [H, W] and feature [H, W, C].
-    ``subset`` [N] bool: only the leaf's Gaussians in it (the visible ones, as the reference renders).
-    ``colors`` [N, D]: composite these per-Gaussian values instead of ``inputs.leaf_features``."""
-    sel = inputs.leaf_ids == leaf
-    if subset is not None:
-        sel = sel & subset
-    colors = inputs.leaf_features if colors is None else colors
-    render, alpha = _render_view(backend, inputs, view, colors, sel)
-    return alpha, render
-
-
-@torch.no_grad()
-def associate_reference(backend: str, inputs: AssociationInputs, progress: bool = True) -> AssociationResult:
-    """Slow, obviously-correct association: in every view, every leaf with at least ``min_visible``
-    visible Gaussians rendered alone, one call each."""
-    t0 = time.perf_counter()
-    M = inputs.mask_areas.shape[1]
-    L, V = inputs.num_leaves, inputs.viewmats.shape[0]
-    C = inputs.leaf_features.shape[1]
-    with_depth = inputs.overlap == "visible_coverage"
-    leaves, views, masks, scores = [], [], [], []
-    p_leaf, p_view, p_sil, p_score = [], [], [], []
-    calls = 0
-    with _progress("Association (reference): views", V, progress) as advance:
-        for view in range(V):
-            visible = visible_gaussians(backend, inputs, view)
-            if with_depth:  # the leaf's own depth as one more channel of its alone-render
-                scene = scene_depth(backend, inputs, view)
-                colors = torch.cat([inputs.leaf_features, camera_depths(inputs, view)[:, None]], 1)
-            for leaf in range(L):
-                subset = (inputs.leaf_ids == leaf) & visible
-                if int(subset.sum()) < inputs.min_visible:
-                    continue  # the reference's `filter_idx.sum() < 10: continue`
-                if with_depth:
-                    alpha, render = render_leaf_reference(backend, inputs, leaf, view, subset=subset, colors=colors)
-                    feat, seen = render[..., :C], visible_pixels(alpha, render[..., C], scene,
-                                                                 inputs.visibility_tolerance)[None]
-                else:
-                    alpha, feat = render_leaf_reference(backend, inputs, leaf, view, subset=subset)
-                    seen = None
-                calls += 1
-                H, W = alpha.shape
-                ids = inputs.mask_maps[view, :H, :W]
-                valid = torch.ones_like(ids, dtype=torch.bool)
-                inter, sil_area, leaf_feat = _pair_stats(alpha[None], feat[None], ids[None], valid[None],
-                                                         inputs.silhouette_threshold, M, inputs.unpremultiply,
-                                                         visible=seen)
-                seen_area = None
-                if seen is not None:
-                    seen_area = ((alpha[None] > inputs.silhouette_threshold) & seen).flatten(1).sum(1)
-                v = torch.tensor([view], device=alpha.device)
-                best, score = score_pairs(inputs, v, inter, sil_area, leaf_feat, visible_area=seen_area)
-                p_leaf.append(leaf)
-                p_view.append(view)
-                p_sil.append(int(sil_area[0]))
-                p_score.append(float(score[0]))
-                if int(best[0]) >= 0:
-                    leaves.append(leaf)
-                    views.append(view)
-                    masks.append(int(best[0]))
-                    scores.append(float(score[0]))
-            advance()
-    device = inputs.means.device
-    rendering.maybe_cuda_sync(device)
-    return _sorted(AssociationResult(
-        torch.tensor(leaves, dtype=torch.long, device=device),
-        torch.tensor(views, dtype=torch.long, device=device),
-        torch.tensor(masks, dtype=torch.long, device=device),
-        torch.tensor(scores, dtype=torch.float32, device=device),
-        time.perf_counter() - t0,
-        num_pairs_rendered=calls,
-        num_calls=calls,
-        pair_leaf=torch.tensor(p_leaf, dtype=torch.long, device=device),
-        pair_view=torch.tensor(p_view, dtype=torch.long, device=device),
-        pair_silhouette=torch.tensor(p_sil, dtype=torch.long, device=device),
-        pair_best_score=torch.tensor(p_score, dtype=torch.float32, device=device),
-        overlap=inputs.overlap,
-    ))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -714,8 +580,8 @@ def associate_fast(
                         seen = visible_pixels(a, depth_sum, crop, inputs.visibility_tolerance) & inside
                         seen_area = ((a > inputs.silhouette_threshold) & seen).flatten(1).sum(1)
                         render = render[..., :C]
-                    inter, sil_area, leaf_feat = _pair_stats(a, render, ids, inside, inputs.silhouette_threshold, M,
-                                                             inputs.unpremultiply, visible=seen)
+                    inter, sil_area, leaf_feat = pair_stats(a, render, ids, inside, inputs.silhouette_threshold, M,
+                                                            inputs.unpremultiply, visible=seen)
                     best, score = score_pairs(inputs, gview, inter, sil_area, leaf_feat, visible_area=seen_area)
                     ok = best >= 0
                     all_leaf.append(pairs.leaf[sel])
@@ -752,10 +618,10 @@ def associate_fast(
     )
     if keep_renders:
         res.renders = kept  # type: ignore[attr-defined]
-    return _sorted(res)
+    return sort_by_leaf_view(res)
 
 
-def _sorted(res: AssociationResult) -> AssociationResult:
+def sort_by_leaf_view(res: AssociationResult) -> AssociationResult:
     """Order matches, and the rendered pairs, by (leaf, view), the reference's order."""
     if res.pair_leaf is not None and res.pair_leaf.numel():
         key = res.pair_leaf * (int(res.pair_view.max()) + 1) + res.pair_view
@@ -769,7 +635,6 @@ def _sorted(res: AssociationResult) -> AssociationResult:
     res.leaf_index, res.view_index = res.leaf_index[order], res.view_index[order]
     res.mask_index, res.score = res.mask_index[order], res.score[order]
     return res
-
 
 LEAF_OUTCOMES = ("bound", "empty", "never_visible", "no_silhouette", "below_threshold", "few_views")
 """Why a leaf has (or lacks) language, in the order :func:`leaf_outcomes` tests them."""
@@ -811,176 +676,3 @@ def leaf_outcomes(res: AssociationResult, leaf_sizes: Tensor, min_views: int) ->
         else:
             out.append("bound")
     return out
-
-
-# ----------------------------------------------------------------------------------------------
-# per-Gaussian mask votes (beyond the reference: the mask-consistent selection)
-# ----------------------------------------------------------------------------------------------
-MASK_VOTE_COLUMNS = ("visible", "inside")
-"""Columns of :func:`gaussian_mask_votes`: views where the Gaussian's centre is visible and its leaf matched,
-and those of them where the centre lies in the leaf's matched mask."""
-
-
-def _centre_pixels(inputs: AssociationInputs, view: int) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Every Gaussian's centre in one view: pixel column and row (floor of the projected position), camera
-    depth, and whether it is in front of the camera and inside the view. [N] each"""
-    W, H = int(inputs.sizes[view, 0]), int(inputs.sizes[view, 1])
-    vm, K = inputs.viewmats[view], inputs.Ks[view]
-    cam = inputs.means @ vm[:3, :3].T + vm[:3, 3]
-    z = cam[:, 2]
-    zs = z.clamp_min(1e-9)
-    x = torch.floor(K[0, 0] * cam[:, 0] / zs + K[0, 2])
-    y = torch.floor(K[1, 1] * cam[:, 1] / zs + K[1, 2])
-    inside = (z > 0) & (x >= 0) & (x < W) & (y >= 0) & (y < H)
-    return x.clamp(0, W - 1).long(), y.clamp(0, H - 1).long(), z, inside
-
-
-@torch.no_grad()
-def gaussian_mask_votes(backend: str, inputs: AssociationInputs, res: AssociationResult, radius: int = 0,
-                        progress: bool = True) -> Tensor:
-    """Does each Gaussian lie in the masks its leaf was matched to? [N, 2] int32 (``MASK_VOTE_COLUMNS``).
-
-    For every view where a Gaussian's leaf is matched (a triple of ``res``), the Gaussian's centre counts
-    as *visible* when it projects inside the view, in front of the camera, no more than
-    ``inputs.visibility_tolerance`` (relative) behind the full scene's expected depth at its pixel; it
-    counts as *inside* when, besides, a pixel within ``radius`` pixels (a square window) of it belongs to
-    the leaf's matched mask. A leaf that mixes an object with a patch of the floor around it is matched
-    to the object's masks, and the floor Gaussians then land outside them in the views that see them:
-    the query can leave them out (``QueryConfig.mask_consistency``)."""
-    N = inputs.means.shape[0]
-    dev = inputs.means.device
-    votes = torch.zeros(N, 2, dtype=torch.int32, device=dev)
-    views = torch.unique(res.view_index.to(dev))
-    leaf_ids = inputs.leaf_ids.to(dev)
-    with _progress("Association: mask votes", int(views.numel()), progress) as advance:
-        for v in views.tolist():
-            sel = res.view_index.to(dev) == v
-            matched = torch.full((inputs.num_leaves,), -1, dtype=torch.long, device=dev)
-            matched[res.leaf_index.to(dev)[sel]] = res.mask_index.to(dev)[sel].long()
-            target = matched[leaf_ids]
-            x, y, z, in_view = _centre_pixels(inputs, v)
-            depth = scene_depth(backend, inputs, v)
-            d = depth[y, x]
-            visible = (target >= 0) & in_view & (d > 0) & (z <= d * (1.0 + inputs.visibility_tolerance))
-            H, W = depth.shape
-            hit = torch.zeros(N, dtype=torch.bool, device=dev)
-            for dy in range(-radius, radius + 1):
-                for dx in range(-radius, radius + 1):
-                    yy, xx = y + dy, x + dx
-                    ok = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W)
-                    hit |= ok & (inputs.mask_maps[v, yy.clamp(0, H - 1), xx.clamp(0, W - 1)] == target)
-            votes[:, 0] += visible.int()
-            votes[:, 1] += (visible & hit).int()
-            advance()
-    return votes
-
-
-@torch.no_grad()
-def gaussian_mask_votes_reference(backend: str, inputs: AssociationInputs, res: AssociationResult,
-                                  radius: int = 0) -> Tensor:
-    """:func:`gaussian_mask_votes` one matched (leaf, view, mask) triple and one Gaussian at a time, in
-    Python: slow and obviously right, the tests' reference."""
-    N = inputs.means.shape[0]
-    votes = torch.zeros(N, 2, dtype=torch.int32)
-    depths = {}
-    for leaf, view, mask in zip(res.leaf_index.tolist(), res.view_index.tolist(), res.mask_index.tolist()):
-        if view not in depths:
-            depths[view] = scene_depth(backend, inputs, view).cpu()
-        depth = depths[view]
-        H, W = depth.shape
-        vm, K = inputs.viewmats[view].cpu(), inputs.Ks[view].cpu()
-        for g in torch.nonzero(inputs.leaf_ids.cpu() == leaf).flatten().tolist():
-            p = inputs.means[g].cpu()
-            c = vm[:3, :3] @ p + vm[:3, 3]
-            if float(c[2]) <= 0:
-                continue
-            u = float(K[0, 0] * c[0] / c[2] + K[0, 2])
-            w = float(K[1, 1] * c[1] / c[2] + K[1, 2])
-            x, y = int(torch.floor(torch.tensor(u))), int(torch.floor(torch.tensor(w)))
-            if not (0 <= x < W and 0 <= y < H):
-                continue
-            d = float(depth[y, x])
-            if d <= 0 or float(c[2]) > d * (1.0 + inputs.visibility_tolerance):
-                continue
-            votes[g, 0] += 1
-            window = inputs.mask_maps[view, max(0, y - radius): y + radius + 1, max(0, x - radius): x + radius + 1]
-            if bool((window.cpu() == mask).any()):
-                votes[g, 1] += 1
-    return votes
-
-
-# ----------------------------------------------------------------------------------------------
-# leaves kept under the threshold by bled-in Gaussians (beyond the reference: the core rescue)
-# ----------------------------------------------------------------------------------------------
-RESCUE_SHARE = 0.5
-"""A below-threshold leaf's core: its Gaussians inside its best masks in at least this share of the views
-that see them (:func:`rescue_cores`)."""
-
-
-def _gaussian_subset(inputs: AssociationInputs, keep: Tensor, leaf_ids: Tensor, **changes) -> AssociationInputs:
-    """The inputs restricted to the Gaussians ``keep`` [N] bool, with ``leaf_ids`` [N] (then restricted)."""
-    return replace(inputs, means=inputs.means[keep], quats=inputs.quats[keep], scales=inputs.scales[keep],
-                   opacities=inputs.opacities[keep], leaf_ids=leaf_ids[keep], leaf_features=inputs.leaf_features[keep],
-                   **changes)
-
-
-@torch.no_grad()
-def rescue_cores(backend: str, inputs: AssociationInputs, res: AssociationResult, min_views: int,
-                 share: float = RESCUE_SHARE) -> Tuple[AssociationResult, Dict[str, int]]:
-    """Give a leaf that scores under the threshold in every view its core's matches.
-
-    A leaf that holds an object and a larger patch of floor Gaussians that took the object's features in
-    training renders as a silhouette far larger than the object's mask, with a diluted mean feature, and
-    scores under the threshold against that mask in every view: the object gets no language at all. For
-    every leaf whose outcome is ``below_threshold`` (:func:`leaf_outcomes`):
-
-    1. its best mask in each view where it is rendered, without the threshold (a positive score);
-    2. its core: its Gaussians whose centres lie in those masks in at least ``share`` of at least two views
-       that see them (:func:`gaussian_mask_votes` against those masks, so hidden centres do not vote);
-    3. the rest of the leaf set apart, the cores associated again with the threshold;
-    4. a core's matches become its leaf's, added to ``res``.
-
-    A rescued leaf still selects all its Gaussians; its mask votes (against the core's masks) let the
-    mask-consistent selection leave the rest out. Returns the association with the added matches (sorted,
-    ``pair_*`` as in ``res``) and counts: the leaves tried, and those given matches.
-    """
-    if inputs.overlap == "visible_coverage":
-        raise ValueError("the core rescue works with the iou and coverage overlaps, not visible_coverage (its scene "
-                         "depth would be the subset's): turn off association_rescue or change association_overlap")
-    dev = inputs.means.device
-    L = int(inputs.num_leaves)
-    sizes = torch.bincount(inputs.leaf_ids.to(dev), minlength=L)[:L]
-    tried = [i for i, o in enumerate(leaf_outcomes(res, sizes, min_views)) if o == "below_threshold"]
-    info = {"leaves_tried": len(tried), "leaves_rescued": 0}
-    if not tried:
-        return res, info
-    ids = torch.tensor(tried, device=dev)
-    mine = torch.isin(inputs.leaf_ids, ids)
-    best = associate_fast(backend, _gaussian_subset(inputs, mine, inputs.leaf_ids, score_threshold=0.0),
-                          progress=False)
-    votes = gaussian_mask_votes(backend, inputs, best, progress=False)
-    seen, inside = votes[:, 0], votes[:, 1]
-    core = mine & (seen >= 2) & (inside.float() >= share * seen.float())
-    split = inputs.leaf_ids.clone()
-    rest = mine & ~core
-    split[rest] = L + torch.searchsorted(ids, inputs.leaf_ids[rest])  # each leaf's rest: a leaf of its own
-    again = associate_fast(backend, _gaussian_subset(inputs, mine, split, num_leaves=L + len(tried)),
-                           progress=False)
-    take = again.leaf_index < L
-    info["leaves_rescued"] = int(torch.unique(again.leaf_index[take]).numel())
-    merged = replace(
-        res,
-        leaf_index=torch.cat([res.leaf_index, again.leaf_index[take].to(res.leaf_index.device)]),
-        view_index=torch.cat([res.view_index, again.view_index[take].to(res.view_index.device)]),
-        mask_index=torch.cat([res.mask_index, again.mask_index[take].to(res.mask_index.device)]),
-        score=torch.cat([res.score, again.score[take].to(res.score.device)]),
-    )
-    return _sorted(merged), info
-
-
-def associate_leaves(model, datamanager, fast: bool = True, inputs: Optional[AssociationInputs] = None) -> AssociationResult:
-    """Associate every leaf of a trained model with its best mask in every training view."""
-    inputs = inputs if inputs is not None else build_inputs(model, datamanager)
-    if fast:
-        return associate_fast(model.backend, inputs, batch_pixels=model.config.association_batch_pixels)
-    return associate_reference(model.backend, inputs)

@@ -40,7 +40,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from oig_nerfstudio.model.association import MASK_VARIANCE, keep_masks, mask_feature_statistics
+from oig_nerfstudio.model.mask_statistics import MASK_VARIANCE, keep_masks, mask_feature_statistics
 from oig_nerfstudio.model.instance_losses import mask_stats
 from oig_nerfstudio.model.kmeans import (
     EmptyRule,
@@ -618,7 +618,7 @@ def pseudo_gt_table(feat_map: Tensor, mask_map: Tensor, num_masks: int,
     The means are over the mask's pixels of ``feat_map`` (a render of the continuous features); a
     mask whose features vary more than ``max_variance`` (per-channel variance over its pixels,
     averaged over the channels) is dropped, unless it has more than 0.8 x the pixels of the view's
-    largest mask (:func:`~oig_nerfstudio.model.association.keep_masks`); dropped masks get feature 0.
+    largest mask (:func:`~oig_nerfstudio.model.mask_statistics.keep_masks`); dropped masks get feature 0.
 
     Args:
         feat_map: render of the continuous instance features. [H, W, C]

@@ -2,8 +2,10 @@
 
 Two steps of the paper, run by the pipeline at the schedule's last step (and by ``oig-ablate``):
 
-1. the 3D-2D association (:mod:`oig_nerfstudio.model.association`): each leaf, rendered alone in
-   every training view, is matched to its best SAM mask by ``IoU x (1 - L1)``;
+1. the 3D-2D association (:func:`associate_leaves`; the fast path in :mod:`oig_nerfstudio.model.association`,
+   the per-leaf reference in :mod:`oig_nerfstudio.model.association_reference`): each leaf, rendered alone in
+   every training view, is matched to its best SAM mask by ``IoU x (1 - L1)``; then, if asked, the core rescue
+   (:mod:`oig_nerfstudio.model.rescue`) and the per-Gaussian mask votes (:mod:`oig_nerfstudio.model.mask_votes`);
 2. the aggregation (:mod:`oig_nerfstudio.model.aggregation`): the matched masks' fused CLIP
    embeddings are combined by attention over views (or by the plain mean, the ablation).
 
@@ -21,18 +23,22 @@ import torch
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from oig_nerfstudio.model.aggregation import aggregate_leaves
-from oig_nerfstudio.model.association import (
-    AssociationInputs,
-    AssociationResult,
-    associate_leaves,
-    build_inputs,
-    gaussian_mask_votes,
-    rescue_cores,
-)
+from oig_nerfstudio.model.association import AssociationInputs, AssociationResult, associate_fast, build_inputs
+from oig_nerfstudio.model.association_reference import associate_reference
+from oig_nerfstudio.model.mask_votes import gaussian_mask_votes
+from oig_nerfstudio.model.rescue import rescue_cores
 
 
 class LanguageBindingError(RuntimeError):
     """The binding cannot run (no codebook) or would produce unusable embeddings."""
+
+
+def associate_leaves(model, datamanager, fast: bool = True, inputs: Optional[AssociationInputs] = None) -> AssociationResult:
+    """Associate every leaf of a trained model with its best mask in every training view."""
+    inputs = inputs if inputs is not None else build_inputs(model, datamanager)
+    if fast:
+        return associate_fast(model.backend, inputs, batch_pixels=model.config.association_batch_pixels)
+    return associate_reference(model.backend, inputs)
 
 
 @torch.no_grad()

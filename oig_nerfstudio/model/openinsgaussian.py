@@ -343,7 +343,7 @@ class OpenInsGaussianModel(CodebookStages, SplatfactoModel):
         self.leaf_embeddings: Optional[Tensor] = None  # [L, D] language embedding per leaf
         self.leaf_num_views: Optional[Tensor] = None  # [L]
         self.leaf_valid: Optional[Tensor] = None  # [L] bool
-        self.gaussian_mask_votes: Optional[Tensor] = None  # [N, 2] int32 (association.MASK_VOTE_COLUMNS)
+        self.gaussian_mask_votes: Optional[Tensor] = None  # [N, 2] int32 (mask_votes.MASK_VOTE_COLUMNS)
         self.language_info: Dict = {}
         self._last_fit_step: Dict[str, int] = {}
         self.query_state = None  # set by oig_nerfstudio.query when a text query is active

@@ -154,7 +154,7 @@ class QueryConfig:
 def mask_consistent(selected: Tensor, votes: Optional[Tensor], min_share: Optional[float], min_views: int = 2) -> Tensor:
     """``selected`` [N] bool without the Gaussians that are inconsistent with their leaf's masks: seen in at
     least ``min_views`` views (``votes`` [N, 2]: visible, inside; from
-    :func:`oig_nerfstudio.model.association.gaussian_mask_votes`) and inside the matched mask in under
+    :func:`oig_nerfstudio.model.mask_votes.gaussian_mask_votes`) and inside the matched mask in under
     ``min_share`` of them. Unchanged when ``min_share`` or ``votes`` is None."""
     if min_share is None or votes is None:
         return selected

@@ -73,7 +73,7 @@ def run(cmd: AblateCommand) -> List[dict]:
     if not has_split:
         CONSOLE.log("[yellow]these features come fused (LangSplat layout without _local/_context): only the "
                     "aggregation is ablated")
-    from oig_nerfstudio.model.association import associate_leaves
+    from oig_nerfstudio.model.language import associate_leaves
     from oig_nerfstudio.model.language import bind_language
 
     assoc = associate_leaves(model, dm, fast=True)  # the segmentation is fixed: associate once
