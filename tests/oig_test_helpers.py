@@ -43,3 +43,27 @@ def random_sam(dim: int = 32, grid: int = 16, encoder_depth: int = 2, seed: int 
         )
         sam = Sam(encoder, prompt, decoder, pixel_mean=[123.675, 116.28, 103.53], pixel_std=[58.395, 57.12, 57.375])
     return sam.eval().requires_grad_(False)
+
+
+def make_model(metadata=None, **config):
+    """A model of 40 random Gaussians on the torch rasterizer (no data, no training)."""
+    from nerfstudio.data.scene_box import SceneBox
+
+    from oig_nerfstudio.model import openinsgaussian as O
+
+    config.setdefault("rasterizer_backend", "torch")
+    cfg = O.OpenInsGaussianModelConfig(**config)
+    gen = torch.Generator().manual_seed(0)
+    points = (torch.rand(40, 3, generator=gen) - 0.5, torch.randint(0, 255, (40, 3), generator=gen, dtype=torch.uint8))
+    return cfg.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]])), num_train_data=2,
+                     seed_points=points, metadata=metadata or {})
+
+
+def camera():
+    from nerfstudio.cameras.cameras import Cameras
+
+    c2w = torch.eye(4)[:3].unsqueeze(0)
+    c2w[0, 2, 3] = 2.0  # 2 units behind the origin, looking down -z at the Gaussians
+    cam = Cameras(camera_to_worlds=c2w, fx=20.0, fy=20.0, cx=8.0, cy=8.0, width=16, height=16)
+    cam.metadata = {"cam_idx": 0}
+    return cam

@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from association_scenes import cluttered_scene, hand_scene
-
 from oig_nerfstudio.model import association as A
 from oig_nerfstudio.model import association_reference as R
 from oig_nerfstudio.model import mask_statistics as MS

@@ -4,7 +4,6 @@ hand-made scene; the tests comparing it with the fast path are in test_associati
 import torch
 
 from association_scenes import hand_scene
-
 from oig_nerfstudio.model import association_reference as R
 
 

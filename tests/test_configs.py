@@ -60,7 +60,7 @@ def test_scannet_config_has_the_scannet_preset_values():
     """The ScanNet method sets the model fields of the official train_scannet.sh itself (k2 5, pos_weight 1.0,
     occurrence threshold 2), the same values as the 'scannet' scene preset; LeRF's are the figurines preset's."""
     from oig_nerfstudio.configs import lerf_config, scannet_config
-    from oig_nerfstudio.model.openinsgaussian import SCENE_PRESETS
+    from oig_nerfstudio.model.openinsgaussian_config import SCENE_PRESETS
 
     scannet = scannet_config(lerf_config()).pipeline.model
     lerf = lerf_config().pipeline.model

@@ -5,7 +5,6 @@ import pytest
 import torch
 
 from association_scenes import cluttered_scene
-
 from oig_nerfstudio.model import association as A
 from oig_nerfstudio.model import association_reference as R
 from oig_nerfstudio.model import mask_votes as MV

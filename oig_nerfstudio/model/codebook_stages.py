@@ -1,13 +1,18 @@
-"""The coarse and fine codebook stages' schedule (docs/method.md, "Codebook"; docs/fidelity.md rows 6.x).
+"""The coarse and fine codebook stages (docs/method.md, "Codebook"; docs/fidelity.md rows 6.x).
 
 :class:`CodebookStages` is the part of :class:`~oig_nerfstudio.model.openinsgaussian.OpenInsGaussianModel`
-that decides, step by step, what the two codebook stages do besides the training render and L_p:
+that does the two codebook stages' work:
 
 - at each stage's start, the pseudo ground truth of every training view (:meth:`CodebookStages.build_pseudo_gt`)
   and, for the fine stage, the leaf slots per root (the adaptive k2) and the first leaves;
 - the reassignments on the reference's schedule: the coarse k-means every ``coarse_update_every`` steps, the
   current root's leaves every ``fine_update_every`` steps, one root after the other (``fine_root_every``);
-- the instance features' learning-rate drop in the coarse stage.
+- the instance features' learning-rate drop in the coarse stage;
+- what the codebook clusters (:meth:`CodebookStages.codebook_features`, :meth:`CodebookStages.source_positions`)
+  and the straight-through quantised features (:meth:`CodebookStages.quantized_instance_features`);
+- the training render (:meth:`CodebookStages._codebook_stage_render`: the quantised features, the scale
+  augmentation, in the fine stage the current root alone) and L_p against the pseudo ground truth
+  (:meth:`CodebookStages._codebook_loss`).
 
 The k-means and the codebook itself are :mod:`~oig_nerfstudio.model.codebook` and
 :mod:`~oig_nerfstudio.model.kmeans`; the pipeline calls :meth:`CodebookStages.stage_cb` before every step.
@@ -17,7 +22,7 @@ The methods use the model's config, schedule, features and renderer (the model c
 from __future__ import annotations
 
 import logging
-from typing import Callable, List, Optional, Tuple, Union
+from typing import Callable, Dict, List, Optional, Tuple, Union
 
 import torch
 from torch import Tensor
@@ -34,8 +39,15 @@ from oig_nerfstudio.model.codebook import (
     fit_fine,
     fit_fine_root,
     init_fine_random,
+    masked_pixel_loss,
+    pseudo_gt_feature_map,
+    pseudo_gt_from_table,
+    pseudo_gt_l1_loss,
     pseudo_gt_table,
+    quantize,
+    to_source_frame,
 )
+from oig_nerfstudio.model.schedule import Stage
 
 LOG = logging.getLogger(__name__)
 
@@ -291,3 +303,117 @@ class CodebookStages:
         LOG.debug("step %d: fine k-means reassigned (%d leaves)", step, self.codebook.num_leaves)
         self.leaf_embeddings = None
         self.gaussian_mask_votes = None
+
+    # ------------------------------------------------------------------------------------------
+    # the codebook's features and positions, the stages' training render and L_p
+    # ------------------------------------------------------------------------------------------
+    def quantized_instance_features(self, feat: Optional[Tensor] = None) -> Tensor:
+        """Rendered instance features of every Gaussian's codebook centre, straight-through (gradients reach
+        ``ins_feat``): its leaf's once the fine level exists, else its root's. For a raw-space codebook (the
+        reference's ``_ins_feat_q = f - f.detach() + c``) the centre is normalised for the render. [N, C]"""
+        f = self.ins_feat if feat is None else feat
+        book = self.codebook
+        if book is None:
+            return self.rendered_instance_features(f)
+        centers = book.leaf_features() if book.has_fine else book.coarse_features()
+        if book.feature_space == "raw":
+            return self.rendered_instance_features(quantize(f, centers.to(f)))
+        g = self.rendered_instance_features(f)
+        return quantize(g, centers.to(g))
+
+    def codebook_features(self) -> Tensor:
+        """The per-Gaussian features the codebook clusters (``codebook_feature_space``), detached. [N, C]"""
+        if self.config.codebook_feature_space == "raw":
+            return self.ins_feat.detach()
+        return self.rendered_instance_features().detach()
+
+    def source_positions(self) -> Tensor:
+        """Gaussian centres for the coarse k-means: in the data's own units (the dataparser's transform and
+        scale undone) for ``codebook_position_units = "source"``, else as trained. [N, 3]"""
+        means = self.means.detach()
+        if self.config.codebook_position_units == "scene":
+            return means
+        meta = self.kwargs.get("metadata") or {}
+        return to_source_frame(means, meta.get("dataparser_transform"), float(meta.get("dataparser_scale", 1.0)))
+
+    def source_scale(self) -> float:
+        """The dataparser's scale (1 without one): scene units per source unit."""
+        meta = self.kwargs.get("metadata") or {}
+        return float(meta.get("dataparser_scale", 1.0))
+
+    def _codebook_stage_render(self, camera: Cameras, stage: Stage) -> Dict[str, Tensor]:
+        """The coarse and fine stages' training render (docs/fidelity.md 6.3, 6.4): the quantised features, the
+        scales augmented (:meth:`scale_augmentation_factor`), and in the fine stage only the current root's
+        Gaussians (none where the adaptive k2 found the root absent from the view: an empty render)."""
+        cfg = self.config
+        channels = {"instance_feature": self.quantized_instance_features()}
+        if cfg.pseudo_gt_source == "frozen" and self.pgt_features is not None:
+            channels["pseudo_gt_feature"] = self.pgt_features.to(self.device)
+        factor = self.scale_augmentation_factor()
+        subset = None
+        root = self.fine_root_at(self.step) if stage == "fine" and cfg.fine_loss == "root_l2" else None
+        if root is not None and self.codebook is not None:
+            subset = self.codebook.coarse_ids.to(self.device) == root
+            view = (camera.metadata or {}).get("cam_idx")
+            absent = self.root_occurs is not None and view is not None and not bool(self.root_occurs[int(view), root])
+            if absent or not bool(subset.any()):
+                return self._empty_render(camera, channels)
+        if subset is None and factor == 1.0 and self._uses_frozen_geometry(camera):
+            return self.render_frozen(camera, channels)
+        return self.render(camera, channels, rgb=False, subset=subset, scale_factor=factor)
+
+    def _empty_render(self, camera: Cameras, channels: Dict[str, Tensor]) -> Dict[str, Tensor]:
+        """What a render of no Gaussian gives: zero alpha and channels at the camera's size."""
+        _, _, W, H = self._view(camera)
+        self.last_size = (H, W)
+        out = {"accumulation": torch.zeros(H, W, 1, device=self.device)}
+        for name, values in channels.items():
+            out[name] = torch.zeros(H, W, values.shape[-1], device=self.device)
+        return out
+
+    def scale_augmentation_factor(self) -> float:
+        """The codebook stages' scale augmentation (the reference renderer's ``rescale``): with probability
+        ``scale_augmentation`` a factor drawn from U(0, 1) for every scale of this render, else 1."""
+        p = float(self.config.scale_augmentation)
+        if p <= 0.0 or float(torch.rand(())) >= p:
+            return 1.0
+        return float(torch.rand(()))
+
+    def _codebook_loss(self, stage: Stage, feat: Tensor, mask: Tensor, outputs: Dict, batch: Dict,
+                       zero: Tensor) -> Dict[str, Tensor]:
+        """L_p of the coarse and fine stages (docs/fidelity.md 6.3, 6.4): the render of the quantised features
+        against the pseudo ground truth over the pixels of rendered alpha > 0.7, channel-summed L1 (coarse) or,
+        for the current root rendered alone, L2 (fine); a view where that root never reaches alpha 0.8 gives
+        no gradient at all (no optimiser step, as the reference skips the backward)."""
+        cfg = self.config
+        pseudo = self._pseudo_gt_map(outputs, batch, mask)
+        alpha = outputs["accumulation"][..., 0].detach()
+        if stage == "fine" and cfg.fine_loss == "root_l2" and self.fine_root_at(self.step) is not None:
+            if not float(alpha.max()) > cfg.fine_root_min_alpha:
+                return {"pseudo_gt_loss": torch.zeros((), device=feat.device, requires_grad=True)}
+            lp = masked_pixel_loss(feat, pseudo, alpha > cfg.pseudo_gt_alpha_threshold, "l2")
+        elif cfg.pseudo_gt_pixels == "alpha":
+            lp = masked_pixel_loss(feat, pseudo, alpha > cfg.pseudo_gt_alpha_threshold, "l1")
+        elif cfg.pseudo_gt_pixels == "masks":
+            lp = pseudo_gt_l1_loss(feat, pseudo, mask >= 0)
+        else:
+            raise ValueError(f"pseudo_gt_pixels must be 'alpha' or 'masks', got {cfg.pseudo_gt_pixels!r}")
+        return {"pseudo_gt_loss": cfg.pseudo_gt_loss_weight * lp + zero}
+
+    def _pseudo_gt_map(self, outputs: Dict, batch: Dict, mask: Tensor) -> Tensor:
+        """The pseudo ground truth of the batch's view [H, W, C]: its table's rows filled into its masks
+        (``pseudo_gt_source = "render"``), or the per-mask means of the frozen stage-1 features' render."""
+        if self.config.pseudo_gt_source == "frozen":
+            pgt = outputs.get("pseudo_gt_feature")
+            if pgt is None:
+                raise RuntimeError("codebook stage without pseudo-ground-truth features: the coarse stage did not start")
+            return pseudo_gt_feature_map(pgt.detach(), mask)[0]
+        if self.pseudo_gt_tables is None:
+            raise RuntimeError(
+                "codebook stage without a pseudo ground truth: it is built at the stage's start by stage_cb, which the "
+                "openinsgaussian pipeline's codebook callback calls with the training views"
+            )
+        view = batch.get("image_idx")
+        if view is None:
+            raise KeyError("the batch has no 'image_idx': the pseudo ground truth is per training view")
+        return pseudo_gt_from_table(self.pseudo_gt_tables[int(view)].to(mask.device), mask)[0]

@@ -10,10 +10,18 @@ What lives where (the paper's stages -> code; docs/method.md has the equations):
   :mod:`~oig_nerfstudio.model.codebook`, :mod:`~oig_nerfstudio.model.kmeans`,
   :mod:`~oig_nerfstudio.model.adaptive_k2`;
 - language binding (stage 3): :mod:`~oig_nerfstudio.model.language` (3D-2D association in
-  :mod:`~oig_nerfstudio.model.association`, attention aggregation in
+  :mod:`~oig_nerfstudio.model.association`, its per-leaf reference in
+  :mod:`~oig_nerfstudio.model.association_reference`, the mask votes in :mod:`~oig_nerfstudio.model.mask_votes`,
+  the core rescue in :mod:`~oig_nerfstudio.model.rescue`, attention aggregation in
   :mod:`~oig_nerfstudio.model.aggregation`), run by the pipeline at the schedule's end;
-- the codebook stages' per-step work (pseudo ground truth, reassignments, the learning-rate drop):
-  :mod:`~oig_nerfstudio.model.codebook_stages`;
+- the codebook stages' per-step work (pseudo ground truth, reassignments, the learning-rate drop) and their
+  training render and L_p (quantised features, scale augmentation, the current root alone):
+  :mod:`~oig_nerfstudio.model.codebook_stages`, mixed into the model;
+- the model's settings (every config field) and the per-scene presets:
+  :mod:`~oig_nerfstudio.model.openinsgaussian_config`; :class:`OpenInsGaussianModelConfig` here adds the model
+  class;
+- what a checkpoint holds besides the Gaussians, and the NaN checks when one is loaded:
+  :mod:`~oig_nerfstudio.model.checkpoint_state`, mixed into the model;
 - the stage schedule: :mod:`~oig_nerfstudio.model.schedule`; the per-stage timings:
   :mod:`~oig_nerfstudio.model.stage_stats`.
 
@@ -23,12 +31,10 @@ OpenGaussian renders it); it is alpha-blended in the same rasterization pass as 
 
 from __future__ import annotations
 
-import random
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Literal, Optional, Tuple, Type, Union
+from typing import Dict, List, Optional, Tuple, Type, Union
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -38,25 +44,19 @@ from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.data.scene_box import OrientedBox
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.engine.optimizers import Optimizers
-from nerfstudio.models.splatfacto import (
-    RGB2SH,
-    SplatfactoModel,
-    SplatfactoModelConfig,
-    num_sh_bases,
-    random_quat_tensor,
-)
+from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, num_sh_bases, random_quat_tensor
 from nerfstudio.utils.colors import get_color
 from nerfstudio.utils.rich_utils import CONSOLE
 
-from oig_nerfstudio.model import codebook as cb
 from oig_nerfstudio.model import eval_outputs as viewer_outputs
 from oig_nerfstudio.model import instance_losses as il
 from oig_nerfstudio.model import rendering
+from oig_nerfstudio.model.checkpoint_state import CheckpointState
 from oig_nerfstudio.model.codebook_stages import CodebookStages
-from oig_nerfstudio.model.codebook import TwoLevelCodebook, quantize, to_source_frame
 from oig_nerfstudio.model.frozen_geometry import FrozenGeometryCache, build_view_geometry, render_cached
 from oig_nerfstudio.model.gaussian_io import GAUSSIAN_KEYS, load_gaussians, transform_gaussians
-from oig_nerfstudio.model.rendering import RasterizerBackend, get_viewmat
+from oig_nerfstudio.model.openinsgaussian_config import OpenInsGaussianSettings, apply_scene_preset
+from oig_nerfstudio.model.rendering import get_viewmat
 from oig_nerfstudio.model.schedule import Stage, StageSchedule
 from oig_nerfstudio.model.stage_stats import StageStats, device_clock
 from oig_nerfstudio.model.torch_rasterizer import spherical_harmonics
@@ -71,174 +71,12 @@ STAGE_TITLES = {
 }
 """How the stage-change log line names each stage."""
 
-EXTRA_STATE_VERSION = 1
-
 
 @dataclass
-class OpenInsGaussianModelConfig(SplatfactoModelConfig):
+class OpenInsGaussianModelConfig(OpenInsGaussianSettings):
     """OpenInsGaussian: splatfacto plus instance features, a two-level codebook and language binding."""
 
     _target: Type = field(default_factory=lambda: OpenInsGaussianModel)
-    rasterizer_backend: RasterizerBackend = "auto"
-    """Rasterizer: 'gsplat' (CUDA kernels), 'torch' (pure-PyTorch reference, any device), 'auto' (gsplat on CUDA)."""
-    instance_feature_dim: int = 6
-    """Dimension of the per-Gaussian class-agnostic instance feature (the paper uses 6)."""
-    background_color: Literal["random", "black", "white"] = "black"
-    """Background of the RGB renders: black as the official code trains (white_background off); splatfacto's is random."""
-    stop_split_at: int = 15000
-    """Stop densification (split, duplicate, prune, opacity reset) at this step (official code: 15000; the paper says 10k)."""
-    densify: bool = True
-    """Densify and prune during the RGB stage; False keeps Gaussian i = initial point i (ScanNet protocol)."""
-    freeze_coordinates: bool = False
-    """Never optimise the Gaussian centres (ScanNet protocol: coordinates stay the initial points)."""
-    rgb_end_step: int = 30000
-    """End of the RGB (3DGS) stage; the instance-feature stage starts here."""
-    instance_end_step: int = 40000
-    """End of the instance-feature stage; the coarse codebook stage starts here."""
-    coarse_end_step: int = 50000
-    """End of the coarse codebook stage; the fine codebook stage starts here."""
-    fine_end_step: int = 70000
-    """End of the fine codebook stage; association and aggregation run at the last training step."""
-    pretrained_gaussians: Optional[Path] = None
-    """Start from these Gaussians (3DGS .ply in the data's world frame, or a splatfacto .ckpt) and skip the RGB stage."""
-    smooth_loss_weight: float = 0.1
-    """Weight of the intra-mask smoothing loss L_s (stage 1)."""
-    smooth_loss_form: Literal["mean_l2", "mean_squared"] = "mean_l2"
-    """L_s as the reference's mean L2 distance to the mask mean, or the paper's squared distance per masked pixel."""
-    contrast_loss_weight: float = 1.0
-    """Weight of the inter-mask contrastive loss L_c (stage 1)."""
-    contrast_loss_form: Literal["inverse_square_plus_one", "inverse_square"] = "inverse_square_plus_one"
-    """L_c pair term: the reference's bounded 1/(d^2+1) (default, the published numbers' form) or the paper's guarded 1/d^2."""
-    contrast_loss_normalization: Literal["pairs", "paper"] = "pairs"
-    """L_c divided by m(m-1), its ordered pairs (reference), or by the paper's m(m+1), for m masks in the view."""
-    contrast_rank_weights: bool = True
-    """Weight each L_c pair by its kernel's rank in its mask's row, 0.1 (farthest) to 1 (closest), as the reference does."""
-    contrast_rank_switch_step: int = 5000
-    """Steps after the instance stage's start from which L_c rank weights under 0.9 drop to 0.1 (reference: 5000); < 0: never."""
-    instance_mean_alpha_threshold: Optional[float] = 0.7
-    """Mask means (L_s's target, L_c's input) average only mask pixels with rendered alpha above this (reference); None: all."""
-    pseudo_gt_loss_weight: float = 1.0
-    """Weight of the pseudo-ground-truth loss L_p (codebook stages)."""
-    coarse_clusters: int = 64
-    """k1, the number of coarse (root) clusters."""
-    fine_clusters: int = 10
-    """k2, the most fine (leaf) clusters per root."""
-    adaptive_fine_clusters: bool = True
-    """Give each root leaf slots from the masks it covers (adaptive-k2-rule), capped at k2, as the reference does."""
-    adaptive_k2_rule: Literal["reference", "centres"] = "reference"
-    """Adaptive k2: each root rendered alone vs the pseudo-GT masks, min(count + 1, k2) (reference), or masks under its centres."""
-    position_weight: float = 0.5
-    """Weight of the Gaussian centres against the instance features in the coarse k-means (LeRF 0.5, teatime 0.1, ScanNet 1)."""
-    codebook_feature_space: Literal["raw", "rendered"] = "raw"
-    """Features the codebook clusters and quantises: the raw instance features (reference) or (normalize(f) + 1) / 2."""
-    codebook_position_units: Literal["source", "scene"] = "source"
-    """Coarse k-means coordinates in the data's own (COLMAP) units, the dataparser undone (reference), or nerfstudio's scene."""
-    kmeans_iters: int = 5
-    """Lloyd iterations per k-means (re)assignment (reference: 5)."""
-    kmeans_init: Literal["random", "kmeans++"] = "random"
-    """First centres of the coarse k-means: random Gaussians (reference) or k-means++."""
-    kmeans_empty_cluster: Literal["zero", "farthest"] = "zero"
-    """A cluster left empty gets its centre at the origin (reference) or is re-seeded at the farthest point."""
-    coarse_update_every: int = 200
-    """Reassign the coarse k-means every this many steps from the coarse stage's start (reference: 200)."""
-    fine_update_every: int = 50
-    """Reassign the current root's leaves every this many steps from the fine stage's start (reference: 50)."""
-    fine_root_every: int = 300
-    """The fine stage works on one root at a time, the next every this many steps (reference: 300); <= 0: all roots at once."""
-    codebook_update_every: Optional[int] = None
-    """If set, reassign both codebook levels every this many steps instead of coarse-update-every / fine-update-every."""
-    codebook_seed: int = 0
-    """Seed of the k-means initialisations (clustering is deterministic for a seed)."""
-    pseudo_gt_source: Literal["render", "frozen"] = "render"
-    """Pseudo GT: per-view mask means of the continuous render rebuilt at each codebook stage's start (reference), or of frozen stage-1 features."""
-    pseudo_gt_variance: float = 0.006
-    """Pseudo-GT masks whose rendered feature varies more are set to 0 (unless over 0.8 of the view's largest mask); inf: keep all."""
-    pseudo_gt_pixels: Literal["alpha", "masks"] = "alpha"
-    """Coarse L_p over pixels of rendered alpha > 0.7, channel-summed L1 (reference), or over SAM-mask pixels, mean L1 (earlier code)."""
-    pseudo_gt_alpha_threshold: float = 0.7
-    """Alpha above which a pixel is supervised by L_p (reference: 0.7)."""
-    fine_loss: Literal["root_l2", "all_l1"] = "root_l2"
-    """Fine L_p: the current root's Gaussians rendered alone, L2 (reference), or all Gaussians with the coarse L1."""
-    fine_root_min_alpha: float = 0.8
-    """The fine loss skips a view where the current root's alpha never exceeds this (reference: 0.8)."""
-    scale_augmentation: float = 0.5
-    """Probability that a codebook-stage training render multiplies every scale by one U(0, 1) factor (reference: 0.5); 0: off."""
-    coarse_ins_feat_lr_scale: float = 0.1
-    """Multiplies the instance features' learning rate during the coarse stage (reference: 0.0001 = 0.1 x 0.001); 1: no drop."""
-    instance_feature_init: Literal["uniform", "normal"] = "uniform"
-    """Initial instance features: uniform in [0, 1) (reference) or standard normal (earlier code)."""
-    scene_preset: Literal["none", "figurines", "teatime", "ramen", "waldo_kitchen", "scannet"] = "none"
-    """Per-scene settings of the official scripts (SCENE_PRESETS), applied when the model is built; they override those fields."""
-    association_threshold: float = 0.2
-    """A leaf is matched to its best mask in a view only if IoU x (1 - L1 feature distance) exceeds this."""
-    silhouette_threshold: float = 0.8
-    """Alpha above which a pixel belongs to a leaf's rendered silhouette (the association's binarisation; reference 0.8)."""
-    association_downscale: int = 1
-    """Render silhouettes and compare masks at 1/this of the training resolution (reference: full resolution, 1)."""
-    association_min_visible: int = 10
-    """Skip a (leaf, view) pair when fewer of the leaf's Gaussians are visible there (projected radius > 0; reference 10)."""
-    association_leaf_feature: Literal["continuous", "codebook"] = "continuous"
-    """Per-Gaussian feature a leaf is rendered with: the continuous instance feature (reference) or its leaf's codebook centre."""
-    association_unpremultiply: bool = False
-    """Divide a leaf's summed rendered feature over its silhouette by its summed alpha, not by the pixel count (reference: no)."""
-    association_mask_feature: Literal["final", "pseudo_gt"] = "final"
-    """Mask feature P^j from the end-of-training render of the continuous features (reference) or of the stage-1 pseudo-GT ones."""
-    association_mask_variance: float = 0.006
-    """Drop masks whose P^j render varies more (channel-mean variance over the mask) unless over 0.8 of the view's largest; inf: keep all."""
-    association_overlap: Literal["iou", "coverage", "visible_coverage"] = "iou"
-    """Overlap term of the association score: IoU with the mask (reference), the share of the leaf's silhouette inside it (whole objects), or that share over the silhouette pixels where the leaf is visible in the full scene."""
-    association_visibility_tolerance: float = 0.05
-    """visible_coverage: a silhouette pixel counts as visible when the leaf's depth is at most this fraction behind the full scene's depth there."""
-    mask_votes: bool = True
-    """At binding, also record per Gaussian how often its centre lies in its leaf's matched masks (the mask-consistent selection; one scene render per view)."""
-    mask_vote_radius: int = 0
-    """Mask votes: a centre counts as inside its leaf's mask when a pixel within this many pixels (association resolution) belongs to it."""
-    association_rescue: bool = False
-    """Beyond the reference: a leaf under the association threshold in every view is associated again by its core (its Gaussians inside its best masks); pair with the mask-consistent selection."""
-    association_batch_pixels: int = 1 << 25
-    """Pixels rendered per batch of (leaf, view) crops in the association fast path (memory bound)."""
-    aggregation: Literal["attention", "mean"] = "attention"
-    """Bind language by attention over views (the paper) or by the plain mean (OpenGaussian, the ablation)."""
-    attention_temperature: float = 1.0
-    """Softmax temperature of the attention aggregation (official code: 1)."""
-    min_views: int = 5
-    """Leaves matched in fewer views are left out of queries (reference: 5 on LeRF, 2 on ScanNet)."""
-    query_neighbours: bool = True
-    """Also select leaves among the top-10 of a query whose codebook centres are close to the best one (reference)."""
-    text_embeddings: Optional[Path] = None
-    """JSON table (text -> embedding) for queries; default: <data>/text_embeddings.json if present, else the CLIP text tower."""
-    frozen_geometry_cache_gb: float = 4.0
-    """Memory (GB) for each training view's cached projection and tile sort in the stages with frozen geometry (0: none)."""
-    record_stage_stats: bool = True
-    """Record wall time per step and peak GPU memory per stage (synchronises CUDA every 100 steps); saved as stage_stats.json."""
-
-
-_LERF_PRESET = {"coarse_clusters": 64, "fine_clusters": 10, "position_weight": 0.5, "smooth_loss_weight": 0.1,
-                "min_views": 5}
-SCENE_PRESETS: Dict[str, Dict[str, object]] = {
-    "none": {},
-    "figurines": dict(_LERF_PRESET),
-    "waldo_kitchen": dict(_LERF_PRESET),
-    "ramen": {**_LERF_PRESET, "smooth_loss_weight": 0.01},
-    "teatime": {**_LERF_PRESET, "coarse_clusters": 32, "position_weight": 0.1},
-    "scannet": {"coarse_clusters": 64, "fine_clusters": 5, "position_weight": 1.0, "smooth_loss_weight": 0.1,
-                "min_views": 2},
-}
-"""Model settings per scene, from the official scripts (``scripts/train_lerf.sh``, ``train_scannet.sh``, the
-occurrence thresholds of ``render_lerf_by_text.py`` / ``eval_scannet.py``); docs/fidelity.md rows 8.x. The rest of
-each scene's protocol (schedule, SAM level, resolution, frozen points on ScanNet) is the method's
-(``openinsgaussian`` / ``openinsgaussian-scannet``)."""
-
-
-def apply_scene_preset(cfg: "OpenInsGaussianModelConfig") -> Dict[str, object]:
-    """Set the fields of ``cfg.scene_preset`` (:data:`SCENE_PRESETS`) on ``cfg``; returns what was set."""
-    name = cfg.scene_preset
-    if name not in SCENE_PRESETS:
-        raise ValueError(f"unknown scene_preset {name!r}: use one of {', '.join(SCENE_PRESETS)}")
-    values = SCENE_PRESETS[name]
-    for key, value in values.items():
-        setattr(cfg, key, value)
-    return dict(values)
 
 
 def _lpips_weights_available() -> bool:
@@ -252,7 +90,7 @@ def _lpips_weights_available() -> bool:
         return False
 
 
-class OpenInsGaussianModel(CodebookStages, SplatfactoModel):
+class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
     """Splatfacto-derived model carrying per-Gaussian instance features (see module docstring)."""
 
     config: OpenInsGaussianModelConfig
@@ -438,40 +276,6 @@ class OpenInsGaussianModel(CodebookStages, SplatfactoModel):
         """Per-Gaussian rendered instance feature (normalize(f) + 1) / 2. [N, C]"""
         f = self.ins_feat if feat is None else feat
         return (F.normalize(f, dim=-1) + 1.0) / 2.0
-
-    def quantized_instance_features(self, feat: Optional[Tensor] = None) -> Tensor:
-        """Rendered instance features of every Gaussian's codebook centre, straight-through (gradients reach
-        ``ins_feat``): its leaf's once the fine level exists, else its root's. For a raw-space codebook (the
-        reference's ``_ins_feat_q = f - f.detach() + c``) the centre is normalised for the render. [N, C]"""
-        f = self.ins_feat if feat is None else feat
-        book = self.codebook
-        if book is None:
-            return self.rendered_instance_features(f)
-        centers = book.leaf_features() if book.has_fine else book.coarse_features()
-        if book.feature_space == "raw":
-            return self.rendered_instance_features(quantize(f, centers.to(f)))
-        g = self.rendered_instance_features(f)
-        return quantize(g, centers.to(g))
-
-    def codebook_features(self) -> Tensor:
-        """The per-Gaussian features the codebook clusters (``codebook_feature_space``), detached. [N, C]"""
-        if self.config.codebook_feature_space == "raw":
-            return self.ins_feat.detach()
-        return self.rendered_instance_features().detach()
-
-    def source_positions(self) -> Tensor:
-        """Gaussian centres for the coarse k-means: in the data's own units (the dataparser's transform and
-        scale undone) for ``codebook_position_units = "source"``, else as trained. [N, 3]"""
-        means = self.means.detach()
-        if self.config.codebook_position_units == "scene":
-            return means
-        meta = self.kwargs.get("metadata") or {}
-        return to_source_frame(means, meta.get("dataparser_transform"), float(meta.get("dataparser_scale", 1.0)))
-
-    def source_scale(self) -> float:
-        """The dataparser's scale (1 without one): scene units per source unit."""
-        meta = self.kwargs.get("metadata") or {}
-        return float(meta.get("dataparser_scale", 1.0))
 
     def _get_downscale_factor(self) -> int:
         # the coarse-to-fine resolution schedule only applies to the RGB stage
@@ -691,44 +495,6 @@ class OpenInsGaussianModel(CodebookStages, SplatfactoModel):
         out["background"] = background
         return out  # type: ignore[return-value]
 
-    def _codebook_stage_render(self, camera: Cameras, stage: Stage) -> Dict[str, Tensor]:
-        """The coarse and fine stages' training render (docs/fidelity.md 6.3, 6.4): the quantised features, the
-        scales augmented (:meth:`scale_augmentation_factor`), and in the fine stage only the current root's
-        Gaussians (none where the adaptive k2 found the root absent from the view: an empty render)."""
-        cfg = self.config
-        channels = {"instance_feature": self.quantized_instance_features()}
-        if cfg.pseudo_gt_source == "frozen" and self.pgt_features is not None:
-            channels["pseudo_gt_feature"] = self.pgt_features.to(self.device)
-        factor = self.scale_augmentation_factor()
-        subset = None
-        root = self.fine_root_at(self.step) if stage == "fine" and cfg.fine_loss == "root_l2" else None
-        if root is not None and self.codebook is not None:
-            subset = self.codebook.coarse_ids.to(self.device) == root
-            view = (camera.metadata or {}).get("cam_idx")
-            absent = self.root_occurs is not None and view is not None and not bool(self.root_occurs[int(view), root])
-            if absent or not bool(subset.any()):
-                return self._empty_render(camera, channels)
-        if subset is None and factor == 1.0 and self._uses_frozen_geometry(camera):
-            return self.render_frozen(camera, channels)
-        return self.render(camera, channels, rgb=False, subset=subset, scale_factor=factor)
-
-    def _empty_render(self, camera: Cameras, channels: Dict[str, Tensor]) -> Dict[str, Tensor]:
-        """What a render of no Gaussian gives: zero alpha and channels at the camera's size."""
-        _, _, W, H = self._view(camera)
-        self.last_size = (H, W)
-        out = {"accumulation": torch.zeros(H, W, 1, device=self.device)}
-        for name, values in channels.items():
-            out[name] = torch.zeros(H, W, values.shape[-1], device=self.device)
-        return out
-
-    def scale_augmentation_factor(self) -> float:
-        """The codebook stages' scale augmentation (the reference renderer's ``rescale``): with probability
-        ``scale_augmentation`` a factor drawn from U(0, 1) for every scale of this render, else 1."""
-        p = float(self.config.scale_augmentation)
-        if p <= 0.0 or float(torch.rand(())) >= p:
-            return 1.0
-        return float(torch.rand(()))
-
     def _get_eval_outputs(self, camera: Cameras, stage: Stage, background: Tensor) -> Dict[str, Tensor]:
         """Everything the viewer and ns-eval show: RGB, depth, instance features and, once computed,
         cluster colours and the active text query's relevancy (see :mod:`oig_nerfstudio.query`)."""
@@ -791,45 +557,6 @@ class OpenInsGaussianModel(CodebookStages, SplatfactoModel):
                 "contrast_loss": self.config.contrast_loss_weight * lc + zero,
             }
         return self._codebook_loss(stage, feat, mask, outputs, batch, zero)
-
-    def _codebook_loss(self, stage: Stage, feat: Tensor, mask: Tensor, outputs: Dict, batch: Dict,
-                       zero: Tensor) -> Dict[str, Tensor]:
-        """L_p of the coarse and fine stages (docs/fidelity.md 6.3, 6.4): the render of the quantised features
-        against the pseudo ground truth over the pixels of rendered alpha > 0.7, channel-summed L1 (coarse) or,
-        for the current root rendered alone, L2 (fine); a view where that root never reaches alpha 0.8 gives
-        no gradient at all (no optimiser step, as the reference skips the backward)."""
-        cfg = self.config
-        pseudo = self._pseudo_gt_map(outputs, batch, mask)
-        alpha = outputs["accumulation"][..., 0].detach()
-        if stage == "fine" and cfg.fine_loss == "root_l2" and self.fine_root_at(self.step) is not None:
-            if not float(alpha.max()) > cfg.fine_root_min_alpha:
-                return {"pseudo_gt_loss": torch.zeros((), device=feat.device, requires_grad=True)}
-            lp = cb.masked_pixel_loss(feat, pseudo, alpha > cfg.pseudo_gt_alpha_threshold, "l2")
-        elif cfg.pseudo_gt_pixels == "alpha":
-            lp = cb.masked_pixel_loss(feat, pseudo, alpha > cfg.pseudo_gt_alpha_threshold, "l1")
-        elif cfg.pseudo_gt_pixels == "masks":
-            lp = cb.pseudo_gt_l1_loss(feat, pseudo, mask >= 0)
-        else:
-            raise ValueError(f"pseudo_gt_pixels must be 'alpha' or 'masks', got {cfg.pseudo_gt_pixels!r}")
-        return {"pseudo_gt_loss": cfg.pseudo_gt_loss_weight * lp + zero}
-
-    def _pseudo_gt_map(self, outputs: Dict, batch: Dict, mask: Tensor) -> Tensor:
-        """The pseudo ground truth of the batch's view [H, W, C]: its table's rows filled into its masks
-        (``pseudo_gt_source = "render"``), or the per-mask means of the frozen stage-1 features' render."""
-        if self.config.pseudo_gt_source == "frozen":
-            pgt = outputs.get("pseudo_gt_feature")
-            if pgt is None:
-                raise RuntimeError("codebook stage without pseudo-ground-truth features: the coarse stage did not start")
-            return cb.pseudo_gt_feature_map(pgt.detach(), mask)[0]
-        if self.pseudo_gt_tables is None:
-            raise RuntimeError(
-                "codebook stage without a pseudo ground truth: it is built at the stage's start by stage_cb, which the "
-                "openinsgaussian pipeline's codebook callback calls with the training views"
-            )
-        view = batch.get("image_idx")
-        if view is None:
-            raise KeyError("the batch has no 'image_idx': the pseudo ground truth is per training view")
-        return cb.pseudo_gt_from_table(self.pseudo_gt_tables[int(view)].to(mask.device), mask)[0]
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
         """Training metrics (logged as plain numbers): PSNR in the RGB stage, the Gaussian count always."""
@@ -906,99 +633,6 @@ class OpenInsGaussianModel(CodebookStages, SplatfactoModel):
             packed=False,
         )
 
-    # ------------------------------------------------------------------------------------------
-    # checkpoints
-    # ------------------------------------------------------------------------------------------
-    def get_extra_state(self) -> Dict:
-        state: Dict = {"version": EXTRA_STATE_VERSION}
-        if self.codebook is not None:
-            state["codebook"] = {k: v.detach().cpu() for k, v in self.codebook.state_dict().items()}
-        for name in ("pgt_features", "leaf_embeddings", "leaf_num_views", "leaf_valid", "gaussian_mask_votes"):
-            value = getattr(self, name)
-            if value is not None:
-                state[name] = value.detach().cpu()
-        state["language_info"] = dict(self.language_info)
-        state["last_fit_step"] = dict(self._last_fit_step)
-        if self.pseudo_gt_tables is not None:
-            state["pseudo_gt"] = {"stage": self.pseudo_gt_stage, "tables": [t.detach().cpu() for t in self.pseudo_gt_tables],
-                                  "keep": [k.detach().cpu() for k in self.pseudo_gt_keep]}
-        if self.root_occurs is not None:
-            state["root_occurs"] = self.root_occurs.detach().cpu()
-        self.stats.close_window()  # a checkpoint holds every step timed so far
-        state["stage_stats"] = {k: dict(v) for k, v in self.stats.stages.items()}
-        state["stage_notes"] = dict(self.stats.notes)
-        # what a resumed run needs to continue exactly as the uninterrupted one: the densification's
-        # accumulators and the random generators (densification samples, random backgrounds)
-        state["strategy_state"] = {k: v.detach().cpu() if isinstance(v, Tensor) else v
-                                   for k, v in self.strategy_state.items()}
-        np_name, np_keys, np_pos, np_gauss, np_cached = np.random.get_state()
-        state["rng"] = {"torch": torch.get_rng_state(), "python": random.getstate(),  # plain types: weights_only loads
-                        "numpy": [np_name, torch.from_numpy(np_keys.astype(np.int64)), int(np_pos), int(np_gauss),
-                                  float(np_cached)]}
-        if torch.cuda.is_available():
-            state["rng"]["cuda"] = torch.cuda.get_rng_state_all()
-        return state
-
-    def set_extra_state(self, state: Dict) -> None:
-        if not isinstance(state, dict) or state.get("version") != EXTRA_STATE_VERSION:
-            raise ValueError("checkpoint extra state of an unknown version: was it written by another oig-nerfstudio?")
-        device = self.device
-        self.codebook = None
-        if "codebook" in state:
-            self.codebook = TwoLevelCodebook.from_state_dict(state["codebook"]).to(device)
-        for name in ("pgt_features", "leaf_embeddings", "leaf_num_views", "leaf_valid", "gaussian_mask_votes"):
-            value = state.get(name)
-            setattr(self, name, None if value is None else value.to(device))
-        self.language_info = dict(state.get("language_info", {}))
-        self._last_fit_step = dict(state.get("last_fit_step", {}))
-        pgt = state.get("pseudo_gt")
-        self.pseudo_gt_tables = None if pgt is None else [t.to(device) for t in pgt["tables"]]
-        self.pseudo_gt_keep = None if pgt is None else [k.to(device) for k in pgt["keep"]]
-        self.pseudo_gt_stage = None if pgt is None else pgt["stage"]
-        occurs = state.get("root_occurs")
-        self.root_occurs = None if occurs is None else occurs.to(device)
-        self.stats.stages = {k: dict(v) for k, v in state.get("stage_stats", {}).items()}
-        self.stats.notes = dict(state.get("stage_notes", {}))
-        if "strategy_state" in state:
-            self.strategy_state = {k: v.to(device) if isinstance(v, Tensor) else v
-                                   for k, v in state["strategy_state"].items()}
-        rng = state.get("rng")
-        if rng is not None:
-            torch.set_rng_state(rng["torch"])
-            random.setstate(rng["python"])
-            name, keys, pos, has_gauss, cached = rng["numpy"]
-            np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
-            if "cuda" in rng and torch.cuda.is_available() and len(rng["cuda"]) == torch.cuda.device_count():
-                torch.cuda.set_rng_state_all(rng["cuda"])
-
-    def load_state_dict(self, dict, **kwargs):  # type: ignore[override]
-        # refuse NaN / infinite Gaussians and language state (a diverged training), naming the parameter
-        extra = dict.get("_extra_state")
-        extra = extra if hasattr(extra, "get") else {}
-        named = [(k, v) for k, v in dict.items() if k.startswith("gauss_params.")]
-        named += [(k, extra.get(k)) for k in ("pgt_features", "leaf_embeddings")]
-        named += [(f"codebook.{k}", v) for k, v in (extra.get("codebook") or {}).items()]
-        for key, value in named:
-            if not isinstance(value, Tensor) or not torch.is_floating_point(value) or value.numel() == 0:
-                continue
-            bad = ~torch.isfinite(value.reshape(value.shape[0] if value.dim() else 1, -1)).all(dim=1)
-            valid = extra.get("leaf_valid")
-            if key == "leaf_embeddings" and isinstance(valid, Tensor) and valid.shape == bad.shape:
-                bad &= valid.bool()  # unbound leaves hold no embedding to use
-            if bool(bad.any()):
-                raise ValueError(
-                    f"the checkpoint's {key} holds NaN or infinite values (row {int(bad.nonzero()[0])}, "
-                    f"{int(bad.sum())} of {bad.numel()} rows): the training diverged; load an earlier checkpoint "
-                    "(move the later step-*.ckpt out of the run's nerfstudio_models/) or retrain"
-                )
-        # resize the per-Gaussian parameters to the checkpoint's number of Gaussians
-        newp = dict["gauss_params.means"].shape[0]
-        for name, param in self.gauss_params.items():
-            shape = (newp,) + tuple(dict[f"gauss_params.{name}"].shape[1:]) if f"gauss_params.{name}" in dict else (
-                (newp,) + param.shape[1:]
-            )
-            self.gauss_params[name] = Parameter(torch.zeros(shape, device=self.device))
-        return torch.nn.Module.load_state_dict(self, dict, **kwargs)
 
     def update_to_step(self, step: int) -> None:
         self.step = step
