@@ -79,6 +79,28 @@ def test_no_import_cycles_including_function_level_imports():
     assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
 
 
+MAX_LINES = 800
+"""Files of the package stay under this many lines (one job per file)."""
+BELOW_THE_COMMANDS = ("oig_nerfstudio.synthetic", "oig_nerfstudio.model", "oig_nerfstudio.data",
+                      "oig_nerfstudio.preprocess")
+"""Packages that never import the command-line front ends (``oig_nerfstudio.scripts``)."""
+
+
+def test_files_stay_short_no_two_modules_import_each_other_and_no_low_layer_imports_the_commands():
+    """Every file of the package is under MAX_LINES lines; no two modules import each other (top-level and
+    function-level imports alike); the synthetic generator, the model, the data and the preprocessing never
+    import ``oig_nerfstudio.scripts``."""
+    long = [f"{path.relative_to(ROOT)}: {n} lines" for path in sorted(PACKAGE.rglob("*"))
+            if path.is_file() and path.suffix != ".pyc" and (n := len(path.read_bytes().splitlines())) > MAX_LINES]
+    edges = {m: {t for t, _, _ in deps} for m, deps in GRAPH.items()}
+    mutual = sorted(f"{a} <-> {b}" for a, targets in edges.items() for b in targets if a < b and a in edges[b])
+    up = [f"{m}:{line} imports {t}" for m, deps in GRAPH.items() for t, line, _ in deps
+          if m.startswith(BELOW_THE_COMMANDS) and t.startswith("oig_nerfstudio.scripts")]
+    assert not long, "files over the line limit: " + "; ".join(long)
+    assert not mutual, "modules importing each other: " + "; ".join(mutual)
+    assert not up, "imports up into the commands: " + "; ".join(up)
+
+
 def test_own_light_modules_are_imported_at_the_top():
     """Function-level imports of the package's own modules only in the command-line front ends, which
     parse their arguments before importing torch."""
