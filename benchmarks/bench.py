@@ -305,6 +305,7 @@ def _load(config):
 
 def bench_association(a):
     from oig_nerfstudio.model import association as A
+    from oig_nerfstudio.model import association_reference as R
 
     pipe = _load(a.config)
     model, dm = pipe.model, pipe.datamanager
@@ -319,7 +320,7 @@ def bench_association(a):
     keep = inputs.leaf_ids < a.reference_leaves
     sub.leaf_ids = torch.where(keep, inputs.leaf_ids, torch.full_like(inputs.leaf_ids, 10**9))
     sub.num_leaves = a.reference_leaves
-    ref = A.associate_reference(model.backend, sub)
+    ref = R.associate_reference(model.backend, sub)
     fsel = fast.leaf_index < a.reference_leaves
     same = (torch.equal(fast.leaf_index[fsel], ref.leaf_index) and torch.equal(fast.view_index[fsel], ref.view_index)
             and torch.equal(fast.mask_index[fsel], ref.mask_index))
@@ -344,6 +345,7 @@ def bench_association_gt(a):
     from oig_nerfstudio.data.dataparser import OIGDataParserConfig, read_ply_points
     from oig_nerfstudio.data.gt_masks import MASK_BACKGROUND, read_gt_masks
     from oig_nerfstudio.model import association as A
+    from oig_nerfstudio.model import association_reference as R
     from oig_nerfstudio.model.kmeans import segmented_kmeans
     from oig_nerfstudio.model.openinsgaussian import OpenInsGaussianModelConfig
     from oig_nerfstudio.model.rendering import get_viewmat
@@ -404,7 +406,7 @@ def bench_association_gt(a):
     sub = A.AssociationInputs(**{**vars(inputs)})
     sub.leaf_ids = torch.where(leaf_ids < a.reference_leaves, leaf_ids, torch.full_like(leaf_ids, 10**9))
     sub.num_leaves = a.reference_leaves
-    ref = A.associate_reference(backend, sub)
+    ref = R.associate_reference(backend, sub)
     fsel = fast.leaf_index < a.reference_leaves
     same = (torch.equal(fast.leaf_index[fsel], ref.leaf_index) and torch.equal(fast.view_index[fsel], ref.view_index)
             and torch.equal(fast.mask_index[fsel], ref.mask_index))
