@@ -11,7 +11,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass, field
-from typing import Type
+from typing import Optional, Type
 
 import torch
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
@@ -62,27 +62,46 @@ class FloatExponentialDecayScheduler(ExponentialDecayScheduler):
         return lr_scheduler.LambdaLR(optimizer, lr_lambda=func)
 
 
+def fused_adam(params, fused: Optional[bool] = None, **kwargs) -> torch.optim.Adam:
+    """``torch.optim.Adam``, fused (one kernel per step for the whole group) when every parameter is a CUDA
+    float tensor and ``fused`` is not False; the same update rule as the default implementation."""
+    params = list(params)
+    tensors = [p for g in params for p in (g["params"] if isinstance(g, dict) else [g])]
+    if fused is None:
+        fused = bool(tensors) and all(t.is_cuda and t.is_floating_point() for t in tensors)
+    return torch.optim.Adam(params, fused=bool(fused) or None, **kwargs)
+
+
+@dataclass
+class FusedAdamOptimizerConfig(AdamOptimizerConfig):
+    """Adam as nerfstudio's AdamOptimizerConfig, fused on CUDA (one kernel per optimiser step instead of a few)."""
+
+    _target: Type = field(default_factory=lambda: fused_adam)
+    fused: Optional[bool] = None
+    """Fused Adam kernel: None uses it where every parameter is on CUDA, True forces it, False never."""
+
+
 def _optimizers(schedule_steps: int) -> dict:
-    """splatfacto's optimisers plus one for the instance features."""
+    """splatfacto's optimisers plus one for the instance features (Adam, fused on CUDA)."""
     return {
         "means": {
-            "optimizer": AdamOptimizerConfig(lr=1.6e-4, eps=1e-15),
+            "optimizer": FusedAdamOptimizerConfig(lr=1.6e-4, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(lr_final=1.6e-6, max_steps=schedule_steps),
         },
-        "features_dc": {"optimizer": AdamOptimizerConfig(lr=0.0025, eps=1e-15), "scheduler": None},
-        "features_rest": {"optimizer": AdamOptimizerConfig(lr=0.0025 / 20, eps=1e-15), "scheduler": None},
-        "opacities": {"optimizer": AdamOptimizerConfig(lr=0.05, eps=1e-15), "scheduler": None},
-        "scales": {"optimizer": AdamOptimizerConfig(lr=0.005, eps=1e-15), "scheduler": None},
-        "quats": {"optimizer": AdamOptimizerConfig(lr=0.001, eps=1e-15), "scheduler": None},
-        "ins_feat": {"optimizer": AdamOptimizerConfig(lr=0.001, eps=1e-15), "scheduler": None},
+        "features_dc": {"optimizer": FusedAdamOptimizerConfig(lr=0.0025, eps=1e-15), "scheduler": None},
+        "features_rest": {"optimizer": FusedAdamOptimizerConfig(lr=0.0025 / 20, eps=1e-15), "scheduler": None},
+        "opacities": {"optimizer": FusedAdamOptimizerConfig(lr=0.05, eps=1e-15), "scheduler": None},
+        "scales": {"optimizer": FusedAdamOptimizerConfig(lr=0.005, eps=1e-15), "scheduler": None},
+        "quats": {"optimizer": FusedAdamOptimizerConfig(lr=0.001, eps=1e-15), "scheduler": None},
+        "ins_feat": {"optimizer": FusedAdamOptimizerConfig(lr=0.001, eps=1e-15), "scheduler": None},
         "camera_opt": {
-            "optimizer": AdamOptimizerConfig(lr=1e-4, eps=1e-15),
+            "optimizer": FusedAdamOptimizerConfig(lr=1e-4, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(
                 lr_final=5e-7, max_steps=schedule_steps, warmup_steps=1000, lr_pre_warmup=0
             ),
         },
         "bilateral_grid": {
-            "optimizer": AdamOptimizerConfig(lr=2e-3, eps=1e-15),
+            "optimizer": FusedAdamOptimizerConfig(lr=2e-3, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(
                 lr_final=1e-4, max_steps=schedule_steps, warmup_steps=1000, lr_pre_warmup=0
             ),

@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import pytest
+import torch
 
 
 def _new_fields(cls, base):
@@ -116,3 +117,26 @@ def test_run_ns_train_reports_a_failed_run_and_a_run_without_config(tmp_path, ca
     assert "no-such-option" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="wrote no config.yml"):
         run_ns_train(["--help"], tmp_path / "runs")
+
+
+@pytest.mark.parametrize("device", [
+    "cpu",
+    pytest.param("cuda", marks=[pytest.mark.cuda, pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA")]),
+])
+def test_adam_is_fused_on_cuda_only_and_updates_as_torchs_adam(device):
+    from oig_nerfstudio.configs import FusedAdamOptimizerConfig
+
+    gen = torch.Generator().manual_seed(0)
+    start = torch.randn(100, 3, generator=gen).to(device)
+    grads = [torch.randn(100, 3, generator=gen).to(device) for _ in range(5)]
+    ours = torch.nn.Parameter(start.clone())
+    ref = torch.nn.Parameter(start.clone())
+    opt = FusedAdamOptimizerConfig(lr=0.01, eps=1e-15).setup([ours])
+    ref_opt = torch.optim.Adam([ref], lr=0.01, eps=1e-15, foreach=False)
+    assert bool(opt.defaults.get("fused")) == (device == "cuda")
+    for g in grads:
+        ours.grad, ref.grad = g.clone(), g.clone()
+        opt.step()
+        ref_opt.step()
+    torch.testing.assert_close(ours.detach(), ref.detach(), rtol=1e-5, atol=1e-6)
+    assert FusedAdamOptimizerConfig(lr=0.01, fused=False).setup([ours]).defaults.get("fused") in (None, False)

@@ -33,3 +33,66 @@ def test_rgb_background_is_black_as_the_reference():
     assert m.config.background_color == "black"
     torch.testing.assert_close(m._get_background_color(), torch.zeros(3))
     assert make_model(background_color="random").config.background_color == "random"
+
+
+# ---- the training step's host work (what is computed once, what only at logged steps) ----------------------
+
+
+def test_a_training_views_matrices_are_computed_once_and_equal_a_fresh_computation():
+    m = make_model(num_downscales=0)
+    m.train()
+    cam = camera()
+    first = m._view(cam)
+    assert m._view(cam) is first  # kept
+    m._view_cache.clear()
+    again = m._view(cam)
+    torch.testing.assert_close(again[0], first[0])
+    torch.testing.assert_close(again[1], first[1])
+    assert again[2:] == first[2:] == (16, 16)
+    m.eval()
+    assert m._view(cam) is not first  # eval cameras (viewer, ns-eval) are computed each time
+
+
+def test_a_rescaled_training_view_leaves_the_camera_as_it_was():
+    """The coarse-to-fine warm-up renders at 1/4 and 1/2: the camera the datamanager hands out again must keep
+    its size (nerfstudio's rescale-and-restore would turn 15 pixels into 12)."""
+    from nerfstudio.cameras.cameras import Cameras
+
+    m = make_model(num_downscales=2, resolution_schedule=100)
+    m.train()
+    m.step = 0
+    cam = Cameras(camera_to_worlds=torch.eye(4)[:3][None], fx=20.0, fy=20.0, cx=7.5, cy=7.5, width=15, height=15)
+    cam.metadata = {"cam_idx": 1}
+    _, K, W, H = m._view(cam)
+    assert (W, H) == (3, 3) and float(K[0, 0, 0]) == 5.0
+    assert int(cam.width.item()) == 15 and int(cam.height.item()) == 15 and float(cam.fx.item()) == 20.0
+    m.step = 250
+    assert m._view(cam)[2:] == (15, 15)
+
+
+def test_rgb_loss_is_splatfactos_without_its_host_copy():
+    from nerfstudio.models.splatfacto import SplatfactoModel
+
+    for background in ("black", "white", "random"):
+        m = make_model(background_color=background)
+        m.train()
+        out = m.get_outputs(camera())
+        batch = {"image": torch.rand(16, 16, 3)}
+        ours = m.get_loss_dict(out, batch)
+        ref = SplatfactoModel.get_loss_dict(m, out, batch)
+        assert ours.keys() == ref.keys()
+        for k in ref:
+            torch.testing.assert_close(ours[k], ref[k])
+
+
+def test_training_psnr_is_computed_only_at_the_steps_the_trainer_logs():
+    m = make_model()
+    m.train()
+    out = m.get_outputs(camera())
+    batch = {"image": torch.rand(16, 16, 3)}
+    assert "psnr" in m.get_metrics_dict(out, batch)  # no trainer: every step
+    m.metrics_every = 10
+    for step, logged in ((0, True), (7, False), (20, True)):
+        m.step = step
+        assert ("psnr" in m.get_metrics_dict(out, batch)) is logged
+        assert m.get_metrics_dict(out, batch)["gaussian_count"] == m.num_points

@@ -253,20 +253,36 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         number, so the order depends on the step alone and a resumed run sees the same views."""
         n = len(self.train_dataset)
         epoch, k = divmod(int(step), n)
-        gen = torch.Generator().manual_seed(int(self.config.view_order_seed) + epoch)
-        return int(torch.randperm(n, generator=gen)[k])
+        order = getattr(self, "_view_order", None)
+        if order is None or order[0] != (epoch, n):
+            gen = torch.Generator().manual_seed(int(self.config.view_order_seed) + epoch)
+            order = self._view_order = ((epoch, n), torch.randperm(n, generator=gen).tolist())
+        return order[1][k]
 
     def next_train(self, step: int) -> Tuple[Cameras, Dict]:
-        """One training image (with its ``ins_mask``) and its camera, as nerfstudio's, in step order."""
+        """One training image (with its ``ins_mask``) and its camera, as nerfstudio's, in step order.
+
+        Each view's camera is moved to the device once and handed out again at later steps (the model never
+        modifies it); so are the mask maps, next to the images that ``cache_images`` keeps there."""
         image_idx = self.train_view_at(step)
-        data = self.cached_train[image_idx].copy()  # a copy: never mutate the cache
+        cached = self.cached_train[image_idx]
+        for key in ("image", "ins_mask"):
+            if key in cached and cached[key].device != self.device and self.config.cache_images == "gpu":
+                cached[key] = cached[key].to(self.device)
+        data = cached.copy()  # a copy: the trainer's dict never reaches the cache
         data["image"] = data["image"].to(self.device)
         if "ins_mask" in data:
             data["ins_mask"] = data["ins_mask"].to(self.device)
-        camera = self.train_cameras[image_idx : image_idx + 1].to(self.device)
-        if camera.metadata is None:
-            camera.metadata = {}
-        camera.metadata["cam_idx"] = image_idx
+        cameras = getattr(self, "_device_cameras", None)
+        if cameras is None:
+            cameras = self._device_cameras = {}
+        camera = cameras.get(image_idx)
+        if camera is None:
+            camera = self.train_cameras[image_idx : image_idx + 1].to(self.device)
+            if camera.metadata is None:
+                camera.metadata = {}
+            camera.metadata["cam_idx"] = image_idx
+            cameras[image_idx] = camera
         return camera, data
 
     # ------------------------------------------------------------------------------------------

@@ -56,7 +56,7 @@ from oig_nerfstudio.model.codebook_stages import CodebookStages
 from oig_nerfstudio.model.frozen_geometry import FrozenGeometryCache, build_view_geometry, render_cached
 from oig_nerfstudio.model.gaussian_io import GAUSSIAN_KEYS, load_gaussians, transform_gaussians
 from oig_nerfstudio.model.openinsgaussian_config import OpenInsGaussianSettings, apply_scene_preset
-from oig_nerfstudio.model.rendering import get_viewmat
+from oig_nerfstudio.model.rendering import camera_intrinsics, get_viewmat
 from oig_nerfstudio.model.schedule import Stage, StageSchedule
 from oig_nerfstudio.model.stage_stats import StageStats, device_clock
 from oig_nerfstudio.model.torch_rasterizer import spherical_harmonics
@@ -189,6 +189,11 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
         self.stats = StageStats(cfg.record_stage_stats, self._clock)
         self.frozen_cache = FrozenGeometryCache(int(cfg.frozen_geometry_cache_gb * 2**30))
         self._logged_stage: Optional[str] = None
+        # per-step work kept off the host-device path: each training view's camera matrices per resolution, the
+        # constant background and zero, and how often the trainer logs metrics (None: every step)
+        self._view_cache: Dict[Tuple[int, int], Tuple[Tensor, Tensor, int, int]] = {}
+        self._constants: Dict[Tuple[str, str], Tensor] = {}
+        self.metrics_every: Optional[int] = None
 
     def _initial_gaussians(self) -> Dict[str, Tensor]:
         cfg = self.config
@@ -303,15 +308,25 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
     # rendering
     # ------------------------------------------------------------------------------------------
     def _view(self, camera: Cameras) -> Tuple[Tensor, Tensor, int, int]:
-        """A camera's world-to-camera matrix [1, 4, 4], intrinsics [1, 3, 3] and size at the stage's resolution."""
-        c2w = self.camera_optimizer.apply_to_camera(camera) if self.training else camera.camera_to_worlds
+        """A camera's world-to-camera matrix [1, 4, 4], intrinsics [1, 3, 3] and size at the stage's resolution.
+
+        The camera is never modified. A training view with fixed poses (no camera optimiser) is computed once
+        per resolution and kept (``_view_cache``): the host-device copies and size reads of building it would
+        otherwise stall every step."""
         scale_fac = self._get_downscale_factor()
-        camera.rescale_output_resolution(1 / scale_fac)
-        viewmat = get_viewmat(c2w)
-        K = camera.get_intrinsics_matrices().to(self.device)
-        W, H = int(camera.width.item()), int(camera.height.item())
-        camera.rescale_output_resolution(scale_fac)
-        return viewmat, K, W, H
+        key = None
+        if self.training and self.config.camera_optimizer.mode == "off" and camera.metadata and "cam_idx" in camera.metadata:
+            key = (int(camera.metadata["cam_idx"]), scale_fac)
+            hit = self._view_cache.get(key)
+            if hit is not None:
+                return hit
+        c2w = self.camera_optimizer.apply_to_camera(camera) if self.training else camera.camera_to_worlds
+        viewmat = get_viewmat(c2w.to(self.device))
+        K, W, H = camera_intrinsics(camera, 1.0 / scale_fac)
+        view = (viewmat, K.to(self.device), W, H)
+        if key is not None:
+            self._view_cache[key] = view
+        return view
 
     def _uses_frozen_geometry(self, camera: Cameras) -> bool:
         """Whether a training render can reuse the view's cached geometry: a stage with frozen Gaussians and
@@ -530,7 +545,7 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
         stage = self.stage if self.training else "rgb"
         if stage == "rgb":
-            return super().get_loss_dict(outputs, batch, metrics_dict)
+            return self._rgb_loss_dict(outputs, batch)
         feat = outputs["instance_feature"]
         mask = self._batch_mask(batch, feat.shape[:2])
         if mask is None:
@@ -559,10 +574,54 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
         return self._codebook_loss(stage, feat, mask, outputs, batch, zero)
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
-        """Training metrics (logged as plain numbers): PSNR in the RGB stage, the Gaussian count always."""
+        """Training metrics (logged as plain numbers): PSNR in the RGB stage, the Gaussian count always. During
+        training the PSNR is computed only at the steps the trainer logs (``metrics_every``, its steps-per-log)."""
         if "rgb" not in outputs:  # the instance and codebook stages render no colour
             return {"gaussian_count": self.num_points}
+        if self.training and self.metrics_every and self.step % self.metrics_every != 0:
+            return {"gaussian_count": self.num_points}
         return super().get_metrics_dict({**outputs, "rgb": outputs["rgb"].detach()}, batch)
+
+    def _constant(self, name: str, make) -> Tensor:
+        """A constant tensor made once per device (read-only: never modify it)."""
+        key = (name, str(self.device))
+        value = self._constants.get(key)
+        if value is None:
+            value = self._constants[key] = make().to(self.device)
+        return value
+
+    def _get_background_color(self) -> Tensor:
+        """splatfacto's background; the constant ones are made once rather than at every step."""
+        if self.config.background_color in ("white", "black"):
+            return self._constant(f"background_{self.config.background_color}", lambda: super(
+                OpenInsGaussianModel, self)._get_background_color())
+        return super()._get_background_color()
+
+    def _rgb_loss_dict(self, outputs, batch) -> Dict[str, Tensor]:
+        """splatfacto's RGB loss, (1 - lambda) L1 + lambda (1 - SSIM), the same numbers without its per-step
+        host-to-device copy (its zero ``scale_reg`` is a tensor made on the host at every step)."""
+        cfg = self.config
+        gt_img = self.composite_with_background(self.get_gt_img(batch["image"]), outputs["background"])
+        pred_img = outputs["rgb"]
+        if "mask" in batch:  # as splatfacto: masked parts of both images set to black
+            mask = self._downscale_if_required(batch["mask"]).to(self.device)
+            gt_img, pred_img = gt_img * mask, pred_img * mask
+        l1 = torch.abs(gt_img - pred_img).mean()
+        simloss = 1 - self.ssim(gt_img.permute(2, 0, 1)[None, ...], pred_img.permute(2, 0, 1)[None, ...])
+        if cfg.use_scale_regularization and self.step % 10 == 0:
+            scale_exp = torch.exp(self.scales)
+            ratio = scale_exp.amax(dim=-1) / scale_exp.amin(dim=-1)
+            scale_reg = 0.1 * (torch.clamp_min(ratio, cfg.max_gauss_ratio) - cfg.max_gauss_ratio).mean()
+        else:
+            scale_reg = self._constant("zero", lambda: torch.tensor(0.0))
+        loss_dict = {"main_loss": (1 - cfg.ssim_lambda) * l1 + cfg.ssim_lambda * simloss, "scale_reg": scale_reg}
+        if self.training:
+            self.camera_optimizer.get_loss_dict(loss_dict)
+            if cfg.use_bilateral_grid:
+                from nerfstudio.model_components.lib_bilagrid import total_variation_loss
+
+                loss_dict["tv_loss"] = 10 * total_variation_loss(self.bil_grids.grids)
+        return loss_dict
 
     def get_image_metrics_and_images(self, outputs, batch):
         gt_rgb = self.composite_with_background(self.get_gt_img(batch["image"]), outputs["background"])
@@ -590,6 +649,8 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
         attrs = training_callback_attributes
         if attrs.trainer is not None:
             self.stats.run_dir = Path(attrs.trainer.base_dir)
+            logging = getattr(attrs.trainer.config, "logging", None)
+            self.metrics_every = max(1, int(getattr(logging, "steps_per_log", 1)))
         return [
             TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], self.step_cb, args=[attrs.optimizers]),
             TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self.step_post_backward),

@@ -55,6 +55,20 @@ def get_viewmat(camera_to_world: Tensor) -> Tensor:
     return viewmat
 
 
+def camera_intrinsics(camera, scale: float = 1.0) -> Tuple[Tensor, int, int]:
+    """One camera's intrinsics [1, 3, 3] (on the camera's device) and its width and height, at ``scale`` times
+    its resolution, without touching the camera: the numbers nerfstudio's ``rescale_output_resolution`` followed
+    by ``get_intrinsics_matrices`` give (focal lengths and principal point times the float32 factor, sizes
+    floored), which mutate the camera instead (and do not restore a size that the factor does not divide)."""
+    s = torch.tensor([float(scale)], dtype=torch.float32)
+    fx, fy, cx, cy = (getattr(camera, n).reshape(-1)[:1].cpu() * s for n in ("fx", "fy", "cx", "cy"))
+    K = torch.zeros(1, 3, 3, dtype=torch.float32)
+    K[0, 0, 0], K[0, 1, 1], K[0, 0, 2], K[0, 1, 2], K[0, 2, 2] = fx[0], fy[0], cx[0], cy[0], 1.0
+    width = int((camera.width.reshape(-1)[:1].cpu() * s).to(torch.int64)[0])
+    height = int((camera.height.reshape(-1)[:1].cpu() * s).to(torch.int64)[0])
+    return K.to(camera.device), width, height
+
+
 def rasterization(backend: str, **kwargs):
     """Call ``rasterization`` of the chosen concrete backend with gsplat's keyword arguments."""
     if backend == "gsplat":

@@ -64,6 +64,7 @@ class StageStats:
         self._start: Optional[float] = None
         self._first_pending = False
         self._window_steps = 0
+        self._device: Optional[torch.device] = None
 
     def begin_step(self, stage: str, device: torch.device, language_info: Dict) -> None:
         """Before a training step: at a stage change, close the finished stage (its figures go to disk)
@@ -71,6 +72,7 @@ class StageStats:
         if not self.enabled or stage == self._stage:
             return
         self.close_window()
+        self._record_peak_memory()
         if self.stages:
             write_stage_stats(self.run_dir, self.stages, language_info, self.notes)
         if device.type == "cuda":
@@ -93,13 +95,14 @@ class StageStats:
             # a stage resumed from a checkpoint keeps the figure of its real first step: this one is a later step
             st.setdefault("first_step_ms", 1000.0 * dt)
             add_timed_steps(st, 1, dt)
+            self._device = device
+            self._record_peak_memory()
         else:
             self._window_steps += 1
             if self._window_steps >= STATS_WINDOW:
                 self.close_window()
-        if device.type == "cuda":  # the allocator's host-side counter: no synchronisation
-            st["peak_memory_gb"] = max(st["peak_memory_gb"], torch.cuda.max_memory_allocated(device) / 2**30)
         st["num_gaussians"] = int(num_gaussians)
+        self._device = device
 
     def close_window(self) -> None:
         """Adds the steps since the last synchronisation to the current stage's figures."""
@@ -109,11 +112,23 @@ class StageStats:
         add_timed_steps(self.stages[self._stage], self._window_steps, now - self._start)
         self._window_steps = 0
         self._start = now
+        self._record_peak_memory()
+
+    def _record_peak_memory(self) -> None:
+        """The stage's peak GPU memory: the allocator's peak since the stage began (reset at its start), read
+        when a window closes rather than at every step (reading the allocator's statistics costs a few tenths
+        of a millisecond)."""
+        device = self._device
+        if device is None or device.type != "cuda" or self._stage not in self.stages:
+            return
+        st = self.stages[self._stage]
+        st["peak_memory_gb"] = max(st.get("peak_memory_gb", 0.0), torch.cuda.max_memory_allocated(device) / 2**30)
 
     def write(self, language_info: Dict) -> None:
         """Closes the open window and writes every stage's figures (the end of training)."""
         if self.enabled:
             self.close_window()
+            self._record_peak_memory()
         write_stage_stats(self.run_dir, self.stages, language_info, self.notes)
 
 
