@@ -1,4 +1,4 @@
-"""Tests of oig_nerfstudio.model.gaussian_io: pretrained Gaussians with NaN or infinite values are refused."""
+"""Tests of oig_nerfstudio.model.gaussian_io: pretrained Gaussians read back, with NaN or infinite values refused."""
 
 from __future__ import annotations
 
@@ -40,3 +40,23 @@ def test_checkpoint_with_non_finite_values_named(tmp_path):
     torch.save({"pipeline": {f"_model.gauss_params.{k}": v for k, v in params.items()}}, path)
     with pytest.raises(GaussianFileError, match=r"step-000100\.ckpt: means of Gaussian 5 holds NaN or infinite"):
         load_gaussians(path)
+
+
+def test_ply_with_uint8_properties_reads(tmp_path):
+    """OpenGaussian's point clouds end with red/green/blue uint8 properties: the float columns then sit at
+    unaligned offsets of each row, and still read."""
+    import numpy as np
+    from plyfile import PlyData, PlyElement
+
+    path = tmp_path / "coloured.ply"
+    write_3dgs_ply(path, _params())
+    v = PlyData.read(str(path))["vertex"].data
+    dtype = v.dtype.descr + [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    data = np.empty(len(v), dtype=dtype)
+    for name in v.dtype.names:
+        data[name] = v[name]
+    data["red"] = np.arange(6, dtype=np.uint8)
+    PlyData([PlyElement.describe(data, "vertex")]).write(str(path))
+    got = load_gaussians(path)
+    torch.testing.assert_close(got["means"], _params()["means"])
+    assert got["red"].tolist() == list(range(6))

@@ -93,8 +93,8 @@ def read_3dgs_ply(path: Path) -> Dict[str, Tensor]:
             "(a plain point cloud cannot be used as pretrained Gaussians; use it as the seed point cloud instead)"
         )
 
-    def col(k: str) -> Tensor:
-        return torch.from_numpy(np.asarray(v[k], dtype=np.float32))
+    def col(k: str) -> Tensor:  # a copy: with uint8 properties (OpenGaussian's red/green/blue) rows are unaligned
+        return torch.from_numpy(np.ascontiguousarray(v[k], dtype=np.float32))
 
     rest_names = sorted((k for k in names if k.startswith("f_rest_")), key=lambda k: int(k.split("_")[-1]))
     n = len(v.data)
@@ -112,7 +112,7 @@ def read_3dgs_ply(path: Path) -> Dict[str, Tensor]:
     known = set(need) | set(rest_names) | {"nx", "ny", "nz"}
     for k in names:
         if k not in known:
-            out[k] = torch.from_numpy(np.asarray(v[k]))
+            out[k] = torch.from_numpy(np.ascontiguousarray(v[k]))
     check_finite_gaussians(out, path)
     return out
 
