@@ -7,6 +7,8 @@ Training callbacks added here (the model's own are in
 - the codebook stages: the coarse and fine k-means fits, with k2 per root from the training masks
   (:mod:`oig_nerfstudio.model.adaptive_k2`);
 - the language binding, once, at the schedule's last step (:mod:`oig_nerfstudio.model.language`);
+- an official run (``--pipeline.model.official-run``, :mod:`oig_nerfstudio.model.official_run`): its Gaussians and
+  codebook replace the model's before training, and the run's one step binds language;
 - resume: ``--load-dir`` continues to the configured end (``--max-num-iterations`` is the last step
   of the schedule, an absolute step, not a number of further steps);
 - interrupts: SIGINT (Ctrl-C) and SIGTERM (``timeout``, Slurm, ``docker stop``) save a checkpoint at
@@ -45,6 +47,7 @@ from oig_nerfstudio.eval.open_vocab import (
 )
 from oig_nerfstudio.model.adaptive_k2 import fine_k_per_root
 from oig_nerfstudio.model.language import bind_language
+from oig_nerfstudio.model.official_run import load_official_run
 
 EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
 """Exit status after an interrupt saved a checkpoint (128 + the signal's number, as shells report it)."""
@@ -84,6 +87,9 @@ class OIGPipeline(VanillaPipeline):
         attrs = training_callback_attributes
         callbacks = super().get_training_callbacks(attrs)
         trainer = attrs.trainer
+        official = getattr(self.model.config, "official_run", None)
+        if official is not None and trainer is not None and int(trainer._start_step) == 0:
+            load_official_run(self.model, Path(official))  # training only: a saved run keeps its own Gaussians
         if attrs.optimizers is not None:
             self._repoint_optimizers(attrs.optimizers)
         if trainer is not None:
@@ -122,6 +128,8 @@ class OIGPipeline(VanillaPipeline):
         total = int(trainer.config.max_num_iterations)
         start = int(trainer._start_step)
         schedule_end = self.model.schedule.total_steps
+        if schedule_end == 0 and total > 1:  # nothing to train (an official run): one step, which binds language
+            total = trainer.config.max_num_iterations = 1
         self._total_steps = total
         self._final_step = total - 1
         if start > 0:

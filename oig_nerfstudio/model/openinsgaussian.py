@@ -101,6 +101,8 @@ class OpenInsGaussianModelConfig(SplatfactoModelConfig):
     """End of the fine codebook stage; association and aggregation run at the last training step."""
     pretrained_gaussians: Optional[Path] = None
     """Start from these Gaussians (3DGS .ply in the data's world frame, or a splatfacto .ckpt) and skip the RGB stage."""
+    official_run: Optional[Path] = None
+    """Start from an OpenGaussian / OpenInsGaussian output folder (Gaussians, instance features, codebook): no stage trains, language is bound."""
     smooth_loss_weight: float = 0.1
     """Weight of the intra-mask smoothing loss L_s (stage 1)."""
     smooth_loss_form: Literal["mean_l2", "mean_squared"] = "mean_l2"
@@ -269,6 +271,8 @@ class OpenInsGaussianModel(CodebookStages, SplatfactoModel):
             raise ValueError("instance_feature_dim must be at least 2")
         schedule = StageSchedule(cfg.rgb_end_step, cfg.instance_end_step, cfg.coarse_end_step, cfg.fine_end_step)
         self.schedule = schedule.skip_rgb() if cfg.pretrained_gaussians is not None else schedule
+        if getattr(cfg, "official_run", None) is not None:  # every stage ran in the official code (model/official_run.py)
+            self.schedule = StageSchedule(0, 0, 0, 0)
 
         params = self._initial_gaussians()
         n = params["means"].shape[0]
@@ -765,6 +769,8 @@ class OpenInsGaussianModel(CodebookStages, SplatfactoModel):
         stage = self.stage if self.training else "rgb"
         if stage == "rgb":
             return super().get_loss_dict(outputs, batch, metrics_dict)
+        if stage == "done":  # past the schedule (an official run's only step): no gradient reaches any parameter
+            return {"no_training": torch.zeros((), device=self.device, requires_grad=True)}
         feat = outputs["instance_feature"]
         mask = self._batch_mask(batch, feat.shape[:2])
         if mask is None:
