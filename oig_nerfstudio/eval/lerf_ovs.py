@@ -48,6 +48,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from oig_nerfstudio.eval.lerf_gt_images import frame_gt_images
 from oig_nerfstudio.eval.metrics import binary_iou, to_numpy
 
 __all__ = [
@@ -138,7 +139,9 @@ class LabelledFrame:
         height: H, the original image height the polygons refer to.
         width: W, the original image width.
         masks: category -> bool [H, W], the union of all polygons of that category in this
-            frame. Never empty: categories without pixels are reported and left out.
+            frame, or its mask image (``mask_source``). Never empty: categories without pixels are
+            reported and left out.
+        mask_source: "polygons" or "images" (the release's ``gt/<frame>/<category>.jpg``).
     """
 
     name: str
@@ -147,6 +150,7 @@ class LabelledFrame:
     height: int
     width: int
     masks: Dict[str, np.ndarray] = field(default_factory=dict)
+    mask_source: str = "polygons"
 
 
 @dataclass
@@ -385,7 +389,8 @@ def _load_one_frame(
 
 
 def load_lerf_labels(
-    label_dir: Path, rounding: Literal["truncate", "nearest"] = "truncate"
+    label_dir: Path, rounding: Literal["truncate", "nearest"] = "truncate",
+    gt_masks: Literal["auto", "images", "polygons"] = "auto",
 ) -> LabelSet:
     """Read every ``*.json`` label file of a folder (sorted by name).
 
@@ -405,6 +410,9 @@ def load_lerf_labels(
     Args:
         label_dir: the folder (see ``find_label_dir``).
         rounding: passed to ``rasterize_polygons`` (default: the reference's truncation).
+        gt_masks: where a frame has the release's mask images (``label_dir/gt/<frame>/<category>.jpg``,
+            :mod:`~oig_nerfstudio.eval.lerf_gt_images`), ``auto`` and ``images`` take its ground truth from
+            them, as the official evaluation does; ``images`` skips the frames without; ``polygons`` never.
 
     Returns:
         A ``LabelSet``. It raises only if ``label_dir`` is not a folder.
@@ -412,12 +420,22 @@ def load_lerf_labels(
     label_dir = Path(label_dir)
     if not label_dir.is_dir():
         raise FileNotFoundError(f"LeRF-OVS label folder {label_dir} does not exist or is not a folder")
+    if gt_masks not in ("auto", "images", "polygons"):
+        raise ValueError(f"gt_masks must be 'auto', 'images' or 'polygons', got {gt_masks!r}")
     problems: List[str] = []
     frames: List[LabelledFrame] = []
     seen: Dict[str, str] = {}
     for path in sorted(label_dir.glob("*.json")):
         frame = _load_one_frame(path, rounding, problems)
         if frame is None:
+            continue
+        images = None
+        if gt_masks != "polygons":
+            images = frame_gt_images(label_dir, frame.stem, path.name, list(frame.masks), problems)
+        if images is not None:
+            frame.masks, frame.mask_source = images, "images"
+        elif gt_masks == "images":
+            problems.append(f"{path.name}: no mask images in gt/{frame.stem}/ (lerf-gt-masks images): skipped")
             continue
         key = frame.stem.lower()
         if key in seen:

@@ -62,6 +62,8 @@ class OpenVocabEvalConfig:
     """Report LeRF-OVS mIoU / mAcc when labels are found (label/ in the data folder, label/<scene> beside it)."""
     label_path: Optional[Path] = None
     """Folder of LeRF-OVS label JSONs (default: search the data folder and the release layout)."""
+    lerf_gt_masks: Literal["auto", "images", "polygons"] = "auto"
+    """Ground truth: the release's mask images gt/<frame>/<category>.jpg, pixel > 10, where a frame has them (auto, the reference's), only those (images), or the JSON polygons."""
     silhouette_threshold: float = 0.7
     """A pixel is predicted when the rendered Gaussians' accumulated alpha exceeds this (reference: 0.7)."""
     text_embeddings: Optional[Path] = None
@@ -226,7 +228,7 @@ def evaluate_lerf_ovs(pipeline, config: OpenVocabEvalConfig, output_path: Option
                             "config.yml (label_path under open_vocab_eval, which ns-eval reads) or when training "
                             "(ns-train ... --pipeline.open-vocab-eval.label-path FOLDER)")
         return out
-    labels = L.load_lerf_labels(label_dir)
+    labels = L.load_lerf_labels(label_dir, gt_masks=_setting(config, "lerf_gt_masks"))
     out.problems += labels.problems
     try:
         session = _session(pipeline, config)
@@ -312,6 +314,8 @@ def evaluate_lerf_ovs(pipeline, config: OpenVocabEvalConfig, output_path: Option
         return out
     summary = L.lerf_ovs_summary(ious)
     out.metrics.update(summary)
+    sources = sorted({f.mask_source for f in labels.frames if f.name in frame_to_cam})
+    out.metrics["lerf_ovs_ground_truth"] = "+".join(sources)  # "images" (the release's mask images), "polygons"
     return out
 
 
