@@ -39,7 +39,9 @@ Output layout (``<output>/``)::
                                   (read by :mod:`oig_nerfstudio.data.gt_masks`)
     label/frame_00000.json        every label_every-th frame, LeRF-OVS format: info{height, width, name},
                                   objects[{category, bbox [x1, y1, x2, y2], segmentation [[x, y], ...]}]
-                                  (one entry per connected piece of an object's mask; no floor, no wall)
+                                  (one entry per connected piece of an object's mask; no floor, no wall);
+                                  with --labels-output L: L/<output's name>/frame_00000.json and
+                                  L/<output's name>/gt/frame_00000/<category>.jpg instead (the release's layout)
     language_features/frame_00000_s.npy  int16 [4, H, W] LangSplat levels (default, s, m, l); -1 = no mask;
                                   ids are global rows of _f.npy (level s ids start after default's, ...)
     language_features/frame_00000_f.npy  float32 [total masks, D] unit stand-in embeddings
@@ -83,6 +85,7 @@ import torch
 
 from oig_nerfstudio.data.gt_masks import MASK_BACKGROUND
 from oig_nerfstudio.scripts.cli_args import CommandError, parse, require_writable_folder
+from oig_nerfstudio.synthetic.release_layout import move_labels_to_release_layout
 from oig_nerfstudio.synthetic.render import (
     FLOOR_COLORS,
     FLOOR_NAME,
@@ -145,6 +148,8 @@ class SyntheticSceneConfig:
     """Write LeRF-OVS polygon labels for every n-th frame (frames 0, n, 2n, ...)."""
     min_label_area: int = 10
     """Connected pieces of an object mask smaller than this many pixels get no label polygon."""
+    labels_output: Optional[Path] = None
+    """Write the labels to <labels_output>/<output's name>/, with gt/<frame>/<category>.jpg mask images (the LeRF-OVS release's layout), not to label/."""
     layout: Literal["nerfstudio", "colmap"] = "nerfstudio"
     """Camera file layout: nerfstudio transforms.json, or COLMAP text model in sparse/0."""
     image_format: Literal["png", "jpg"] = "png"
@@ -556,6 +561,8 @@ def _generate(config: SyntheticSceneConfig, device: torch.device) -> Path:
         )
     np.savez_compressed(out / "gt_masks.npz", masks=masks, names=np.array(names))
     _write_scene_metadata(config, out, scene, num_points=len(xyz), num_corrupted=num_corrupted)
+    if config.labels_output is not None:  # the release's layout, beside the scene (synthetic/release_layout.py)
+        move_labels_to_release_layout(out, Path(config.labels_output))
     return out
 
 
