@@ -26,6 +26,8 @@ CONFIGS = [
     ("oig_nerfstudio.scripts.export", "ExportCommand", None, None),
     ("oig_nerfstudio.scripts.ablate", "AblateCommand", None, None),
     ("oig_nerfstudio.scripts.demo", "DemoCommand", None, None),
+    ("oig_nerfstudio.scripts.reproduce", "LerfOvsCommand", None, None),
+    ("oig_nerfstudio.scripts.reproduce", "ScanNetCommand", None, None),
 ]
 
 

@@ -59,11 +59,13 @@ def synthetic_args(data: Path, output: Path, method: str = "openinsgaussian", mi
     them floor; with 3 it returns the capsule's own leaf (42 of its 48 Gaussians, plus about 40
     floor ones beneath). The demo now renders 96x72, where the query is 96% capsule (see ``oig-demo``).
     """
+    return [method, "--data", str(data), "--output-dir", str(output), "--vis", "tensorboard",
+            *synthetic_flags(min_views=min_views, roots=roots, **schedule)]
+
+
+def synthetic_flags(min_views: int = 3, roots: int = 16, **schedule) -> List[str]:
+    """The flags of :func:`synthetic_args` without the method, data and output (e.g. for ``oig-reproduce ... --``)."""
     return [
-        method,
-        "--data", str(data),
-        "--output-dir", str(output),
-        "--vis", "tensorboard",
         "--steps-per-eval-image", "100000",
         "--steps-per-save", "100000",
         "--pipeline.model.background-color", "white",
@@ -94,3 +96,7 @@ def run_ns_train(args: Sequence[str], output: Path, log: Optional[Path] = None) 
     if not configs:
         raise SystemExit(f"ns-train finished but wrote no config.yml under {output}")
     return configs[-1]
+
+
+if __name__ == "__main__":  # the compressed schedule's flags, e.g. for `oig-reproduce ... -- $(python -m ...)`
+    print(" ".join(synthetic_flags()))
