@@ -142,6 +142,9 @@ class OIGPipeline(VanillaPipeline):
                 raise SystemExit(0)  # before nerfstudio's trainer would save a checkpoint of a run of no steps
             CONSOLE.log(f"Resuming at step {start}: {total - start} steps left to step {total - 1}")
             trainer.config.max_num_iterations = total - start
+        if total > schedule_end > 0:
+            CONSOLE.log(f"[yellow]--max-num-iterations {total} goes past the schedule's end ({schedule_end}): the steps "
+                        "after it train nothing; language is bound at the last")
         if total < schedule_end:
             CONSOLE.log(
                 f"[yellow]Training stops at step {total}, before the schedule's end ({schedule_end}): "

@@ -241,7 +241,7 @@ def _ground_truth_run(scene, out, iteration=70000):
     root_centers = torch.stack([torch.cat([ins_feat[labels == r].mean(0), 0.5 * xyz[labels == r].mean(0)])
                                 for r in range(k1)])
     write_official_run(out, iteration, params, ins_feat, labels, root_centers, leaf_ids, leaf_centers)
-    return out, params
+    return out, params, ins_feat
 
 
 @pytest.mark.slow
@@ -251,7 +251,7 @@ def test_ns_train_from_an_official_run_binds_language_and_ns_eval_scores_it(tmp_
 
     scene = make_synthetic_scene(SyntheticSceneConfig(output=tmp_path / "scene", layout="colmap", width=96, height=72,
                                                       num_points=6000, progress=False))
-    run, params = _ground_truth_run(scene, tmp_path / "official")
+    run, params, ins_feat = _ground_truth_run(scene, tmp_path / "official")
     out = tmp_path / "runs"
     cli(["ns-train", "openinsgaussian", "--data", scene, "--output-dir", out, "--vis", "tensorboard",
          "--pipeline.model.official-run", run, "--pipeline.model.min-views", "3",
@@ -263,6 +263,7 @@ def test_ns_train_from_an_official_run_binds_language_and_ns_eval_scores_it(tmp_
     meta = json.loads((config.parent / "dataparser_transforms.json").read_text())
     expect = transform_gaussians(params, torch.tensor(meta["transform"]), float(meta["scale"]))
     torch.testing.assert_close(state["_model.gauss_params.means"], expect["means"], rtol=1e-5, atol=1e-5)
+    assert torch.equal(state["_model.gauss_params.ins_feat"], ins_feat)  # the one step trained nothing
     extra = state["_model._extra_state"]
     assert int(extra["leaf_valid"].sum()) >= 4 and extra["language_info"]["aggregation"] == "attention"
 
