@@ -107,6 +107,8 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
             raise ValueError("instance_feature_dim must be at least 2")
         schedule = StageSchedule(cfg.rgb_end_step, cfg.instance_end_step, cfg.coarse_end_step, cfg.fine_end_step)
         self.schedule = schedule.skip_rgb() if cfg.pretrained_gaussians is not None else schedule
+        if getattr(cfg, "official_run", None) is not None:  # every stage ran in the official code (model/official_run.py)
+            self.schedule = StageSchedule(0, 0, 0, 0)
 
         params = self._initial_gaussians()
         n = params["means"].shape[0]
@@ -546,6 +548,8 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
         stage = self.stage if self.training else "rgb"
         if stage == "rgb":
             return self._rgb_loss_dict(outputs, batch)
+        if stage == "done":  # past the schedule (an official run's only step): no gradient reaches any parameter
+            return {"no_training": torch.zeros((), device=self.device, requires_grad=True)}
         feat = outputs["instance_feature"]
         mask = self._batch_mask(batch, feat.shape[:2])
         if mask is None:

@@ -44,6 +44,8 @@ class OpenInsGaussianSettings(SplatfactoModelConfig):
     """End of the fine codebook stage; association and aggregation run at the last training step."""
     pretrained_gaussians: Optional[Path] = None
     """Start from these Gaussians (3DGS .ply in the data's world frame, or a splatfacto .ckpt) and skip the RGB stage."""
+    official_run: Optional[Path] = None
+    """Start from an OpenGaussian / OpenInsGaussian output folder (Gaussians, instance features, codebook): no stage trains, language is bound."""
     smooth_loss_weight: float = 0.1
     """Weight of the intra-mask smoothing loss L_s (stage 1)."""
     smooth_loss_form: Literal["mean_l2", "mean_squared"] = "mean_l2"
