@@ -171,7 +171,7 @@ def test_codebook_render_uses_the_current_root_and_the_scale_factor(monkeypatch)
     monkeypatch.setattr(m, "render", spy)
     monkeypatch.setattr(m, "scale_augmentation_factor", lambda: 0.25)
     m._codebook_stage_render(camera(), "fine")
-    assert torch.equal(seen["subset"], m.codebook.coarse_ids == 2) and seen["scale_factor"] == 0.25
+    assert torch.equal(seen["subset"], (m.codebook.coarse_ids == 2).nonzero().squeeze(1)) and seen["scale_factor"] == 0.25
     assert list(seen["channels"]) == ["instance_feature"]
     # a root the adaptive k2 found absent from this view: an empty render, no rasterization
     seen.clear()

@@ -96,3 +96,15 @@ def test_training_psnr_is_computed_only_at_the_steps_the_trainer_logs():
         m.step = step
         assert ("psnr" in m.get_metrics_dict(out, batch)) is logged
         assert m.get_metrics_dict(out, batch)["gaussian_count"] == m.num_points
+
+
+def test_a_subset_given_as_indices_renders_as_the_same_subset_given_as_a_mask():
+    m = make_model(num_downscales=0)
+    sel = torch.zeros(m.num_points, dtype=torch.bool)
+    sel[::3] = True
+    feat = {"f": torch.rand(m.num_points, 2)}
+    with torch.no_grad():
+        by_mask = m.render(camera(), feat, subset=sel)
+        by_index = m.render(camera(), feat, subset=sel.nonzero().squeeze(1))
+    for key in ("rgb", "accumulation", "f"):
+        torch.testing.assert_close(by_index[key], by_mask[key], rtol=0, atol=0)

@@ -638,19 +638,21 @@ def pseudo_gt_table(feat_map: Tensor, mask_map: Tensor, num_masks: int,
         return means * keep.unsqueeze(1).to(means.dtype), keep
 
 
-def pseudo_gt_from_table(table: Tensor, mask_map: Tensor) -> Tuple[Tensor, Tensor]:
+def pseudo_gt_from_table(table: Tensor, mask_map: Tensor, check: bool = True) -> Tuple[Tensor, Tensor]:
     """The pseudo-ground-truth image of one view from its table: each pixel the row of its mask, 0 where
     no mask (the official code's ``pesudo_ins_feat``).
 
     Args:
         table: from :func:`pseudo_gt_table`. [M, C]
         mask_map: mask id per pixel, -1 none. [H, W] int64
+        check: check that every mask id has a row (reads the largest id back from the device: callers that
+            use the same table and map again check once).
 
     Returns:
         ``(pseudo [H, W, C], in_mask [H, W] bool)``.
     """
     ids = mask_map.long()
-    if ids.numel() and int(ids.max()) >= table.shape[0]:
+    if check and ids.numel() and int(ids.max()) >= table.shape[0]:
         raise ValueError(f"mask id {int(ids.max())} has no row in a pseudo-GT table of {table.shape[0]} masks: "
                          "the table was built from other mask maps; rebuild it")
     inside = ids >= 0

@@ -353,14 +353,37 @@ class CodebookStages:
         subset = None
         root = self.fine_root_at(self.step) if stage == "fine" and cfg.fine_loss == "root_l2" else None
         if root is not None and self.codebook is not None:
-            subset = self.codebook.coarse_ids.to(self.device) == root
+            subset = self.root_members(root)
             view = (camera.metadata or {}).get("cam_idx")
-            absent = self.root_occurs is not None and view is not None and not bool(self.root_occurs[int(view), root])
-            if absent or not bool(subset.any()):
+            absent = view is not None and not self.root_occurs_in(int(view), root)
+            if absent or subset.numel() == 0:
                 return self._empty_render(camera, channels)
         if subset is None and factor == 1.0 and self._uses_frozen_geometry(camera):
             return self.render_frozen(camera, channels)
         return self.render(camera, channels, rgb=False, subset=subset, scale_factor=factor)
+
+    def root_members(self, root: int) -> Tensor:
+        """The Gaussians of one root, ascending indices on the model's device; found once per root and codebook
+        (the fine stage renders the current root at every step: a boolean selection would wait for the GPU)."""
+        book = self.codebook
+        cache = getattr(self, "_root_members_cache", None)
+        if cache is None or cache[0] is not book:
+            cache = self._root_members_cache = (book, {})
+        members = cache[1].get(root)
+        if members is None:
+            members = cache[1][root] = (book.coarse_ids.to(self.device) == root).nonzero().squeeze(1)
+        return members
+
+    def root_occurs_in(self, view: int, root: int) -> bool:
+        """Whether the adaptive k2 found ``root`` present in training view ``view`` (True where it did not run),
+        read from a host copy of ``root_occurs``."""
+        occurs = self.root_occurs
+        if occurs is None:
+            return True
+        host = getattr(self, "_root_occurs_host", None)
+        if host is None or host[0] is not occurs:
+            host = self._root_occurs_host = (occurs, occurs.detach().cpu())
+        return bool(host[1][view, root])
 
     def _empty_render(self, camera: Cameras, channels: Dict[str, Tensor]) -> Dict[str, Tensor]:
         """What a render of no Gaussian gives: zero alpha and channels at the camera's size."""
@@ -416,4 +439,12 @@ class CodebookStages:
         view = batch.get("image_idx")
         if view is None:
             raise KeyError("the batch has no 'image_idx': the pseudo ground truth is per training view")
-        return pseudo_gt_from_table(self.pseudo_gt_tables[int(view)].to(mask.device), mask)[0]
+        # a view's table and mask map stay the same for the whole stage: check that they fit once per table
+        table = self.pseudo_gt_tables[int(view)]
+        checked = getattr(self, "_pseudo_gt_checked", None)
+        if checked is None:
+            checked = self._pseudo_gt_checked = {}
+        first = checked.get(int(view)) is not table
+        pseudo = pseudo_gt_from_table(table.to(mask.device), mask, check=first)[0]
+        checked[int(view)] = table
+        return pseudo

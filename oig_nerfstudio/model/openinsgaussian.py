@@ -389,7 +389,7 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
                 (alpha-blended, no background).
             rgb: also render colour (SH evaluated per view).
             depth: also render the expected depth.
-            subset: optional bool [N] or index tensor: render only these Gaussians.
+            subset: optional bool [N], or ascending unique indices: render only these Gaussians.
             train_geometry: let gradients reach means/scales/quats/opacities.
             train_color: let gradients reach the SH coefficients.
             background: [3] background colour for RGB.
@@ -417,9 +417,11 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
         if not train_color:
             fdc, frest = fdc.detach(), frest.detach()
         if sel is not None:
-            sel = self._as_mask(sel)
-            means, scales, quats, opac, fdc, frest = (t[sel] for t in (means, scales, quats, opac, fdc, frest))
-            channels = {k: v[sel] for k, v in channels.items()}
+            # ascending indices (what a mask selects, in the same order): one host sync for a mask, none for indices
+            idx = sel.nonzero().squeeze(1) if sel.dtype == torch.bool else sel
+            means, scales, quats, opac, fdc, frest = (t.index_select(0, idx) for t in (means, scales, quats, opac, fdc,
+                                                                                        frest))
+            channels = {k: v.index_select(0, idx) for k, v in channels.items()}
 
         names, pieces = [], []
         sh_degree = None
