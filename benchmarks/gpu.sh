@@ -43,6 +43,7 @@
 #                         the baseline of the cached instance, coarse and fine steps of `stages`
 #   profile*+        300  torch.profiler windows in every stage of the `stages` schedule (benchmarks/profile_stages.py):
 #                         wall ms per step, GPU busy time, CPU/GPU ms per part of a step, synchronisations, launches
+#   profile_uncached*+ 240  the same windows in the instance, coarse and fine stages without the frozen-geometry cache
 #   floor*+          300  the raw gsplat loop (benchmarks/raw_gsplat_loop.py) then our RGB stage, FLOOR_STEPS (default 2000)
 #                         steps each at full resolution on the same scene, one after the other: the RGB step's ratio
 #   densified*+      430  peak memory at a densified Gaussian count: RGB to step 10000 (densification's end),
@@ -106,12 +107,12 @@ QUIET_PREPROCESS=${QUIET_PREPROCESS:-}
 B="$PY benchmarks/bench.py"
 
 ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded instance_losses cudatests parity tiny scene
-           association train splatfacto stages uncached profile floor densified fox)
+           association train splatfacto stages uncached profile profile_uncached floor densified fox)
 declare -A ALLOW=([kmeans]=40 [query]=30 [nms]=50 [preprocess]=150 [sam_decoder]=40 [preprocess_worst]=90
                   [sharded]=120 [instance_losses]=40 [parity]=120 [tiny]=180 [scene]=150 [association]=120
-                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=240 [profile]=300 [floor]=300 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000)
-NEEDS_GSPLAT=" cudatests parity tiny association train splatfacto stages uncached profile floor densified fox e2e whole "
-NEEDS_SCENE=" association train splatfacto stages uncached profile floor densified e2e "
+                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=240 [profile]=300 [profile_uncached]=240 [floor]=300 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000)
+NEEDS_GSPLAT=" cudatests parity tiny association train splatfacto stages uncached profile profile_uncached floor densified fox e2e whole "
+NEEDS_SCENE=" association train splatfacto stages uncached profile profile_uncached floor densified e2e "
 NEEDS_FOX=" preprocess preprocess_worst sharded fox "
 
 usage() { sed -n '2,/^set -u/p' "$0" | sed '$d' | sed 's/^# \{0,1\}//'; }
@@ -343,6 +344,13 @@ part_profile() {
   local rc=$?
   [[ -n $DRY_RUN ]] || cp "$(find "$WORK/runs_profile" -name stage_stats.json | head -1)" "$R/$PART/stage_stats_profile.json" 2>/dev/null
   return $rc
+}
+part_profile_uncached() {
+  run_setup rm -rf "$WORK/runs_profile_uncached"
+  step 0 profile_uncached $PY benchmarks/profile_stages.py --out "$R/$PART" --windows 450 650 850 --steps 20 -- \
+    openinsgaussian --data "$SCENE_DIR" --output-dir "$WORK/runs_profile_uncached" --vis tensorboard \
+    --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.model.background-color white "${STAGES_ARGS[@]}" \
+    --pipeline.model.frozen-geometry-cache-gb 0
 }
 part_floor() {
   local n=${FLOOR_STEPS:-2000}

@@ -79,7 +79,9 @@ def _label_of(evt) -> str:
 
 def summarize(prof, steps: int, wall_profiled_ms: float) -> Dict:
     events = prof.events()
-    kernels = [e for e in events if e.device_type == DeviceType.CUDA]
+    # device activity: kernels, copies and fills (not the GPU-side ranges of record_function labels)
+    kernels = [e for e in events if e.device_type == DeviceType.CUDA and not getattr(e, "is_user_annotation", False)
+               and not _is_label(e.name) and "#" not in e.name]
     busy_us = _union_length([(e.time_range.start, e.time_range.end) for e in kernels])
     labels: Dict[str, Dict[str, float]] = {}
     for e in events:
@@ -252,7 +254,8 @@ def main(argv: Optional[List[str]] = None) -> None:
     cut = argv.index("--")
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--windows", type=int, nargs="+", required=True, help="first step of each window")
+    parser.add_argument("--windows", type=int, nargs="+", required=True,
+                        help="first step of each window (a window ends 2 x --steps later, before the training's end)")
     parser.add_argument("--steps", type=int, default=20, help="steps timed, then as many profiled, per window")
     parser.add_argument("--trace", action="store_true", help="also write Chrome traces")
     args = parser.parse_args(argv[:cut])
