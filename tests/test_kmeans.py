@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 import torch
 
-from oig_nerfstudio.model.kmeans import kmeans, kmeans_init, kmeans_reference, segmented_kmeans
+from oig_nerfstudio.model.kmeans import (
+    kmeans,
+    kmeans_init,
+    kmeans_reference,
+    order_free_cumsum,
+    order_free_index_sum,
+    segmented_kmeans,
+)
 
 DEVICES = [
     "cpu",
@@ -125,6 +132,48 @@ def test_deterministic_and_leaves_global_rng_alone(device):
     assert torch.equal(a.centers, b.centers) and torch.equal(a.labels, b.labels)
     c = kmeans_init(x, 6, "random", seed=12)
     assert not torch.equal(kmeans_init(x, 6, "random", seed=11), c)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_order_free_sums_do_not_depend_on_the_order_of_the_additions(device):
+    """The fixed-point sums give the same bits whatever the order of the rows (a float ``index_add_`` does not:
+    adding 2000 values of mixed magnitude in two orders differs in the last bits, and on a GPU its atomics add
+    in a run-dependent order), and agree with the float64 sum to float32 rounding."""
+    g = torch.Generator().manual_seed(0)
+    values = (torch.randn(2000, 5, generator=g) * torch.logspace(-3, 3, 2000)[:, None]).to(device)
+    index = torch.randint(0, 7, (2000,), generator=g).to(device)
+    perm = torch.randperm(2000, generator=g).to(device)
+    a = order_free_index_sum(values, index, 7)
+    b = order_free_index_sum(values[perm], index[perm], 7)
+    assert torch.equal(a, b)
+    exact = torch.zeros(7, 5, dtype=torch.float64, device=device).index_add_(0, index, values.double())
+    torch.testing.assert_close(a.double(), exact, rtol=1e-6, atol=1e-6)
+    plain = values.new_zeros(7, 5).index_add_(0, index, values)
+    plain_perm = values.new_zeros(7, 5).index_add_(0, index[perm], values[perm])
+    assert not torch.equal(plain, plain_perm)  # what the fixed point is for
+    w = values[:, 0].abs().double()
+    torch.testing.assert_close(order_free_cumsum(w), w.cumsum(0), rtol=1e-12, atol=1e-9)
+    assert order_free_index_sum(values[:0], index[:0], 3).shape == (3, 5)
+    assert torch.equal(order_free_index_sum(torch.zeros(4, 2), torch.zeros(4, dtype=torch.long), 2), torch.zeros(2, 2))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_centres_do_not_depend_on_the_order_of_the_points(device):
+    """Bit-identical centres for the points in another order: the centres' member sums and the offsets are
+    order-free, so no run (nor thread count, nor GPU scheduling) can change them."""
+    g = torch.Generator().manual_seed(3)
+    x = (torch.rand(3000, 9, generator=g) * 10.0).to(device)
+    perm = torch.randperm(3000, generator=g).to(device)
+    init = x[:8].clone()
+    a = kmeans(x, 8, iters=5, init_centers=init, empty="zero")
+    b = kmeans(x[perm], 8, iters=5, init_centers=init, empty="zero")
+    assert torch.equal(a.centers, b.centers) and torch.equal(a.labels[perm], b.labels)
+    seg = torch.randint(0, 4, (3000,), generator=g).to(device)
+    k = torch.tensor([3, 2, 3, 1], device=device)
+    sa = segmented_kmeans(x[:, :6], seg, k, 3, iters=5, seed=1, init="random")
+    sb = segmented_kmeans(x[perm, :6], seg[perm], k, 3, iters=5, init_centers=sa.centers, empty="zero")
+    sc = segmented_kmeans(x[:, :6], seg, k, 3, iters=5, init_centers=sa.centers, empty="zero")
+    assert torch.equal(sb.centers, sc.centers) and torch.equal(sc.labels[perm], sb.labels)
 
 
 def test_chunking_does_not_change_the_result():

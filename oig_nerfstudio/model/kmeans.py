@@ -24,10 +24,16 @@ Rules shared by all of them:
 
 Randomness comes only from a ``torch.Generator`` seeded with ``seed`` on the data's device: the
 same seed on the same device gives identical results, and the global RNG state is untouched.
+Bit-identical on a GPU too: every sum over points (the centres' member sums, the offsets, the
+k-means++ cumulative weights) is accumulated in 64-bit fixed point (:func:`order_free_index_sum`,
+:func:`order_free_cumsum`), where the order of the additions cannot change the result, instead of
+the float atomics of ``index_add_`` or CUDA's float ``cumsum`` (both listed as nondeterministic by
+``torch.use_deterministic_algorithms``). The result also does not depend on the order of the points.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Literal, NamedTuple, Optional, Tuple
 
 import numpy as np
@@ -60,6 +66,61 @@ class SegmentedKMeansResult(NamedTuple):
     """Local index (0..k_s-1) of the nearest centre of the point's own segment. [N] int64"""
     valid: Tensor
     """Which slots are real centres: slot j of segment s is valid iff j < min(k_s, n_s). [S, kmax] bool"""
+
+
+FIXED_POINT_BITS = 62
+"""Sums in fixed point stay below 2**62 in magnitude (int64 holds 2**63)."""
+
+
+def _fixed_point_exponent(peak: float, count: int) -> int:
+    """Binary exponent e such that ``count`` values of magnitude <= ``peak``, each scaled by 2**e and rounded
+    to an integer, sum to less than 2**62 in magnitude."""
+    _, p = math.frexp(peak)  # peak < 2**p
+    return FIXED_POINT_BITS - p - max(1, int(count)).bit_length()
+
+
+def order_free_index_sum(values: Tensor, index: Tensor, num_rows: int) -> Tensor:
+    """``zeros(num_rows, D).index_add_(0, index, values)`` whose result does not depend on the order of
+    the additions: bit-identical on every run of a GPU (where ``index_add_`` adds floats atomically in a
+    run-dependent order) and whatever the order of the rows.
+
+    The values are scaled by a power of two (exact) and rounded to 64-bit integers, added as integers
+    (exact, so in any order) and scaled back in float64. The scale puts the largest possible sum just
+    under 2**62: each value is rounded to ``2**-e`` with ``2**e`` about ``2**62 / (n max|v|)``, e.g.
+    about 1e-9 of the largest value for a million points, far below float32's own rounding. Non-finite
+    values fall back to ``index_add_`` (they would make the centres non-finite anyway).
+
+    Args:
+        values: [n, D] float. index: [n] int64 rows in ``[0, num_rows)``.
+
+    Returns:
+        [num_rows, D] in ``values``' dtype.
+    """
+    out_shape = (int(num_rows),) + tuple(values.shape[1:])
+    if values.shape[0] == 0:
+        return values.new_zeros(out_shape)
+    peak = float(values.detach().abs().max())  # one host sync
+    if not math.isfinite(peak):
+        return values.new_zeros(out_shape).index_add_(0, index, values)
+    if peak == 0.0:
+        return values.new_zeros(out_shape)
+    scale = 2.0 ** _fixed_point_exponent(peak, values.shape[0])
+    fixed = torch.round(values.double() * scale).long()
+    sums = torch.zeros(out_shape, dtype=torch.long, device=values.device).index_add_(0, index, fixed)
+    return (sums.double() / scale).to(values.dtype)
+
+
+def order_free_cumsum(weights: Tensor) -> Tensor:
+    """Cumulative sum of non-negative float64 ``weights`` [n], bit-identical on every run (CUDA's float
+    ``cumsum`` is not): the weights rounded to 64-bit fixed point (as :func:`order_free_index_sum`), summed
+    as integers, scaled back. [n] float64"""
+    if weights.numel() == 0:
+        return weights.double()
+    peak = float(weights.max())
+    if not math.isfinite(peak) or peak <= 0.0:
+        return weights.double().cumsum(0)
+    scale = 2.0 ** _fixed_point_exponent(peak, weights.numel())
+    return torch.round(weights.double() * scale).long().cumsum(0).double() / scale
 
 
 def _generator(seed: int, device: torch.device) -> torch.Generator:
@@ -149,8 +210,7 @@ def kmeans_init(
     chosen[0] = torch.randint(n, (1,), generator=gen, device=x.device)
     mind2 = (x - x[chosen[0]]).square().sum(-1)
     for j in range(1, k):
-        weights = mind2.double()
-        cum = weights.cumsum(0)
+        cum = order_free_cumsum(mind2.double())
         total = cum[-1]
         u = torch.rand((), generator=gen, device=x.device, dtype=torch.float64)
         by_weight = torch.searchsorted(cum, (u * total).reshape(1), right=True).clamp_max(n - 1)
@@ -221,14 +281,14 @@ def kmeans(
         centers = init_centers.detach().to(device=x.device, dtype=x.dtype).clone()
         k = centers.shape[0]
     # Distances are translation invariant: centring the data keeps ||x||^2 - 2x.c + ||c||^2 accurate.
-    offset = x.mean(0)
+    offset = order_free_index_sum(x, torch.zeros(n, dtype=torch.long, device=x.device), 1)[0] / n
     xs = x - offset
     centers = centers - offset
 
     labels, mind2 = _assign(xs, centers, chunk_size)
     for _ in range(iters):
         counts = torch.bincount(labels, minlength=k)
-        sums = xs.new_zeros(k, dim).index_add_(0, labels, xs)
+        sums = order_free_index_sum(xs, labels, k)
         new_centers = sums / counts.clamp_min(1).unsqueeze(-1).to(xs.dtype)
         is_empty = counts == 0
         any_empty = bool(is_empty.any())
@@ -288,7 +348,7 @@ def _segmented_init(
     mind2 = (xs - centers[ss, 0]).square().sum(-1)
     for j in range(1, kmax):
         active = k_eff > j  # segments that still need a centre in slot j
-        cum = mind2.double().cumsum(0)
+        cum = order_free_cumsum(mind2.double())
         base = torch.where(starts > 0, cum[(starts - 1).clamp(0, n - 1)], zeros64)
         end = cum[(starts + sizes - 1).clamp(0, n - 1)]
         total = torch.where(nonempty, end - base, zeros64)  # sum of the segment's weights
@@ -336,8 +396,8 @@ def segmented_kmeans(
     """Independent k-means inside every segment, all segments at once (the codebook's fine level).
 
     A point is only compared with the centres of its own segment (other segments' and invalid
-    slots are masked with +inf), and the update is one ``index_add`` over
-    ``segment * kmax + label``. Segment s gets ``k_eff_s = min(k_s, n_s)`` clusters (n_s its
+    slots are masked with +inf), and the update is one order-free index sum
+    (:func:`order_free_index_sum`) over ``segment * kmax + label``. Segment s gets ``k_eff_s = min(k_s, n_s)`` clusters (n_s its
     number of points; a segment without points gets none). Within each segment it follows the
     same rules as :func:`kmeans` (ties, empty-cluster re-seeding at the segment's farthest points,
     early stop once no segment changes), so with the same start it gives, segment by segment,
@@ -415,7 +475,7 @@ def segmented_kmeans(
         centers = init_centers.detach().to(device=x.device, dtype=x.dtype).clone()
     centers = torch.where(valid.unsqueeze(-1), centers, torch.zeros_like(centers))
     # per-segment translation keeps distances accurate as in kmeans(); invalid slots stay at 0
-    offsets = x.new_zeros(num_segments, dim).index_add_(0, segment, x) / sizes.clamp_min(1).unsqueeze(-1).to(x.dtype)
+    offsets = order_free_index_sum(x, segment, num_segments) / sizes.clamp_min(1).unsqueeze(-1).to(x.dtype)
     xs = x - offsets[segment]
     centers = torch.where(valid.unsqueeze(-1), centers - offsets.unsqueeze(1), centers)
 
@@ -424,7 +484,7 @@ def segmented_kmeans(
     for _ in range(iters):
         flat = segment * kmax + labels
         counts = torch.bincount(flat, minlength=num_segments * kmax).reshape(num_segments, kmax)
-        sums = xs.new_zeros(num_segments * kmax, dim).index_add_(0, flat, xs).reshape(num_segments, kmax, dim)
+        sums = order_free_index_sum(xs, flat, num_segments * kmax).reshape(num_segments, kmax, dim)
         new_centers = sums / counts.clamp_min(1).unsqueeze(-1).to(xs.dtype)
         is_empty = valid & (counts == 0)
         any_empty = bool(is_empty.any())
