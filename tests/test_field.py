@@ -101,20 +101,24 @@ def test_only_the_ten_best_are_candidates():
 
 
 def test_signed_leaf_number_condition():
+    """The reference's ``candidate_id - max_id < leaf_num`` is signed: a candidate numbered far below the best
+    leaf (an earlier root) passes however far it is; only numbers k2 or more above the best's fail. Leaf 5
+    (18 below the best) tells the signed test from ``abs(number - best) < k2``, which would drop it."""
     # k2 = 10; leaf numbers root * 10 + slot. The best leaf is number 23 (root 2, slot 3).
-    numbers = torch.tensor([23, 15, 29, 32, 34, 45])
-    emb, valid, leaf_ids, text = scored_leaves(6)
-    centers = torch.zeros(6, 6)
+    numbers = torch.tensor([23, 15, 29, 32, 34, 45, 5])
+    emb, valid, leaf_ids, text = scored_leaves(7)
+    centers = torch.zeros(7, 6)
     kw = dict(leaf_numbers=numbers, slots_per_root=10)
-    # reference: number - 23 < 10: 15 (-8), 29 (6), 32 (9) pass; 34 (11) and 45 (22) do not
+    # reference: number - 23 < 10: 15 (-8), 29 (6), 32 (9) and 5 (-18) pass; 34 (11) and 45 (22) do not
     ref = query_leaves(text, emb, valid, leaf_ids, centers, **kw)
-    assert sorted(numbers[ref.selected_leaves].tolist()) == [15, 23, 29, 32]
+    assert ref.best_leaf == 0
+    assert sorted(numbers[ref.selected_leaves].tolist()) == [5, 15, 23, 29, 32]
     same = query_leaves(text, emb, valid, leaf_ids, centers, config=QueryConfig(neighbour_id_rule="same_root"), **kw)
     assert sorted(numbers[same.selected_leaves].tolist()) == [23, 29]
     none = query_leaves(text, emb, valid, leaf_ids, centers, config=QueryConfig(neighbour_id_rule="none"), **kw)
-    assert sorted(numbers[none.selected_leaves].tolist()) == [15, 23, 29, 32, 34, 45]
+    assert sorted(numbers[none.selected_leaves].tolist()) == [5, 15, 23, 29, 32, 34, 45]
     # without leaf numbers there is no number condition
-    assert query_leaves(text, emb, valid, leaf_ids, centers).selected_leaves.tolist() == list(range(6))
+    assert query_leaves(text, emb, valid, leaf_ids, centers).selected_leaves.tolist() == list(range(7))
 
 
 def test_leaf_numbers_and_raw_centres():
