@@ -54,10 +54,14 @@ def map_4x4():
 @pytest.mark.parametrize("device", DEVICES)
 def test_mask_mean_features_with_gaps_and_unmasked_pixels(device):
     feat, mask = map_2x3(device)
+    # the reference counts every id 0..3: ids 1, 2 own no pixel, mean 0, count 0
     means, counts, ids = mask_mean_features(feat, mask)
+    torch.testing.assert_close(means, torch.tensor([[1.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 3.0]], device=device))
+    assert counts.tolist() == [3, 0, 0, 2] and ids.tolist() == [0, 1, 2, 3]
+    means, counts, ids = mask_mean_features(feat, mask, pixelless_ids="skip")
     torch.testing.assert_close(means, torch.tensor([[1.0, 0.0], [0.0, 3.0]], device=device))
     assert counts.tolist() == [3, 2]
-    assert ids.tolist() == [0, 3]  # ids 1, 2 own no pixel: no row for them
+    assert ids.tolist() == [0, 3]  # skip: ids 1, 2 own no pixel, no row for them
 
 
 def test_mask_mean_features_4x4():
@@ -72,21 +76,27 @@ def test_mask_mean_features_matches_loop_on_random_c6():
     feat = torch.rand(7, 9, 6, generator=gen)
     mask = torch.randint(-1, 5, (7, 9), generator=gen) * 2  # ids -2(-> none), 0, 2, 4, 6, 8
     mask[mask < 0] = -1
-    means, counts, ids = mask_mean_features(feat, mask)
+    means, counts, ids = mask_mean_features(feat, mask, pixelless_ids="skip")
     for row, i in enumerate(ids.tolist()):
         sel = mask == i
         torch.testing.assert_close(means[row], feat[sel].mean(0))
         assert counts[row] == sel.sum()
     assert set(ids.tolist()) == set(mask[mask >= 0].unique().tolist())
+    means, counts, ids = mask_mean_features(feat, mask)  # count: the odd ids too, mean 0
+    assert ids.tolist() == list(range(int(mask.max()) + 1))
+    assert torch.all(means[1::2] == 0) and torch.all(counts[1::2] == 0)
 
 
 def test_smoothing_mean_l2_by_hand():
     feat, mask = map_2x3()
     # mask 0: ||[0,0]-[1,0]|| = 1, ||[1,0]-[1,0]|| = 0, ||[2,0]-[1,0]|| = 1 -> per-mask mean 2/3
     # mask 3: ||[0,2]-[0,3]|| = 1, ||[0,4]-[0,3]|| = 1                     -> per-mask mean 1
-    # release form: mean over masks = (2/3 + 1) / 2 = 5/6
+    # release form: mean over masks; ids 1 and 2 own no pixel and count with 0 (the reference's pixel count
+    # clamped to 1): (2/3 + 0 + 0 + 1) / 4 = 5/12; counting only ids with pixels: (2/3 + 1) / 2 = 5/6
     loss = intra_mask_smoothing_loss(feat, mask, form="mean_l2")
-    assert loss.item() == pytest.approx(5.0 / 6.0)
+    assert loss.item() == pytest.approx(5.0 / 12.0)
+    skip = intra_mask_smoothing_loss(feat, mask, form="mean_l2", pixelless_ids="skip")
+    assert skip.item() == pytest.approx(5.0 / 6.0)
     # 4x4: mask 0 distances all 1, mask 1 all 0, mask 2 all 3 -> (1 + 0 + 3) / 3
     feat4, mask4 = map_4x4()
     assert intra_mask_smoothing_loss(feat4, mask4).item() == pytest.approx(4.0 / 3.0)
@@ -211,6 +221,92 @@ def test_mask_means_over_alpha_above_07_by_hand():
     assert g.grad.flatten().tolist() == [0.0, 0.5, 0.5, 0.0, 0.0]
 
 
+def test_pixelless_ids_count_as_masks_with_mean_zero_by_hand():
+    """The reference one-hot encodes the ids 0..max of the view's map, so an id owning no pixel is a mask with
+    mean 0 (its pixel count clamped to 1): it enters L_c's pairs and its N (N - 1), and L_s's mean over masks.
+
+    One row, C = 1: features 0 2 3 3, ids 0 0 2 2 (id 1 owns no pixel):
+        means m0 = 1, m1 = 0, m2 = 3
+        L_s: mask 0 distances 1, 1 -> 1; id 1 -> 0; mask 2 -> 0;  mean over 3: 1/3   (skipping id 1: 1/2)
+        L_c: d^2 (0,1) = 1, (0,2) = 4, (1,2) = 9: kernels 1/2, 1/5, 1/10; in each row the smaller kernel
+             ranks 1 (weight 0.1 + 0.9 / 2 = 0.55), the larger 2 (weight 1):
+             row 0: 1/2 + 0.55/5, row 1: 1/2 + 0.55/10, row 2: 1/5 + 0.55/10  -> 1.42 / (3 x 2)
+             (skipping id 1: 2 x 1/5 / (2 x 1) = 0.2)
+    """
+    feat = torch.tensor([[[0.0], [2.0], [3.0], [3.0]]])
+    mask = torch.tensor([[0, 0, 2, 2]])
+    ls, lc = instance_stage_losses(feat, mask)
+    assert ls.item() == pytest.approx(1 / 3) and lc.item() == pytest.approx(1.42 / 6)
+    ls, lc = instance_stage_losses(feat, mask, pixelless_ids="skip")
+    assert ls.item() == pytest.approx(1 / 2) and lc.item() == pytest.approx(0.2)
+    with pytest.raises(ValueError, match="pixelless_ids"):
+        instance_stage_losses(feat, mask, pixelless_ids="drop")
+
+
+def _official_level_losses(seg, level, feat_chw, alpha, iteration=30001):
+    """The official code's stage-1 losses of one view, re-implemented step by step from OpenGaussian's /
+    OpenInsGaussian's ``train.py`` (``cohesion_loss``, ``separation_loss``) and ``utils/opengs_utlis.py``
+    (``get_SAM_mask_and_feat``, ``mask_feature_mean`` with an image mask), on LangSplat's ``[4, H, W]`` map of
+    global ids: the level's ids shifted by the previous level's largest + 1, -1 kept, + 1, one-hot over
+    0..max, the id-0 plane (unmasked pixels) dropped. Returns (L_c, L_s, the level's ids as a map, -1 none)."""
+    import torch.nn.functional as F
+
+    mask_id = seg[level].clone()
+    if level > 0:
+        mask_id = mask_id - (seg[level - 1].max() + 1)
+    if mask_id.min() < 0:
+        mask_id = mask_id.clamp_min(-1)
+    mask_id = mask_id + 1
+    one_hot = F.one_hot(mask_id.long(), num_classes=int(mask_id.max()) + 1)
+    mask_bool = one_hot.permute(2, 0, 1)[1:]  # [N, H, W]
+    image_mask = (alpha > 0.7).float()
+    n, c = mask_bool.shape[0], feat_chw.shape[0]
+    feat_x = feat_chw.unsqueeze(0).expand(n, *feat_chw.shape)
+    masks_x = mask_bool.unsqueeze(1).expand(-1, c, -1, -1)
+    image_x = image_mask.unsqueeze(0).expand(n, c, -1, -1)
+    counts = (masks_x * image_x).sum(dim=(2, 3)).clamp(min=1)
+    means = (feat_x * masks_x.float() * image_x).sum(dim=[2, 3]) / counts  # [N, C]
+    # cohesion_loss
+    masked = feat_x * mask_bool.unsqueeze(1)
+    dist = (masked - means.unsqueeze(-1).unsqueeze(-1)).norm(p=2, dim=1) * mask_bool
+    ls = (dist.sum(dim=[1, 2]) / mask_bool.sum(dim=[1, 2]).clamp(min=1)).mean()
+    # separation_loss
+    d2 = (means.unsqueeze(1).expand(-1, n, -1) - means.unsqueeze(0).expand(n, -1, -1)).pow(2).sum(2)
+    inverse = 1.0 / (d2 + 1)
+    inverse.masked_fill_(torch.eye(n).bool(), 0)
+    weight = (inverse.argsort().argsort().float() / (n - 1)) * (1.0 - 0.1) + 0.1
+    if iteration > 35_000:
+        weight[weight < 0.9] = 0.1
+    lc = (inverse * weight).sum() / (n * (n - 1))
+    return lc, ls, mask_id - 1
+
+
+@pytest.mark.parametrize("iteration", [30001, 36000])
+def test_losses_equal_the_official_code_with_pixelless_ids(iteration):
+    """On a LangSplat-style map whose level has three ids without a pixel (two inside its range, one where the
+    previous level's last id owns no pixel, which shifts the range), the losses equal the official code's
+    (re-implemented above), before and after the rank-weight switch; counting only the ids with pixels does not."""
+    g = torch.Generator().manual_seed(2)
+    H, W = 20, 24
+    seg = torch.full((4, H, W), -1, dtype=torch.long)
+    seg[2] = torch.randint(0, 9, (H, W), generator=g)  # level m: global rows 0..9, row 9 owns no pixel
+    whole = torch.randint(10, 17, (H, W), generator=g)  # level l: global rows 10..16
+    whole[(whole == 12) | (whole == 14)] = 15  # rows 12 and 14 own no pixel
+    whole[torch.rand(H, W, generator=g) < 0.1] = -1
+    seg[3] = whole
+    feat = torch.rand(6, H, W, generator=g) * 0.3 + torch.rand(6, 1, 1, generator=g)
+    alpha = torch.rand(H, W, generator=g)
+    ref_c, ref_s, ids = _official_level_losses(seg, 3, feat, alpha, iteration)
+    assert sorted(set(ids[ids >= 0].tolist())) == [1, 2, 4, 6, 7]  # shifted by 9: ids 0, 3, 5 own no pixel
+    late = iteration > 35_000
+    ls, lc = instance_stage_losses(feat.permute(1, 2, 0), ids, valid=alpha > 0.7, late_rank_weights=late)
+    torch.testing.assert_close(lc, ref_c)
+    torch.testing.assert_close(ls, ref_s)
+    ls_skip, lc_skip = instance_stage_losses(feat.permute(1, 2, 0), ids, valid=alpha > 0.7, late_rank_weights=late,
+                                             pixelless_ids="skip")
+    assert abs(float(lc_skip) - float(ref_c)) > 1e-3 and abs(float(ls_skip) - float(ref_s)) > 1e-3
+
+
 def test_contrastive_fewer_than_two_masks_is_differentiable_zero():
     for m in (0, 1):
         means = torch.rand(m, 6, requires_grad=True)
@@ -317,16 +413,23 @@ def test_smoothing_loss_backward_is_bit_reproducible_with_threads(several_torch_
 
 
 def _loop_reference_losses(feat, mask_map, smooth_form, contrast_form, valid=None, rank_weighted=False, late=False,
-                           normalization="paper"):
+                           normalization="paper", pixelless_ids="skip"):
     """The losses written the obvious way, one mask at a time (the slow reference).
 
-    Each mask's mean averages its pixels where ``valid`` (0 when it has none, as the official code's
-    clamp(min=1)); the smoothing runs over all its pixels. The rank weight of pair (a, b) is computed
-    from the rank of b's kernel among row a's off-diagonal kernels, as the official code's
-    ``0.1 + 0.9 r / (m - 1)`` in float32 (and < 0.9 -> 0.1 late)."""
+    The masks are the ids owning a pixel (``pixelless_ids="skip"``) or every id 0..max (``"count"``, the
+    official code's one-hot: an id without pixels has the mean 0 and the smoothing term 0). Each mask's
+    mean averages its pixels where ``valid`` (0 when it has none, as the official code's clamp(min=1));
+    the smoothing runs over all its pixels. The rank weight of pair (a, b) is computed from the rank of
+    b's kernel among row a's off-diagonal kernels, as the official code's ``0.1 + 0.9 r / (m - 1)`` in
+    float32 (and < 0.9 -> 0.1 late)."""
     means, smooth_terms, squared_sum, pixels = [], [], 0.0, 0
-    for i in sorted(set(mask_map[mask_map >= 0].tolist())):
+    present = sorted(set(mask_map[mask_map >= 0].tolist()))
+    for i in (present if pixelless_ids == "skip" else range(max(present) + 1)):
         pix = feat[mask_map == i]  # [n_i, C]
+        if pix.shape[0] == 0:  # an id without pixels (counted): mean 0, nothing to smooth
+            means.append(feat.new_zeros(feat.shape[-1]))
+            smooth_terms.append(feat.sum() * 0.0)
+            continue
         if valid is None:
             mean = pix.mean(0)
         else:
@@ -360,13 +463,14 @@ def _loop_reference_losses(feat, mask_map, smooth_form, contrast_form, valid=Non
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("smooth_form", ["mean_l2", "mean_squared"])
-@pytest.mark.parametrize("ids", ["dense_with_gaps", "sparse"])
+@pytest.mark.parametrize("ids", ["dense_with_gaps", "gaps_skipped", "sparse"])
 @pytest.mark.parametrize("variant", ["reference", "reference_late", "paper"])
 def test_one_pass_losses_match_a_loop_over_masks(device, smooth_form, ids, variant):
     """The slot-based statistics (no sort, no gather) against a per-mask loop: values and gradients, on
-    a map with id gaps and unmasked pixels, and with ids far sparser than the pixels (10**9: the
-    statistics number them densely first); the reference's variant with alpha-restricted means (one
-    mask without any valid pixel), rank weights and m (m - 1), before and after the switch."""
+    a map with id gaps (counted as masks, the reference, or skipped) and unmasked pixels, and with ids far
+    sparser than the pixels (10**9, skipped: the statistics number them densely first; counting them is
+    refused); the reference's variant with alpha-restricted means (one mask without any valid pixel),
+    rank weights and m (m - 1), before and after the switch."""
     g = torch.Generator().manual_seed(5)
     feat = torch.rand(30, 40, 6, generator=g, dtype=torch.float64)
     mask_map = torch.randint(-1, 7, (30, 40), generator=g)
@@ -377,23 +481,30 @@ def test_one_pass_losses_match_a_loop_over_masks(device, smooth_form, ids, varia
         valid[mask_map == 3] = False  # mask 3 has no valid pixel: its mean is 0
     if ids == "sparse":
         mask_map = torch.where(mask_map >= 0, mask_map * 10**9 + 3, -1)
+    pixelless = "count" if ids == "dense_with_gaps" else "skip"
+    if ids == "dense_with_gaps":
+        mask_map[mask_map == 0] = 1  # a leading gap too: id 0 owns no pixel
     opts = dict(rank_weighted=variant != "paper", late=variant == "reference_late",
                 normalization="paper" if variant == "paper" else "pairs")
+    if ids == "sparse":
+        with pytest.raises(ValueError, match="pixelless_ids='skip'"):
+            instance_stage_losses(feat.to(device), mask_map.to(device))
     for form in ("inverse_square_plus_one", "inverse_square"):
         ref_feat = feat.clone().requires_grad_(True)
-        ref_s, ref_c = _loop_reference_losses(ref_feat, mask_map, smooth_form, form, valid, **opts)
+        ref_s, ref_c = _loop_reference_losses(ref_feat, mask_map, smooth_form, form, valid, **opts,
+                                              pixelless_ids=pixelless)
         (0.1 * ref_s + ref_c).backward()
         one_feat = feat.clone().to(device).requires_grad_(True)
         ls, lc = instance_stage_losses(one_feat, mask_map.to(device), smooth_form=smooth_form, contrast_form=form,
                                        valid=None if valid is None else valid.to(device),
                                        rank_weighted=opts["rank_weighted"], late_rank_weights=opts["late"],
-                                       contrast_normalization=opts["normalization"])
+                                       contrast_normalization=opts["normalization"], pixelless_ids=pixelless)
         (0.1 * ls + lc).backward()
         torch.testing.assert_close(ls.cpu(), ref_s)
         torch.testing.assert_close(lc.cpu(), ref_c)
         torch.testing.assert_close(one_feat.grad.cpu(), ref_feat.grad)
         assert one_feat.grad[mask_map < 0].abs().max() == 0
-    means, counts, got_ids = mask_mean_features(feat, mask_map)
+    means, counts, got_ids = mask_mean_features(feat, mask_map, pixelless_ids="skip")
     assert got_ids.tolist() == sorted(set(mask_map[mask_map >= 0].tolist()))
     assert counts.tolist() == [int((mask_map == i).sum()) for i in got_ids.tolist()]
 
@@ -417,7 +528,8 @@ class _FakeModel:
 @pytest.mark.parametrize("pretrained", [False, True])
 def test_model_passes_the_reference_settings(monkeypatch, pretrained):
     """get_loss_dict: valid = rendered alpha > 0.7, rank weights on, the late weights from 5000 steps after the
-    instance stage's start (not an absolute step), m (m - 1); the config fields change each of them."""
+    instance stage's start (not an absolute step), m (m - 1), the ids without pixels counted; the config fields
+    change each of them."""
     from oig_nerfstudio.model import openinsgaussian as O
     from oig_nerfstudio.model.schedule import StageSchedule
 
@@ -439,6 +551,7 @@ def test_model_passes_the_reference_settings(monkeypatch, pretrained):
     assert seen["valid"].tolist() == [[False, True, True]]
     assert seen["rank_weighted"] is True and seen["late_rank_weights"] is False
     assert seen["contrast_normalization"] == "pairs"
+    assert seen["pixelless_ids"] == "count"
     O.OpenInsGaussianModel.get_loss_dict(_FakeModel(start + 5000, schedule), outputs, batch)
     assert seen["late_rank_weights"] is True
     O.OpenInsGaussianModel.get_loss_dict(_FakeModel(start + 100, schedule, contrast_rank_switch_step=100), outputs, batch)
@@ -450,3 +563,5 @@ def test_model_passes_the_reference_settings(monkeypatch, pretrained):
     O.OpenInsGaussianModel.get_loss_dict(_FakeModel(start + 10**6, schedule, contrast_rank_weights=False),
                                          outputs, batch)
     assert seen["rank_weighted"] is False and seen["late_rank_weights"] is False
+    O.OpenInsGaussianModel.get_loss_dict(_FakeModel(start, schedule, instance_pixelless_ids="skip"), outputs, batch)
+    assert seen["pixelless_ids"] == "skip"

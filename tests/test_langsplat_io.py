@@ -82,3 +82,38 @@ def test_non_finite_features_name_the_file_and_row(tmp_path):
     np.save(s, np.where(np.load(s) == 1, -1, np.load(s)))
     _, rows = read_langsplat(tmp_path, "img", "whole")
     assert rows.shape == (1, 4) and np.isfinite(rows).all()
+
+
+def test_reference_numbering_keeps_the_ids_without_pixels(tmp_path):
+    """The official code's ids (``get_SAM_mask_and_feat``; its binding reads the feature rows
+    ``[prev max + 1, level max + 1)``): a level's global ids minus the previous level's largest id in the image
+    plus 1. Level m uses local ids 0..3 of its 5 rows (row 4, its last, owns no pixel); level l's 4 masks use
+    ids 0, 2, 3 (id 1 owns no pixel). Globally m is rows 0..4, l rows 5..8; m's largest pixel id is 3, so the
+    reference's l ids start at row 4: m's pixel-less row 4 becomes l's id 0, l's rows 5..8 its ids 1..4."""
+    part = np.array([[0, 1, 2], [3, 3, -1]])
+    whole = np.array([[0, 0, 2], [3, -1, 3]])
+    f_part = np.arange(5 * 2, dtype=np.float32).reshape(5, 2)
+    f_whole = 100 + np.arange(4 * 2, dtype=np.float32).reshape(4, 2)
+    write_langsplat(tmp_path, "img", {"part": (part, f_part), "whole": (whole, f_whole)})
+    dense, dense_f = read_langsplat(tmp_path, "img", "whole")
+    assert dense.tolist() == [[0, 0, 1], [2, -1, 2]] and dense_f.tolist() == f_whole[[0, 2, 3]].tolist()
+    ref, ref_f = read_langsplat(tmp_path, "img", "whole", numbering="reference")
+    assert ref.tolist() == [[1, 1, 3], [4, -1, 4]]
+    np.testing.assert_array_equal(ref_f, np.concatenate([f_part[4:], f_whole]))  # row i belongs to id i
+    # the first level of the layout (default) starts at row 0; a level whose previous level is empty too
+    ref_part, rows = read_langsplat(tmp_path, "img", "part", numbering="reference")
+    assert ref_part.tolist() == [[0, 1, 2], [3, 3, -1]] and rows.shape == (4, 2)  # ids 0..3 (row 4: no pixel)
+    with pytest.raises(ValueError, match="numbering"):
+        read_langsplat(tmp_path, "img", "whole", numbering="global")
+    # a non-finite row of an id without pixels is never used: read as 0; one of an id with pixels is refused
+    seg_path, feat_path = langsplat_paths(tmp_path, "img")
+    feats = np.load(feat_path)
+    feats[4] = np.nan
+    np.save(feat_path, feats)
+    _, rows = read_langsplat(tmp_path, "img", "whole", numbering="reference")
+    assert rows[0].tolist() == [0.0, 0.0] and np.isfinite(rows).all()
+    feats[6] = np.inf  # l's id 1 in the dense numbering: owns no pixel either
+    feats[5] = np.inf  # l's first mask, with pixels
+    np.save(feat_path, feats)
+    with pytest.raises(ValueError, match="row 5"):
+        read_langsplat(tmp_path, "img", "whole", numbering="reference")

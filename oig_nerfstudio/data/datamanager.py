@@ -281,11 +281,11 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         split = all((folder / f"{n}_local.npy").exists() and (folder / f"{n}_context.npy").exists() for n in names)
         maps, feats, local, context = [], [], [], []
         for i, (name, size) in enumerate(zip(names, sizes)):
-            m, f = read_langsplat(folder, name, level)
+            m, f = read_langsplat(folder, name, level, numbering="reference")  # the official code's mask ids
             maps.append(self._to_training_frame(np.asarray(m), i, size))
             if split:
-                local.append(torch.as_tensor(read_langsplat(folder, name, level, "local")[1]).float())
-                context.append(torch.as_tensor(read_langsplat(folder, name, level, "context")[1]).float())
+                local.append(torch.as_tensor(read_langsplat(folder, name, level, "local", "reference")[1]).float())
+                context.append(torch.as_tensor(read_langsplat(folder, name, level, "context", "reference")[1]).float())
             else:
                 feats.append(torch.as_tensor(f).float())
         if split:

@@ -14,7 +14,7 @@ preprocessed that way can be used without running SAM/CLIP again.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Dict, Tuple, Union
+from typing import Dict, Literal, Tuple, Union
 
 import numpy as np
 
@@ -29,8 +29,11 @@ def langsplat_paths(folder: PathLike, stem: str, feature_suffix: str = "f") -> T
     return folder / f"{stem}_s.npy", folder / f"{stem}_{feature_suffix}.npy"
 
 
+Numbering = Literal["dense", "reference"]
+
+
 def read_langsplat(
-    folder: PathLike, stem: str, level: str = "whole", feature_suffix: str = "f"
+    folder: PathLike, stem: str, level: str = "whole", feature_suffix: str = "f", numbering: Numbering = "dense"
 ) -> Tuple[np.ndarray, np.ndarray]:
     """One level of one image from LangSplat's layout, with ids re-numbered from 0.
 
@@ -40,6 +43,13 @@ def read_langsplat(
         level: ``whole``/``part``/``subpart``/``all`` or LangSplat's ``l``/``m``/``s``/``default``.
         feature_suffix: which row-aligned feature file to read: ``f`` (LangSplat's) or, in this
             project's extension of the layout, ``local`` / ``context`` (the two features before fusion).
+        numbering: ``"dense"``: the ids the level's pixels use, numbered 0..n-1 in the order of their
+            global rows; ``"reference"``: the official code's (``get_SAM_mask_and_feat``, and the feature
+            rows ``[start_id, end_id)`` of its language binding): the global id minus the previous level's
+            largest id in the image plus 1 (0 for LangSplat's first level, ``default``), so the level's ids
+            that own no pixel (a SAM mask painted over by smaller ones) keep their place and their row; n
+            is the largest such id + 1. Rows of ids without pixels are never matched: a non-finite one is
+            read as 0.
 
     Returns:
         (mask map [H, W] int32 with ids 0..n-1 and -1 = none, features [n, D] float32). Row i of
@@ -51,6 +61,8 @@ def read_langsplat(
         ValueError: shapes that do not fit the layout, non-integer or out-of-range ids, NaN or
             infinite features in the rows the level uses (the message names the file and the row).
     """
+    if numbering not in ("dense", "reference"):
+        raise ValueError(f"numbering must be 'dense' or 'reference' (the official code's ids), got {numbering!r}")
     row_index = LANGSPLAT_LEVELS.index(level_key(level))
     seg_path, feat_path = langsplat_paths(folder, stem, feature_suffix)
     for path in (seg_path, feat_path):
@@ -88,6 +100,14 @@ def read_langsplat(
             "damaged: regenerate them (LangSplat's preprocess.py), or train with --pipeline.datamanager.mask-source sam "
             "to compute masks and features here instead"
         )
+    if numbering == "reference":
+        previous = seg[row_index - 1] if row_index > 0 else None
+        start = int(np.max(previous)) + 1 if previous is not None and previous.size else 0
+        local = np.where(ids - start >= 0, ids - start, -1).astype(np.int32)  # the reference's clamp_min(-1)
+        n = int(local.max()) + 1 if local.size else 0
+        rows = feats[start : start + max(n, 0)].astype(np.float32)
+        rows[~np.isfinite(rows).all(axis=1)] = 0.0  # only rows of ids without pixels can be left here
+        return local, rows
     remap = np.full(total + 1, -1, dtype=np.int32)
     remap[used] = np.arange(used.size, dtype=np.int32)
     mask_map = np.where(ids >= 0, remap[np.maximum(ids, 0)], -1).astype(np.int32)

@@ -579,7 +579,7 @@ def pseudo_gt_feature_map(feat_map: Tensor, mask_map: Tensor) -> Tuple[Tensor, T
         pseudo, valid = pseudo_gt_feature_map(render_of_feat, mask_map)
     """
     with torch.no_grad():
-        stats = mask_stats(feat_map.detach(), mask_map)
+        stats = mask_stats(feat_map.detach(), mask_map, pixelless_ids="skip")  # the slots' means only
         valid = mask_map >= 0
         # the unmasked pixels' slot holds 0
         pseudo = stats.slot_means.index_select(0, stats.slot).reshape(feat_map.shape)

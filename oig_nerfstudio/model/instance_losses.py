@@ -12,8 +12,11 @@ different between masks:
 
 Conventions: a rendered feature map is ``[H, W, C]`` float (C = 6 in the method; any C works),
 a mask map is ``[H, W]`` int64 holding mask ids ``>= 0`` and ``-1`` where no mask covers the
-pixel. Ids need not be contiguous: only ids that own at least one pixel are masks here, so a
-mask id without pixels (a gap) simply does not take part. An optional ``valid`` map ``[H, W]``
+pixel. Which ids are masks (``pixelless_ids``): ``"count"`` (default, the reference's
+``get_SAM_mask_and_feat``, which one-hot encodes the ids 0..max of the view's map) makes every id
+from 0 to the map's largest a mask, so an id that owns no pixel (a SAM mask painted over by
+others, or lost to the resize) has the mean 0 and enters L_c's pairs and its m (m - 1), and L_s's
+mean over masks with a 0; ``"skip"`` keeps only the ids that own a pixel. An optional ``valid`` map ``[H, W]``
 bool restricts the pixels each mask *mean* averages (the reference's mask ∩ rendered alpha > 0.7;
 a mask without a valid pixel gets the mean 0, as there); the smoothing distances still run over
 every pixel of the mask. Every function is device-agnostic, vectorised and differentiable; the
@@ -34,6 +37,7 @@ import torch
 from torch import Tensor
 
 SmoothingForm = Literal["mean_l2", "mean_squared"]
+PixellessIds = Literal["count", "skip"]
 ContrastiveForm = Literal["inverse_square_plus_one", "inverse_square"]
 ContrastiveNormalization = Literal["pairs", "paper"]
 
@@ -51,8 +55,8 @@ class MaskStats(NamedTuple):
     compacted per pixel (on a GPU the sort of ``torch.unique`` and the sorted backward of boolean
     indexing were most of the losses' time)."""
 
-    means: Tensor  # [M, C] mean feature of every mask that owns a pixel (over its valid pixels), ids ascending
-    counts: Tensor  # [M] int64 pixels of every mask (all of them, valid or not)
+    means: Tensor  # [M, C] mean feature of every mask (over its valid pixels; 0 without any), ids ascending
+    counts: Tensor  # [M] int64 pixels of every mask (all of them, valid or not; 0 for a pixel-less id)
     ids: Tensor  # [M] int64 mask id of every row, ascending
     flat_feat: Tensor  # [HW, C] the feature map, flattened
     slot: Tensor  # [HW] int64 slot of every pixel: its mask's dense id, S where no mask covers it
@@ -87,9 +91,19 @@ def _check_valid(valid: Optional[Tensor], mask_map: Tensor) -> None:
         raise ValueError(f"valid is on {valid.device} but the mask map is on {mask_map.device}")
 
 
-def mask_stats(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor] = None) -> MaskStats:
+def _check_pixelless_ids(pixelless_ids: str) -> None:
+    if pixelless_ids not in ("count", "skip"):
+        raise ValueError(f"pixelless_ids must be 'count' (every id 0..max is a mask, the reference) or 'skip' (only ids "
+                         f"owning a pixel), got {pixelless_ids!r}")
+
+
+def mask_stats(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor] = None,
+               pixelless_ids: PixellessIds = "count") -> MaskStats:
+    """The per-mask statistics (:class:`MaskStats`) of one view; ``pixelless_ids`` says which ids are masks
+    (module docstring)."""
     _check_feature_and_mask_maps(feat, mask_map)
     _check_valid(valid, mask_map)
+    _check_pixelless_ids(pixelless_ids)
     channels = feat.shape[-1]
     flat_feat = feat.reshape(-1, channels)
     flat_mask = mask_map.reshape(-1).long()
@@ -97,6 +111,12 @@ def mask_stats(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor] = None) -
     id_of_slot = None
     num_slots = int(flat_mask.max()) + 1 if flat_mask.numel() else 0  # (one host sync)
     if num_slots > max(flat_mask.numel(), 1 << 16):
+        if pixelless_ids == "count":
+            raise ValueError(
+                f"mask ids up to {num_slots - 1} in a map of {flat_mask.numel()} pixels: counting every id from 0 to the "
+                "largest as a mask (the reference's rule) would make that many masks; number the masks densely, or "
+                "pass pixelless_ids='skip' to count only the ids that own a pixel"
+            )
         # ids far sparser than the pixels (e.g. 10**9): number the ids present densely first
         present_ids, inverse = torch.unique(torch.where(masked, flat_mask, -1), sorted=True, return_inverse=True)
         has_unmasked = int(present_ids[0] < 0)
@@ -119,13 +139,17 @@ def mask_stats(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor] = None) -
     # reference's clamp(min=1) gives; the unmasked pixels' slot gets 0
     means_all = sums[:num_slots] / mean_counts[:num_slots].clamp_min(1).unsqueeze(-1).to(sums.dtype)
     slot_means = torch.cat([means_all, means_all.new_zeros(1, channels)])
-    rows = torch.nonzero(counts_all[:num_slots] > 0).squeeze(1)  # (one host sync, M rows)
+    if pixelless_ids == "count":  # every id 0..max is a mask, with or without pixels (the reference's one-hot)
+        rows = torch.arange(num_slots, device=feat.device)
+    else:
+        rows = torch.nonzero(counts_all[:num_slots] > 0).squeeze(1)  # (one host sync, M rows)
     ids = rows if id_of_slot is None else id_of_slot[rows]
     return MaskStats(slot_means.index_select(0, rows), counts_all.index_select(0, rows), ids, flat_feat, slot,
                       slot_means, rows)
 
 
-def mask_mean_features(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Tensor]:
+def mask_mean_features(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor] = None,
+                       pixelless_ids: PixellessIds = "count") -> Tuple[Tensor, Tensor, Tensor]:
     """Mean rendered feature inside every mask of a view (the paper's ``mbar_i``).
 
     Args:
@@ -133,20 +157,24 @@ def mask_mean_features(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor] =
         mask_map: mask id per pixel, ``-1`` = no mask; ids may have gaps. [H, W] int64
         valid: optional bool map [H, W]: each mean averages only the mask's valid pixels
             (0 for a mask without any), as the reference's ``mask_feature_mean(..., image_mask)``.
+        pixelless_ids: ``"count"``: every id 0..max is a mask (the reference; an id without pixels
+            has the mean 0 and the count 0); ``"skip"``: only the ids that own a pixel.
 
     Returns:
-        ``(means, counts, ids)``: the mean feature of each of the M masks that own at least one
-        pixel [M, C] (differentiable w.r.t. ``feat``), their pixel counts [M] int64 (all pixels,
-        valid or not), and their ids in ascending order [M] int64. M = 0 when no pixel is masked.
+        ``(means, counts, ids)``: the mean feature of each of the M masks [M, C] (differentiable
+        w.r.t. ``feat``), their pixel counts [M] int64 (all pixels, valid or not), and their ids in
+        ascending order [M] int64. M = 0 when no pixel is masked.
 
     Example::
 
         >>> feat = torch.tensor([[[0.0], [2.0]], [[4.0], [9.0]]])   # [2, 2, 1]
-        >>> masks = torch.tensor([[5, 5], [5, -1]])
+        >>> masks = torch.tensor([[2, 2], [2, -1]])
         >>> mask_mean_features(feat, masks)
-        (tensor([[2.]]), tensor([3]), tensor([5]))
+        (tensor([[0.], [0.], [2.]]), tensor([0, 0, 3]), tensor([0, 1, 2]))
+        >>> mask_mean_features(feat, masks, pixelless_ids="skip")
+        (tensor([[2.]]), tensor([3]), tensor([2]))
     """
-    stats = mask_stats(feat, mask_map, valid)
+    stats = mask_stats(feat, mask_map, valid, pixelless_ids)
     return stats.means, stats.counts, stats.ids
 
 
@@ -158,7 +186,8 @@ def _safe_norm(squared: Tensor) -> Tensor:
 
 
 def intra_mask_smoothing_loss(
-    feat: Tensor, mask_map: Tensor, form: SmoothingForm = "mean_l2", valid: Optional[Tensor] = None
+    feat: Tensor, mask_map: Tensor, form: SmoothingForm = "mean_l2", valid: Optional[Tensor] = None,
+    pixelless_ids: PixellessIds = "count",
 ) -> Tensor:
     """Intra-mask smoothing loss ``L_s``: pixels of a mask are pulled to the mask's mean feature.
 
@@ -167,8 +196,9 @@ def intra_mask_smoothing_loss(
 
     - ``"mean_l2"`` (default): the official release's form (OpenGaussian's ``cohesion_loss``),
       the L2 distance (not squared) ``||M^f_p - mbar_i||`` averaged over the pixels of each mask,
-      then averaged over the masks, so every mask counts equally whatever its area. It is the
-      default because the published numbers were produced by that code (weight 0.1 there).
+      then averaged over the masks, so every mask counts equally whatever its area (an id without
+      pixels counts with a 0 under ``pixelless_ids="count"``, as the reference's pixel count clamped
+      to 1). It is the default because the published numbers were produced by that code (weight 0.1 there).
     - ``"mean_squared"``: the paper's ``L_s`` divided by the number of masked pixels
       (resolution-independent, big masks weigh more).
 
@@ -181,6 +211,7 @@ def intra_mask_smoothing_loss(
         mask_map: mask id per pixel, ``-1`` = no mask. [H, W] int64
         form: ``"mean_l2"`` or ``"mean_squared"``, see above.
         valid: optional bool map [H, W] of the pixels the means average.
+        pixelless_ids: which ids are masks (module docstring).
 
     Returns:
         The loss, a 0-d tensor; a differentiable 0 when no pixel is masked.
@@ -190,7 +221,7 @@ def intra_mask_smoothing_loss(
         loss = 0.1 * intra_mask_smoothing_loss(feat_map, mask_map)
     """
     _check_smoothing_form(form)
-    return _smoothing_from_stats(feat, mask_stats(feat, mask_map, valid), form)
+    return _smoothing_from_stats(feat, mask_stats(feat, mask_map, valid, pixelless_ids), form)
 
 
 def _check_smoothing_form(form: str) -> None:
@@ -209,7 +240,8 @@ def _smoothing_from_stats(feat: Tensor, stats: MaskStats, form: SmoothingForm) -
         return per_slot.index_select(0, stats.rows).sum() / stats.counts.sum().to(squared.dtype)
     dist = _safe_norm(squared)  # [HW]
     per_slot = dist.new_zeros(num_slots).index_add_(0, stats.slot, dist)
-    return (per_slot.index_select(0, stats.rows) / stats.counts.to(dist.dtype)).mean()
+    # per mask: distances summed over its pixels / its pixel count clamped to 1 (a pixel-less id: 0)
+    return (per_slot.index_select(0, stats.rows) / stats.counts.clamp_min(1).to(dist.dtype)).mean()
 
 
 def rank_weights(kernel: Tensor, late: bool = False) -> Tensor:
@@ -315,6 +347,7 @@ def instance_stage_losses(
     rank_weighted: bool = True,
     late_rank_weights: bool = False,
     contrast_normalization: ContrastiveNormalization = "pairs",
+    pixelless_ids: PixellessIds = "count",
 ) -> Tuple[Tensor, Tensor]:
     """``(L_s, L_c)`` of one view from a single pass over its masked pixels.
 
@@ -328,6 +361,8 @@ def instance_stage_losses(
         valid: optional bool map [H, W] of the pixels the mask means average (training passes the
             reference's rendered alpha > 0.7).
         rank_weighted, late_rank_weights, contrast_normalization: see :func:`inter_mask_contrastive_loss`.
+        pixelless_ids: ``"count"``: every id 0..max of the map is a mask (the reference: an id without
+            pixels has the mean 0, enters L_c's pairs and m (m - 1), and L_s's mean with a 0); ``"skip"``.
 
     Example::
 
@@ -335,7 +370,7 @@ def instance_stage_losses(
         loss = 0.1 * ls + lc
     """
     _check_smoothing_form(smooth_form)
-    stats = mask_stats(feat, mask_map, valid)
+    stats = mask_stats(feat, mask_map, valid, pixelless_ids)
     lc = inter_mask_contrastive_loss(stats.means, contrast_form, rank_weighted=rank_weighted,
                                      late_rank_weights=late_rank_weights, normalization=contrast_normalization)
     return _smoothing_from_stats(feat, stats, smooth_form), lc

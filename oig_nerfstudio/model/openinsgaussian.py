@@ -550,7 +550,7 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
             ls, lc = il.instance_stage_losses(
                 feat, mask, smooth_form=cfg.smooth_loss_form, contrast_form=cfg.contrast_loss_form, valid=valid,
                 rank_weighted=cfg.contrast_rank_weights, late_rank_weights=late,
-                contrast_normalization=cfg.contrast_loss_normalization,
+                contrast_normalization=cfg.contrast_loss_normalization, pixelless_ids=cfg.instance_pixelless_ids,
             )
             return {
                 "smooth_loss": self.config.smooth_loss_weight * ls + zero,

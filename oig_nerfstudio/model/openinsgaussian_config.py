@@ -60,6 +60,8 @@ class OpenInsGaussianSettings(SplatfactoModelConfig):
     """Steps after the instance stage's start from which L_c rank weights under 0.9 drop to 0.1 (reference: 5000); < 0: never."""
     instance_mean_alpha_threshold: Optional[float] = 0.7
     """Mask means (L_s's target, L_c's input) average only mask pixels with rendered alpha above this (reference); None: all."""
+    instance_pixelless_ids: Literal["count", "skip"] = "count"
+    """L_s / L_c masks: every id from 0 to the view's largest, those owning no pixel with mean 0 (reference), or only ids owning a pixel."""
     pseudo_gt_loss_weight: float = 1.0
     """Weight of the pseudo-ground-truth loss L_p (codebook stages)."""
     coarse_clusters: int = 64
