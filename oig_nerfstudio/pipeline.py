@@ -181,7 +181,8 @@ class OIGPipeline(VanillaPipeline):
         maps = getattr(dm, "train_mask_maps", None)
         if not model.config.adaptive_fine_clusters or not maps:
             return k2
-        return fine_k_per_root(model.means.detach(), model.codebook, dm.train_dataset.cameras, maps, k2)
+        return fine_k_per_root(model.means.detach(), model.codebook, dm.train_dataset.cameras, maps, k2,
+                               near_plane=model.scene_near_plane())
 
     def final_step_cb(self, step: int) -> None:
         """At the schedule's last step: bind language to the leaves, write the stage timings."""

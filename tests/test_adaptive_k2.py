@@ -145,3 +145,15 @@ def test_fast_root_mask_counts_refuse_mask_maps_at_another_resolution():
     model, cams, maps, tables, keeps = _root_scene()
     with pytest.raises(ValueError, match="training resolution"):
         root_mask_counts_fast(model, cams, [m[::2, ::2] for m in maps], tables, keeps)
+
+
+def test_root_counts_use_the_models_near_plane():
+    """Both rules' projections cull at the model's near plane (0.2 source units x the dataparser scale): with it
+    beyond every Gaussian no root is rendered in any view, so every count stays 1 and no root occurs."""
+    from oig_nerfstudio.model.adaptive_k2 import root_mask_counts, root_mask_counts_fast
+
+    model, cams, maps, tables, keeps = _root_scene()
+    model.config.near_plane = 1e3
+    for fn in (root_mask_counts, root_mask_counts_fast):
+        counts, occurs = fn(model, cams, maps, tables, keeps)
+        assert counts.tolist() == [1] * 5 and not bool(occurs.any())

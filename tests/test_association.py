@@ -1,7 +1,8 @@
 """3D-2D association: the batched fast path against the per-leaf, per-view reference, and against
 ground truth, on a trained SYNTHETIC scene (stand-in embeddings; masks are the GT instance masks); the
 official code's rules (silhouette alpha > 0.8, premultiplied leaf feature, dropped masks never matched,
-leaves with fewer than 10 visible Gaussians skipped) on small hand-made cases. The mask statistics, the
+leaves with fewer than 10 visible Gaussians or whose root is absent from the view skipped, the near plane) on
+small hand-made cases. The mask statistics, the
 reference path alone, the mask votes and the core rescue have their own files (test_mask_statistics.py,
 test_association_reference.py, test_mask_votes.py, test_rescue.py)."""
 
@@ -221,6 +222,71 @@ def test_leaves_with_fewer_than_10_visible_gaussians_are_skipped(path):
     assert res.num_pairs_rendered == 2
     res = run(hand_scene(min_visible=9))
     assert res.leaf_index.tolist() == [0, 1, 2] and res.mask_index.tolist() == [0, 1, 2]
+
+
+@pytest.mark.parametrize("path", ["reference", "fast"])
+def test_root_gate_skips_the_leaves_of_a_root_absent_from_the_view(path):
+    """The reference's ``bClusterOccur``: a leaf whose root is absent from a view (the adaptive k2's per-view test)
+    is neither rendered nor matched there. In the hand-made scene (min_visible 9: all three leaves match) leaves
+    1 and 2 belong to root 1, absent from the view: only leaf 0 is rendered and matched; without the gate, all."""
+    run = R.associate_reference if path == "reference" else A.associate_fast
+    inputs = hand_scene(min_visible=9)
+    inputs.leaf_roots = torch.tensor([0, 1, 1])
+    inputs.root_occurs = torch.tensor([[True, False]])
+    res = run("torch", inputs, progress=False)
+    assert res.leaf_index.tolist() == [0] and res.pair_leaf.tolist() == [0] and res.num_pairs_rendered == 1
+    inputs.root_occurs = None
+    assert run("torch", inputs, progress=False).leaf_index.tolist() == [0, 1, 2]
+
+
+def test_root_gate_removes_only_the_closed_pairs_in_both_paths():
+    """On the cluttered scene (6 leaves in 3 roots, 3 views) with a random gate, both paths give the ungated
+    association with the closed (leaf, view) pairs taken out, nothing else changed."""
+    inputs = cluttered_scene("iou")
+    free = R.associate_reference("torch", inputs, progress=False)
+    inputs.leaf_roots = torch.tensor([0, 1, 2, 0, 1, 2])
+    inputs.root_occurs = torch.tensor([[True, False, True], [False, True, True], [True, True, False]])
+    open_pair = inputs.root_occurs[free.view_index, inputs.leaf_roots[free.leaf_index]]
+    assert 0 < int(open_pair.sum()) < open_pair.numel()
+    for res in (R.associate_reference("torch", inputs, progress=False), A.associate_fast("torch", inputs, progress=False)):
+        assert res.leaf_index.tolist() == free.leaf_index[open_pair].tolist()
+        assert res.view_index.tolist() == free.view_index[open_pair].tolist()
+        assert res.mask_index.tolist() == free.mask_index[open_pair].tolist()
+        torch.testing.assert_close(res.score, free.score[open_pair])
+
+
+def test_root_gate_reads_the_models_root_occurrence():
+    """build_inputs' gate: the model's roots per view and each leaf's root; none when association_root_gate is off,
+    when the model has no per-view roots (adaptive k2 off or by the earlier rule), or when their shape does not fit
+    the binding's views and roots."""
+    from types import SimpleNamespace
+
+    book = SimpleNamespace(num_roots=2, leaf_to_coarse=torch.tensor([0, 0, 1]))
+    occurs = torch.tensor([[True, False], [True, True], [False, True]])
+    model = SimpleNamespace(codebook=book, root_occurs=occurs, device=torch.device("cpu"),
+                            config=SimpleNamespace(association_root_gate=True))
+    roots, got = A.root_gate(model, 3)
+    assert roots.tolist() == [0, 0, 1] and torch.equal(got, occurs)
+    assert A.root_gate(model, 4) == (None, None)  # another number of views
+    model.config.association_root_gate = False
+    assert A.root_gate(model, 3) == (None, None)
+    model.config.association_root_gate, model.root_occurs = True, None
+    assert A.root_gate(model, 3) == (None, None)
+
+
+@pytest.mark.parametrize("path", ["reference", "fast"])
+def test_near_plane_culls_in_both_paths(path):
+    """Visibility and the leaf renders use the inputs' near plane (the model's 0.2 source units x the dataparser
+    scale): the hand-made leaves lie at depth 2, so a near plane at 2.1 leaves no visible Gaussian and nothing is
+    rendered, one at 1.9 changes nothing."""
+    run = R.associate_reference if path == "reference" else A.associate_fast
+    inputs = hand_scene()
+    assert inputs.near_plane == 0.2
+    inputs.near_plane = 1.9
+    assert run("torch", inputs, progress=False).leaf_index.tolist() == [1, 2]
+    inputs.near_plane = 2.1
+    res = run("torch", inputs, progress=False)
+    assert res.leaf_index.numel() == 0 and res.num_pairs_rendered == 0
 
 
 def _occluded_scene() -> A.AssociationInputs:

@@ -33,3 +33,23 @@ def test_rgb_background_is_black_as_the_reference():
     assert m.config.background_color == "black"
     torch.testing.assert_close(m._get_background_color(), torch.zeros(3))
     assert make_model(background_color="random").config.background_color == "random"
+
+
+def test_near_plane_is_0_2_source_units_in_every_render():
+    """The reference rasterizer draws nothing nearer than 0.2 (its scene's, i.e. the source, units): here
+    ``near_plane`` x the dataparser scale in scene units, for the renders and the frozen-geometry cache alike.
+    Every Gaussian sits 0.15 scene units in front of the camera: culled at scale 1 (near plane 0.2), drawn at
+    scale 0.5 (0.1 scene units) or with near_plane 0.1."""
+    feat = {"f": torch.ones(40, 1)}
+    for metadata, config, drawn in (({}, {}, False), ({"dataparser_scale": 0.5}, {}, True),
+                                    ({}, {"near_plane": 0.1}, True)):
+        m = make_model(metadata, **config)
+        with torch.no_grad():
+            m.gauss_params["means"][:] = torch.tensor([0.0, 0.0, 1.85]) + 0.01 * m.gauss_params["means"]
+            m.gauss_params["scales"][:] = -6.0
+        assert m.scene_near_plane() == (0.1 if drawn else 0.2)
+        with torch.no_grad():
+            alpha = m.render(camera(), feat, rgb=False)["accumulation"]
+            frozen = m.render_frozen(camera(), feat)["accumulation"]
+        assert bool((alpha.max() > 0.5) == drawn), (metadata, config)
+        torch.testing.assert_close(frozen, alpha)

@@ -81,13 +81,14 @@ def drop_minor_masks(point_mask_ids: Tensor, roots: Tensor, num_roots: int, min_
     return torch.where(keep, ids, torch.full_like(ids, -1))
 
 
-def mask_ids_at_centres(means: Tensor, camera, mask_map: Tensor) -> Tensor:
+def mask_ids_at_centres(means: Tensor, camera, mask_map: Tensor, near_plane: float = 0.01) -> Tensor:
     """Mask id under each Gaussian centre's projection in one view (-1 outside the image or no mask).
 
     Args:
         means: [N, 3] Gaussian centres.
         camera: one nerfstudio camera (``Cameras`` of shape [1]) on the means' device.
         mask_map: [H, W] mask ids of that view (any resolution: the projection is scaled to it).
+        near_plane: centres nearer the camera (scene units) are not counted.
 
     Returns:
         [N] int64.
@@ -100,7 +101,7 @@ def mask_ids_at_centres(means: Tensor, camera, mask_map: Tensor) -> Tensor:
     z = pc[:, 2]
     u = ((K[0, 0] * pc[:, 0] / z.clamp_min(1e-6) + K[0, 2]) * sx).floor().long()
     v = ((K[1, 1] * pc[:, 1] / z.clamp_min(1e-6) + K[1, 2]) * sy).floor().long()
-    ok = (z > 0.01) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    ok = (z > near_plane) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
     out = torch.full_like(u, -1)
     out[ok] = mask_map.long()[v[ok], u[ok]]
     return out
@@ -108,7 +109,7 @@ def mask_ids_at_centres(means: Tensor, camera, mask_map: Tensor) -> Tensor:
 
 @torch.no_grad()
 def fine_k_per_root(means: Tensor, codebook: TwoLevelCodebook, cameras, mask_maps: Sequence[Tensor], k2: int,
-                    min_share: float = 0.1) -> Tensor:
+                    min_share: float = 0.1, near_plane: float = 0.01) -> Tensor:
     """k2 per root: the number of masks the root covers in a view (maximum over up to
     :data:`MAX_VIEWS` evenly spaced views), at least 1, at most ``k2``.
 
@@ -118,6 +119,7 @@ def fine_k_per_root(means: Tensor, codebook: TwoLevelCodebook, cameras, mask_map
         cameras: the training cameras (nerfstudio ``Cameras`` [V]).
         mask_maps: V mask maps [H, W] (-1 = no mask).
         k2: the cap (``fine_clusters``).
+        near_plane: centres nearer the camera (scene units) are not counted (the model's near plane).
 
     Returns:
         [num_roots] int64.
@@ -125,7 +127,8 @@ def fine_k_per_root(means: Tensor, codebook: TwoLevelCodebook, cameras, mask_map
     device = means.device
     n_views = len(mask_maps)
     views = torch.linspace(0, n_views - 1, steps=min(n_views, MAX_VIEWS)).round().long().unique()
-    ids = [mask_ids_at_centres(means, cameras[v : v + 1].to(device), mask_maps[v].to(device)) for v in views.tolist()]
+    ids = [mask_ids_at_centres(means, cameras[v : v + 1].to(device), mask_maps[v].to(device), near_plane)
+           for v in views.tolist()]
     roots = codebook.coarse_ids.to(device)
     point_mask_ids = drop_minor_masks(torch.stack(ids), roots, codebook.num_roots, min_share=min_share)
     counts = count_masks_per_root(codebook.coarse_ids, point_mask_ids, codebook.num_roots)
@@ -176,12 +179,13 @@ def reference_k2_per_root(counts: Tensor, k2: int) -> Tensor:
 
 
 def _visible(model, camera, means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor) -> Tensor:
-    """Gaussians with a positive projected radius in one view (the reference's ``radii > 0``). [N] bool"""
+    """Gaussians with a positive projected radius in one view, beyond the model's near plane (the reference's
+    ``radii > 0``). [N] bool"""
     viewmat = get_viewmat(camera.camera_to_worlds)
     K = camera.get_intrinsics_matrices().to(means.device)
     W, H = int(camera.width.item()), int(camera.height.item())
     proj = rendering.project(model.backend, means, quats, scales, opacities, viewmat, K, W, H,
-                             rasterize_mode=model.config.rasterize_mode)
+                             rasterize_mode=model.config.rasterize_mode, near_plane=model.scene_near_plane())
     r = proj.radii[0]
     return (r > 0).all(-1) if r.dim() == 2 else r > 0
 
@@ -288,7 +292,7 @@ def root_mask_counts_fast(model, cameras, mask_maps: Sequence[Tensor], tables: S
         vs = list(range(v0, v1))
         proj = rendering.project(model.backend, means, quats, scales, opac,
                                  torch.stack([views[v][0] for v in vs]), torch.stack([views[v][1] for v in vs]),
-                                 W, H, rasterize_mode=model.config.rasterize_mode)
+                                 W, H, rasterize_mode=model.config.rasterize_mode, near_plane=model.scene_near_plane())
         pairs = visible_pairs(proj, groups, k1 + 1, tile, ROOT_MIN_GAUSSIANS)
         real = torch.nonzero(pairs.leaf < k1).squeeze(1)
         maps = torch.stack([mask_maps[v].to(device).long() for v in vs])  # [G, H, W]

@@ -9,7 +9,10 @@ as the official code's stage 3 does it (``construct_pseudo_ins_feat(mode="lang")
 OpenGaussian's / OpenInsGaussian's ``train.py``):
 
 - a (leaf, view) pair is skipped when fewer than ``min_visible`` (10) of the leaf's Gaussians are
-  visible in the view (projected radius > 0, the reference's ``radii > 0``);
+  visible in the view (projected radius > 0 with the model's near plane, the reference's ``radii > 0``),
+  and when the leaf's root is absent from the view (``root_occurs``: the adaptive k2's per-view test at
+  the fine stage's start, the reference's ``bClusterOccur``: fewer than 100 visible Gaussians with all
+  scales below 0.5, alpha never above 0.8, or no pseudo-GT mask kept);
 - ``binarise``: alpha > ``silhouette_threshold`` (0.8);
 - ``M^i`` in the feature term is the leaf's mean rendered feature over its silhouette pixels: the
   *continuous* instance features ``(normalize(f) + 1) / 2`` of its Gaussians, alpha-blended
@@ -82,6 +85,8 @@ MIN_VISIBLE = 10
 """A (leaf, view) pair is skipped when fewer of the leaf's Gaussians are visible (reference: 10)."""
 VISIBILITY_TOLERANCE = 0.05
 """visible_coverage: a silhouette pixel counts when the leaf's depth is at most this fraction behind the scene's."""
+NEAR_PLANE = 0.2
+"""Nearest depth drawn (scene units) when the inputs do not say: the reference rasterizer's 0.2 at scale 1."""
 
 
 @dataclass
@@ -98,7 +103,9 @@ class AssociationInputs:
     overlap ("iou", the reference, "coverage": the share of the silhouette inside the mask, or
     "visible_coverage": that share over the silhouette pixels visible in the full scene),
     visibility_tolerance (visible_coverage: how far, relative to the scene's depth, the leaf's depth
-    may lie behind it).
+    may lie behind it), near_plane (nearest depth drawn, scene units: the model's), leaf_roots [L] and
+    root_occurs [V, k1] bool (the root gate: a leaf is not matched in a view where its root is absent;
+    None: no gate).
     """
 
     means: Tensor
@@ -122,6 +129,9 @@ class AssociationInputs:
     unpremultiply: bool = False
     overlap: str = "iou"
     visibility_tolerance: float = VISIBILITY_TOLERANCE
+    near_plane: float = NEAR_PLANE
+    leaf_roots: Optional[Tensor] = None
+    root_occurs: Optional[Tensor] = None
 
     @property
     def width(self) -> int:
@@ -245,6 +255,7 @@ def build_inputs(model, datamanager, progress: bool = True) -> AssociationInputs
             mask_keep[v] = keep_masks(var, mask_areas[v], cfg.association_mask_variance)
             advance()
 
+    leaf_roots, root_occurs = root_gate(model, V)
     p = model.gauss_params
     return AssociationInputs(
         means=p["means"].detach(),
@@ -268,7 +279,37 @@ def build_inputs(model, datamanager, progress: bool = True) -> AssociationInputs
         unpremultiply=bool(cfg.association_unpremultiply),
         overlap=str(getattr(cfg, "association_overlap", "iou")),
         visibility_tolerance=float(getattr(cfg, "association_visibility_tolerance", VISIBILITY_TOLERANCE)),
+        near_plane=float(model.scene_near_plane()),
+        leaf_roots=leaf_roots,
+        root_occurs=root_occurs,
     )
+
+
+def root_gate(model, num_views: int) -> Tuple[Optional[Tensor], Optional[Tensor]]:
+    """The association's root gate of a trained model: each leaf's root [L] and the roots occurring per
+    training view [V, k1] (``model.root_occurs``, from the adaptive k2 at the fine stage's start), or
+    (None, None) when ``association_root_gate`` is off or the model has no per-view roots (adaptive k2 off or by
+    the earlier rule: then, with a log line, no gate)."""
+    book = model.codebook
+    if not bool(getattr(model.config, "association_root_gate", True)):
+        return None, None
+    occurs = getattr(model, "root_occurs", None)
+    if occurs is None:
+        CONSOLE.log("Association: no per-view root occurrence (it comes from the reference's adaptive k2 at the fine "
+                    "stage's start), so no root gate: every root is tried in every view")
+        return None, None
+    if tuple(occurs.shape) != (num_views, book.num_roots):
+        CONSOLE.log(f"[yellow]Association: the roots per view were found for {tuple(occurs.shape)} (views, roots) "
+                    f"but the binding has {num_views} views and {book.num_roots} roots: no root gate")
+        return None, None
+    return book.leaf_to_coarse.to(model.device).long(), occurs.to(model.device).bool()
+
+
+def gate_pairs(inputs: AssociationInputs, leaf: Tensor, view: Tensor) -> Tensor:
+    """Which (leaf, view) pairs the root gate lets through (all without a gate). [P] bool"""
+    if inputs.root_occurs is None or inputs.leaf_roots is None:
+        return torch.ones_like(leaf, dtype=torch.bool)
+    return inputs.root_occurs[view, inputs.leaf_roots[leaf]]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -367,7 +408,7 @@ def render_view(backend: str, inputs: AssociationInputs, view: int, colors: Tens
     render, alpha, _ = rendering.rasterization(
         backend, means=means, quats=quats, scales=scales, opacities=opacities, colors=colors,
         viewmats=inputs.viewmats[view : view + 1], Ks=inputs.Ks[view : view + 1], width=W, height=H,
-        packed=False, rasterize_mode=inputs.rasterize_mode)
+        packed=False, rasterize_mode=inputs.rasterize_mode, near_plane=inputs.near_plane)
     return render[0], alpha[0, ..., 0]
 
 
@@ -439,6 +480,15 @@ def visible_pairs(proj: rendering.Projection, leaf_ids: Tensor, num_leaves: int,
         pair_start=start[keep],
         pair_count=counts[keep],
     )
+
+
+def select_pairs(pairs: VisiblePairs, keep: Tensor) -> VisiblePairs:
+    """The pairs where ``keep`` [P] bool is True (their entries stay where they are)."""
+    if bool(keep.all()):
+        return pairs
+    return VisiblePairs(leaf=pairs.leaf[keep], view=pairs.view[keep], tile_min=pairs.tile_min[keep],
+                        tile_max=pairs.tile_max[keep], entry_pair=pairs.entry_pair, entry_gaussian=pairs.entry_gaussian,
+                        pair_start=pairs.pair_start[keep], pair_count=pairs.pair_count[keep])
 
 
 def crop_batches(pairs: VisiblePairs, idx: Tensor, tile: int,
@@ -540,8 +590,10 @@ def associate_fast(
                 W,
                 H,
                 rasterize_mode=inputs.rasterize_mode,
+                near_plane=inputs.near_plane,
             )
             pairs = visible_pairs(proj, inputs.leaf_ids, inputs.num_leaves, tile, inputs.min_visible)
+            pairs = select_pairs(pairs, gate_pairs(inputs, pairs.leaf, vs[pairs.view]))
             if with_depth:
                 scene = torch.zeros(vs.numel(), H, W, device=device)
                 for i, view in enumerate(vs.tolist()):

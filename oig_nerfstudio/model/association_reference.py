@@ -1,7 +1,8 @@
 """The 3D-2D association's slow, obviously-correct reference path (docs/method.md, "Association").
 
 As the official code's stage 3 does it: in every training view, one projection for the visibility (the
-leaves with fewer than ``min_visible`` visible Gaussians are skipped), then every other leaf rendered
+leaves with fewer than ``min_visible`` visible Gaussians are skipped, and those whose root is absent from
+the view when the inputs carry the root gate), then every other leaf rendered
 *alone*, one ``rasterization`` call per (leaf, view), and scored against every mask of the view by the
 same rules as the fast path (:func:`~oig_nerfstudio.model.association.score_pairs`). The tests compare
 :func:`~oig_nerfstudio.model.association.associate_fast` with :func:`associate_reference`.
@@ -21,6 +22,7 @@ from oig_nerfstudio.model.association import (
     AssociationResult,
     _progress,
     camera_depths,
+    gate_pairs,
     pair_stats,
     render_view,
     scene_depth,
@@ -31,11 +33,11 @@ from oig_nerfstudio.model.association import (
 
 
 def visible_gaussians(backend: str, inputs: AssociationInputs, view: int) -> Tensor:
-    """Gaussians visible in one view at the view's size: projected radius > 0. [N] bool"""
+    """Gaussians visible in one view at the view's size: projected radius > 0 (beyond the near plane). [N] bool"""
     W, H = int(inputs.sizes[view, 0]), int(inputs.sizes[view, 1])
     proj = rendering.project(backend, inputs.means, inputs.quats, inputs.scales, inputs.opacities,
                              inputs.viewmats[view : view + 1], inputs.Ks[view : view + 1], W, H,
-                             rasterize_mode=inputs.rasterize_mode)
+                             rasterize_mode=inputs.rasterize_mode, near_plane=inputs.near_plane)
     return proj.radii[0] > 0
 
 
@@ -56,7 +58,7 @@ def render_leaf_reference(backend: str, inputs: AssociationInputs, leaf: int, vi
 @torch.no_grad()
 def associate_reference(backend: str, inputs: AssociationInputs, progress: bool = True) -> AssociationResult:
     """Slow, obviously-correct association: in every view, every leaf with at least ``min_visible``
-    visible Gaussians rendered alone, one call each."""
+    visible Gaussians (and its root present in the view, with the root gate) rendered alone, one call each."""
     t0 = time.perf_counter()
     M = inputs.mask_areas.shape[1]
     L, V = inputs.num_leaves, inputs.viewmats.shape[0]
@@ -71,7 +73,11 @@ def associate_reference(backend: str, inputs: AssociationInputs, progress: bool 
             if with_depth:  # the leaf's own depth as one more channel of its alone-render
                 scene = scene_depth(backend, inputs, view)
                 colors = torch.cat([inputs.leaf_features, camera_depths(inputs, view)[:, None]], 1)
+            open_leaves = gate_pairs(inputs, torch.arange(L, device=inputs.means.device),
+                                     torch.full((L,), view, dtype=torch.long, device=inputs.means.device)).tolist()
             for leaf in range(L):
+                if not open_leaves[leaf]:
+                    continue  # the reference's `bClusterOccur[root] == False: continue`
                 subset = (inputs.leaf_ids == leaf) & visible
                 if int(subset.sum()) < inputs.min_visible:
                     continue  # the reference's `filter_idx.sum() < 10: continue`

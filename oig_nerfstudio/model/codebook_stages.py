@@ -341,6 +341,11 @@ class CodebookStages:
         meta = self.kwargs.get("metadata") or {}
         return float(meta.get("dataparser_scale", 1.0))
 
+    def scene_near_plane(self) -> float:
+        """The near plane of every projection (renders, association, adaptive k2) in scene units: ``near_plane``
+        (source units, the reference rasterizer's 0.2) x the dataparser scale."""
+        return float(self.config.near_plane) * self.source_scale()
+
     def _codebook_stage_render(self, camera: Cameras, stage: Stage) -> Dict[str, Tensor]:
         """The coarse and fine stages' training render (docs/fidelity.md 6.3, 6.4): the quantised features, the
         scales augmented (:meth:`scale_augmentation_factor`), and in the fine stage only the current root's

@@ -60,16 +60,16 @@ class ViewGeometry:
 @torch.no_grad()
 def build_view_geometry(backend: str, means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor,
                         viewmat: Tensor, K: Tensor, width: int, height: int,
-                        rasterize_mode: str = "classic") -> ViewGeometry:
+                        rasterize_mode: str = "classic", near_plane: float = 0.01) -> ViewGeometry:
     """Project the Gaussians into one view and intersect them with its tiles.
 
     Args:
         backend: 'gsplat' or 'torch'.
         means [N, 3], quats [N, 4], scales [N, 3] (activated), opacities [N] (activated),
-        viewmat [1, 4, 4], K [1, 3, 3], the image size.
+        viewmat [1, 4, 4], K [1, 3, 3], the image size; near_plane: nearest depth drawn (the model's).
     """
     proj = rendering.project(backend, means, quats, scales, opacities, viewmat, K, width, height,
-                             rasterize_mode=rasterize_mode)
+                             rasterize_mode=rasterize_mode, near_plane=near_plane)
     ids = torch.nonzero(proj.radii[0] > 0, as_tuple=True)[0]
     geom = ViewGeometry(
         gaussian_ids=ids,

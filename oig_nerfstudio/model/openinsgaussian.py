@@ -338,6 +338,7 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
             return build_view_geometry(
                 self.backend, p["means"].detach(), p["quats"].detach(), torch.exp(p["scales"].detach()),
                 torch.sigmoid(p["opacities"].detach()).squeeze(-1), viewmat, K, W, H, self.config.rasterize_mode,
+                near_plane=self.scene_near_plane(),
             )
 
         geom = self.frozen_cache.get(view, key, build)
@@ -436,7 +437,7 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
             width=W,
             height=H,
             packed=False,
-            near_plane=0.01,
+            near_plane=self.scene_near_plane(),
             far_plane=1e10,
             render_mode=render_mode,
             sh_degree=sh_degree,

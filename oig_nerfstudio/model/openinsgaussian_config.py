@@ -140,6 +140,8 @@ class OpenInsGaussianSettings(SplatfactoModelConfig):
     """Mask votes: a centre counts as inside its leaf's mask when a pixel within this many pixels (association resolution) belongs to it."""
     association_rescue: bool = False
     """Beyond the reference: a leaf under the association threshold in every view is associated again by its core (its Gaussians inside its best masks); pair with the mask-consistent selection."""
+    association_root_gate: bool = True
+    """Skip a leaf in a view where its root is absent (the adaptive k2's per-view test at the fine stage's start: the reference's bClusterOccur)."""
     association_batch_pixels: int = 1 << 25
     """Pixels rendered per batch of (leaf, view) crops in the association fast path (memory bound)."""
     aggregation: Literal["attention", "mean"] = "attention"
@@ -152,6 +154,8 @@ class OpenInsGaussianSettings(SplatfactoModelConfig):
     """Also select leaves among the top-10 of a query whose codebook centres are close to the best one (reference)."""
     text_embeddings: Optional[Path] = None
     """JSON table (text -> embedding) for queries; default: <data>/text_embeddings.json if present, else the CLIP text tower."""
+    near_plane: float = 0.2
+    """Gaussians nearer the camera than this (source units, x the dataparser scale in scene units) are not drawn: training renders, association, adaptive k2 (reference rasterizer: 0.2)."""
     frozen_geometry_cache_gb: float = 4.0
     """Memory (GB) for each training view's cached projection and tile sort in the stages with frozen geometry (0: none)."""
     record_stage_stats: bool = True
