@@ -16,8 +16,9 @@ Training callbacks added here (the model's own are in
 LPIPS where its weights exist), the LeRF-OVS metrics ``lerf_ovs_miou``, ``lerf_ovs_macc@0.25``,
 ``lerf_ovs_macc@0.5`` with the per-frame, per-query IoUs (``per_query``), and, where per-point
 ground truth exists and Gaussian i is initial point i, the ScanNet point-level ``scannet*_miou`` /
-``scannet*_macc``; both again under ``*_whole`` keys for the whole-object selection (beyond the
-reference, see :mod:`oig_nerfstudio.eval.open_vocab`). ``--render-output-path`` also saves predicted and ground-truth masks side by side.
+``scannet*_macc``, always from the reference's binding (a model bound with other settings is rebound for
+them, its own binding's numbers then under ``*_trained`` keys); both again under ``*_whole`` keys for the
+whole-object selection (beyond the reference, see :mod:`oig_nerfstudio.eval.open_vocab`). ``--render-output-path`` also saves predicted and ground-truth masks side by side.
 Problems with the labels (malformed files, frames without a camera, categories without a text
 embedding) are printed and listed under ``open_vocab_problems``; the rest still evaluates.
 """
@@ -39,8 +40,7 @@ from torch import Tensor
 
 from oig_nerfstudio.eval.open_vocab import (
     OpenVocabEvalConfig,
-    evaluate_lerf_ovs,
-    evaluate_scannet,
+    evaluate_standard_keys,
     evaluate_whole_objects,
 )
 from oig_nerfstudio.model.adaptive_k2 import fine_k_per_root
@@ -256,14 +256,9 @@ class OIGPipeline(VanillaPipeline):
         """LeRF-OVS and ScanNet metrics (whichever this scene has ground truth for)."""
         cfg = self.config.open_vocab_eval
         metrics, problems = {}, []
-        if cfg.lerf_ovs:
-            res = evaluate_lerf_ovs(self, cfg, output_path)
-            metrics.update(res.metrics)
-            problems += res.problems
-        if cfg.scannet:
-            res = evaluate_scannet(self, cfg)
-            metrics.update(res.metrics)
-            problems += res.problems
+        res = evaluate_standard_keys(self, cfg, output_path)  # the reference's binding, rebound if need be
+        metrics.update(res.metrics)
+        problems += res.problems
         lerf_done = any(k.startswith("lerf_ovs") for k in metrics)
         scannet_done = any(k.startswith("scannet") for k in metrics)
         if getattr(cfg, "whole_objects", True) and (lerf_done or scannet_done):  # beyond the reference: *_whole keys

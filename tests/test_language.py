@@ -107,7 +107,28 @@ def test_binding_with_the_core_rescue_records_it_and_only_adds_matches(trained_p
         got = info["association_rescue"]
         assert set(got) == {"leaves_tried", "leaves_rescued"} and 0 <= got["leaves_rescued"] <= got["leaves_tried"]
         assert bool((model.leaf_valid | ~plain).all())
+        assert model.language_info["binding"]["association_rescue"] is True
+        assert L.non_reference_binding(model) == {"association_rescue": True}
     finally:
         model.config.association_rescue = False
         for n, v in kept.items():
             setattr(model, n, v)
+
+
+def test_binding_settings_and_where_they_differ_from_the_reference():
+    """The settings a binding used: as recorded, or, for a binding recorded before they were, the config's with the
+    recorded overlap, rescue and aggregation and no root gate; non_reference_binding names the differences."""
+    from types import SimpleNamespace
+
+    cfg = SimpleNamespace(**L.REFERENCE_BINDING)
+    model = SimpleNamespace(config=cfg, leaf_embeddings=torch.zeros(2, 3),
+                            language_info={"binding": dict(L.REFERENCE_BINDING)})
+    assert L.binding_settings(model) == L.REFERENCE_BINDING and L.non_reference_binding(model) == {}
+    model.language_info = {"binding": {**L.REFERENCE_BINDING, "aggregation": "mean", "association_threshold": 0.3}}
+    assert L.non_reference_binding(model) == {"aggregation": "mean", "association_threshold": 0.3}
+    model.language_info = {"aggregation": "attention", "association_overlap": "coverage",
+                           "association_rescue": {"leaves_tried": 3, "leaves_rescued": 1}}
+    assert L.non_reference_binding(model) == {"association_overlap": "coverage", "association_rescue": True,
+                                              "association_root_gate": False}
+    model.leaf_embeddings = None  # nothing bound: nothing to compare
+    assert L.non_reference_binding(model) == {}

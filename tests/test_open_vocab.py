@@ -154,7 +154,7 @@ def test_whole_object_keys_rebind_with_coverage_and_restore_the_models_binding(m
     pipe = SimpleNamespace(model=model, datamanager=object())
     seen = {}
 
-    def fake_bind(m, dm, aggregation=None):
+    def fake_bind(m, dm, aggregation=None, mask_votes=None):
         seen["bind"] = (m.config.association_overlap, aggregation)
         m.leaf_embeddings = torch.zeros(3, 3)
         m.language_info = {"aggregation": aggregation, "association_overlap": m.config.association_overlap}
@@ -173,7 +173,7 @@ def test_whole_object_keys_rebind_with_coverage_and_restore_the_models_binding(m
     assert model.leaf_embeddings is emb and model.config.association_overlap == "iou"
     assert model.language_info["association_overlap"] == "iou"
     # a rebinding that fails (no masks, say) is a message, and the model's binding stays
-    def failing_bind(m, dm, aggregation=None):
+    def failing_bind(m, dm, aggregation=None, mask_votes=None):
         m.leaf_embeddings = torch.zeros(3, 3)
         raise RuntimeError("no masks")
 
@@ -185,6 +185,86 @@ def test_whole_object_keys_rebind_with_coverage_and_restore_the_models_binding(m
     model.language_info["association_overlap"] = "coverage"
     OV.evaluate_lerf_ovs_whole(pipe, OpenVocabEvalConfig())
     assert "bind" not in seen and seen["eval"] == (0.9, 3.0)
+
+
+def test_standard_keys_rebind_with_the_reference_settings_and_the_trained_binding_gets_its_own(monkeypatch):
+    """A model bound with the core rescue and the coverage overlap: the standard keys are evaluated on language
+    rebound with every reference setting (rescue off, IoU, attention, no mask votes), the trained binding's under
+    *_trained; the model's binding and config are restored afterwards. A reference-bound model is not rebound."""
+    from oig_nerfstudio.eval import open_vocab as OV
+    from oig_nerfstudio.model.language import REFERENCE_BINDING
+
+    emb = torch.eye(3)
+    trained = {**REFERENCE_BINDING, "association_rescue": True, "association_overlap": "coverage"}
+    model = SimpleNamespace(leaf_embeddings=emb, leaf_num_views=torch.tensor([5, 5, 5]),
+                            leaf_valid=torch.ones(3, dtype=torch.bool), query_state=None, codebook=object(),
+                            gaussian_mask_votes=None, language_info={"binding": dict(trained)},
+                            config=SimpleNamespace(**{**trained, "aggregation": "attention"}))
+    pipe = SimpleNamespace(model=model, datamanager=object())
+    seen = []
+
+    def fake_bind(m, dm, aggregation=None, mask_votes=None):
+        seen.append(("bind", {k: getattr(m.config, k) for k in REFERENCE_BINDING}, aggregation, mask_votes))
+        m.leaf_embeddings = torch.zeros(3, 3)
+        m.language_info = {"binding": {k: getattr(m.config, k) for k in REFERENCE_BINDING}}
+
+    def fake_lerf(p, config, output_path=None):
+        rescue = p.model.language_info["binding"]["association_rescue"]
+        seen.append(("lerf", rescue, output_path))
+        return OV.EvalOutcome(metrics={"lerf_ovs_miou": 0.3 if rescue else 0.7, "per_query": []})
+
+    def fake_scannet(p, config):
+        rescue = p.model.language_info["binding"]["association_rescue"]
+        return OV.EvalOutcome(metrics={"scannet19_miou": 0.2 if rescue else 0.4})
+
+    monkeypatch.setattr(OV, "bind_language", fake_bind)
+    monkeypatch.setattr(OV, "evaluate_lerf_ovs", fake_lerf)
+    monkeypatch.setattr(OV, "evaluate_scannet", fake_scannet)
+    out = OV.evaluate_standard_keys(pipe, OpenVocabEvalConfig(), output_path="renders")
+    assert out.metrics == {"lerf_ovs_miou": 0.7, "per_query": [], "scannet19_miou": 0.4, "lerf_ovs_miou_trained": 0.3,
+                           "lerf_ovs_per_query_trained": [], "scannet19_miou_trained": 0.2}
+    binds = [s for s in seen if s[0] == "bind"]
+    assert len(binds) == 1 and binds[0][1] == REFERENCE_BINDING and binds[0][2] == "attention" and binds[0][3] is False
+    assert ("lerf", False, "renders") in seen and ("lerf", True, None) in seen  # the renders: the standard keys'
+    assert "association_rescue = True" in out.problems[0] and "association_overlap = coverage" in out.problems[0]
+    assert model.leaf_embeddings is emb and model.language_info["binding"] == trained
+    assert model.config.association_rescue is True and model.config.association_overlap == "coverage"
+    # bound with the reference's settings: evaluated as it is, no *_trained keys
+    seen.clear()
+    model.language_info = {"binding": dict(REFERENCE_BINDING)}
+    out = OV.evaluate_standard_keys(pipe, OpenVocabEvalConfig())
+    assert out.metrics == {"lerf_ovs_miou": 0.7, "per_query": [], "scannet19_miou": 0.4} and out.problems == []
+    assert not any(s[0] == "bind" for s in seen)
+
+
+def test_standard_keys_of_a_rescue_bound_model_are_the_reference_bindings(trained_pipeline):
+    """The trained SYNTHETIC scene bound with the core rescue: ns-eval's standard keys equal those of the same model
+    bound with the reference's settings; the rescue binding's own numbers are the *_trained keys; the model keeps
+    its rescue binding."""
+    from oig_nerfstudio.eval.open_vocab import evaluate_lerf_ovs
+    from oig_nerfstudio.model.language import bind_language
+
+    model, dm = trained_pipeline.model, trained_pipeline.datamanager
+    cfg = trained_pipeline.config.open_vocab_eval
+    names = ("leaf_embeddings", "leaf_num_views", "leaf_valid", "gaussian_mask_votes", "query_state")
+    saved = {k: getattr(model, k) for k in names}
+    info = dict(model.language_info)
+    try:
+        reference = evaluate_lerf_ovs(trained_pipeline, cfg).metrics  # the fixture's binding: the reference's
+        model.config.association_rescue = True
+        bind_language(model, dm)
+        assert model.language_info["binding"]["association_rescue"] is True
+        rescued = evaluate_lerf_ovs(trained_pipeline, cfg).metrics
+        rescue_embeddings = model.leaf_embeddings.clone()
+        metrics = trained_pipeline.open_vocab_metrics()
+        for key in ("lerf_ovs_miou", "lerf_ovs_macc@0.25", "lerf_ovs_macc@0.5"):
+            assert metrics[key] == reference[key] and metrics[key + "_trained"] == rescued[key]
+        assert torch.equal(model.leaf_embeddings, rescue_embeddings) and model.config.association_rescue is True
+    finally:
+        model.config.association_rescue = False
+        for k, v in saved.items():
+            setattr(model, k, v)
+        model.language_info = info
 
 
 def test_whole_object_keys_on_a_trained_synthetic_scene(trained_pipeline):

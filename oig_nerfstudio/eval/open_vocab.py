@@ -27,6 +27,12 @@ the leaves whose language is close to the best leaf's (``whole_query``); the Sca
 likewise (``scannetscene_miou_whole``, ...), through the same rebinding
 (:func:`evaluate_whole_objects`). The standard keys stay the reference's.
 
+The standard keys always come from the reference's binding (:func:`evaluate_standard_keys`): when the model's
+language was bound with other settings (``--pipeline.model.association-rescue True``, a coverage overlap, the
+mean aggregation, ...; :data:`~oig_nerfstudio.model.language.REFERENCE_BINDING`), it is rebound with the
+reference's for them, and the trained binding's own numbers are reported under the same keys with
+``_trained`` appended (``lerf_ovs_miou_trained``, ``scannet19_miou_trained``, ...).
+
 ``selector`` gives the baselines that a working pipeline must beat: ``random_leaf`` answers every
 query with a random bound leaf (seeded), ``shuffled`` permutes the language embeddings among the
 leaves before answering (the binding is broken, the segmentation intact).
@@ -47,7 +53,7 @@ from torch import Tensor
 from oig_nerfstudio.eval import lerf_ovs as L
 from oig_nerfstudio.eval import scannet as S
 from oig_nerfstudio.model import rendering
-from oig_nerfstudio.model.language import bind_language, language_overlap
+from oig_nerfstudio.model.language import REFERENCE_BINDING, bind_language, binding_settings, non_reference_binding
 from oig_nerfstudio.query.field import QueryConfig, QueryError
 from oig_nerfstudio.query.session import QuerySession
 
@@ -319,27 +325,84 @@ WHOLE_SUFFIX = "_whole"
 """Appended to the LeRF-OVS keys of the whole-object selection."""
 
 
+TRAINED_SUFFIX = "_trained"
+"""Appended to the standard keys of the model's own binding when it is not the reference's."""
+
+
 @contextmanager
-def language_bound_with(pipeline, overlap: str) -> Iterator[None]:
-    """The pipeline's model with language bound by the association ``overlap`` inside the block: rebound
-    (same aggregation) when its binding used another overlap, its own binding restored afterwards."""
+def language_bound_with(pipeline, overlap: Optional[str] = None, settings: Optional[Dict[str, object]] = None,
+                        mask_votes: Optional[bool] = None) -> Iterator[None]:
+    """The pipeline's model with language bound by the association ``overlap`` and the binding ``settings``
+    (model config fields of :data:`~oig_nerfstudio.model.language.REFERENCE_BINDING`, e.g. all of it) inside the
+    block: rebound when its binding used other values (the others as the model's config says; ``mask_votes``:
+    record the votes, default the config's), its own binding restored afterwards."""
     model = pipeline.model
-    if model.leaf_embeddings is None or model.codebook is None or language_overlap(model) == overlap:
+    wanted = dict(settings or {})
+    if overlap is not None:
+        wanted["association_overlap"] = overlap
+    if model.leaf_embeddings is None or model.codebook is None:
+        yield
+        return
+    current = binding_settings(model)
+    if all(current.get(k) == v for k, v in wanted.items()):
         yield
         return
     saved = {k: getattr(model, k, None) for k in ("leaf_embeddings", "leaf_num_views", "leaf_valid",
                                               "gaussian_mask_votes", "query_state")}
     info = dict(model.language_info)
-    before = model.config.association_overlap
-    model.config.association_overlap = overlap
+    before = {k: getattr(model.config, k) for k in wanted}
+    for k, v in wanted.items():
+        setattr(model.config, k, v)
     try:
-        bind_language(model, pipeline.datamanager, aggregation=info.get("aggregation"))
+        bind_language(model, pipeline.datamanager, aggregation=wanted.get("aggregation", info.get("aggregation")),
+                      mask_votes=mask_votes)
         yield
     finally:
-        model.config.association_overlap = before
+        for k, v in before.items():
+            setattr(model.config, k, v)
         for k, v in saved.items():
             setattr(model, k, v)
         model.language_info = info
+
+
+def _standard_run(pipeline, config: OpenVocabEvalConfig, output_path: Optional[Path]) -> EvalOutcome:
+    """The standard keys with the model's current binding: LeRF-OVS and ScanNet, as the config asks."""
+    out = EvalOutcome()
+    for run, evaluate in ((_setting(config, "lerf_ovs"), lambda: evaluate_lerf_ovs(pipeline, config, output_path)),
+                          (_setting(config, "scannet"), lambda: evaluate_scannet(pipeline, config))):
+        if run:
+            res = evaluate()
+            out.metrics.update(res.metrics)
+            out.problems += res.problems
+    return out
+
+
+@torch.no_grad()
+def evaluate_standard_keys(pipeline, config: OpenVocabEvalConfig, output_path: Optional[Path] = None) -> EvalOutcome:
+    """``ns-eval``'s standard keys (``lerf_ovs_*``, ``scannet*``), always from the reference's binding: the model's
+    own when it is the reference's, else a rebinding with :data:`~oig_nerfstudio.model.language.REFERENCE_BINDING`
+    (the model's binding restored afterwards), the trained binding's numbers then under ``*_trained``
+    (see module docstring)."""
+    differs = non_reference_binding(pipeline.model)
+    if not differs:
+        return _standard_run(pipeline, config, output_path)
+    named = ", ".join(f"{k} = {v}" for k, v in differs.items())
+    out = EvalOutcome(problems=[f"the model's language was bound with {named}: the standard keys rebind it with the "
+                                f"reference's settings; the trained binding's numbers are the *{TRAINED_SUFFIX} keys"])
+    trained = _standard_run(pipeline, config, None)
+    for k, v in trained.metrics.items():
+        out.metrics[(k if k.startswith(("lerf_ovs", "scannet")) else f"lerf_ovs_{k}") + TRAINED_SUFFIX] = v
+    out.problems += [f"trained binding: {p}" for p in trained.problems]
+    try:
+        with language_bound_with(pipeline, settings=REFERENCE_BINDING, mask_votes=False):
+            res = _standard_run(pipeline, config, output_path)
+    except (RuntimeError, ValueError, OSError) as err:  # LanguageBindingError, no masks, ...: a message, not a crash
+        out.problems.append(f"standard keys skipped: the language could not be rebound with the reference's "
+                            f"settings ({err})")
+        return out
+    out.metrics.update(res.metrics)
+    out.problems += res.problems
+    return out
 
 
 @torch.no_grad()

@@ -10,7 +10,10 @@ Two steps of the paper, run by the pipeline at the schedule's last step (and by 
    embeddings are combined by attention over views (or by the plain mean, the ablation).
 
 The results live on the model (``leaf_embeddings``, ``leaf_num_views``, ``leaf_valid``,
-``language_info``) and in its checkpoints. See docs/method.md, "Association" and "Aggregation".
+``language_info``, which records the binding's settings: :func:`binding_settings`) and in its checkpoints.
+:data:`REFERENCE_BINDING` holds the official code's binding settings: ``ns-eval``'s standard keys always
+come from a binding with them (:func:`non_reference_binding` says where a model's differs). See
+docs/method.md, "Association" and "Aggregation".
 """
 
 from __future__ import annotations
@@ -27,6 +30,49 @@ from oig_nerfstudio.model.association import AssociationInputs, AssociationResul
 from oig_nerfstudio.model.association_reference import associate_reference
 from oig_nerfstudio.model.mask_votes import gaussian_mask_votes
 from oig_nerfstudio.model.rescue import rescue_cores
+
+
+REFERENCE_BINDING: Dict[str, object] = {
+    "association_overlap": "iou",
+    "association_rescue": False,
+    "association_root_gate": True,
+    "association_leaf_feature": "continuous",
+    "association_mask_feature": "final",
+    "association_unpremultiply": False,
+    "association_mask_variance": 0.006,
+    "association_threshold": 0.2,
+    "silhouette_threshold": 0.8,
+    "association_min_visible": 10,
+    "association_downscale": 1,
+    "aggregation": "attention",
+    "attention_temperature": 1.0,
+}
+"""The official code's binding settings (model config fields; docs/fidelity.md rows 4.x): ``ns-eval``'s standard
+keys come from a binding with these, whatever the model was trained with."""
+
+
+def binding_settings(model) -> Dict[str, object]:
+    """The settings of :data:`REFERENCE_BINDING` the model's current language was bound with: as recorded by
+    :func:`bind_language`; for a binding recorded before they were, the config's values with the recorded
+    overlap, rescue and aggregation, and no root gate (it did not exist)."""
+    info = getattr(model, "language_info", None) or {}
+    if "binding" in info:
+        return dict(info["binding"])
+    cfg = model.config
+    out = {k: getattr(cfg, k, v) for k, v in REFERENCE_BINDING.items()}
+    out["association_overlap"] = str(info.get("association_overlap", "iou"))
+    out["association_rescue"] = info.get("association_rescue") is not None
+    out["association_root_gate"] = False
+    out["aggregation"] = str(info.get("aggregation", getattr(cfg, "aggregation", "attention")))
+    return out
+
+
+def non_reference_binding(model) -> Dict[str, object]:
+    """The settings where the model's current binding differs from :data:`REFERENCE_BINDING` ({} when it is the
+    reference's, or when no language is bound)."""
+    if getattr(model, "leaf_embeddings", None) is None:
+        return {}
+    return {k: v for k, v in binding_settings(model).items() if v != REFERENCE_BINDING[k]}
 
 
 class LanguageBindingError(RuntimeError):
@@ -115,6 +161,7 @@ def bind_language(model, datamanager, aggregation: Optional[str] = None, fast: b
         "association_overlap": str(getattr(assoc, "overlap", "iou")),
         "mask_votes": bool(votes),
         "association_rescue": rescued,
+        "binding": _recorded_binding(model.config, method, assoc),
     }
     CONSOLE.log(
         f"Language bound ({method}): {model.language_info['num_bound_leaves']} of {model.codebook.num_leaves} leaves "
@@ -123,6 +170,17 @@ def bind_language(model, datamanager, aggregation: Optional[str] = None, fast: b
     )
     warn_if_nothing_bound(model.config, int(assoc.leaf_index.numel()), int(res.valid.sum()))
     return model.language_info
+
+
+def _recorded_binding(cfg, method: str, assoc: AssociationResult) -> Dict[str, object]:
+    """The :data:`REFERENCE_BINDING` settings a binding used (plain Python values, for the checkpoint)."""
+    out = {}
+    for key, ref in REFERENCE_BINDING.items():
+        value = getattr(cfg, key, ref)
+        out[key] = type(ref)(value) if isinstance(ref, (bool, int, float, str)) else value
+    out["aggregation"] = str(method)
+    out["association_overlap"] = str(getattr(assoc, "overlap", out["association_overlap"]))
+    return out
 
 
 def language_overlap(model) -> str:
