@@ -26,7 +26,9 @@ def short_schedule(rgb: int = 200, instance: int = 200, coarse: int = 60, fine: 
     The codebook follows the reference's schedule with its intervals compressed: the coarse level
     is reassigned every ``every`` steps; the fine stage works on one of the ``roots`` roots at a
     time for ``fine // roots`` steps each (the reference: 300 of 20k steps for 64 roots), so that
-    every root is visited, reassigning the current root's leaves at each of its steps.
+    every root is visited, reassigning the current root's leaves at each of its steps. L_c's late
+    rank weights switch on half-way through the instance stage, as the reference's do (5k of its 10k
+    instance steps).
     """
     e1, e2, e3, e4 = rgb, rgb + instance, rgb + instance + coarse, rgb + instance + coarse + fine
     return [
@@ -40,6 +42,7 @@ def short_schedule(rgb: int = 200, instance: int = 200, coarse: int = 60, fine: 
         "--pipeline.model.stop-split-at", str(max(20, (3 * rgb) // 4)),
         "--pipeline.model.resolution-schedule", str(max(10, rgb // 4)),
         "--pipeline.model.sh-degree-interval", str(max(10, rgb // 4)),
+        "--pipeline.model.contrast-rank-switch-step", str(instance // 2),
         "--pipeline.model.coarse-update-every", str(every),
         "--pipeline.model.fine-update-every", "1",
         "--pipeline.model.fine-root-every", str(max(1, fine // max(1, roots))),
