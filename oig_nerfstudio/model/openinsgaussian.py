@@ -355,6 +355,7 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
             return build_view_geometry(
                 self.backend, p["means"].detach(), p["quats"].detach(), torch.exp(p["scales"].detach()),
                 torch.sigmoid(p["opacities"].detach()).squeeze(-1), viewmat, K, W, H, self.config.rasterize_mode,
+                near_plane=self.scene_near_plane(),
             )
 
         geom = self.frozen_cache.get(view, key, build)
@@ -455,7 +456,7 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
             width=W,
             height=H,
             packed=False,
-            near_plane=0.01,
+            near_plane=self.scene_near_plane(),
             far_plane=1e10,
             render_mode=render_mode,
             sh_degree=sh_degree,
@@ -571,7 +572,7 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
             ls, lc = il.instance_stage_losses(
                 feat, mask, smooth_form=cfg.smooth_loss_form, contrast_form=cfg.contrast_loss_form, valid=valid,
                 rank_weighted=cfg.contrast_rank_weights, late_rank_weights=late,
-                contrast_normalization=cfg.contrast_loss_normalization,
+                contrast_normalization=cfg.contrast_loss_normalization, pixelless_ids=cfg.instance_pixelless_ids,
             )
             return {
                 "smooth_loss": self.config.smooth_loss_weight * ls + zero,

@@ -62,6 +62,8 @@ class OpenInsGaussianSettings(SplatfactoModelConfig):
     """Steps after the instance stage's start from which L_c rank weights under 0.9 drop to 0.1 (reference: 5000); < 0: never."""
     instance_mean_alpha_threshold: Optional[float] = 0.7
     """Mask means (L_s's target, L_c's input) average only mask pixels with rendered alpha above this (reference); None: all."""
+    instance_pixelless_ids: Literal["count", "skip"] = "count"
+    """L_s / L_c masks: every id from 0 to the view's largest, those owning no pixel with mean 0 (reference), or only ids owning a pixel."""
     pseudo_gt_loss_weight: float = 1.0
     """Weight of the pseudo-ground-truth loss L_p (codebook stages)."""
     coarse_clusters: int = 64
@@ -140,6 +142,8 @@ class OpenInsGaussianSettings(SplatfactoModelConfig):
     """Mask votes: a centre counts as inside its leaf's mask when a pixel within this many pixels (association resolution) belongs to it."""
     association_rescue: bool = False
     """Beyond the reference: a leaf under the association threshold in every view is associated again by its core (its Gaussians inside its best masks); pair with the mask-consistent selection."""
+    association_root_gate: bool = True
+    """Skip a leaf in a view where its root is absent (the adaptive k2's per-view test at the fine stage's start: the reference's bClusterOccur)."""
     association_batch_pixels: int = 1 << 25
     """Pixels rendered per batch of (leaf, view) crops in the association fast path (memory bound)."""
     aggregation: Literal["attention", "mean"] = "attention"
@@ -152,6 +156,8 @@ class OpenInsGaussianSettings(SplatfactoModelConfig):
     """Also select leaves among the top-10 of a query whose codebook centres are close to the best one (reference)."""
     text_embeddings: Optional[Path] = None
     """JSON table (text -> embedding) for queries; default: <data>/text_embeddings.json if present, else the CLIP text tower."""
+    near_plane: float = 0.2
+    """Gaussians nearer the camera than this (source units, x the dataparser scale in scene units) are not drawn: training renders, association, adaptive k2 (reference rasterizer: 0.2)."""
     frozen_geometry_cache_gb: float = 4.0
     """Memory (GB) for each training view's cached projection and tile sort in the stages with frozen geometry (0: none)."""
     record_stage_stats: bool = True
