@@ -128,3 +128,16 @@ def test_near_plane_is_0_2_source_units_in_every_render():
             frozen = m.render_frozen(camera(), feat)["accumulation"]
         assert bool((alpha.max() > 0.5) == drawn), (metadata, config)
         torch.testing.assert_close(frozen, alpha)
+
+
+def test_a_training_views_mask_layout_is_made_once_and_remade_for_new_masks():
+    m = make_model(num_downscales=0)
+    m.train()
+    masks = torch.randint(-1, 4, (16, 16), dtype=torch.int16)
+    batch = {"image_idx": 1, "ins_mask": masks}
+    first = m._mask_layout(batch, masks.long())
+    assert m._mask_layout(batch, masks.long()) is first
+    new = masks.clone()
+    assert m._mask_layout({"image_idx": 1, "ins_mask": new}, new.long()) is not first
+    m.eval()
+    assert m._mask_layout(batch, masks.long()) is None

@@ -47,13 +47,34 @@ LATE_RANK_WEIGHT_CUT = 0.9
 """After the switch, rank weights below this drop to :data:`RANK_WEIGHT_MIN` (reference)."""
 
 
-class MaskStats(NamedTuple):
-    """Per-mask statistics shared by the losses (internal).
+SCATTER_GROUPS_CUDA = 64
+"""On CUDA, per-mask sums scatter into this many interleaved copies of the slots, added up afterwards: a view has
+a few dozen masks over a million pixels, and the atomic additions of one plain scatter queue up on a few
+addresses (most of the instance step's GPU time). On the CPU the scatter is sequential: one copy."""
 
-    Pixels are addressed by *slot*: a mask's slot is its (dense) id, and every unmasked pixel goes to
-    one extra slot ``S`` whose sums are computed and thrown away, so nothing is gathered, sorted or
-    compacted per pixel (on a GPU the sort of ``torch.unique`` and the sorted backward of boolean
-    indexing were most of the losses' time)."""
+
+class MaskLayout(NamedTuple):
+    """What the losses need of one mask map, computed once per map (:func:`mask_layout`; the model keeps it
+    per training view, since a view's masks never change): every pixel's slot and the slots' pixel counts.
+
+    Pixels are addressed by *slot*: a mask's slot is its (dense) id, and every unmasked pixel goes to one extra
+    slot ``S`` whose sums are computed and thrown away, so nothing is gathered, sorted or compacted per pixel
+    (on a GPU the sort of ``torch.unique`` and the sorted backward of boolean indexing were most of the losses'
+    time)."""
+
+    shape: Tuple[int, int]  # (H, W) of the map
+    slot: Tensor  # [HW] int64 slot of every pixel: its mask's dense id, S where no mask covers it
+    spread: Tensor  # [HW] int64 slot + (S + 1) * (pixel % groups): the scatter's target among the interleaved copies
+    groups: int  # interleaved copies of the slots the sums scatter into (1: a plain scatter)
+    num_slots: int  # S
+    counts_all: Tensor  # [S + 1] int64 pixels per slot
+    rows: Tensor  # [M] int64 slot of every mask
+    ids: Tensor  # [M] int64 mask id of every mask, ascending
+    pixelless_ids: str  # the rule that chose the masks
+
+
+class MaskStats(NamedTuple):
+    """Per-mask statistics shared by the losses (internal)."""
 
     means: Tensor  # [M, C] mean feature of every mask (over its valid pixels; 0 without any), ids ascending
     counts: Tensor  # [M] int64 pixels of every mask (all of them, valid or not; 0 for a pixel-less id)
@@ -62,6 +83,17 @@ class MaskStats(NamedTuple):
     slot: Tensor  # [HW] int64 slot of every pixel: its mask's dense id, S where no mask covers it
     slot_means: Tensor  # [S + 1, C] mean feature per slot (0 for slots without valid pixels and for slot S)
     rows: Tensor  # [M] int64 slot of every row of ``means``
+    layout: MaskLayout  # the map's layout
+
+
+def scatter_sum(values: Tensor, layout: MaskLayout) -> Tensor:
+    """Per-slot sums of per-pixel values: ``[HW, ...] -> [S + 1, ...]`` (differentiable), through the layout's
+    interleaved copies of the slots (the same sums, fewer colliding atomic additions on a GPU)."""
+    n = layout.num_slots + 1
+    if layout.groups <= 1:
+        return values.new_zeros((n,) + tuple(values.shape[1:])).index_add_(0, layout.slot, values)
+    out = values.new_zeros((n * layout.groups,) + tuple(values.shape[1:])).index_add_(0, layout.spread, values)
+    return out.view((layout.groups, n) + tuple(values.shape[1:])).sum(0)
 
 
 def _check_feature_and_mask_maps(feat: Tensor, mask_map: Tensor) -> None:
@@ -97,15 +129,19 @@ def _check_pixelless_ids(pixelless_ids: str) -> None:
                          f"owning a pixel), got {pixelless_ids!r}")
 
 
-def mask_stats(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor] = None,
-               pixelless_ids: PixellessIds = "count") -> MaskStats:
-    """The per-mask statistics (:class:`MaskStats`) of one view; ``pixelless_ids`` says which ids are masks
-    (module docstring)."""
-    _check_feature_and_mask_maps(feat, mask_map)
-    _check_valid(valid, mask_map)
+def mask_layout(mask_map: Tensor, pixelless_ids: PixellessIds = "count", groups: Optional[int] = None) -> MaskLayout:
+    """The slots of one mask map (:class:`MaskLayout`): what the losses need of it, whatever the features.
+    Reads the largest id back from the device (a host sync): compute it once per map.
+
+    Args:
+        mask_map: mask id per pixel, ``-1`` = no mask. [H, W] integer
+        pixelless_ids: which ids are masks (module docstring).
+        groups: interleaved copies of the slots for the scatters; default :data:`SCATTER_GROUPS_CUDA` on CUDA, 1 else.
+    """
+    if mask_map.dim() != 2 or mask_map.dtype.is_floating_point or mask_map.dtype == torch.bool:
+        raise ValueError(f"mask map must be [H, W] integer mask ids (-1 = no mask), got {mask_map.dtype} of shape "
+                         f"{tuple(mask_map.shape)}")
     _check_pixelless_ids(pixelless_ids)
-    channels = feat.shape[-1]
-    flat_feat = feat.reshape(-1, channels)
     flat_mask = mask_map.reshape(-1).long()
     masked = flat_mask >= 0
     id_of_slot = None
@@ -125,27 +161,53 @@ def mask_stats(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor] = None,
         num_slots = id_of_slot.shape[0]
     num_slots = max(num_slots, 0)  # every id negative (e.g. only -1 or -2): no mask
     slot = torch.where(masked, flat_mask, num_slots)  # slot num_slots: the unmasked pixels
-    counts_all = torch.zeros(num_slots + 1, dtype=torch.long, device=feat.device).index_add_(
+    counts_all = torch.zeros(num_slots + 1, dtype=torch.long, device=mask_map.device).index_add_(
         0, slot, torch.ones_like(slot))
+    if pixelless_ids == "count":  # every id 0..max is a mask, with or without pixels (the reference's one-hot)
+        rows = torch.arange(num_slots, device=mask_map.device)
+    else:
+        rows = torch.nonzero(counts_all[:num_slots] > 0).squeeze(1)  # (one host sync, M rows)
+    ids = rows if id_of_slot is None else id_of_slot[rows]
+    if groups is None:
+        groups = SCATTER_GROUPS_CUDA if mask_map.is_cuda else 1
+    groups = max(1, int(groups))
+    spread = slot
+    if groups > 1:
+        pixel = torch.arange(slot.numel(), device=slot.device)
+        spread = slot + (num_slots + 1) * (pixel % groups)
+    return MaskLayout(tuple(mask_map.shape), slot, spread, groups, num_slots, counts_all, rows, ids, pixelless_ids)
+
+
+def mask_stats(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor] = None,
+               pixelless_ids: PixellessIds = "count", layout: Optional[MaskLayout] = None) -> MaskStats:
+    """The per-mask statistics (:class:`MaskStats`) of one view; ``pixelless_ids`` says which ids are masks
+    (module docstring). ``layout``: the map's :func:`mask_layout`, when the caller keeps it (then no host sync)."""
+    _check_feature_and_mask_maps(feat, mask_map)
+    _check_valid(valid, mask_map)
+    if layout is None:
+        layout = mask_layout(mask_map, pixelless_ids)
+    elif layout.pixelless_ids != pixelless_ids:
+        raise ValueError(f"the mask layout counts pixel-less ids as {layout.pixelless_ids!r}, not {pixelless_ids!r}")
+    elif layout.shape != tuple(mask_map.shape) or layout.slot.device != feat.device:
+        raise ValueError(f"the mask layout was made for a {layout.shape} map on {layout.slot.device}, not this "
+                         f"{tuple(mask_map.shape)} one on {feat.device}: make it from this map (mask_layout)")
+    channels = feat.shape[-1]
+    flat_feat = feat.reshape(-1, channels)
+    num_slots = layout.num_slots
     if valid is None:
-        sums = flat_feat.new_zeros(num_slots + 1, channels).index_add_(0, slot, flat_feat)
-        mean_counts = counts_all
+        sums = scatter_sum(flat_feat, layout)
+        mean_counts = layout.counts_all
     else:  # the mean runs over the mask's valid pixels only (the reference's mask ∩ alpha > 0.7)
-        flat_valid = valid.reshape(-1)
-        sums = flat_feat.new_zeros(num_slots + 1, channels).index_add_(
-            0, slot, flat_feat * flat_valid.unsqueeze(-1).to(flat_feat.dtype))
-        mean_counts = torch.zeros_like(counts_all).index_add_(0, slot, flat_valid.long())
+        flat_valid = valid.reshape(-1).to(flat_feat.dtype)
+        sums = scatter_sum(flat_feat * flat_valid.unsqueeze(-1), layout)
+        mean_counts = scatter_sum(flat_valid, layout)  # whole numbers, exact in floating point
     # mbar_i = (B_i . V . M^f) / max(sum(B_i . V), 1): slots without (valid) pixels get 0, as the
     # reference's clamp(min=1) gives; the unmasked pixels' slot gets 0
     means_all = sums[:num_slots] / mean_counts[:num_slots].clamp_min(1).unsqueeze(-1).to(sums.dtype)
     slot_means = torch.cat([means_all, means_all.new_zeros(1, channels)])
-    if pixelless_ids == "count":  # every id 0..max is a mask, with or without pixels (the reference's one-hot)
-        rows = torch.arange(num_slots, device=feat.device)
-    else:
-        rows = torch.nonzero(counts_all[:num_slots] > 0).squeeze(1)  # (one host sync, M rows)
-    ids = rows if id_of_slot is None else id_of_slot[rows]
-    return MaskStats(slot_means.index_select(0, rows), counts_all.index_select(0, rows), ids, flat_feat, slot,
-                      slot_means, rows)
+    rows = layout.rows
+    return MaskStats(slot_means.index_select(0, rows), layout.counts_all.index_select(0, rows), layout.ids, flat_feat,
+                     layout.slot, slot_means, rows, layout)
 
 
 def mask_mean_features(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor] = None,
@@ -232,14 +294,13 @@ def _check_smoothing_form(form: str) -> None:
 def _smoothing_from_stats(feat: Tensor, stats: MaskStats, form: SmoothingForm) -> Tensor:
     if stats.rows.numel() == 0:
         return feat.sum() * 0.0
-    num_slots = stats.slot_means.shape[0]
     # ||M^f_p - mbar_i||^2 for every pixel p (of mask i); the unmasked pixels' slot is dropped below
     squared = (stats.flat_feat - stats.slot_means.index_select(0, stats.slot)).square().sum(-1)  # [HW]
     if form == "mean_squared":
-        per_slot = squared.new_zeros(num_slots).index_add_(0, stats.slot, squared)
+        per_slot = scatter_sum(squared, stats.layout)
         return per_slot.index_select(0, stats.rows).sum() / stats.counts.sum().to(squared.dtype)
     dist = _safe_norm(squared)  # [HW]
-    per_slot = dist.new_zeros(num_slots).index_add_(0, stats.slot, dist)
+    per_slot = scatter_sum(dist, stats.layout)
     # per mask: distances summed over its pixels / its pixel count clamped to 1 (a pixel-less id: 0)
     return (per_slot.index_select(0, stats.rows) / stats.counts.clamp_min(1).to(dist.dtype)).mean()
 
@@ -348,6 +409,7 @@ def instance_stage_losses(
     late_rank_weights: bool = False,
     contrast_normalization: ContrastiveNormalization = "pairs",
     pixelless_ids: PixellessIds = "count",
+    layout: Optional[MaskLayout] = None,
 ) -> Tuple[Tensor, Tensor]:
     """``(L_s, L_c)`` of one view from a single pass over its masked pixels.
 
@@ -363,6 +425,7 @@ def instance_stage_losses(
         rank_weighted, late_rank_weights, contrast_normalization: see :func:`inter_mask_contrastive_loss`.
         pixelless_ids: ``"count"``: every id 0..max of the map is a mask (the reference: an id without
             pixels has the mean 0, enters L_c's pairs and m (m - 1), and L_s's mean with a 0); ``"skip"``.
+        layout: the mask map's :func:`mask_layout` (made with the same ``pixelless_ids``), kept by the caller.
 
     Example::
 
@@ -370,7 +433,7 @@ def instance_stage_losses(
         loss = 0.1 * ls + lc
     """
     _check_smoothing_form(smooth_form)
-    stats = mask_stats(feat, mask_map, valid, pixelless_ids)
+    stats = mask_stats(feat, mask_map, valid, pixelless_ids, layout)
     lc = inter_mask_contrastive_loss(stats.means, contrast_form, rank_weighted=rank_weighted,
                                      late_rank_weights=late_rank_weights, normalization=contrast_normalization)
     return _smoothing_from_stats(feat, stats, smooth_form), lc

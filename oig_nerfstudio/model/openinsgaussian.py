@@ -191,10 +191,11 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
         self.stats = StageStats(cfg.record_stage_stats, self._clock)
         self.frozen_cache = FrozenGeometryCache(int(cfg.frozen_geometry_cache_gb * 2**30))
         self._logged_stage: Optional[str] = None
-        # per-step work kept off the host-device path: each training view's camera matrices per resolution, the
-        # constant background and zero, and how often the trainer logs metrics (None: every step)
+        # per-step work kept off the host-device path: each training view's camera matrices per resolution and
+        # mask layout, the constant background and zero, and how often the trainer logs metrics (None: every step)
         self._view_cache: Dict[Tuple[int, int], Tuple[Tensor, Tensor, int, int]] = {}
         self._constants: Dict[Tuple[str, str], Tensor] = {}
+        self._mask_layouts: Dict[Tuple[int, str], Tuple[Tensor, il.MaskLayout]] = {}
         self.metrics_every: Optional[int] = None
 
     def _initial_gaussians(self) -> Dict[str, Tensor]:
@@ -573,12 +574,25 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
                 feat, mask, smooth_form=cfg.smooth_loss_form, contrast_form=cfg.contrast_loss_form, valid=valid,
                 rank_weighted=cfg.contrast_rank_weights, late_rank_weights=late,
                 contrast_normalization=cfg.contrast_loss_normalization, pixelless_ids=cfg.instance_pixelless_ids,
+                layout=self._mask_layout(batch, mask),
             )
             return {
                 "smooth_loss": self.config.smooth_loss_weight * ls + zero,
                 "contrast_loss": self.config.contrast_loss_weight * lc + zero,
             }
         return self._codebook_loss(stage, feat, mask, outputs, batch, zero)
+
+    def _mask_layout(self, batch: Dict, mask: Tensor) -> Optional[il.MaskLayout]:
+        """The slots of a training view's mask map (:func:`~oig_nerfstudio.model.instance_losses.mask_layout`),
+        made once per view while the datamanager hands out the same map; None outside training."""
+        view, source = batch.get("image_idx"), batch.get("ins_mask")
+        if not self.training or view is None or source is None:
+            return None
+        key = (int(view), self.config.instance_pixelless_ids)
+        hit = self._mask_layouts.get(key)
+        if hit is None or hit[0] is not source or hit[1].shape != tuple(mask.shape) or hit[1].slot.device != mask.device:
+            hit = self._mask_layouts[key] = (source, il.mask_layout(mask, self.config.instance_pixelless_ids))
+        return hit[1]
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
         """Training metrics (logged as plain numbers): PSNR in the RGB stage, the Gaussian count always. During
