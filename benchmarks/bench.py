@@ -463,7 +463,18 @@ def bench_instance_losses(a):
         ls = (dist.new_zeros(counts.shape[0]).index_add_(0, row, dist) / counts).mean()
         (0.1 * ls + il.inter_mask_contrastive_loss(means)).backward()
 
+    kept = il.mask_layout(mask_map)  # what training does: the view's layout made once
+    kept_plain = il.mask_layout(mask_map, groups=1)
+
+    def one_pass_kept(layout):
+        def run():
+            feat.grad = None
+            ls, lc = il.instance_stage_losses(feat, mask_map, layout=layout)
+            (0.1 * ls + lc).backward()
+        return run
+
     t_sep, t_one = timeit(separate, repeat=a.repeat), timeit(one_pass, repeat=a.repeat)
+    t_kept, t_kept_plain = timeit(one_pass_kept(kept), repeat=a.repeat), timeit(one_pass_kept(kept_plain), repeat=a.repeat)
     t_sorted = timeit(sorted_one_pass, repeat=a.repeat)
     separate()
     g_sep = feat.grad.clone()
@@ -474,6 +485,7 @@ def bench_instance_losses(a):
         "resolution": [H, W], "masks": a.masks, "masked_fraction": float((mask_map >= 0).float().mean()),
         "separate_ms": 1000 * t_sep, "one_pass_ms": 1000 * t_one, "speedup": t_sep / t_one,
         "sorted_one_pass_ms": 1000 * t_sorted, "speedup_over_sorted": t_sorted / t_one,
+        "kept_layout_ms": 1000 * t_kept, "kept_layout_groups": kept.groups, "kept_layout_plain_scatter_ms": 1000 * t_kept_plain,
         "max_abs_grad_difference": float((feat.grad - g_sep).abs().max()),
         "max_abs_grad_difference_sorted": float((feat.grad - g_sorted).abs().max())})
 
