@@ -60,8 +60,10 @@ def trained_run(tiny_scene, tmp_path_factory):
     from oig_nerfstudio.scripts.schedules import synthetic_args
 
     out = tmp_path_factory.mktemp("tiny_run")
-    run_cli(["ns-train", *synthetic_args(tiny_scene, out), "--steps-per-save", "200"])
-    return sorted(out.glob("**/config.yml"))[-1]
+    proc = run_cli(["ns-train", *synthetic_args(tiny_scene, out), "--steps-per-save", "200"])
+    config = sorted(out.glob("**/config.yml"))[-1]
+    (config.parent / "ns-train.log").write_text(proc.stdout + proc.stderr)  # its output went to a pipe, not a terminal
+    return config
 
 
 @pytest.fixture(scope="session")

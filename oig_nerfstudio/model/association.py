@@ -64,10 +64,10 @@ from typing import Dict, Iterator, List, Optional, Tuple
 
 import torch
 from nerfstudio.utils.rich_utils import CONSOLE
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from torch import Tensor
 
 from oig_nerfstudio.model import rendering
+from oig_nerfstudio.progress import loop_progress
 
 MIN_VISIBLE = 10
 """A (leaf, view) pair is skipped when fewer of the leaf's Gaussians are visible (reference: 10)."""
@@ -157,12 +157,10 @@ that share over the silhouette pixels where the leaf is visible in the full scen
 
 @contextmanager
 def _progress(description: str, total: int, enabled: bool = True) -> Iterator:
-    """A transient rich progress bar (silent when not writing to a terminal); yields ``advance(n)``."""
-    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-               TimeRemainingColumn())
-    with Progress(*columns, console=CONSOLE, transient=True, disable=not (enabled and CONSOLE.is_terminal)) as bar:
-        task = bar.add_task(description, total=total)
-        yield lambda n=1: bar.advance(task, n)
+    """A transient progress bar on a terminal, plain lines in a log (:func:`oig_nerfstudio.progress.loop_progress`);
+    yields ``advance(n)``."""
+    with loop_progress(description, total, enabled=enabled, console=CONSOLE, transient=True) as advance:
+        yield advance
 
 
 # ----------------------------------------------------------------------------------------------

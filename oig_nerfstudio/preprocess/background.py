@@ -37,7 +37,7 @@ def _child(conn, images: List[np.ndarray], names: List[str], config: PreprocessC
     try:
         if threads > 0:
             torch.set_num_threads(threads)
-        preprocess_images(images, names, config, cache_dir=cache_dir, device=device, progress=False, masks=masks)
+        preprocess_images(images, names, config, cache_dir=cache_dir, device=device, progress="log", masks=masks)
         conn.send(("ok", len(images)))
     except BaseException:  # everything, so the parent always hears why
         conn.send(("error", traceback.format_exc()))

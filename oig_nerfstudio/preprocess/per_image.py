@@ -54,6 +54,7 @@ from oig_nerfstudio.preprocess.sam_masks import (
     masks_to_id_map,
 )
 from oig_nerfstudio.preprocess.weights import SAM_CHECKPOINTS, check_weights, file_identity
+from oig_nerfstudio.progress import LoopProgress
 
 CODE_VERSION = "oig-preprocess-1"
 """Changes whenever the preprocessing computes something different; part of every cache key."""
@@ -461,28 +462,30 @@ def features_from_entry(name: str, entry: CacheEntry, image_size: Tuple[int, int
     )
 
 
-def progress_bar():
-    """The rich progress bar of a preprocessing run (images done, images/s), on nerfstudio's console when available."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn, TimeElapsedColumn
-    from rich.text import Text
+def progress_bar(mode: Union[bool, str] = True):
+    """The progress display of a preprocessing run (images done, images/s), on nerfstudio's console when
+    available: a rich bar on a terminal, plain lines in a log (:class:`oig_nerfstudio.progress.LoopProgress`).
 
-    try:
-        from nerfstudio.utils.rich_utils import CONSOLE as console
-    except Exception:  # nerfstudio is optional for this module
-        console = None
+    ``mode``: True (both), ``"log"`` (plain lines off a terminal only: a background process), False: None.
+    """
+    if not mode:
+        return None
+    from rich.progress import BarColumn, MofNCompleteColumn, ProgressColumn, TextColumn, TimeElapsedColumn
+    from rich.text import Text
 
     class Speed(ProgressColumn):
         def render(self, task) -> Text:  # type: ignore[override]
             speed = task.finished_speed or task.speed
             return Text(f"{speed:.2f} images/s" if speed else "- images/s")
 
-    return Progress(
+    return LoopProgress(
         TextColumn("[bold blue]{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
         Speed(),
         TimeElapsedColumn(),
-        console=console,
+        unit="images",
+        bar_on_terminal=mode != "log",
     )
 
 

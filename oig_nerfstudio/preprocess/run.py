@@ -59,7 +59,7 @@ def preprocess_images(
     cache_dir: Optional[Union[str, Path]],
     device: Optional[Union[str, torch.device]] = None,
     models: Optional[PreprocessModels] = None,
-    progress: bool = True,
+    progress: Union[bool, str] = True,
     masks: Optional[Sequence[Any]] = None,
     wait_timeout: float = WAIT_TIMEOUT_SECONDS,
 ) -> List[ImageFeatures]:
@@ -75,7 +75,8 @@ def preprocess_images(
         models: prebuilt models; None builds them, only if some image misses the cache. Prebuilt
             models run in this process: ``config.num_workers=0`` then means one worker, and an
             explicit ``num_workers > 1`` is a ValueError.
-        progress: show a rich progress bar (images done, images/s).
+        progress: show the progress (images done, images/s): a rich bar on a terminal, plain lines in a log;
+            ``"log"``: the plain lines only (off a terminal), for a background process.
         masks: optional given mask maps instead of SAM's, one [H, W] int array per image (-1 = none,
             same frame and resolution as its image), e.g. ground-truth instances. SAM is then neither
             built nor run; ids are renumbered 0..n-1 in increasing order, ids without pixels dropped.
@@ -155,7 +156,7 @@ def _compute(
     cache: Optional[FeatureCache],
     device: Optional[Union[str, torch.device]],
     models: Optional[PreprocessModels],
-    progress: bool,
+    progress: Union[bool, str],
     given_masks: bool,
 ) -> Tuple[List[int], Optional[PreprocessModels]]:
     """Compute the images ``todo`` whose entries this process can lock, filling ``results``.
@@ -191,7 +192,7 @@ def _compute(
 
     waiting = []
     checked = False
-    bar = progress_bar() if progress else None
+    bar = progress_bar(progress)
     start = time.perf_counter()
     if bar is not None:
         bar.start()
@@ -257,7 +258,7 @@ def _wait_for_others(
     config: PreprocessConfig,
     cache: FeatureCache,
     wait_timeout: float,
-    progress: bool,
+    progress: Union[bool, str],
 ) -> Tuple[List[int], set]:
     """Wait for the entries other processes are computing, filling ``results`` as they appear.
 
@@ -269,7 +270,7 @@ def _wait_for_others(
     pending = list(waiting)
     again: List[int] = []
     holders = {str((cache.holder(names[i]) or {}).get("pid", "?")) for i in pending}
-    bar = progress_bar() if progress else None
+    bar = progress_bar(progress)
     if bar is not None:
         bar.start()
         task = bar.add_task(f"Waiting for entries another process computes (pid {', '.join(sorted(holders))})",

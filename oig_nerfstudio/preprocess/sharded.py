@@ -298,7 +298,7 @@ def run_sharded(
     cache: FeatureCache,
     device: Optional[Union[str, torch.device]],
     workers: int,
-    progress: bool = True,
+    progress: Union[bool, str] = True,
     given_masks: bool = False,
 ) -> List[ImageFeatures]:
     """Compute cache misses in ``workers`` spawned processes and return their features.
@@ -312,7 +312,7 @@ def run_sharded(
         cache: the shared cache every worker saves into.
         device: the device asked for (CUDA: the workers use every visible GPU round-robin).
         workers: how many processes (> 1).
-        progress: show the rich progress bar.
+        progress: show the progress (a rich bar on a terminal, plain lines in a log; ``"log"``: the lines only).
         given_masks: whether the mask maps in ``todo`` are given (SAM is then not built).
 
     Returns:
@@ -360,7 +360,7 @@ def run_sharded(
     ctx = mp.get_context("spawn")
     procs, readers = [], {}
     errors: Dict[int, str] = {}
-    bar = progress_bar() if progress else None
+    bar = progress_bar(progress)
     try:
         for shard in shards:
             reader, writer = ctx.Pipe(duplex=False)

@@ -28,7 +28,9 @@ from typing import Annotated, List, Literal, Optional, Tuple
 import tyro
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+from oig_nerfstudio.progress import LoopProgress
 
 CONSOLE = Console(soft_wrap=True)  # long paths and commands stay on one line, copy-pasteable
 
@@ -209,9 +211,10 @@ def _import_pycolmap():
     return pycolmap
 
 
-def _progress() -> Progress:
-    return Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TimeElapsedColumn(), console=CONSOLE)
+def _progress() -> LoopProgress:
+    """A rich bar per step on a terminal, plain progress lines in a log."""
+    return LoopProgress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                        TimeElapsedColumn(), console=CONSOLE)
 
 
 def _largest_model(models: dict):

@@ -82,6 +82,7 @@ import numpy as np
 import torch
 
 from oig_nerfstudio.data.gt_masks import MASK_BACKGROUND
+from oig_nerfstudio.progress import LoopProgress
 from oig_nerfstudio.scripts.cli_args import CommandError, parse, require_writable_folder
 from oig_nerfstudio.synthetic.render import (
     FLOOR_COLORS,
@@ -569,7 +570,7 @@ def _render_and_write_views(
         row_meta: per view, (level, instance id, part) of each row its ``_f.npy`` will hold.
     """
     import cv2
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+    from rich.progress import BarColumn, TextColumn, TimeRemainingColumn
 
     out, V, W, H = Path(config.output), config.num_views, config.width, config.height
     masks = np.empty((V, H, W), dtype=np.uint8)
@@ -591,8 +592,9 @@ def _render_and_write_views(
         TimeRemainingColumn(),
     )
     views_per_chunk = max(1, _RAYS_PER_CHUNK // (W * H))
-    with ThreadPoolExecutor(max_workers=4) as pool, Progress(*columns, disable=not config.progress) as bar:
-        task = bar.add_task("render", total=V)
+    with ThreadPoolExecutor(max_workers=4) as pool, LoopProgress(*columns, disable=not config.progress,
+                                                                  unit="views") as bar:
+        task = bar.add_task("Synthetic views", total=V)
         pending = []
         for start in range(0, V, views_per_chunk):
             chunk = slice(start, min(V, start + views_per_chunk))
