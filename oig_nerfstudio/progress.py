@@ -49,8 +49,10 @@ def default_console():
 
 
 def format_duration(seconds: float) -> str:
-    """``12 s``, ``3 min 05 s``, ``1 h 02 min``."""
-    s = max(0, int(round(seconds)))
+    """``0.6 s``, ``12 s``, ``3 min 05 s``, ``1 h 02 min``."""
+    if seconds < 9.95:
+        return f"{max(0.0, seconds):.1f} s"
+    s = int(round(seconds))
     if s < 60:
         return f"{s} s"
     if s < 3600:

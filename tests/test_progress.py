@@ -32,7 +32,7 @@ def test_plain_lines_every_tenth_with_rate_and_time_left():
             bar.advance(task)
     lines = buf.getvalue().splitlines()
     assert lines[0] == "Association: views: 0/40 views"
-    assert lines[1] == "Association: views: 4/40 views (10%) after 4 s, 1.00 views/s, about 36 s left"
+    assert lines[1] == "Association: views: 4/40 views (10%) after 4.0 s, 1.00 views/s, about 36 s left"
     assert len(lines) == 1 + 9 + 1  # start, 10% ... 90%, end
     assert lines[-1] == "Association: views: done, 40/40 views in 40 s (1.00 views/s)"
 
@@ -56,7 +56,7 @@ def test_a_slow_loop_prints_every_thirty_seconds_and_a_fast_one_only_start_and_e
         for _ in range(100):
             clock.t += 0.01
             advance()
-    assert buf.getvalue().splitlines() == ["Fast: 0/100", "Fast: done, 100/100 in 1 s (100.00/s)"]
+    assert buf.getvalue().splitlines() == ["Fast: 0/100", "Fast: done, 100/100 in 1.0 s (100.00/s)"]
 
 
 def test_update_sets_total_and_description_as_rich_does():
@@ -66,7 +66,7 @@ def test_update_sets_total_and_description_as_rich_does():
         task = bar.add_task("mapping", total=10)
         clock.t = 5.0
         bar.update(task, completed=3, total=3, description="mapping: 3 of 10 photos placed")
-    assert buf.getvalue().splitlines()[-1] == "mapping: 3 of 10 photos placed: done, 3/3 in 5 s (0.60/s)"
+    assert buf.getvalue().splitlines()[-1] == "mapping: 3 of 10 photos placed: done, 3/3 in 5.0 s (0.60/s)"
 
 
 def test_a_terminal_gets_the_rich_bar_and_no_plain_lines():
@@ -91,7 +91,7 @@ def test_disabled_shows_nothing():
     assert buf.getvalue() == ""
 
 
-@pytest.mark.parametrize("seconds,text", [(0.4, "0 s"), (59, "59 s"), (65, "1 min 05 s"), (3725, "1 h 02 min")])
+@pytest.mark.parametrize("seconds,text", [(0.44, "0.4 s"), (12.4, "12 s"), (59, "59 s"), (65, "1 min 05 s"), (3725, "1 h 02 min")])
 def test_format_duration(seconds, text):
     assert format_duration(seconds) == text
 
@@ -101,4 +101,4 @@ def test_ns_train_logs_plain_progress_when_stdout_is_not_a_terminal(trained_run)
     loops printed plain progress lines."""
     log = (trained_run.parent / "ns-train.log").read_text()
     assert re.search(r"Association: views: 0/\d+", log), log[-3000:]
-    assert re.search(r"Association: views: done, (\d+)/\1 in \d+ s \([\d.]+/s\)", log), log[-3000:]
+    assert re.search(r"Association: views: done, (\d+)/\1 in [\d.]+ s \([\d.]+/s\)", log), log[-3000:]

@@ -10,7 +10,9 @@
   (open3d cannot be installed on the GPU machine), keeping the file's point order, so that
   Gaussian i is initial point i (the ScanNet protocol relies on it);
 - bad input fails early with a message that says what to do: a missing data folder, a folder
-  with neither layout, images named by the poses that do not exist, an unreadable point cloud.
+  with neither layout, images named by the poses that do not exist or do not decode (checked in
+  parallel, remembered per file in ``<data>/oig_cache``, :mod:`oig_nerfstudio.data.image_check`),
+  images of another size than their camera, an unreadable point cloud.
 
 ``downscale_factor`` defaults to 1 so that nerfstudio never stops to ask whether to create
 downscaled image folders (a prompt would hang a CI run); resize with the datamanager's
@@ -29,6 +31,8 @@ import torch
 from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import Nerfstudio, NerfstudioDataParserConfig
 from nerfstudio.utils.rich_utils import CONSOLE
+
+from oig_nerfstudio.data.image_check import DECODED_CACHE_NAME, DamagedImagesError, check_images_decode
 
 
 class SceneDataError(ValueError):
@@ -70,11 +74,21 @@ class OIGDataParser(Nerfstudio):
         else:
             outputs = self._nerfstudio_outputs(split)
         _check_images_exist(outputs.image_filenames, data)
+        try:
+            check_images_decode(outputs.image_filenames, self._decoded_cache(data))
+        except DamagedImagesError as err:
+            raise SceneDataError(str(err)) from err
         _check_image_sizes(outputs, data, fmt)
         # the model needs these to bring pretrained Gaussians (a 3DGS .ply in the data's frame) into this frame
         outputs.metadata["dataparser_transform"] = outputs.dataparser_transform
         outputs.metadata["dataparser_scale"] = float(outputs.dataparser_scale)
         return outputs
+
+    @staticmethod
+    def _decoded_cache(data: Path) -> Path:
+        """Where the images that decoded are remembered: ``<data>/oig_cache`` (beside the preprocessing cache)."""
+        folder = data.parent if data.suffix == ".json" else data
+        return folder / "oig_cache" / DECODED_CACHE_NAME
 
     def _detect_format(self, data: Path) -> str:
         if self.config.data_format != "auto":
