@@ -25,6 +25,7 @@ from oig_nerfstudio.data.datamanager import OIGDataManagerConfig
 from oig_nerfstudio.data.dataparser import OIGDataParserConfig
 from oig_nerfstudio.model.openinsgaussian import OpenInsGaussianModelConfig
 from oig_nerfstudio.pipeline import OIGPipelineConfig
+from oig_nerfstudio.trainer import OIGTrainerConfig
 
 
 @dataclass
@@ -94,7 +95,7 @@ def lerf_config() -> TrainerConfig:
     """The LeRF-OVS setting: densification on (stopped at 15k, the official code's), 70k steps (30k/40k/50k/70k);
     per-scene settings through ``--pipeline.model.scene-preset`` (figurines, teatime, ramen, waldo_kitchen)."""
     model = OpenInsGaussianModelConfig()
-    return TrainerConfig(
+    return OIGTrainerConfig(  # checks --data and the weights before ns-train writes a run folder
         method_name="openinsgaussian",
         steps_per_eval_image=500,
         steps_per_eval_batch=0,

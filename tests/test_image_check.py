@@ -32,7 +32,7 @@ def test_a_truncated_png_is_named_with_what_to_do(tmp_path):
     with pytest.raises(DamagedImagesError) as err:
         check_images_decode(good + [bad], tmp_path / "cache.json", workers=2, progress=False)
     text = str(err.value)
-    assert "1 of 4 image(s)" in text and str(bad) in text and "good_0" not in text
+    assert "1 image(s) cannot be used" in text and str(bad) in text and "good_0" not in text
     assert "intact copy" in text and "remove its frame" in text
 
 

@@ -23,15 +23,22 @@ Mask sources (``mask_source``):
 Masks are computed on, or brought to, the images exactly as nerfstudio caches them: undistorted
 (nearest-neighbour remap of the id maps with the same camera model) and resized to the training
 resolution.
+
+A SIGINT or SIGTERM while the masks are computed in this process, or while it waits for the
+background process, raises :class:`PreprocessingInterrupted`, which says how many images the
+feature cache kept (the trainer and the pipeline turn it into one line and the exit status).
 """
 
 from __future__ import annotations
 
 import copy
 import os
+import signal
+import threading
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Literal, Optional, Tuple, Type, Union
+from typing import Dict, Iterator, List, Literal, Optional, Sequence, Tuple, Type, Union
 
 import numpy as np
 import torch
@@ -53,11 +60,63 @@ from oig_nerfstudio.preprocess.background import (
     BackgroundPreprocessError,
     gpu_has_room,
 )
+from oig_nerfstudio.preprocess.feature_cache import FeatureCache
 from oig_nerfstudio.preprocess.run import preprocess_images
-from oig_nerfstudio.preprocess.weights import check_weights
+from oig_nerfstudio.preprocess.weights import NS_TRAIN_FLAGS, WeightsNotFoundError, check_weights
 
 MaskSource = Literal["auto", "sam", "langsplat", "gt", "none"]
 MaskLevel = Literal["whole", "part", "subpart", "all"]
+
+
+def resolve_mask_source(source: str, data: Path, language_features_dir: Path) -> str:
+    """The mask source a run uses: ``auto`` is ``langsplat`` when ``<data>/<language_features_dir>`` exists, else ``sam``."""
+    if source == "auto":
+        return "langsplat" if (Path(data) / language_features_dir).is_dir() else "sam"
+    return source
+
+
+class PreprocessingInterrupted(BaseException):
+    """SIGINT or SIGTERM arrived while the masks and features were computed (or awaited).
+
+    A ``BaseException`` like ``KeyboardInterrupt``, so no ``except Exception`` on the way swallows it.
+    ``done`` of ``total`` images are in the feature cache ``cache_dir``.
+    """
+
+    def __init__(self, signum: int, cache_dir: Optional[Path] = None, done: int = 0, total: int = 0):
+        super().__init__(signum)
+        self.signum, self.cache_dir, self.done, self.total = int(signum), cache_dir, int(done), int(total)
+
+    @property
+    def exit_code(self) -> int:
+        """128 + the signal's number, as shells report it (SIGINT 130, SIGTERM 143)."""
+        return 128 + self.signum
+
+    def message(self, resume: Optional[str] = None) -> str:
+        """One line: what the cache kept and how to go on (``resume``: the command that does, if not the same one)."""
+        name = signal.Signals(self.signum).name
+        kept = (f"{self.done} of {self.total} images are done and kept in the feature cache {self.cache_dir}"
+                if self.cache_dir is not None else "nothing was cached")
+        how = resume or "run the same command again to go on"
+        return f"{name} during preprocessing: {kept}; {how} (cached images are not computed again)"
+
+
+@contextmanager
+def interruptible(signals: Sequence[int] = (signal.SIGINT, signal.SIGTERM)) -> Iterator[None]:
+    """Inside the block, ``signals`` raise :class:`PreprocessingInterrupted` (in the main thread; elsewhere,
+    and on Windows, nothing changes); the handlers from before come back afterwards."""
+    if threading.current_thread() is not threading.main_thread() or os.name == "nt":
+        yield
+        return
+
+    def handler(signum, _frame):
+        raise PreprocessingInterrupted(signum)
+
+    before = {sig: signal.signal(sig, handler) for sig in signals}
+    try:
+        yield
+    finally:
+        for sig, old in before.items():
+            signal.signal(sig, old)
 
 
 @dataclass
@@ -119,11 +178,8 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         self._train_mask_maps = maps
 
     def _resolve_source(self) -> str:
-        source = self.config.mask_source
-        if source == "auto":
-            data = Path(self.config.dataparser.data)
-            source = "langsplat" if (data / self.config.language_features_dir).is_dir() else "sam"
-        return source
+        return resolve_mask_source(self.config.mask_source, Path(self.config.dataparser.data),
+                                   self.config.language_features_dir)
 
     def _can_overlap(self) -> bool:
         return bool(self.config.overlap_preprocessing) and self._resolve_source() in ("sam", "gt")
@@ -144,7 +200,8 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         data = Path(self.config.dataparser.data)
         names = [Path(p).stem for p in self.train_dataset.image_filenames]
         images, cfg, cache_dir, given = self._preprocess_inputs(data, names, self.cached_train, source)
-        check_weights(cfg, sam=needs_sam(cfg, given is not None))  # missing weights stop the run now, not at the instance stage
+        # missing weights stop the run now, not at the instance stage
+        check_weights(cfg, sam=needs_sam(cfg, given is not None), flags=NS_TRAIN_FLAGS)
         threads = max(1, (os.cpu_count() or 2) // 2) if torch.device(self.device).type != "cuda" else 0
         self._background = BackgroundPreprocess.start(images, names, cfg, cache_dir, self.device, given, threads)
         CONSOLE.log(f"Preprocessing {len(images)} images in the background while the RGB stage trains")
@@ -158,7 +215,10 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         if self._background is not None:
             background, self._background = self._background, None
             try:
-                self.preprocess_wait_seconds = background.wait()
+                with self._interrupt_names_the_cache():
+                    if not background.done():
+                        CONSOLE.log(f"Waiting for the background preprocessing of {background.num_images} images")
+                    self.preprocess_wait_seconds = background.wait()
                 CONSOLE.log(f"Background preprocessing done ({background.num_images} images); waited "
                             f"{self.preprocess_wait_seconds:.1f} s for it")
             except BackgroundPreprocessError as err:
@@ -309,9 +369,29 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         cache_dir = self.config.cache_dir if self.config.cache_dir is not None else data / "oig_cache"
         return images, cfg, cache_dir, given_masks
 
+    @contextmanager
+    def _interrupt_names_the_cache(self) -> Iterator[None]:
+        """:func:`interruptible`, the interrupt filled in with how many training images the cache holds."""
+        try:
+            with interruptible():
+                yield
+        except PreprocessingInterrupted as stop:
+            data = Path(self.config.dataparser.data)
+            cache_dir = Path(self.config.cache_dir if self.config.cache_dir is not None else data / "oig_cache")
+            names = [Path(p).stem for p in self.train_dataset.image_filenames]
+            cache = FeatureCache(cache_dir) if cache_dir.is_dir() else None
+            done = sum(1 for n in names if cache is not None and cache.path_for(n).exists())
+            raise PreprocessingInterrupted(stop.signum, cache_dir, done, len(names)) from None
+
     def _run_preprocessing(self, data: Path, names, sizes, cached, source: str):
         images, cfg, cache_dir, given_masks = self._preprocess_inputs(data, names, cached, source)
-        results = preprocess_images(images, names, cfg, cache_dir=cache_dir, device=self.device, masks=given_masks)
+        try:
+            with self._interrupt_names_the_cache():
+                results = preprocess_images(images, names, cfg, cache_dir=cache_dir, device=self.device,
+                                            masks=given_masks)
+        except WeightsNotFoundError:
+            check_weights(cfg, sam=needs_sam(cfg, given_masks is not None), flags=NS_TRAIN_FLAGS)  # the flags' names
+            raise
         maps, local, context = [], [], []
         for r, size in zip(results, sizes):
             maps.append(resize_label_map(torch.as_tensor(np.asarray(r.mask_map)), size))

@@ -129,7 +129,7 @@ def check_images_decode(paths: Sequence[Path], cache_file: Optional[Path] = None
         shown = "\n".join(f"  {p}: {why}" for p, why in problems[:10])
         more = f"\n  ... and {len(problems) - 10} more" if len(problems) > 10 else ""
         raise DamagedImagesError(
-            f"{len(problems)} of {len(paths)} image(s) cannot be used for training:\n"
+            f"{len(problems)} image(s) cannot be used for training:\n"
             f"{shown}{more}\nReplace each with an intact copy (copy or export it again), or remove its frame from "
             "the poses (transforms.json, or the COLMAP model), then run the same command again"
         )

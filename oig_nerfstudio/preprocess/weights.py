@@ -72,7 +72,19 @@ def weights_dirs() -> List[Path]:
     return dirs
 
 
-def _sam_problem(model_type: str, checkpoint: Optional[Path]) -> Optional[str]:
+NS_TRAIN_FLAGS = "--pipeline.datamanager.preprocess."
+"""Prefix of the preprocessing options on ns-train's command line (the ``flags`` of :func:`check_weights`)."""
+
+
+def _option(name: str, flags: Optional[str], value: str) -> str:
+    """How a user sets a PreprocessConfig field: ``--<prefix>sam-checkpoint PATH`` on a command line (``flags``
+    is the prefix), ``sam_checkpoint=PATH`` in Python."""
+    if flags is None:
+        return f"{name}={value}"
+    return f"{flags}{name.replace('_', '-')} {value}"
+
+
+def _sam_problem(model_type: str, checkpoint: Optional[Path], flags: Optional[str] = None) -> Optional[str]:
     if model_type not in SAM_CHECKPOINTS:
         return f"unknown SAM model type {model_type!r}; use one of {sorted(SAM_CHECKPOINTS)}"
     official = SAM_CHECKPOINTS[model_type]
@@ -81,8 +93,8 @@ def _sam_problem(model_type: str, checkpoint: Optional[Path]) -> Optional[str]:
         if path.is_file():
             return None
         return (
-            f"SAM {model_type} checkpoint {path} does not exist. Pass the path of the file, or download "
-            f"{official.url} (e.g. `wget {official.url}`)."
+            f"SAM {model_type} checkpoint {path} does not exist. Pass the path of the file "
+            f"({_option('sam_checkpoint', flags, 'PATH')}), or download {official.url} (e.g. `wget {official.url}`)."
         )
     for folder in weights_dirs():
         if (folder / official.filename).is_file():
@@ -92,8 +104,8 @@ def _sam_problem(model_type: str, checkpoint: Optional[Path]) -> Optional[str]:
     return (
         f"SAM {model_type} checkpoint {official.filename} not found (searched: {searched}). Download it "
         f"from {official.url} into one of those folders (e.g. `mkdir -p {target} && wget -P {target} "
-        f"{official.url}`), set ${WEIGHTS_DIR_ENV} to the folder holding it, or pass its path as the "
-        f"SAM checkpoint."
+        f"{official.url}`), set ${WEIGHTS_DIR_ENV} to the folder holding it, or pass its path "
+        f"({_option('sam_checkpoint', flags, 'PATH')})."
     )
 
 
@@ -244,11 +256,12 @@ def _clip_lookup(model_name: str, pretrained: str, checkpoint: Optional[Path]) -
     return ClipSource(model_name, pretrained, local if local.is_file() else None, cfg, url)
 
 
-def _clip_missing_message(src: ClipSource, reason: str) -> str:
+def _clip_missing_message(src: ClipSource, reason: str, flags: Optional[str] = None) -> str:
+    local = f"or pass a local checkpoint file ({_option('clip_checkpoint', flags, 'PATH')})"
     if not src.pretrained:
         return (
             f"CLIP checkpoint {src.description[5:]} does not exist: pass an existing open_clip checkpoint "
-            f"file for {src.model_name}."
+            f"file for {src.model_name} ({_option('clip_checkpoint', flags, 'PATH')})."
         )
     hf_hub = src.tag_cfg.get("hf_hub", "")
     if hf_hub:
@@ -258,12 +271,12 @@ def _clip_missing_message(src: ClipSource, reason: str) -> str:
             f"pre-download it on a machine with network access, e.g. `huggingface-cli download {repo_id} "
             f"{_hub_candidates(hf_hub)[0]}` (or `python -c \"import open_clip; open_clip.create_model("
             f"'{src.model_name}', pretrained='{src.pretrained}')\"`), and copy the hub cache folder to "
-            f"{hf_cache_dir()} (or point HF_HUB_CACHE at it); or pass a local checkpoint file"
+            f"{hf_cache_dir()} (or point HF_HUB_CACHE at it); {local}"
         )
         what = f"{files} of hub repo {repo_id}"
     else:
         what = f"{os.path.basename(src.tag_cfg.get('url', ''))} ({src.tag_cfg.get('url', '')})"
-        how = f"download it into {CLIP_URL_CACHE.expanduser()}; or pass a local checkpoint file"
+        how = f"download it into {CLIP_URL_CACHE.expanduser()}; {local}"
     return (
         f"CLIP weights for open_clip {src.model_name} / {src.pretrained} are not cached ({reason}): missing "
         f"{what}. To fix: {how}."
@@ -310,7 +323,8 @@ def resolve_clip_weights(
     return ClipSource(model_name, pretrained, Path(path), src.tag_cfg, src.description)
 
 
-def _clip_problem(model_name: str, pretrained: str, checkpoint: Optional[Path]) -> Optional[str]:
+def _clip_problem(model_name: str, pretrained: str, checkpoint: Optional[Path],
+                  flags: Optional[str] = None) -> Optional[str]:
     """Why the CLIP weights cannot be had (None when cached, or downloadable now)."""
     try:
         src = _clip_lookup(model_name, pretrained, checkpoint)
@@ -319,15 +333,15 @@ def _clip_problem(model_name: str, pretrained: str, checkpoint: Optional[Path]) 
     if src.path is not None:
         return None
     if checkpoint is not None:
-        return _clip_missing_message(src, "no such file")
+        return _clip_missing_message(src, "no such file", flags)
     if hub_offline():
-        return _clip_missing_message(src, "HF_HUB_OFFLINE is set, nothing is downloaded")
+        return _clip_missing_message(src, "HF_HUB_OFFLINE is set, nothing is downloaded", flags)
     if not hub_reachable():
-        return _clip_missing_message(src, "the hub cannot be reached from this machine")
+        return _clip_missing_message(src, "the hub cannot be reached from this machine", flags)
     return None
 
 
-def check_weights(config: Any, sam: bool = True) -> None:
+def check_weights(config: Any, sam: bool = True, flags: Optional[str] = None) -> None:
     """Check, before any work starts, that every weight file a preprocessing config needs is there.
 
     Args:
@@ -335,6 +349,9 @@ def check_weights(config: Any, sam: bool = True) -> None:
             ``sam_model_type``, ``sam_checkpoint``, ``clip_model``, ``clip_pretrained``, ``clip_checkpoint``,
             ``compute_local``, ``compute_context``).
         sam: whether SAM is needed (False when the masks are given).
+        flags: the command-line prefix of the config's fields (:data:`NS_TRAIN_FLAGS` for ns-train): the
+            message then names the options as flags (``--pipeline.datamanager.preprocess.sam-checkpoint``),
+            else as the Python field names (``sam_checkpoint=``).
 
     Raises:
         WeightsNotFoundError: one error listing every missing file and how to provide it. CLIP
@@ -345,20 +362,21 @@ def check_weights(config: Any, sam: bool = True) -> None:
         return
     problems = []
     if sam:
-        problems.append(_sam_problem(config.sam_model_type, config.sam_checkpoint))
+        problems.append(_sam_problem(config.sam_model_type, config.sam_checkpoint, flags))
     if getattr(config, "compute_local", True) or getattr(config, "compute_context", True):
-        problems.append(_clip_problem(config.clip_model, config.clip_pretrained, config.clip_checkpoint))
+        problems.append(_clip_problem(config.clip_model, config.clip_pretrained, config.clip_checkpoint, flags))
     problems = [p for p in problems if p]
     if problems:
         raise WeightsNotFoundError(
-            "Pretrained weights are missing (or pass random_weights=True for a test run with random models):\n- "
-            + "\n- ".join(problems)
+            f"Pretrained weights are missing (or pass {_option('random_weights', flags, 'True')} for a test run "
+            "with random models, whose masks and features mean nothing):\n- " + "\n- ".join(problems)
         )
 
 
 __all__ = [
     "CLIP_URL_CACHE",
     "ClipSource",
+    "NS_TRAIN_FLAGS",
     "DEFAULT_WEIGHTS_DIR",
     "SAM_CHECKPOINTS",
     "SamCheckpoint",
