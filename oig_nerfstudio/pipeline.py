@@ -10,7 +10,10 @@ Training callbacks added here (the model's own are in
 - resume: ``--load-dir`` continues to the configured end (``--max-num-iterations`` is the last step
   of the schedule, an absolute step, not a number of further steps);
 - interrupts: SIGINT (Ctrl-C) and SIGTERM (``timeout``, Slurm, ``docker stop``) save a checkpoint at
-  the current step and exit with a line naming it; resuming from it gives the uninterrupted run.
+  the current step and exit with a line naming it and the whole command that resumes it (the
+  original ``ns-train`` command line with ``--load-dir``); resuming gives the uninterrupted run. An
+  interrupt while the instance stage waits for the preprocessing saves the last step's checkpoint
+  and says what the feature cache kept.
 
 ``ns-eval --load-config .../config.yml`` reports, next to nerfstudio's RGB metrics (PSNR, SSIM,
 LPIPS where its weights exist), the LeRF-OVS metrics ``lerf_ovs_miou``, ``lerf_ovs_macc@0.25``,
@@ -24,11 +27,12 @@ embedding) are printed and listed under ``open_vocab_problems``; the rest still 
 
 from __future__ import annotations
 
+import shlex
 import signal
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional, Tuple, Type, Union
+from typing import List, Optional, Sequence, Tuple, Type, Union
 
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
@@ -37,6 +41,7 @@ from nerfstudio.utils import writer
 from nerfstudio.utils.rich_utils import CONSOLE
 from torch import Tensor
 
+from oig_nerfstudio.data.datamanager import PreprocessingInterrupted
 from oig_nerfstudio.eval.open_vocab import (
     OpenVocabEvalConfig,
     evaluate_lerf_ovs,
@@ -48,6 +53,27 @@ from oig_nerfstudio.model.language import bind_language
 
 EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
 """Exit status after an interrupt saved a checkpoint (128 + the signal's number, as shells report it)."""
+RESUME_DROPPED_FLAGS = ("--load-dir", "--load-step", "--load-checkpoint", "--load_dir", "--load_step",
+                        "--load_checkpoint")
+"""Options of the original command line that the resume command replaces by its ``--load-dir``."""
+
+
+def resume_command(load_dir: Path, argv: Optional[Sequence[str]] = None) -> str:
+    """The command that resumes a run: the original ``ns-train`` command line (``sys.argv``) without its own
+    ``--load-dir`` / ``--load-step`` / ``--load-checkpoint``, with ``--load-dir load_dir``, quoted for a shell."""
+    argv = list(sys.argv if argv is None else argv)
+    program = Path(argv[0]).name if argv else "ns-train"
+    if program in ("train.py", "__main__.py", ""):
+        program = "ns-train"
+    args, i = [], 1
+    while i < len(argv):
+        name = argv[i].split("=", 1)[0]
+        if name in RESUME_DROPPED_FLAGS:
+            i += 1 if "=" in argv[i] else 2
+            continue
+        args.append(argv[i])
+        i += 1
+    return shlex.join([program, *args, "--load-dir", str(load_dir)])
 
 
 @dataclass
@@ -157,7 +183,10 @@ class OIGPipeline(VanillaPipeline):
         with the adaptive k2."""
         dm = self.datamanager
         if self.model.stage_at(step) != "rgb" and hasattr(dm, "prepare_masks"):
-            dm.prepare_masks()  # at once when the masks are ready
+            try:
+                dm.prepare_masks()  # at once when the masks are ready
+            except PreprocessingInterrupted as stop:
+                self._stop_while_preprocessing(step, stop)
             notes = self.model.stats.notes
             if dm.preprocess_wait_seconds is not None and "preprocess_wait_seconds" not in notes:
                 notes["preprocess_wait_seconds"] = float(dm.preprocess_wait_seconds)
@@ -231,12 +260,25 @@ class OIGPipeline(VanillaPipeline):
         trainer.save_checkpoint(step)
         path = trainer.checkpoint_dir / f"step-{step:09d}.ckpt"
         code = EXIT_CODES.get(self._pending_signal, 1)
-        CONSOLE.print(
-            f"Interrupted at step {step}: checkpoint saved to {path}; resume with the same command and "
-            f"--load-dir {trainer.checkpoint_dir}"
-        )
+        CONSOLE.print(f"Interrupted at step {step}: checkpoint saved to {path}; resume with:", markup=False,
+                      highlight=False, soft_wrap=True)
+        CONSOLE.print(resume_command(trainer.checkpoint_dir), markup=False, highlight=False, soft_wrap=True)
         writer.write_out_storage()
         sys.exit(code)
+
+    def _stop_while_preprocessing(self, step: int, stop: PreprocessingInterrupted) -> None:
+        """An interrupt while the instance stage's first step waited for the masks: the steps before it are saved
+        (a checkpoint of step - 1, from which a resume starts at this step), then one line, then exit."""
+        trainer = self._trainer
+        if trainer is None or step == 0:
+            raise stop
+        trainer.save_checkpoint(step - 1)
+        path = trainer.checkpoint_dir / f"step-{step - 1:09d}.ckpt"
+        CONSOLE.print(stop.message(f"checkpoint of step {step - 1} saved to {path}; resume with: "
+                                   f"{resume_command(trainer.checkpoint_dir)}"),
+                      markup=False, highlight=False, soft_wrap=True)
+        writer.write_out_storage()
+        sys.exit(stop.exit_code)
 
     # ------------------------------------------------------------------------------------------
     # evaluation

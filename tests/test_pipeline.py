@@ -6,6 +6,7 @@ Gaussians, codebook and bound leaves (bit for bit on the CPU: training there is 
 """
 
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -71,11 +72,15 @@ def test_sigterm_saves_and_resume_equals_the_uninterrupted_run(tiny_scene, tmp_p
     code, out, sent = _interrupt(_ns_train(_args(tiny_scene, part)), signal.SIGTERM, "instance-feature stage")
     assert sent, out[-3000:]
     assert code == 143, out[-3000:]
-    assert "Interrupted at step" in out and "--load-dir" in out, out[-2000:]
+    assert "Interrupted at step" in out and "resume with:" in out, out[-2000:]
     cut_path, cut = _checkpoint(part)
     assert SCHEDULE["rgb"] <= cut["step"] < TOTAL - 1
 
-    resumed = _run(_ns_train(_args(tiny_scene, part, "--load-dir", cut_path.parent)))
+    # the hint is the whole command: the original command line with --load-dir; it is what resumes here
+    hint = out.split("resume with:", 1)[1].strip().splitlines()[0]
+    printed = shlex.split(hint)
+    assert printed == ["ns-train", *map(str, _args(tiny_scene, part, "--load-dir", cut_path.parent))], hint
+    resumed = _run(_ns_train(printed[1:]))
     assert f"Resuming at step {cut['step'] + 1}" in resumed.stdout
     end_path, end = _checkpoint(part)
     assert end_path.name == ref_path.name  # the configured end, not max-num-iterations more steps
@@ -105,3 +110,14 @@ def test_resume_past_the_end_trains_nothing_and_says_so(tiny_scene, tmp_path):
     again = _run(_ns_train([*args, "--load-dir", ckpt_path.parent]))
     assert "nothing left to train" in again.stdout
     assert _checkpoint(out)[1]["step"] == ckpt["step"]
+
+
+def test_the_resume_command_replaces_the_original_load_dir():
+    from oig_nerfstudio.pipeline import resume_command
+
+    argv = ["/env/bin/ns-train", "openinsgaussian", "--data", "my scene", "--load-dir", "old/models",
+            "--load-step=5", "--max-num-iterations", "70000"]
+    assert resume_command(Path("outputs/x/nerfstudio_models"), argv) == (
+        "ns-train openinsgaussian --data 'my scene' --max-num-iterations 70000 --load-dir outputs/x/nerfstudio_models")
+    assert resume_command(Path("m"), ["/usr/lib/nerfstudio/scripts/train.py", "openinsgaussian"]) == (
+        "ns-train openinsgaussian --load-dir m")
