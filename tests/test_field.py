@@ -20,6 +20,9 @@ from oig_nerfstudio.query.field import (
     label_points,
     language_neighbours,
     leaf_mean_features,
+    nearest_labelled,
+    nearest_labelled_reference,
+    point_labels,
     query_leaves,
     reference_leaf_numbers,
 )
@@ -163,6 +166,25 @@ def test_label_points_unbound_leaves_tie():
     scores = label_points(torch.stack([unit(0.0, 1.0), unit(1.0)]), emb, torch.tensor([True, False]), torch.tensor([0, 1, 1]))
     assert scores.argmax(1).tolist() == [1, 0, 0]
     assert scores[1].tolist() == [-1.0, -1.0]
+
+
+def test_point_labels_give_unbound_leaves_no_label():
+    emb = torch.stack([unit(1.0), torch.zeros(D)])
+    scores = label_points(torch.stack([unit(0.0, 1.0), unit(1.0)]), emb, torch.tensor([True, False]), torch.tensor([0, 1, 1]))
+    labels, best = point_labels(scores, torch.tensor([True, False, False]))
+    assert labels.tolist() == [1, -1, -1] and best.tolist() == [pytest.approx(1.0), -1.0, -1.0]
+
+
+def test_nearest_labelled_equals_the_brute_force_reference():
+    g = torch.Generator().manual_seed(0)
+    means = torch.rand(3000, 3, generator=g) * torch.tensor([4.0, 1.0, 0.5])
+    labelled = torch.rand(3000, generator=g) < 0.1
+    fast, ref = nearest_labelled(means, labelled), nearest_labelled_reference(means, labelled, chunk=512)
+    assert torch.equal(fast, ref)
+    assert bool(labelled[fast].all())
+    assert torch.equal(fast[labelled], torch.nonzero(labelled).squeeze(1))  # a labelled Gaussian is its own nearest
+    with pytest.raises(QueryError, match="no Gaussian has a label"):
+        nearest_labelled(means, torch.zeros(3000, dtype=torch.bool))
 
 
 def test_text_table_with_the_reference_keys(tmp_path):

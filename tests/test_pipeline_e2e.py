@@ -6,6 +6,7 @@ pipeline against known ground truth; they are not results on real data.
 
 import copy
 import json
+import re
 import shutil
 
 import numpy as np
@@ -41,7 +42,9 @@ def test_lerf_ovs_beats_random_and_shuffled_baselines(trained_pipeline):
 def test_ns_eval_reports_lerf_ovs_and_saves_masks(trained_run, tmp_path, cli):
     out = tmp_path / "eval.json"
     renders = tmp_path / "renders"
-    cli(["ns-eval", "--load-config", trained_run, "--output-path", out, "--render-output-path", renders])
+    proc = cli(["ns-eval", "--load-config", trained_run, "--output-path", out, "--render-output-path", renders])
+    # the *_whole metrics' rebinding says what it is (not to be mistaken for the model's own language)
+    assert re.search(r"Language bound \(\w+, the whole-object rebinding", proc.stdout), proc.stdout[-3000:]
     results = json.loads(out.read_text())["results"]
     for key in ("lerf_ovs_miou", "lerf_ovs_macc@0.25", "lerf_ovs_macc@0.5", "per_query", "psnr"):
         assert key in results, key
@@ -87,7 +90,7 @@ def test_export_reads_back(trained_run, trained_pipeline, tmp_path, cli):
     for key in [f"ins_feat_{i}" for i in range(6)] + ["coarse_id", "leaf_id", "label", "label_score"]:
         assert key in g, key
     assert torch.equal(g["leaf_id"].long(), model.codebook.leaf_ids.cpu())
-    assert set(g["label"].tolist()) == {0, 1}  # the repeated --label-text: both texts label Gaussians
+    assert set(g["label"].tolist()) - {-1} == {0, 1}  # the repeated --label-text: both texts label Gaussians
     leaves = np.load(full.with_suffix(".leaves.npz"))
     assert leaves["embeddings"].shape[0] == model.codebook.num_leaves
     assert leaves["label_texts"].tolist() == ["purple egg", "floor"]

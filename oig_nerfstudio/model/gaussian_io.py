@@ -14,7 +14,7 @@ Parameters here use splatfacto's conventions: ``means [N,3]``, ``scales [N,3]`` 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Dict, Mapping, Optional
+from typing import Dict, Mapping, Optional, Sequence
 
 import numpy as np
 import torch
@@ -29,7 +29,8 @@ class GaussianFileError(ValueError):
     """A Gaussian file that cannot be read; the message says what is wrong."""
 
 
-def write_3dgs_ply(path: Path, params: Mapping[str, Tensor], extra: Optional[Mapping[str, Tensor]] = None) -> None:
+def write_3dgs_ply(path: Path, params: Mapping[str, Tensor], extra: Optional[Mapping[str, Tensor]] = None,
+                   comments: Sequence[str] = ()) -> None:
     """Write Gaussians as a binary little-endian 3DGS ``.ply``.
 
     Args:
@@ -37,6 +38,7 @@ def write_3dgs_ply(path: Path, params: Mapping[str, Tensor], extra: Optional[Map
         params: splatfacto-convention tensors (see module docstring).
         extra: additional per-Gaussian columns; a [N] tensor becomes one property ``name``, a
             [N, d] tensor becomes ``name_0 .. name_{d-1}``. Integer tensors are stored as int32.
+        comments: ``comment`` lines of the header (one line each, ASCII), e.g. what the extra columns mean.
     """
     from plyfile import PlyData, PlyElement
 
@@ -64,7 +66,9 @@ def write_3dgs_ply(path: Path, params: Mapping[str, Tensor], extra: Optional[Map
         data[name] = v.numpy()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    PlyData([PlyElement.describe(data, "vertex")], text=False).write(str(path))
+    # a comment is one ASCII header line
+    lines = [" ".join(str(c).split()).encode("ascii", "backslashreplace").decode() for c in comments]
+    PlyData([PlyElement.describe(data, "vertex")], text=False, comments=lines).write(str(path))
 
 
 def read_3dgs_ply(path: Path) -> Dict[str, Tensor]:

@@ -13,7 +13,10 @@
   slot) is below the best one's + k2 (the reference's signed condition, see ``neighbour_id_rule``);
   beyond the reference, ``language_expansion`` also selects every bound leaf whose language is close
   to the best leaf's (the other fragments of its object, :func:`language_neighbours`);
-- :func:`label_points` labels every Gaussian with the best of a list of texts (ScanNet protocol).
+- :func:`label_points` scores every Gaussian against a list of texts (ScanNet protocol);
+  :func:`point_labels` turns the scores into labels, -1 for Gaussians whose leaf has no language,
+  and :func:`nearest_labelled` gives each of those the label of the nearest labelled Gaussian
+  (3D distance between centres) when a label is wanted everywhere.
 
 Negative texts (optional) make a query relative: a leaf's score becomes its similarity to the query
 minus its largest similarity to any negative text, so "chair" with negative "table" prefers leaves
@@ -341,6 +344,56 @@ def label_points(text_embeddings: Tensor, leaf_embeddings: Tensor, leaf_valid: T
     s = emb @ F.normalize(text_embeddings.float().to(emb.device), dim=-1).T  # [L, T]
     s = torch.where(leaf_valid.to(emb.device)[:, None], s, torch.full_like(s, -1.0))
     return s[leaf_ids.to(emb.device)]
+
+
+def point_labels(scores: Tensor, bound: Tensor) -> tuple:
+    """Labels from :func:`label_points`' scores: each Gaussian's best text, or -1 (with score -1) where its
+    leaf has no language (``bound`` [N] False), which would otherwise fall on text 0 with score -1.
+
+    Returns:
+        labels [N] int64 (-1: none), label scores [N].
+    """
+    best, labels = scores.max(dim=1)
+    ok = bound.to(scores.device)
+    labels = torch.where(ok, labels, torch.full_like(labels, -1))
+    best = torch.where(ok, best, torch.full_like(best, -1.0))
+    return labels, best
+
+
+def nearest_labelled(means: Tensor, labelled: Tensor) -> Tensor:
+    """Index of the nearest labelled Gaussian (Euclidean distance between centres) of every Gaussian; a labelled
+    one is its own nearest. A k-d tree (scipy); :func:`nearest_labelled_reference` is the brute-force reference.
+
+    Args:
+        means: centres [N, 3].
+        labelled: [N] bool, at least one True.
+
+    Returns:
+        [N] int64 indices into ``means``.
+    """
+    from scipy.spatial import cKDTree
+
+    if not bool(labelled.any()):
+        raise QueryError("no Gaussian has a label, so none can lend its label to the others")
+    pts = means.detach().cpu().double().numpy()
+    keep = torch.nonzero(labelled.cpu()).squeeze(1)
+    _, j = cKDTree(pts[keep.numpy()]).query(pts, k=1)
+    out = keep[torch.from_numpy(j).long()]
+    out[keep] = keep  # itself, also where another labelled Gaussian has the very same centre
+    return out.to(means.device)
+
+
+def nearest_labelled_reference(means: Tensor, labelled: Tensor, chunk: int = 4096) -> Tensor:
+    """:func:`nearest_labelled` by brute force (every distance, in chunks): slow and obviously right. [N]"""
+    keep = torch.nonzero(labelled).squeeze(1)
+    cand = means[keep].double()
+    out = []
+    for start in range(0, means.shape[0], chunk):
+        d = torch.cdist(means[start:start + chunk].double(), cand)
+        out.append(keep[d.argmin(dim=1)])
+    out = torch.cat(out) if out else torch.zeros(0, dtype=torch.long, device=means.device)
+    out[keep] = keep
+    return out
 
 
 def relevancy_colormap(x: Tensor) -> Tensor:

@@ -3,11 +3,18 @@
     oig-export --load-config .../config.yml --output scene.ply
     oig-export --load-config ... --output teapot.ply --query teapot          # only the selection
     oig-export --load-config ... --output labelled.ply --label-text chair --label-text table
+    oig-export --load-config ... --output labelled.ply --label-text chair --label-text table --unlabelled nearest
 
 The ``.ply`` holds the standard 3DGS attributes (common Gaussian viewers read it; positions in the
-data's original world frame) plus, per Gaussian, ``ins_feat_0..5`` (the rendered instance feature),
-``coarse_id``, ``leaf_id`` and, with ``--label-text``, ``label`` (index of the best text) and
-``label_score``. Beside it, ``<output>.leaves.npz`` holds the leaf embeddings, their view counts,
+data's original world frame, or nerfstudio's training frame with ``--no-world-frame``, as
+``ns-export gaussian-splat`` writes them) plus, per Gaussian, ``ins_feat_0..5`` (the rendered
+instance feature), ``coarse_id``, ``leaf_id`` and, with ``--label-text``, ``label`` and
+``label_score``: the index of the text its leaf's language matches best (0 for the first
+``--label-text``) and that cosine. A Gaussian whose leaf has no language (seen in too few views to
+be bound) gets label -1 and score -1; ``--unlabelled nearest`` gives it instead the label and score
+of the nearest labelled Gaussian (3D distance between centres), and a column ``label_filled`` (1
+for those). The header's comments and the command's summary say how many Gaussians got no label of
+their own. Beside it, ``<output>.leaves.npz`` holds the leaf embeddings, their view counts,
 validity, codebook centres and the texts used for labels.
 """
 
@@ -15,7 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional
+from typing import List, Literal, Optional, Sequence
 
 from oig_nerfstudio.scripts.cli_args import CommandError, parse, require_file, require_writable_file
 
@@ -31,7 +38,9 @@ class ExportCommand:
     query: Optional[str] = None
     """Only export the Gaussians selected by this text."""
     label_text: List[str] = field(default_factory=list)
-    """Label every Gaussian with the best of these texts (repeat the flag)."""
+    """Label every Gaussian with the best of these texts (repeat the flag); -1 where its leaf has no language."""
+    unlabelled: Literal["none", "nearest"] = "none"
+    """Gaussians whose leaf has no language: 'none' gives them label -1; 'nearest' the label of the nearest labelled Gaussian (3D)."""
     text_embeddings: Optional[Path] = None
     """JSON table text -> embedding (default: the scene's text_embeddings.json, else the CLIP text tower)."""
     world_frame: bool = True
@@ -39,8 +48,11 @@ class ExportCommand:
 
 
 def export_ply(model, path: Path, selection=None, labels=None, label_scores=None, world_frame: bool = True,
-               transform=None, scale: Optional[float] = None) -> int:
-    """Write the model's Gaussians (optionally a selection) with instance attributes; returns the count."""
+               transform=None, scale: Optional[float] = None, label_filled=None, comments: Sequence[str] = ()) -> int:
+    """Write the model's Gaussians (optionally a selection) with instance attributes; returns the count.
+
+    ``labels`` / ``label_scores`` [N] (-1: no label), ``label_filled`` [N] bool (labels lent by the nearest
+    labelled Gaussian) and ``comments`` (header lines) come from :func:`label_gaussians`."""
     import torch
 
     from oig_nerfstudio.model.gaussian_io import GAUSSIAN_KEYS, untransform_gaussians, write_3dgs_ply
@@ -62,12 +74,52 @@ def export_ply(model, path: Path, selection=None, labels=None, label_scores=None
     if labels is not None:
         extra["label"] = labels.cpu().to(torch.int32)
         extra["label_score"] = label_scores.cpu().float()
+        if label_filled is not None:
+            extra["label_filled"] = label_filled.cpu().to(torch.int32)
     if selection is not None:
         sel = selection.cpu()
         p = {k: v[sel] for k, v in p.items()}
         extra = {k: v[sel] for k, v in extra.items()}
-    write_3dgs_ply(path, p, extra)
+    write_3dgs_ply(path, p, extra, comments=comments)
     return int(p["means"].shape[0])
+
+
+def label_gaussians(model, scores, texts: Sequence[str], unlabelled: str = "none", selection=None) -> dict:
+    """Labels of every Gaussian from its scores against ``texts`` [N, T]
+    (:meth:`~oig_nerfstudio.query.session.QuerySession.label_points`), as ``oig-export --label-text`` writes them;
+    the counts of the comments and the summary are over ``selection`` [N] bool when given (the exported ones).
+
+    Returns:
+        ``labels`` [N] (-1: none), ``label_scores`` [N], ``label_filled`` [N] bool or None (with
+        ``unlabelled="nearest"``), ``comments`` (the PLY header's lines) and ``summary`` (one line).
+    """
+    from oig_nerfstudio.query.field import nearest_labelled, point_labels
+
+    bound = model.leaf_valid.to(scores.device)[model.codebook.leaf_ids.to(scores.device)]
+    labels, best = point_labels(scores, bound)
+    counted = bound if selection is None else bound[selection.to(bound.device)]
+    n, own = int(counted.numel()), int(counted.sum())
+    names = "; ".join(f"{i}={t}" for i, t in enumerate(texts))
+    comments = [f"label: index of the --label-text its leaf's language matches best ({names}); "
+                "label_score: that cosine"]
+    filled = None
+    if unlabelled == "nearest" and not bool(bound.all()):
+        source = nearest_labelled(model.means.detach().to(scores.device), bound)
+        filled = ~bound
+        labels, best = labels[source], best[source]  # a labelled Gaussian is its own nearest
+        comments.append(f"label_filled: {n - own} of {n} Gaussians have no language of their own (their leaf was "
+                        "not bound) and took the label and score of the nearest labelled Gaussian")
+        summary = (f"{own} of {n} Gaussians labelled by their leaf's language, {n - own} by the nearest labelled "
+                   "Gaussian (label_filled 1)")
+    elif unlabelled in ("none", "nearest"):
+        comments.append(f"label -1: {n - own} of {n} Gaussians have no label (their leaf has no language: seen "
+                        "in too few views to be bound)")
+        summary = f"{own} of {n} Gaussians labelled, {n - own} without a label (label -1: their leaf has no language"
+        summary += "; --unlabelled nearest gives each the label of the nearest labelled Gaussian)" if n > own else ")"
+    else:
+        raise ValueError(f"unlabelled must be 'none' or 'nearest', got {unlabelled!r}")
+    return {"labels": labels, "label_scores": best, "label_filled": filled, "comments": comments,
+            "summary": summary}
 
 
 def save_leaves(model, path: Path, texts: Optional[List[str]] = None) -> None:
@@ -108,9 +160,12 @@ def run(cmd: ExportCommand) -> Path:
     from oig_nerfstudio.query.field import QueryError
     from oig_nerfstudio.query.session import QuerySession
 
-    _, pipeline, _, _ = eval_setup(cmd.load_config, test_mode="test")
+    config, pipeline, _, step = eval_setup(cmd.load_config, test_mode="test")
     model = pipeline.model
-    selection = labels = scores = None
+    selection, labelled = None, {}
+    lacks = QuerySession.lacks(pipeline, step, config.get_checkpoint_dir())
+    if lacks and (cmd.query is not None or cmd.label_text):  # said before any text encoder is looked for
+        raise SystemExit(f"cannot export by text: {lacks}")
     try:
         if cmd.query is not None or cmd.label_text:
             session = QuerySession.for_pipeline(pipeline, table=cmd.text_embeddings)
@@ -120,14 +175,18 @@ def run(cmd: ExportCommand) -> Path:
                 CONSOLE.print(f"{cmd.query!r}: leaf {res.best_leaf} (score {res.best_score:.3f}), "
                               f"{int(selection.sum())} Gaussians")
             if cmd.label_text:
-                s = session.label_points(cmd.label_text)
-                scores, labels = s.max(dim=1)
+                labelled = label_gaussians(model, session.label_points(cmd.label_text), cmd.label_text,
+                                           cmd.unlabelled, selection)
     except QueryError as err:
         raise SystemExit(f"cannot export by text: {err}") from err
-    n = export_ply(model, cmd.output, selection, labels, scores, world_frame=cmd.world_frame)
+    n = export_ply(model, cmd.output, selection, labelled.get("labels"), labelled.get("label_scores"),
+                   world_frame=cmd.world_frame, label_filled=labelled.get("label_filled"),
+                   comments=labelled.get("comments", ()))
     leaves = cmd.output.with_suffix(".leaves.npz")
     save_leaves(model, leaves, cmd.label_text or None)
-    CONSOLE.print(f"wrote {n} Gaussians to {cmd.output} and the leaf embeddings to {leaves}")
+    CONSOLE.print(f"wrote {n} Gaussians to {cmd.output} and the leaf embeddings to {leaves}", soft_wrap=True)
+    if labelled:
+        CONSOLE.print(f"labels: {labelled['summary']}", markup=False, soft_wrap=True)
     return cmd.output
 
 
