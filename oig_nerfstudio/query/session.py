@@ -51,6 +51,39 @@ def encoder_for_model(model, data_dir: Optional[Path] = None, table: Optional[Pa
                                  random_weights=pre.random_weights, checkpoint=pre.clip_checkpoint)
 
 
+def what_the_run_lacks(model, mask_source: Optional[str] = None, step: Optional[int] = None,
+                       checkpoint_dir: Optional[Path] = None) -> Optional[str]:
+    """Why a trained run cannot answer text queries, and what to do (None when it can): said before any text
+    encoder is built, so that a run without instances or language never sends its user after CLIP weights.
+
+    Args:
+        model: the trained model (its codebook, bound leaves and schedule).
+        mask_source: the datamanager's mask source (``none``: trained RGB only).
+        step: the checkpoint's step.
+        checkpoint_dir: the run's checkpoint folder, named in the resume advice.
+    """
+    if model.codebook is not None and model.leaf_embeddings is not None and bool(model.leaf_valid.any()):
+        return None
+    at = f" (its checkpoint is at step {step})" if step is not None else ""
+    resume = ("resume it with the command that trained it plus --load-dir "
+              f"{checkpoint_dir if checkpoint_dir is not None else '<run>/nerfstudio_models'}, with "
+              f"--max-num-iterations {model.schedule.total_steps} if it was cut short")
+    if model.codebook is None:
+        if mask_source == "none":
+            return ("this run has no instances and no language: it was trained RGB only (--pipeline.datamanager."
+                    "mask-source none). Train again without that option (the default mask source, auto, reads "
+                    "language_features/ or computes SAM masks and CLIP features) to query it in words")
+        return (f"this run has no instances yet{at}: they come from the codebook stages (from step "
+                f"{model.schedule.start_of('coarse')}) and the language from the last step "
+                f"({model.schedule.total_steps - 1}); {resume}")
+    if model.leaf_embeddings is None:
+        return (f"this run has instances but no language yet{at}: the language is bound at the schedule's last step "
+                f"({model.schedule.total_steps - 1}); {resume}")
+    return ("no leaf of this run has a language embedding: no leaf matched a mask in enough training views "
+            f"(--pipeline.model.min-views {model.config.min_views}); retrain with a lower --pipeline.model.min-views "
+            "or a longer instance stage")
+
+
 def default_query_config(model) -> QueryConfig:
     """The query side's default rule for a model: :meth:`QueryConfig.whole_objects` (the reference rule plus
     the language expansion, beyond the reference) when its language was bound with a coverage overlap
@@ -106,6 +139,13 @@ class QuerySession:
         if m.leaf_embeddings is None or not bool(m.leaf_valid.any()):
             return "no language bound yet: queries work after the last training step (association + aggregation)"
         return None
+
+    @staticmethod
+    def lacks(pipeline, step: Optional[int] = None, checkpoint_dir: Optional[Path] = None) -> Optional[str]:
+        """:func:`what_the_run_lacks` for a pipeline (its model and mask source)."""
+        dm = pipeline.datamanager
+        source = getattr(dm, "mask_source", None) or getattr(getattr(dm, "config", None), "mask_source", None)
+        return what_the_run_lacks(pipeline.model, source, step, checkpoint_dir)
 
     @torch.no_grad()
     def query(self, text: str, negatives: Sequence[str] = (), neighbours: Optional[bool] = None,

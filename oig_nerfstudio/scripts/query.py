@@ -75,8 +75,11 @@ def run(cmd: QueryCommand) -> List[dict]:
     from oig_nerfstudio.query.field import QueryError
     from oig_nerfstudio.query.session import QuerySession
 
-    _, pipeline, _, _ = eval_setup(cmd.load_config, test_mode="test")
+    config, pipeline, _, step = eval_setup(cmd.load_config, test_mode="test")
     model = pipeline.model
+    lacks = QuerySession.lacks(pipeline, step, config.get_checkpoint_dir())
+    if lacks:  # said before any text encoder (CLIP weights) is looked for
+        raise SystemExit(f"cannot answer: {lacks}")
     try:
         session = QuerySession.for_pipeline(pipeline, table=cmd.text_embeddings)
         answers = []
