@@ -107,9 +107,20 @@ def test_viewer_answers_a_query(trained_run, trained_pipeline, tiny_scene, tmp_p
         # the selection is rendered alone on white: some object pixels, most of the frame background
         object_share = float((img.min(-1) < 0.8).mean())
         assert 0.002 < object_share < 0.5, object_share
+        log.flush()
+        said = (tmp_path / "viewer.log").read_text()
+        assert f"Open the viewer (text queries under Custom Elements) at http://127.0.0.1:{port}" in said, said[-3000:]
     finally:
         proc.terminate()
         try:
             proc.wait(timeout=20)
         except subprocess.TimeoutExpired:
             proc.kill()
+
+
+def test_the_viewer_address_is_one_a_browser_opens():
+    from oig_nerfstudio.query.viewer import viewer_address
+
+    line = viewer_address("0.0.0.0", 7007)
+    assert "http://127.0.0.1:7007" in line and "0.0.0.0" not in line and "ssh -L 7007:127.0.0.1:7007" in line
+    assert viewer_address("10.1.2.3", 8080).endswith("at http://10.1.2.3:8080")

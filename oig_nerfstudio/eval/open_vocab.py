@@ -333,7 +333,9 @@ def language_bound_with(pipeline, overlap: str) -> Iterator[None]:
     before = model.config.association_overlap
     model.config.association_overlap = overlap
     try:
-        bind_language(model, pipeline.datamanager, aggregation=info.get("aggregation"))
+        bind_language(model, pipeline.datamanager, aggregation=info.get("aggregation"),
+                      purpose=f"the whole-object rebinding ({overlap} overlap) for the *_whole metrics; the "
+                              "model's own language is restored after them")
         yield
     finally:
         model.config.association_overlap = before

@@ -38,7 +38,7 @@ class LanguageBindingError(RuntimeError):
 @torch.no_grad()
 def bind_language(model, datamanager, aggregation: Optional[str] = None, fast: bool = True,
                   association: Optional[AssociationResult] = None, inputs: Optional[AssociationInputs] = None,
-                  mask_votes: Optional[bool] = None) -> Dict:
+                  mask_votes: Optional[bool] = None, purpose: Optional[str] = None) -> Dict:
     """Associate leaves with masks in every training view, then aggregate their embeddings.
 
     Args:
@@ -51,6 +51,8 @@ def bind_language(model, datamanager, aggregation: Optional[str] = None, fast: b
         inputs: the association's inputs, when already built (the mask votes read them).
         mask_votes: record the per-Gaussian mask votes (``model.gaussian_mask_votes``, read by the
             mask-consistent selection); default: the model config's ``mask_votes``.
+        purpose: what this binding is for, said in its log line (e.g. an evaluation's rebinding, which is not
+            the model's own language).
 
     Returns:
         a summary (leaves, matched views, timings), also stored as ``model.language_info``.
@@ -110,8 +112,9 @@ def bind_language(model, datamanager, aggregation: Optional[str] = None, fast: b
         "mask_votes": bool(votes),
         "association_rescue": rescued,
     }
+    what = f"{method}, {purpose}" if purpose else method
     CONSOLE.log(
-        f"Language bound ({method}): {model.language_info['num_bound_leaves']} of {model.codebook.num_leaves} leaves "
+        f"Language bound ({what}): {model.language_info['num_bound_leaves']} of {model.codebook.num_leaves} leaves "
         f"seen in >= {model.config.min_views} views, {assoc.leaf_index.numel()} leaf-mask matches, "
         f"association {assoc.seconds:.2f} s"
     )

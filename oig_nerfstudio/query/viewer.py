@@ -6,16 +6,47 @@ look at are picked in the viewer's usual output dropdown (see :mod:`oig_nerfstud
 ``selection`` (the object rendered alone), ``relevancy``, ``selection_overlay`` (the selection over
 the RGB render), ``coarse_clusters`` / ``fine_clusters`` and ``instance_features``. Before the
 codebook and the language binding exist, the status line says so and the outputs stay plain.
+
+When the controls are installed into the viewer they print the address to open
+(:func:`viewer_address`): viser's own banner shows only the address it listens on, ``0.0.0.0`` by
+default, which is not one a browser can open.
 """
 
 from __future__ import annotations
 
+import socket
 from typing import Optional
 
 import torch
+from nerfstudio.utils.rich_utils import CONSOLE
 
 from oig_nerfstudio.query.field import QueryError
 from oig_nerfstudio.query.session import QuerySession
+
+
+ALL_INTERFACES = ("0.0.0.0", "::", "")
+"""Hosts that mean "listen on every interface" (no browser opens them)."""
+
+
+def viewer_address(host: str, port: int) -> str:
+    """The line saying where to open the viewer: its local URL, and how to reach it from elsewhere."""
+    if host in ALL_INTERFACES:
+        return (f"Open the viewer (text queries under Custom Elements) at http://127.0.0.1:{port} on this machine; "
+                f"it listens on all interfaces, so from another one at http://{socket.gethostname()}:{port} "
+                f"(or through an SSH tunnel: ssh -L {port}:127.0.0.1:{port} <this machine>)")
+    return f"Open the viewer (text queries under Custom Elements) at http://{host}:{port}"
+
+
+def _announcing(text_class):
+    """A ViewerText that prints :func:`viewer_address` once it is installed into the viewer's server."""
+
+    class AnnouncingText(text_class):
+        def install(self, viser_server) -> None:
+            super().install(viser_server)
+            CONSOLE.print(viewer_address(str(viser_server.get_host()), int(viser_server.get_port())),
+                          markup=False, highlight=False, soft_wrap=True)
+
+    return AnnouncingText
 
 
 class QueryControls(torch.nn.Module):
@@ -28,7 +59,8 @@ class QueryControls(torch.nn.Module):
         self.__dict__["_model"] = model  # not a submodule (the model owns these controls)
         self.__dict__["_session"] = None
         self.__dict__["_text_source"] = {}
-        self.query = ViewerText("Query", "", cb_hook=self._update, hint="Text to look for, e.g. 'the teapot'")
+        self.query = _announcing(ViewerText)("Query", "", cb_hook=self._update,
+                                             hint="Text to look for, e.g. 'the teapot'")
         self.negatives = ViewerText("Negative texts", "", cb_hook=self._update,
                                     hint="Comma-separated texts the selection should not be")
         self.threshold = ViewerSlider("Selection threshold", 1.0, 0.0, 1.0, 0.01, cb_hook=self._update,
