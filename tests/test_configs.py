@@ -21,7 +21,7 @@ CONFIGS = [
     ("oig_nerfstudio.eval.open_vocab", "OpenVocabEvalConfig", None, None),
     ("oig_nerfstudio.preprocess.per_image", "PreprocessConfig", None, None),
     ("oig_nerfstudio.preprocess.sam_masks", "SamMaskConfig", None, None),
-    ("oig_nerfstudio.synthetic.scene", "SyntheticSceneConfig", None, None),
+    ("oig_nerfstudio.synthetic.config", "SyntheticSceneConfig", None, None),
     ("oig_nerfstudio.scripts.query", "QueryCommand", None, None),
     ("oig_nerfstudio.scripts.export", "ExportCommand", None, None),
     ("oig_nerfstudio.scripts.ablate", "AblateCommand", None, None),

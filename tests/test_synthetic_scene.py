@@ -404,7 +404,7 @@ def test_non_empty_output_needs_overwrite(tmp_path):
 
 def test_cli_main(tmp_path, monkeypatch, capsys):
     """The oig-synthetic CLI writes a synthetic scene and prints a summary."""
-    from oig_nerfstudio.synthetic import scene
+    from oig_nerfstudio.scripts import synthetic as scene
 
     out = tmp_path / "cli"
     argv = ["oig-synthetic", "--output", str(out), "--num-views", "3", "--num-objects", "2", "--no-progress"]
@@ -416,7 +416,7 @@ def test_cli_main(tmp_path, monkeypatch, capsys):
 
 
 def test_cli_refuses_an_unwritable_or_non_empty_output_before_generating(tmp_path, monkeypatch):
-    from oig_nerfstudio.synthetic import scene
+    from oig_nerfstudio.scripts import synthetic as scene
 
     a_file = tmp_path / "a_file"
     a_file.write_text("x")

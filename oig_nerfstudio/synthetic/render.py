@@ -33,23 +33,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-# ----------------------------------------------------------------------------------------------
-# Scene content
-# ----------------------------------------------------------------------------------------------
+from oig_nerfstudio.synthetic.config import MAX_OBJECTS, SHAPES
 
-SHAPES: Tuple[str, ...] = (
-    "sphere",
-    "box",
-    "cylinder",
-    "cone",
-    "ellipsoid",
-    "capsule",
-    "pyramid",
-    "hexagonal_prism",
-)
-"""Analytically ray-traceable shapes; a scene uses each at most once."""
-
-MAX_OBJECTS = len(SHAPES)
+# ----------------------------------------------------------------------------------------------
+# Scene content (the shapes: synthetic/config.py)
+# ----------------------------------------------------------------------------------------------
 
 FLOOR_NAME = "floor"
 WALL_NAME = "wall"
