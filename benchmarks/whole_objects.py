@@ -174,12 +174,13 @@ def measure(pipe, scene: Path, min_views: int, cache_dir: Path, corrupt: float, 
     from oig_nerfstudio.model.language import bind_language
     from oig_nerfstudio.query.field import QueryConfig
     from oig_nerfstudio.query.session import QuerySession
-    from oig_nerfstudio.synthetic.ground_truth import instance_names, pipeline_gaussian_labels
+    from oig_nerfstudio.synthetic.ground_truth import instance_names, object_names, pipeline_gaussian_labels
 
     model, dm = pipe.model, pipe.datamanager
     model.config.min_views = min_views
     labels = pipeline_gaussian_labels(pipe, scene).cpu()
     names = instance_names(scene)
+    object_texts = set(object_names(scene).values())  # not the floor, not the walls
     book = model.codebook
     leaf_ids = book.leaf_ids.cpu()
     L = int(book.num_leaves)
@@ -240,7 +241,7 @@ def measure(pipe, scene: Path, min_views: int, cache_dir: Path, corrupt: float, 
                     "selection_share": float((obj & sel).sum() / obj.sum().clamp_min(1)),
                     "purity": float((obj & sel).sum() / sel.sum().clamp_min(1)),
                 }
-            objects = [v for k, v in per_object.items() if k != "floor"]
+            objects = [v for k, v in per_object.items() if k in object_texts]
             ev = evaluate_lerf_ovs(pipe, OpenVocabEvalConfig(query=qcfg, **eval_kw))
             rows.append({
                 "variant": variant, "overlap": overlap, "language_expansion": expansion, "aggregation": aggregation,

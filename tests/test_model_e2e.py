@@ -15,6 +15,7 @@ import torch
 from oig_nerfstudio.synthetic.ground_truth import (
     cluster_quality,
     instance_names,
+    object_names,
     pipeline_gaussian_labels,
     selection_majority,
 )
@@ -38,10 +39,11 @@ def test_rgb_training_learns(trained_run, trained_pipeline):
     assert trained > untrained + 3.0, (trained, untrained)
 
 
-def test_leaves_are_pure_and_cover_instances(trained_pipeline, labels):
+def test_leaves_are_pure_and_cover_instances(trained_pipeline, tiny_scene, labels):
     book = trained_pipeline.model.codebook
     q = cluster_quality(book.leaf_ids, labels)
-    objects = [c for k, c in q.per_instance_coverage.items() if k != 0]  # the floor spans many leaves
+    things = object_names(tiny_scene)
+    objects = [c for k, c in q.per_instance_coverage.items() if k in things]  # the floor spans many leaves
     assert q.purity >= 0.85, q
     assert np.mean(objects) >= 0.5, q
 
@@ -50,9 +52,7 @@ def test_every_object_query_selects_its_object(trained_pipeline, tiny_scene, lab
     from oig_nerfstudio.query.session import QuerySession
 
     session = QuerySession.for_pipeline(trained_pipeline)
-    for inst, name in instance_names(tiny_scene).items():
-        if inst == 0:
-            continue
+    for inst, name in object_names(tiny_scene).items():
         majority, share = selection_majority(labels, session.query(name).selected)
         assert majority == inst and share >= 0.6, (name, majority, share)
 
@@ -69,7 +69,7 @@ def test_text_matching_nothing_still_answers(trained_pipeline, tiny_scene, tmp_p
     path.write_text(json.dumps(table))
     session = QuerySession.for_pipeline(trained_pipeline, table=path)
     res = session.query("xylophone")
-    good = session.query(instance_names(tiny_scene)[1])
+    good = session.query(next(iter(object_names(tiny_scene).values())))
     assert res.best_score < 0.5 < good.best_score
 
 
@@ -93,7 +93,7 @@ def test_point_labelling_gives_each_gaussian_a_text(trained_pipeline, tiny_scene
     assert scores.shape == (trained_pipeline.model.num_points, len(texts))
     pred = scores.argmax(1).cpu()
     bound = trained_pipeline.model.leaf_valid[trained_pipeline.model.codebook.leaf_ids].cpu()
-    objects = bound & (labels.cpu() > 0)
+    objects = bound & torch.isin(labels.cpu(), torch.tensor(list(object_names(tiny_scene))))
     assert float((pred[objects] == labels.cpu()[objects]).float().mean()) >= 0.7
 
 

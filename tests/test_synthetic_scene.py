@@ -510,3 +510,11 @@ def test_walls_do_not_hide_anything(walls_scene):
         assert (masks == k).sum() > 0
     assert (r[masks == wall] == -1).all()
     assert (masks == wall).mean() > 0.15
+
+
+def test_object_names_leave_out_the_floor_and_the_walls(walls_scene):
+    from oig_nerfstudio.synthetic.ground_truth import instance_names, object_names
+
+    everything, objects = instance_names(walls_scene), object_names(walls_scene)
+    assert set(everything) - set(objects) == {0, max(everything)}  # the floor (0) and the walls (K + 1)
+    assert "floor" not in objects.values() and "wall" not in objects.values() and len(objects) == 4

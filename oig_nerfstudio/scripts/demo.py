@@ -92,7 +92,7 @@ def _queries(config: Path, scene: Path, folder: Path) -> list:
     from nerfstudio.utils.eval_utils import eval_setup
     from PIL import Image
 
-    from oig_nerfstudio.synthetic.ground_truth import instance_names, pipeline_gaussian_labels, selection_majority
+    from oig_nerfstudio.synthetic.ground_truth import object_names, pipeline_gaussian_labels, selection_majority
     from oig_nerfstudio.query.session import QuerySession
 
     _, pipeline, _, _ = eval_setup(config, test_mode="test")
@@ -103,9 +103,7 @@ def _queries(config: Path, scene: Path, folder: Path) -> list:
     cam = dm.train_dataset.cameras[0:1].to(model.device)
     folder.mkdir(parents=True, exist_ok=True)
     answers = []
-    for inst, name in instance_names(scene).items():
-        if inst == 0:
-            continue  # the floor: a surface, not an object (it is not in the LeRF-OVS labels either)
+    for inst, name in object_names(scene).items():  # not the floor or walls: surfaces, not in the LeRF-OVS labels
         res = session.set_query(name)
         majority, _ = selection_majority(labels, res.selected)
         with torch.no_grad():

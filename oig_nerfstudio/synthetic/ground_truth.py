@@ -89,9 +89,20 @@ def selection_majority(labels: Tensor, selected: Tensor) -> tuple:
     return best, float(counts[best]) / got.numel()
 
 
+SURFACE_SHAPES = ("plane", "walls")
+"""instances.json shapes of the room's surfaces (the floor, the walls): instances, but not objects."""
+
+
 def instance_names(data_dir: Path) -> Dict[int, str]:
-    """Instance id -> query text of a synthetic scene (instances.json)."""
+    """Instance id -> query text of a synthetic scene (instances.json), the floor and the walls included."""
     return {int(i["id"]): str(i["name"]) for i in json.loads((Path(data_dir) / "instances.json").read_text())}
+
+
+def object_names(data_dir: Path) -> Dict[int, str]:
+    """Instance id -> query text of the objects only: every instance but the room's surfaces (the floor, the
+    walls, any instance whose shape is in :data:`SURFACE_SHAPES`), which have no LeRF-OVS label either."""
+    return {int(i["id"]): str(i["name"]) for i in json.loads((Path(data_dir) / "instances.json").read_text())
+            if i.get("shape") not in SURFACE_SHAPES}
 
 
 def mask_instances(data_dir: Path, image_names: List[str], mask_maps: List[Tensor]) -> List[Tensor]:
