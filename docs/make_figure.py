@@ -55,13 +55,13 @@ def _font(size: int):
             return ImageFont.load_default()
 
 
-def highlight(rgb: np.ndarray, alpha: np.ndarray, outline: int = 2) -> np.ndarray:
-    """The answer drawn over the scene: the selection ``rgb`` [H, W, 3] in [0, 1] where ``alpha`` [H, W] > 0.5,
-    the rest dimmed (greyed and lightened), and a ``outline``-pixel red edge around the selection. uint8 [H, W, 3]"""
+def highlight(scene: np.ndarray, selection: np.ndarray, alpha: np.ndarray, outline: int = 2) -> np.ndarray:
+    """The answer drawn over the scene: the ``selection`` rendered alone ([H, W, 3] in [0, 1]) where its
+    ``alpha`` [H, W] > 0.5, elsewhere the ``scene`` render dimmed (greyed and lightened), and an
+    ``outline``-pixel red edge around the selection. uint8 [H, W, 3]"""
     mask = alpha > 0.5
-    grey = rgb.mean(-1, keepdims=True)
-    dim = 0.55 + 0.35 * grey  # a light grey version of the scene
-    out = np.where(mask[..., None], rgb, np.broadcast_to(dim, rgb.shape))
+    dim = 0.55 + 0.35 * scene.mean(-1, keepdims=True)  # a light grey version of the scene
+    out = np.where(mask[..., None], selection, np.broadcast_to(dim, scene.shape))
     grown = mask.copy()
     for _ in range(max(0, outline)):  # dilate by one pixel (4-neighbourhood) per step
         g = grown.copy()
@@ -157,11 +157,11 @@ def render_panels(config: Path, text: str, camera_index: int = 0) -> List[np.nda
 
     rgb = out["rgb"].clamp(0, 1).cpu().numpy()
     leaves = _on_white(out["fine_clusters"], acc)
-    relevancy = out["relevancy"].clamp(0, 1).cpu().numpy()
+    relevancy = _on_white(out["relevancy"] * acc, acc)  # the colour map where there are Gaussians, white elsewhere
     if "selection" in out:
-        answer = highlight(out["selection"].clamp(0, 1).cpu().numpy(), out["selection_alpha"][..., 0].cpu().numpy())
+        answer = highlight(rgb, out["selection"].clamp(0, 1).cpu().numpy(), out["selection_alpha"][..., 0].cpu().numpy())
     else:  # the selection is not in view from this camera
-        answer = highlight(rgb, np.zeros(rgb.shape[:2]))
+        answer = highlight(rgb, rgb, np.zeros(rgb.shape[:2]))
     session.clear()
     return [u8(rgb), u8(leaves), u8(relevancy), answer]
 

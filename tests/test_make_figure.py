@@ -37,11 +37,12 @@ def test_compose_figure_puts_the_panels_side_by_side_with_the_query_on_the_answe
 
 def test_highlight_keeps_the_answer_dims_the_rest_and_outlines_it():
     fig_mod = _module()
-    rgb = np.zeros((20, 20, 3))
-    rgb[..., 1] = 1.0  # green everywhere
+    scene, selection = np.zeros((20, 20, 3)), np.zeros((20, 20, 3))
+    scene[..., 2] = 1.0  # a blue scene
+    selection[..., 1] = 1.0  # the selection rendered alone: green
     alpha = np.zeros((20, 20))
     alpha[5:10, 5:10] = 1.0
-    img = fig_mod.highlight(rgb, alpha, outline=1)
+    img = fig_mod.highlight(scene, selection, alpha, outline=1)
     assert (img[5:10, 5:10] == [0, 255, 0]).all()
     assert (img[4, 5:10] == fig_mod.HIGHLIGHT).all() and (img[5:10, 10] == fig_mod.HIGHLIGHT).all()
     far = img[15, 15].astype(int)
