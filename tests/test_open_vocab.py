@@ -154,8 +154,9 @@ def test_whole_object_keys_rebind_with_coverage_and_restore_the_models_binding(m
     pipe = SimpleNamespace(model=model, datamanager=object())
     seen = {}
 
-    def fake_bind(m, dm, aggregation=None):
+    def fake_bind(m, dm, aggregation=None, purpose=None):
         seen["bind"] = (m.config.association_overlap, aggregation)
+        seen["purpose"] = purpose
         m.leaf_embeddings = torch.zeros(3, 3)
         m.language_info = {"aggregation": aggregation, "association_overlap": m.config.association_overlap}
 
@@ -168,12 +169,13 @@ def test_whole_object_keys_rebind_with_coverage_and_restore_the_models_binding(m
     monkeypatch.setattr(OV, "evaluate_lerf_ovs", fake_eval)
     out = OV.evaluate_lerf_ovs_whole(pipe, OpenVocabEvalConfig())
     assert seen["bind"] == ("coverage", "mean") and seen["eval"] == (0.9, 0.0)  # evaluated on the rebound language
+    assert "whole-object rebinding" in seen["purpose"]  # its log line says what it is
     assert out.metrics == {"lerf_ovs_miou_whole": 0.5, "lerf_ovs_macc@0.25_whole": 1.0, "lerf_ovs_per_query_whole": []}
     assert out.problems == ["whole-object selection: a problem"]
     assert model.leaf_embeddings is emb and model.config.association_overlap == "iou"
     assert model.language_info["association_overlap"] == "iou"
     # a rebinding that fails (no masks, say) is a message, and the model's binding stays
-    def failing_bind(m, dm, aggregation=None):
+    def failing_bind(m, dm, aggregation=None, purpose=None):
         m.leaf_embeddings = torch.zeros(3, 3)
         raise RuntimeError("no masks")
 
