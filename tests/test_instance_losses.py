@@ -524,6 +524,9 @@ class _FakeModel:
     def _batch_mask(self, batch, shape):
         return batch["ins_mask"]
 
+    def _mask_layout(self, batch, mask):
+        return None
+
 
 @pytest.mark.parametrize("pretrained", [False, True])
 def test_model_passes_the_reference_settings(monkeypatch, pretrained):

@@ -1,7 +1,6 @@
 """Tests of oig_nerfstudio.eval.lerf_gt_images: the release's mask images (gt/<frame>/<category>.jpg, pixel > 10)
 against the label polygons they were drawn from, on synthetic frames, and their use by load_lerf_labels."""
 
-import io
 import json
 
 import numpy as np

@@ -404,7 +404,7 @@ def test_non_empty_output_needs_overwrite(tmp_path):
 
 def test_cli_main(tmp_path, monkeypatch, capsys):
     """The oig-synthetic CLI writes a synthetic scene and prints a summary."""
-    from oig_nerfstudio.synthetic import scene
+    from oig_nerfstudio.scripts import synthetic as scene
 
     out = tmp_path / "cli"
     argv = ["oig-synthetic", "--output", str(out), "--num-views", "3", "--num-objects", "2", "--no-progress"]
@@ -416,7 +416,7 @@ def test_cli_main(tmp_path, monkeypatch, capsys):
 
 
 def test_cli_refuses_an_unwritable_or_non_empty_output_before_generating(tmp_path, monkeypatch):
-    from oig_nerfstudio.synthetic import scene
+    from oig_nerfstudio.scripts import synthetic as scene
 
     a_file = tmp_path / "a_file"
     a_file.write_text("x")
@@ -510,3 +510,11 @@ def test_walls_do_not_hide_anything(walls_scene):
         assert (masks == k).sum() > 0
     assert (r[masks == wall] == -1).all()
     assert (masks == wall).mean() > 0.15
+
+
+def test_object_names_leave_out_the_floor_and_the_walls(walls_scene):
+    from oig_nerfstudio.synthetic.ground_truth import instance_names, object_names
+
+    everything, objects = instance_names(walls_scene), object_names(walls_scene)
+    assert set(everything) - set(objects) == {0, max(everything)}  # the floor (0) and the walls (K + 1)
+    assert "floor" not in objects.values() and "wall" not in objects.values() and len(objects) == 4

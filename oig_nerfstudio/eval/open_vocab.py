@@ -328,6 +328,10 @@ def evaluate_lerf_ovs(pipeline, config: OpenVocabEvalConfig, output_path: Option
 WHOLE_SUFFIX = "_whole"
 """Appended to the LeRF-OVS keys of the whole-object selection."""
 
+WHOLE_PURPOSE = ("the whole-object rebinding for the *_whole metrics; the model's own language is restored "
+                 "after them")
+"""What the whole-object rebinding's "Language bound" line says it is for."""
+
 
 TRAINED_SUFFIX = "_trained"
 """Appended to the standard keys of the model's own binding when it is not the reference's."""
@@ -335,11 +339,12 @@ TRAINED_SUFFIX = "_trained"
 
 @contextmanager
 def language_bound_with(pipeline, overlap: Optional[str] = None, settings: Optional[Dict[str, object]] = None,
-                        mask_votes: Optional[bool] = None) -> Iterator[None]:
+                        mask_votes: Optional[bool] = None, purpose: Optional[str] = None) -> Iterator[None]:
     """The pipeline's model with language bound by the association ``overlap`` and the binding ``settings``
     (model config fields of :data:`~oig_nerfstudio.model.language.REFERENCE_BINDING`, e.g. all of it) inside the
     block: rebound when its binding used other values (the others as the model's config says; ``mask_votes``:
-    record the votes, default the config's), its own binding restored afterwards."""
+    record the votes, default the config's), its own binding restored afterwards. ``purpose``: what the
+    rebinding's "Language bound" line says it is for."""
     model = pipeline.model
     wanted = dict(settings or {})
     if overlap is not None:
@@ -359,7 +364,8 @@ def language_bound_with(pipeline, overlap: Optional[str] = None, settings: Optio
         setattr(model.config, k, v)
     try:
         bind_language(model, pipeline.datamanager, aggregation=wanted.get("aggregation", info.get("aggregation")),
-                      mask_votes=mask_votes)
+                      mask_votes=mask_votes,
+                      purpose=purpose)
         yield
     finally:
         for k, v in before.items():
@@ -398,7 +404,9 @@ def evaluate_standard_keys(pipeline, config: OpenVocabEvalConfig, output_path: O
         out.metrics[(k if k.startswith(("lerf_ovs", "scannet")) else f"lerf_ovs_{k}") + TRAINED_SUFFIX] = v
     out.problems += [f"trained binding: {p}" for p in trained.problems]
     try:
-        with language_bound_with(pipeline, settings=REFERENCE_BINDING, mask_votes=False):
+        with language_bound_with(pipeline, settings=REFERENCE_BINDING, mask_votes=False,
+                                 purpose="the reference binding for the standard metrics (the model was bound with "
+                                         "other settings; its own language is restored after them)"):
             res = _standard_run(pipeline, config, output_path)
     except (RuntimeError, ValueError, OSError) as err:  # LanguageBindingError, no masks, ...: a message, not a crash
         out.problems.append(f"standard keys skipped: the language could not be rebound with the reference's "
@@ -414,7 +422,7 @@ def evaluate_lerf_ovs_whole(pipeline, config: OpenVocabEvalConfig, output_path: 
     """LeRF-OVS numbers of the whole-object selection, under the ``_whole`` keys (see module docstring)."""
     whole = dataclasses.replace(config, query=_setting(config, "whole_query"))
     try:
-        with language_bound_with(pipeline, _setting(config, "whole_overlap")):
+        with language_bound_with(pipeline, _setting(config, "whole_overlap"), purpose=WHOLE_PURPOSE):
             res = evaluate_lerf_ovs(pipeline, whole, output_path)
     except (RuntimeError, ValueError, OSError) as err:  # LanguageBindingError, no masks, ...: a message, not a crash
         return EvalOutcome(problems=[f"whole-object selection skipped: the language could not be rebound ({err})"])
@@ -433,7 +441,7 @@ def evaluate_whole_objects(pipeline, config: OpenVocabEvalConfig, lerf: bool = T
     whole = dataclasses.replace(config, query=_setting(config, "whole_query"))
     out = EvalOutcome()
     try:
-        with language_bound_with(pipeline, _setting(config, "whole_overlap")):
+        with language_bound_with(pipeline, _setting(config, "whole_overlap"), purpose=WHOLE_PURPOSE):
             for run, evaluate in ((lerf, lambda: evaluate_lerf_ovs(pipeline, whole)),
                                   (scannet, lambda: evaluate_scannet(pipeline, config))):
                 if not run:
