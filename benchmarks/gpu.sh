@@ -24,8 +24,7 @@
 #   preprocess_worst  90  preprocessing with every SAM candidate passing the filters (bench.py preprocess --all-pass)
 #   sharded          120  sharded preprocessing of 12 fox images, 1 vs 2 worker processes (sharded_preprocess.py)
 #   instance_losses   40  instance-stage losses of one 1080x1920 view, forward + backward (bench.py instance_losses)
-#   cudatests*       240  every test file with CUDA cases (skipped on the CPU): aggregation, codebook, kmeans, instance
-#                         losses, frozen geometry, gsplat parity, dataparser (pytest -q; junit XML kept)
+#   cudatests*       240  every test file with CUDA cases (a cuda mark, or a skip without CUDA), whole (pytest -q; junit XML)
 #   parity*          120  the torch rasterizer against gsplat's kernels (tests/test_gsplat_parity.py, error report), and
 #                         the frozen-geometry cache against the uncached render on gsplat (tests/test_frozen_geometry.py)
 #   tiny*            180  the tiny synthetic scene end to end: leaf purity, coverage, queries (synthetic_e2e.py)
@@ -265,10 +264,11 @@ part_parity() {
   OIG_PARITY_REPORT=$R/$PART/parity.jsonl step 0 parity "$PY" -m pytest -q -p no:cacheprovider tests/test_gsplat_parity.py \
     tests/test_frozen_geometry.py
 }
-part_cudatests() {
-  step 0 cudatests "$PY" -m pytest -q -p no:cacheprovider --junitxml="$R/$PART/junit.xml" tests/test_aggregation.py \
-    tests/test_codebook.py tests/test_kmeans.py tests/test_instance_losses.py tests/test_frozen_geometry.py \
-    tests/test_gsplat_parity.py tests/test_dataparser.py
+part_cudatests() {  # every test file with a CUDA case (a cuda mark or a skip without CUDA)
+  local files
+  mapfile -t files < <(grep -lE "mark\.cuda|not torch\.cuda\.is_available\(\)" tests/test_*.py)
+  echo "${files[*]}" > "$R/$PART/files.txt"
+  step 0 cudatests "$PY" -m pytest -q -p no:cacheprovider --junitxml="$R/$PART/junit.xml" "${files[@]}"
 }
 part_tiny() {
   run_setup rm -rf "$WORK/tiny"
