@@ -117,7 +117,7 @@ def test_binding_with_the_core_rescue_records_it_and_only_adds_matches(trained_p
 
 def test_binding_settings_and_where_they_differ_from_the_reference():
     """The settings a binding used: as recorded, or, for a binding recorded before they were, the config's with the
-    recorded overlap, rescue and aggregation and no root gate; non_reference_binding names the differences."""
+    recorded overlap, rescue and aggregation; non_reference_binding names the differences."""
     from types import SimpleNamespace
 
     cfg = SimpleNamespace(**L.REFERENCE_BINDING)
@@ -128,7 +128,6 @@ def test_binding_settings_and_where_they_differ_from_the_reference():
     assert L.non_reference_binding(model) == {"aggregation": "mean", "association_threshold": 0.3}
     model.language_info = {"aggregation": "attention", "association_overlap": "coverage",
                            "association_rescue": {"leaves_tried": 3, "leaves_rescued": 1}}
-    assert L.non_reference_binding(model) == {"association_overlap": "coverage", "association_rescue": True,
-                                              "association_root_gate": False}
+    assert L.non_reference_binding(model) == {"association_overlap": "coverage", "association_rescue": True}
     model.leaf_embeddings = None  # nothing bound: nothing to compare
     assert L.non_reference_binding(model) == {}

@@ -35,7 +35,6 @@ from oig_nerfstudio.model.rescue import rescue_cores
 REFERENCE_BINDING: Dict[str, object] = {
     "association_overlap": "iou",
     "association_rescue": False,
-    "association_root_gate": True,
     "association_leaf_feature": "continuous",
     "association_mask_feature": "final",
     "association_unpremultiply": False,
@@ -48,13 +47,15 @@ REFERENCE_BINDING: Dict[str, object] = {
     "attention_temperature": 1.0,
 }
 """The official code's binding settings (model config fields; docs/fidelity.md rows 4.x): ``ns-eval``'s standard
-keys come from a binding with these, whatever the model was trained with."""
+keys come from a binding with these, whatever the model was trained with. Left out, as scene settings: ``min_views``
+(the scene presets') and ``association_root_gate`` (the gate's 100 visible Gaussians per root assume the
+reference's scenes of about a million Gaussians: the synthetic schedules turn it off)."""
 
 
 def binding_settings(model) -> Dict[str, object]:
     """The settings of :data:`REFERENCE_BINDING` the model's current language was bound with: as recorded by
     :func:`bind_language`; for a binding recorded before they were, the config's values with the recorded
-    overlap, rescue and aggregation, and no root gate (it did not exist)."""
+    overlap, rescue and aggregation."""
     info = getattr(model, "language_info", None) or {}
     if "binding" in info:
         return dict(info["binding"])
@@ -62,7 +63,6 @@ def binding_settings(model) -> Dict[str, object]:
     out = {k: getattr(cfg, k, v) for k, v in REFERENCE_BINDING.items()}
     out["association_overlap"] = str(info.get("association_overlap", "iou"))
     out["association_rescue"] = info.get("association_rescue") is not None
-    out["association_root_gate"] = False
     out["aggregation"] = str(info.get("aggregation", getattr(cfg, "aggregation", "attention")))
     return out
 

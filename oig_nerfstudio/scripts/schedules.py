@@ -61,6 +61,11 @@ def synthetic_args(data: Path, output: Path, method: str = "openinsgaussian", mi
     the 24 views, were bound to the capsule's language and its query returned 268 Gaussians, 225 of
     them floor; with 3 it returns the capsule's own leaf (42 of its 48 Gaussians, plus about 40
     floor ones beneath). The demo now renders 96x72, where the query is 96% capsule (see ``oig-demo``).
+
+    The association's root gate is off: a root occurs in a view (the reference's adaptive k2 test) only
+    with at least 100 visible small Gaussians, a count made for scenes of about a million Gaussians; the
+    synthetic scenes' 2000 in 16 roots leave most roots absent from every view, and with the gate on the
+    tiny scene bound 2 leaves (two objects' queries answered with another object) instead of 5.
     """
     return [
         method,
@@ -74,6 +79,7 @@ def synthetic_args(data: Path, output: Path, method: str = "openinsgaussian", mi
         "--pipeline.model.fine-clusters", "3",
         "--pipeline.model.min-views", str(min_views),
         "--pipeline.model.association-downscale", "1",
+        "--pipeline.model.association-root-gate", "False",
         *short_schedule(roots=roots, **schedule),
     ]
 
