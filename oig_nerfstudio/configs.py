@@ -1,9 +1,11 @@
-"""Method registration: ``openinsgaussian`` (LeRF-OVS setting) and ``openinsgaussian-scannet``.
+"""Method registration: ``openinsgaussian`` (LeRF-OVS setting), ``openinsgaussian-scannet`` and
+``openinsgaussian-lift`` (the training-free lifting path, beyond the reference).
 
-Both are nerfstudio ``MethodSpecification`` objects found through the entry-point group
+All are nerfstudio ``MethodSpecification`` objects found through the entry-point group
 ``nerfstudio.method_configs`` (see pyproject.toml). The ScanNet config is derived from the LeRF
-one (:func:`scannet_config`), not written twice. Importing this module is cheap: the model, the
-datamanager and their heavy dependencies (gsplat, SAM, open_clip) load only when a run starts.
+one (:func:`scannet_config`), as is the lifting one (:func:`lift_config`), not written twice.
+Importing this module is cheap: the model, the datamanager and their heavy dependencies (gsplat,
+SAM, open_clip) load only when a run starts.
 """
 
 from __future__ import annotations
@@ -137,6 +139,20 @@ def scannet_config(base: TrainerConfig) -> TrainerConfig:
     return cfg
 
 
+def lift_config(base: TrainerConfig) -> TrainerConfig:
+    """The training-free lifting path (beyond the reference), derived from ``base``: the RGB stage, then the
+    SAM masks lifted onto its Gaussians by their blending weights, instances from masks that agree across
+    views, and language by attention over each instance's masks (``model.mode = "lift"``,
+    :mod:`oig_nerfstudio.model.lifting`); no gradient step after the RGB stage. With
+    ``--pipeline.model.pretrained-gaussians`` (a 3DGS .ply or a splatfacto checkpoint) the run is one step
+    that trains nothing, then the lifting."""
+    cfg = copy.deepcopy(base)
+    cfg.method_name = "openinsgaussian-lift"
+    cfg.pipeline.model.mode = "lift"
+    cfg.max_num_iterations = cfg.pipeline.model.rgb_end_step
+    return cfg
+
+
 openinsgaussian = MethodSpecification(
     config=lerf_config(),
     description="OpenInsGaussian (ICCV 2025): open-vocabulary instance segmentation of 3D Gaussians (LeRF-OVS setting)",
@@ -145,4 +161,9 @@ openinsgaussian = MethodSpecification(
 openinsgaussian_scannet = MethodSpecification(
     config=scannet_config(lerf_config()),
     description="OpenInsGaussian, ScanNet protocol: frozen initial points, no densification, half-resolution images",
+)
+
+openinsgaussian_lift = MethodSpecification(
+    config=lift_config(lerf_config()),
+    description="OpenInsGaussian's language on a training-free lifting of the masks onto the RGB Gaussians (no codebook)",
 )

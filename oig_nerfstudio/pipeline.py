@@ -6,7 +6,9 @@ Training callbacks added here (the model's own are in
 
 - the codebook stages: the coarse and fine k-means fits, with k2 per root from the training masks
   (:mod:`oig_nerfstudio.model.adaptive_k2`);
-- the language binding, once, at the schedule's last step (:mod:`oig_nerfstudio.model.language`);
+- the language binding, once, at the schedule's last step (:mod:`oig_nerfstudio.model.language`); in the
+  lifting mode (``--pipeline.model.mode lift``), the lifting first (:mod:`oig_nerfstudio.model.lifting`), in
+  place of the codebook stages;
 - resume: ``--load-dir`` continues to the configured end (``--max-num-iterations`` is the last step
   of the schedule, an absolute step, not a number of further steps);
 - interrupts: SIGINT (Ctrl-C) and SIGTERM (``timeout``, Slurm, ``docker stop``) save a checkpoint at
@@ -26,10 +28,12 @@ from __future__ import annotations
 
 import signal
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Optional, Tuple, Type, Union
 
+import torch
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
@@ -45,6 +49,7 @@ from oig_nerfstudio.eval.open_vocab import (
 )
 from oig_nerfstudio.model.adaptive_k2 import fine_k_per_root
 from oig_nerfstudio.model.language import bind_language
+from oig_nerfstudio.model.lifting import lift_instances
 
 EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
 """Exit status after an interrupt saved a checkpoint (128 + the signal's number, as shells report it)."""
@@ -122,6 +127,12 @@ class OIGPipeline(VanillaPipeline):
         total = int(trainer.config.max_num_iterations)
         start = int(trainer._start_step)
         schedule_end = self.model.schedule.total_steps
+        if self.model.config.mode == "lift" and total > max(schedule_end, 1):
+            # the lifting trains nothing after the RGB stage (pretrained Gaussians: one step that trains nothing)
+            CONSOLE.log(f"Lifting mode: {max(schedule_end, 1)} step(s), the lifting runs after the last; "
+                        f"--max-num-iterations {total} is cut to that")
+            total = max(schedule_end, 1)
+            trainer.config.max_num_iterations = total
         self._total_steps = total
         self._final_step = total - 1
         if start > 0:
@@ -183,17 +194,46 @@ class OIGPipeline(VanillaPipeline):
             return k2
         return fine_k_per_root(model.means.detach(), model.codebook, dm.train_dataset.cameras, maps, k2)
 
+    def get_train_loss_dict(self, step: int):
+        """nerfstudio's training step; in the lifting mode a step past the RGB stage (pretrained Gaussians:
+        the run's one step) trains nothing: a loss without parameters, no render."""
+        if self.model.config.mode == "lift" and self.model.stage_at(step) == "done":
+            zero = torch.zeros((), device=self.device, requires_grad=True)
+            return {}, {"no_training": zero}, {"gaussian_count": self.model.num_points}
+        return super().get_train_loss_dict(step)
+
     def final_step_cb(self, step: int) -> None:
-        """At the schedule's last step: bind language to the leaves, write the stage timings."""
+        """At the schedule's last step: the lifting (lifting mode), bind language to the leaves, write the
+        stage timings (and the binding's, or the lifting's, wall seconds)."""
         if self._final_step is None or step != self._final_step:
             return
         model = self.model
         model.stats.close_window()  # the last stage's last window, without the binding's time
-        if model.codebook is None:
+        if model.config.mode == "lift":
+            self.lift()
+        elif model.codebook is None:
             CONSOLE.log("[yellow]Training ended before the codebook stage: no instances, no language binding")
         else:
+            t0 = time.perf_counter()
             self.bind_language()
+            model.stats.notes["binding_seconds"] = time.perf_counter() - t0
         model.stats.write(model.language_info)
+
+    def lift(self) -> dict:
+        """The lifting path's work after the RGB stage (:mod:`oig_nerfstudio.model.lifting`): masks onto the
+        Gaussians, instances, the language binding; its wall time (masks ready) goes to ``lift_seconds`` in
+        the language summary and stage_stats.json."""
+        dm, model = self.datamanager, self.model
+        dm.prepare_masks()  # waits for the background preprocessing, if any (not counted)
+        if dm.preprocess_wait_seconds is not None:
+            model.stats.notes.setdefault("preprocess_wait_seconds", float(dm.preprocess_wait_seconds))
+        t0 = time.perf_counter()
+        lift_instances(model, dm)
+        info = bind_language(model, dm)
+        info["lift_seconds"] = time.perf_counter() - t0
+        model.stats.notes["lift_seconds"] = info["lift_seconds"]
+        CONSOLE.log(f"Lifting and language binding: {info['lift_seconds']:.2f} s after the RGB stage")
+        return info
 
     def bind_language(self, aggregation: Optional[str] = None, fast: bool = True) -> dict:
         """Associate leaves with masks and aggregate their embeddings (:func:`oig_nerfstudio.model.language.bind_language`)."""

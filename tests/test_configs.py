@@ -1,4 +1,5 @@
-"""Method registration and configuration: both methods listed by ns-train, one derived from the other,
+"""Method registration and configuration: the methods listed by ns-train, the ScanNet and lifting ones derived
+from the LeRF one,
 every new config field documented (its docstring becomes its --help), registration cheap."""
 
 import dataclasses
@@ -54,6 +55,21 @@ def test_both_methods_are_registered_and_scannet_is_derived():
     assert (ms.rgb_end_step, ms.instance_end_step, ms.coarse_end_step, ms.fine_end_step) == (30000, 50000, 70000, 90000)
     assert scannet.pipeline.datamanager.camera_res_scale_factor == 0.5
     assert lerf.max_num_iterations == 70000 and scannet.max_num_iterations == 90000
+
+
+def test_lift_method_is_the_lerf_setting_in_the_lifting_mode():
+    """openinsgaussian-lift: the LeRF setting with model.mode "lift" and only the RGB stage's steps; the
+    codebook method's mode stays "codebook" (neither path's defaults change)."""
+    from oig_nerfstudio.configs import lerf_config, lift_config, openinsgaussian_lift
+
+    lift, lerf = openinsgaussian_lift.config, lerf_config()
+    assert lift.method_name == "openinsgaussian-lift" and lift.pipeline.model.mode == "lift"
+    assert lerf.pipeline.model.mode == "codebook"
+    assert lift.max_num_iterations == lift.pipeline.model.rgb_end_step == 30000
+    lift.pipeline.model.mode = "codebook"
+    for f in dataclasses.fields(lerf.pipeline.model):  # every other model setting is LeRF's
+        assert getattr(lift.pipeline.model, f.name) == getattr(lerf.pipeline.model, f.name), f.name
+    assert lift_config(lerf).pipeline.datamanager.mask_level == lerf.pipeline.datamanager.mask_level
 
 
 def test_scannet_config_has_the_scannet_preset_values():

@@ -25,7 +25,8 @@ with the coverage overlap (a fragment leaf inherits its object's language; rebou
 the model's binding used the IoU, then the model's own binding is restored) and queries expanded over
 the leaves whose language is close to the best leaf's (``whole_query``); the ScanNet point labels
 likewise (``scannetscene_miou_whole``, ...), through the same rebinding
-(:func:`evaluate_whole_objects`). The standard keys stay the reference's.
+(:func:`evaluate_whole_objects`). The standard keys stay the reference's. A lifted run
+(:mod:`oig_nerfstudio.model.lifting`) is not rebound: its matches come from the lifting, whatever the overlap.
 
 ``selector`` gives the baselines that a working pipeline must beat: ``random_leaf`` answers every
 query with a random bound leaf (seeded), ``shuffled`` permutes the language embeddings among the
@@ -47,7 +48,7 @@ from torch import Tensor
 from oig_nerfstudio.eval import lerf_ovs as L
 from oig_nerfstudio.eval import scannet as S
 from oig_nerfstudio.model import rendering
-from oig_nerfstudio.model.language import bind_language, language_overlap
+from oig_nerfstudio.model.language import LIFT_OVERLAP, bind_language, language_overlap
 from oig_nerfstudio.query.field import QueryConfig, QueryError
 from oig_nerfstudio.query.session import QuerySession
 
@@ -324,7 +325,8 @@ def language_bound_with(pipeline, overlap: str) -> Iterator[None]:
     """The pipeline's model with language bound by the association ``overlap`` inside the block: rebound
     (same aggregation) when its binding used another overlap, its own binding restored afterwards."""
     model = pipeline.model
-    if model.leaf_embeddings is None or model.codebook is None or language_overlap(model) == overlap:
+    lifted = language_overlap(model) == LIFT_OVERLAP  # a lifted run's matches do not depend on the overlap
+    if model.leaf_embeddings is None or model.codebook is None or language_overlap(model) == overlap or lifted:
         yield
         return
     saved = {k: getattr(model, k, None) for k in ("leaf_embeddings", "leaf_num_views", "leaf_valid",

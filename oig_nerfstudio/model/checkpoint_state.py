@@ -3,9 +3,9 @@
 :class:`CheckpointState` is the part of :class:`~oig_nerfstudio.model.openinsgaussian.OpenInsGaussianModel`
 that writes and reads the model's derived state through PyTorch's ``get_extra_state`` / ``set_extra_state``:
 the codebook, the frozen stage-1 features, the codebook stages' pseudo ground truth and the adaptive k2's
-roots per view, the language binding (leaf embeddings, views, validity, mask votes, its summary), the stage
-timings, and what a resumed run needs to continue exactly as the uninterrupted one (the densification's
-accumulators, the random generators). :meth:`CheckpointState.load_state_dict` refuses a checkpoint holding
+roots per view, the language binding (leaf embeddings, views, validity, mask votes, its summary), a lifted
+run's matched masks and summary, the stage timings, and what a resumed run needs to continue exactly as the
+uninterrupted one (the densification's accumulators, the random generators). :meth:`CheckpointState.load_state_dict` refuses a checkpoint holding
 NaN or infinite Gaussians, codebook or language state (a diverged training), naming the parameter and the
 row, and resizes the per-Gaussian parameters to the checkpoint's number of Gaussians.
 """
@@ -33,11 +33,13 @@ class CheckpointState:
         state: Dict = {"version": EXTRA_STATE_VERSION}
         if self.codebook is not None:
             state["codebook"] = {k: v.detach().cpu() for k, v in self.codebook.state_dict().items()}
-        for name in ("pgt_features", "leaf_embeddings", "leaf_num_views", "leaf_valid", "gaussian_mask_votes"):
-            value = getattr(self, name)
+        for name in ("pgt_features", "leaf_embeddings", "leaf_num_views", "leaf_valid", "gaussian_mask_votes",
+                     "lift_matches"):
+            value = getattr(self, name, None)
             if value is not None:
                 state[name] = value.detach().cpu()
         state["language_info"] = dict(self.language_info)
+        state["lift_info"] = dict(getattr(self, "lift_info", {}))
         state["last_fit_step"] = dict(self._last_fit_step)
         if self.pseudo_gt_tables is not None:
             state["pseudo_gt"] = {"stage": self.pseudo_gt_stage, "tables": [t.detach().cpu() for t in self.pseudo_gt_tables],
@@ -66,10 +68,12 @@ class CheckpointState:
         self.codebook = None
         if "codebook" in state:
             self.codebook = TwoLevelCodebook.from_state_dict(state["codebook"]).to(device)
-        for name in ("pgt_features", "leaf_embeddings", "leaf_num_views", "leaf_valid", "gaussian_mask_votes"):
+        for name in ("pgt_features", "leaf_embeddings", "leaf_num_views", "leaf_valid", "gaussian_mask_votes",
+                     "lift_matches"):
             value = state.get(name)
             setattr(self, name, None if value is None else value.to(device))
         self.language_info = dict(state.get("language_info", {}))
+        self.lift_info = dict(state.get("lift_info", {}))
         self._last_fit_step = dict(state.get("last_fit_step", {}))
         pgt = state.get("pseudo_gt")
         self.pseudo_gt_tables = None if pgt is None else [t.to(device) for t in pgt["tables"]]

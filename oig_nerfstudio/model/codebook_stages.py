@@ -78,6 +78,8 @@ class CodebookStages:
                 resolution, for the pseudo ground truth and the reference's adaptive k2.
         """
         cfg = self.config
+        if cfg.mode == "lift":  # the lifting path has no codebook stages (oig_nerfstudio.model.lifting)
+            return
         stage = self.stage_at(step)
         if stage in ("coarse", "fine", "done") and self.pgt_features is None:
             # the stage-1 instance features, frozen (pseudo_gt_source "frozen", association_mask_feature "pseudo_gt")

@@ -9,12 +9,14 @@ Two steps of the paper, run by the pipeline at the schedule's last step (and by 
 2. the aggregation (:mod:`oig_nerfstudio.model.aggregation`): the matched masks' fused CLIP
    embeddings are combined by attention over views (or by the plain mean, the ablation).
 
-The results live on the model (``leaf_embeddings``, ``leaf_num_views``, ``leaf_valid``,
-``language_info``) and in its checkpoints. See docs/method.md, "Association" and "Aggregation".
+A lifted run (:mod:`oig_nerfstudio.model.lifting`) takes its matches from the lifting instead of step 1
+(:func:`bind_lifted_language`). The results live on the model (``leaf_embeddings``, ``leaf_num_views``,
+``leaf_valid``, ``language_info``) and in its checkpoints. See docs/method.md, "Association" and "Aggregation".
 """
 
 from __future__ import annotations
 
+import time
 import warnings
 from dataclasses import replace
 from typing import Dict, Optional
@@ -25,8 +27,14 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from oig_nerfstudio.model.aggregation import aggregate_leaves
 from oig_nerfstudio.model.association import AssociationInputs, AssociationResult, associate_fast, build_inputs
 from oig_nerfstudio.model.association_reference import associate_reference
+from oig_nerfstudio.model.lifting import mask_vote_inputs
 from oig_nerfstudio.model.mask_votes import gaussian_mask_votes
 from oig_nerfstudio.model.rescue import rescue_cores
+
+
+LIFT_OVERLAP = "lift"
+"""``language_info["association_overlap"]`` of a lifted run: its matches come from the lifting, whatever the
+overlap setting (:func:`bind_lifted_language`)."""
 
 
 class LanguageBindingError(RuntimeError):
@@ -61,6 +69,8 @@ def bind_language(model, datamanager, aggregation: Optional[str] = None, fast: b
     Returns:
         a summary (leaves, matched views, timings), also stored as ``model.language_info``.
     """
+    if getattr(model, "lift_matches", None) is not None:
+        return bind_lifted_language(model, datamanager, aggregation=aggregation, mask_votes=mask_votes)
     if model.codebook is None:
         raise LanguageBindingError("no codebook yet: train through the coarse/fine stages before binding language")
     if not model.codebook.has_fine:
@@ -84,13 +94,55 @@ def bind_language(model, datamanager, aggregation: Optional[str] = None, fast: b
         )
     finally:
         model.train(was_training)
+    method = aggregation or model.config.aggregation
+    return _aggregate(model, datamanager, assoc, method, {
+        "association_seconds": float(assoc.seconds),
+        "association_path": "fast" if fast else "reference",
+        "association_overlap": str(getattr(assoc, "overlap", "iou")),
+        "mask_votes": bool(votes),
+        "association_rescue": rescued,
+    })
+
+
+@torch.no_grad()
+def bind_lifted_language(model, datamanager, aggregation: Optional[str] = None,
+                         mask_votes: Optional[bool] = None) -> Dict:
+    """The language of a lifted run (:mod:`oig_nerfstudio.model.lifting`): every leaf's matched masks come
+    from the lifting (``model.lift_matches``, one mask per view: the part's mask there), aggregated as the
+    codebook path's; the per-Gaussian mask votes likewise read those matches. Returns the summary."""
+    t0 = time.perf_counter()
+    matches = model.lift_matches.to(model.device).long()
+    assoc = AssociationResult(matches[:, 0], matches[:, 1], matches[:, 2],
+                              torch.ones(matches.shape[0], device=model.device), 0.0, overlap=LIFT_OVERLAP)
+    votes = model.config.mask_votes if mask_votes is None else mask_votes
+    was_training = model.training
+    model.eval()
+    try:
+        model.gaussian_mask_votes = None
+        if votes:
+            inputs = mask_vote_inputs(model, datamanager)
+            model.gaussian_mask_votes = gaussian_mask_votes(model.backend, inputs, assoc,
+                                                            radius=int(model.config.mask_vote_radius))
+    finally:
+        model.train(was_training)
+    method = aggregation or model.config.aggregation
+    info = _aggregate(model, datamanager, assoc, method, {
+        "association_seconds": 0.0, "association_path": LIFT_OVERLAP, "association_overlap": LIFT_OVERLAP,
+        "mask_votes": bool(votes), "association_rescue": None,
+    })
+    info["binding_seconds"] = time.perf_counter() - t0
+    info["lift"] = dict(getattr(model, "lift_info", {}))
+    return info
+
+
+def _aggregate(model, datamanager, assoc: AssociationResult, method: str, extra: Dict) -> Dict:
+    """Aggregate the matched masks' embeddings per leaf and store the binding on the model; the summary."""
     feats = datamanager.mask_embeddings(assoc.view_index, assoc.mask_index).to(model.device).float()
     if feats.numel() and not bool(torch.isfinite(feats).all()):
         raise LanguageBindingError(
             "the matched masks' language embeddings contain NaN or infinite values: check the scene's language "
             "features (the datamanager names the file when it reads them) and recompute them"
         )
-    method = aggregation or model.config.aggregation
     res = aggregate_leaves(
         feats,
         assoc.leaf_index.to(model.device),
@@ -110,18 +162,15 @@ def bind_language(model, datamanager, aggregation: Optional[str] = None, fast: b
         "num_leaves": int(model.codebook.num_leaves),
         "num_bound_leaves": int(res.valid.sum()),
         "num_matches": int(assoc.leaf_index.numel()),
-        "association_seconds": float(assoc.seconds),
-        "association_path": "fast" if fast else "reference",
-        "association_overlap": str(getattr(assoc, "overlap", "iou")),
-        "mask_votes": bool(votes),
-        "association_rescue": rescued,
+        **extra,
     }
+    source = "lifting" if extra.get("association_path") == LIFT_OVERLAP else f"association {assoc.seconds:.2f} s"
     CONSOLE.log(
         f"Language bound ({method}): {model.language_info['num_bound_leaves']} of {model.codebook.num_leaves} leaves "
-        f"seen in >= {model.config.min_views} views, {assoc.leaf_index.numel()} leaf-mask matches, "
-        f"association {assoc.seconds:.2f} s"
+        f"seen in >= {model.config.min_views} views, {assoc.leaf_index.numel()} leaf-mask matches ({source})"
     )
-    warn_if_nothing_bound(model.config, int(assoc.leaf_index.numel()), int(res.valid.sum()))
+    warn_if_nothing_bound(model.config, int(assoc.leaf_index.numel()), int(res.valid.sum()),
+                          lifted=extra.get("association_path") == LIFT_OVERLAP)
     return model.language_info
 
 
@@ -131,9 +180,17 @@ def language_overlap(model) -> str:
     return str(getattr(model, "language_info", {}).get("association_overlap", "iou"))
 
 
-def warn_if_nothing_bound(cfg, num_matches: int, num_bound: int) -> None:
+def warn_if_nothing_bound(cfg, num_matches: int, num_bound: int, lifted: bool = False) -> None:
     """A warning, saying what to change, when no leaf got a language embedding (queries then find nothing)."""
-    if num_matches == 0:
+    if num_matches == 0 and lifted:
+        warnings.warn(
+            f"the lifting linked no mask across views (no part seen in >= lift_min_views={cfg.lift_min_views} views), "
+            "so no leaf has language and text queries will find nothing: check that the masks cover the objects "
+            "(the mask source and level), or lower --pipeline.model.lift-link-share",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    elif num_matches == 0:
         warnings.warn(
             f"no leaf matched any mask in any training view (score IoU x (1 - L1 feature distance) under "
             f"association_threshold={cfg.association_threshold}), so no leaf has language and text queries will "

@@ -69,6 +69,8 @@ STAGE_TITLES = {
     "fine": "fine codebook stage (k-means inside each root, L_p)",
     "done": "schedule end (language binding)",
 }
+STAGE_TITLES_LIFT = {"done": "lifting (masks onto the Gaussians, instances, language binding; no training)"}
+"""The stage-change log line's names in the lifting mode."""
 """How the stage-change log line names each stage."""
 
 
@@ -105,7 +107,13 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
             CONSOLE.log(f"Scene preset {cfg.scene_preset}: " + ", ".join(f"{k} = {v}" for k, v in preset.items()))
         if cfg.instance_feature_dim < 2:
             raise ValueError("instance_feature_dim must be at least 2")
-        schedule = StageSchedule(cfg.rgb_end_step, cfg.instance_end_step, cfg.coarse_end_step, cfg.fine_end_step)
+        if cfg.mode not in ("codebook", "lift"):
+            raise ValueError(f"mode must be 'codebook' or 'lift', got {cfg.mode!r}")
+        if cfg.mode == "lift":  # the RGB stage, then the lifting at its last step: no codebook stages
+            r = cfg.rgb_end_step
+            schedule = StageSchedule(r, r, r, r)
+        else:
+            schedule = StageSchedule(cfg.rgb_end_step, cfg.instance_end_step, cfg.coarse_end_step, cfg.fine_end_step)
         self.schedule = schedule.skip_rgb() if cfg.pretrained_gaussians is not None else schedule
 
         params = self._initial_gaussians()
@@ -182,6 +190,8 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
         self.leaf_num_views: Optional[Tensor] = None  # [L]
         self.leaf_valid: Optional[Tensor] = None  # [L] bool
         self.gaussian_mask_votes: Optional[Tensor] = None  # [N, 2] int32 (mask_votes.MASK_VOTE_COLUMNS)
+        self.lift_matches: Optional[Tensor] = None  # [K, 3] (leaf, view, mask) of a lifted run (model/lifting.py)
+        self.lift_info: Dict = {}
         self.language_info: Dict = {}
         self._last_fit_step: Dict[str, int] = {}
         self.query_state = None  # set by oig_nerfstudio.query when a text query is active
@@ -604,7 +614,8 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
         stage = self.stage_at(step)
         if stage != self._logged_stage:
             if self._logged_stage is not None or step > 0:
-                CONSOLE.log(f"Step {step}: {STAGE_TITLES.get(stage, stage)} starts")
+                titles = {**STAGE_TITLES, **STAGE_TITLES_LIFT} if self.config.mode == "lift" else STAGE_TITLES
+                CONSOLE.log(f"Step {step}: {titles.get(stage, stage)} starts")
             self._logged_stage = stage
         self.stats.begin_step(stage, self.device, self.language_info)
 

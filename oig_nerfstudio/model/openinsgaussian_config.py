@@ -154,6 +154,28 @@ class OpenInsGaussianSettings(SplatfactoModelConfig):
     """Memory (GB) for each training view's cached projection and tile sort in the stages with frozen geometry (0: none)."""
     record_stage_stats: bool = True
     """Record wall time per step and peak GPU memory per stage (synchronises CUDA every 100 steps); saved as stage_stats.json."""
+    mode: Literal["codebook", "lift"] = "codebook"
+    """codebook: the paper's instance, coarse and fine stages after RGB; lift: training-free lifting of the masks onto the RGB Gaussians instead (beyond the reference)."""
+    lift_downscale: int = 1
+    """Lifting: blending weights and mask maps at 1/this of the training resolution."""
+    lift_min_weight: float = 0.02
+    """Lifting: a Gaussian is visible in a view when its blending weight summed over the view's pixels is at least this."""
+    lift_vote_share: float = 0.1
+    """Lifting: a Gaussian votes for a mask when its blending weight inside it is at least this share of its weight in the view."""
+    lift_member_share: float = 0.5
+    """Lifting: a Gaussian belongs to a mask (for linking masks across views) when the mask holds at least this share of its weight in the view."""
+    lift_link_share: float = 0.5
+    """Lifting: two masks of different views are one part when each holds at least this share of the other's lifted weight (among its Gaussians visible there)."""
+    lift_object_containment: float = 0.8
+    """Lifting: parts join one object when a mask of one lies at least this much inside a mask of the other (share of its lifted weight)."""
+    lift_object_min_share: float = 0.15
+    """Lifting: a containment joins two parts only if the containing mask also holds at least this share of its own weight in the contained one."""
+    lift_min_views: int = 2
+    """Lifting: a part needs masks in at least this many views."""
+    lift_assign_share: float = 0.3
+    """Lifting: a Gaussian joins the part holding the largest share of its blending weight over all views when that share reaches this; else it stays unassigned."""
+    lift_batch_elements: int = 1 << 27
+    """Lifting: weight-table and mask-graph entries computed at once (memory bound)."""
 
 
 _LERF_PRESET = {"coarse_clusters": 64, "fine_clusters": 10, "position_weight": 0.5, "smooth_loss_weight": 0.1,

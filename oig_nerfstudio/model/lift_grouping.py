@@ -1,0 +1,322 @@
+"""Mask lifting, step 2: masks that hold the same Gaussians across views become one instance.
+
+Beyond the reference (the training-free lifting path, docs/method.md "Lifting"). From the votes of
+:mod:`oig_nerfstudio.model.lift_weights` (entry (g, a, w): Gaussian g blends into mask a with weight w;
+``member`` when that is most of its weight in a's view):
+
+1. **Mask graph.** With ``A[a, g] = w`` for the members of mask a (0 otherwise), ``B[b, g] = 1`` for the
+   members of mask b and ``Vis[v, g] = 1`` when g is visible in view v,
+
+       shared[a, b] = sum_g A[a, g] B[b, g],      seen[a, v] = sum_g A[a, g] Vis[v, g],
+       r(a -> b) = shared[a, b] / seen[a, view(b)]
+
+   is the share of mask a's lifted weight, among its Gaussians visible in b's view, that lies in mask b
+   (:func:`mask_overlaps`: dense products over chunks of Gaussians; :func:`mask_overlaps_reference`: one
+   entry at a time). Masks of one view are never linked.
+2. **Parts** (leaves): connected components of the masks linked both ways, ``min(r(a -> b), r(b -> a)) >=
+   link_share``: the same segment seen from two views. **Objects** (roots): components of those links plus
+   the containment links ``max(r) >= object_containment`` with ``min(r) >= object_min_share`` (a part's mask
+   lies inside the whole object's mask of another view); every part lies inside one object, since its
+   links are object links too. :func:`connected_components` (label propagation with pointer jumping) has
+   the union-find :func:`connected_components_reference` as its reference; both label a component by its
+   smallest node.
+3. **Gaussians.** A part seen in fewer than ``min_views`` views is dropped; every Gaussian goes to the part
+   that holds the largest share of its whole blending weight over all views,
+   ``sum_{(g, a) : a in part} w / sum_v W_g(v)`` (LUDVIG's normalisation), when that share reaches
+   ``assign_share``; the others stay unassigned (-1). :func:`assign_gaussians` (segment sums) has
+   :func:`assign_gaussians_reference` (a loop over Gaussians) as its reference.
+4. **Matches.** In every view, a part's matched mask is the part's mask there with the most member weight:
+   the (leaf, view, mask) triples the language binding aggregates (:func:`part_matches`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Dict, List, Tuple
+
+import torch
+from torch import Tensor
+
+from oig_nerfstudio.model.lift_weights import LiftVotes
+
+_EPS = 1e-12
+
+
+@dataclass
+class LiftGroups:
+    """Parts and objects of a lifting (:func:`group_masks`)."""
+
+    part_of_gaussian: Tensor
+    """Part of every Gaussian (0..P-1), -1 when no part claims it. [N] int64"""
+    share: Tensor
+    """The share of the Gaussian's blending weight that its part holds (0 when unassigned). [N]"""
+    object_of_part: Tensor
+    """Object (0..O-1) of every part. [P] int64"""
+    part_of_mask: Tensor
+    """Part of every global mask, -1 when none. [M_total] int64"""
+    matches: Tensor
+    """(part, view, local mask id) of every matched mask, sorted by (part, view). [K, 3] int64"""
+    match_weight: Tensor
+    """Member weight of every matched mask. [K]"""
+    num_links: int = 0
+    num_object_links: int = 0
+    seconds: float = 0.0
+
+    @property
+    def num_parts(self) -> int:
+        return int(self.object_of_part.numel())
+
+    @property
+    def num_objects(self) -> int:
+        return int(self.object_of_part.max()) + 1 if self.object_of_part.numel() else 0
+
+
+# ----------------------------------------------------------------------------------------------
+# mask graph
+# ----------------------------------------------------------------------------------------------
+def _members(votes: LiftVotes) -> Tuple[Tensor, Tensor, Tensor]:
+    sel = votes.member
+    return votes.gaussian[sel], votes.mask[sel], votes.weight[sel]
+
+
+@torch.no_grad()
+def mask_overlaps(votes: LiftVotes, max_elements: int = 1 << 26) -> Tuple[Tensor, Tensor]:
+    """``shared`` [M, M] and ``seen`` [M, V] of the module docstring, as dense products over chunks of
+    Gaussians (each chunk's ``A`` is [M, n] with ``M x n <= max_elements``)."""
+    g, m, w = _members(votes)
+    device = votes.visible.device
+    M, (V, N) = votes.num_masks, votes.visible.shape
+    shared = torch.zeros(M, M, device=device)
+    seen = torch.zeros(M, V, device=device)
+    if M == 0 or g.numel() == 0:
+        return shared, seen
+    chunk = max(1, int(max_elements) // M)
+    bounds = torch.searchsorted(g, torch.arange(0, N + chunk, chunk, device=g.device).clamp_max(N))
+    for i, start in enumerate(range(0, N, chunk)):
+        lo, hi = int(bounds[i]), int(bounds[i + 1])
+        if lo == hi:
+            continue
+        n = min(chunk, N - start)
+        A = torch.zeros(M, n, device=device)
+        A[m[lo:hi], g[lo:hi] - start] = w[lo:hi]
+        shared += A @ (A > 0).float().T
+        seen += A @ votes.visible[:, start : start + n].float().T
+    return shared, seen
+
+
+@torch.no_grad()
+def mask_overlaps_reference(votes: LiftVotes) -> Tuple[Tensor, Tensor]:
+    """:func:`mask_overlaps` by sums over Python sets, one mask pair at a time; the tests' reference."""
+    g, m, w = (t.cpu().tolist() for t in _members(votes))
+    M, (V, _) = votes.num_masks, votes.visible.shape
+    weights: Dict[int, Dict[int, float]] = {a: {} for a in range(M)}
+    for gi, a, wi in zip(g, m, w):
+        weights[a][gi] = wi
+    visible = votes.visible.cpu()
+    shared = torch.zeros(M, M, dtype=torch.float64)
+    seen = torch.zeros(M, V, dtype=torch.float64)
+    for a in range(M):
+        for b in range(M):
+            shared[a, b] = sum(x for gi, x in weights[a].items() if gi in weights[b])
+        for v in range(V):
+            seen[a, v] = sum(x for gi, x in weights[a].items() if bool(visible[v, gi]))
+    return shared.float(), seen.float()
+
+
+def containment(shared: Tensor, seen: Tensor, mask_view: Tensor) -> Tensor:
+    """``r[a, b] = shared[a, b] / seen[a, view(b)]``; 0 within a view and where ``seen`` is 0. [M, M]"""
+    den = seen[:, mask_view.to(seen.device)]
+    r = torch.where(den > 0, shared / den.clamp_min(_EPS), torch.zeros_like(shared))
+    same = mask_view[:, None] == mask_view[None, :]
+    return r.masked_fill(same.to(r.device), 0.0)
+
+
+def mask_links(r: Tensor, link_share: float, object_containment: float,
+               object_min_share: float) -> Tuple[Tensor, Tensor]:
+    """Part links (both ways >= ``link_share``) and object links (part links, plus one way >=
+    ``object_containment`` with the other >= ``object_min_share``), each as pairs a < b. [E, 2] each"""
+    lo, hi = torch.minimum(r, r.T), torch.maximum(r, r.T)
+    upper = torch.triu(torch.ones_like(r, dtype=torch.bool), diagonal=1)
+    part = upper & (lo >= link_share) & (hi > 0)
+    obj = part | (upper & (hi >= object_containment) & (lo >= object_min_share) & (hi > 0))
+    return torch.nonzero(part), torch.nonzero(obj)
+
+
+# ----------------------------------------------------------------------------------------------
+# connected components
+# ----------------------------------------------------------------------------------------------
+def connected_components(num_nodes: int, edges: Tensor) -> Tensor:
+    """Component of every node, labelled by its smallest node, by hooking and pointer jumping. [n] int64
+
+    Args:
+        edges: undirected edges. [E, 2] int64
+    """
+    device = edges.device
+    labels = torch.arange(int(num_nodes), device=device)
+    if edges.numel() == 0:
+        return labels
+    u, v = edges[:, 0].long(), edges[:, 1].long()
+    while True:
+        lu, lv = labels[u], labels[v]
+        low = torch.minimum(lu, lv)
+        new = labels.clone()
+        for idx in (u, v, lu, lv):  # the nodes and their current roots take the smaller label
+            new.scatter_reduce_(0, idx, low, reduce="amin")
+        while True:  # pointer jumping: every node points at its root
+            jumped = new[new]
+            if torch.equal(jumped, new):
+                break
+            new = jumped
+        if torch.equal(new, labels):
+            return labels
+        labels = new
+
+
+def connected_components_reference(num_nodes: int, edges: Tensor) -> Tensor:
+    """:func:`connected_components` by a union-find in Python (union by the smaller root). [n] int64"""
+    parent = list(range(int(num_nodes)))
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            x = parent[x]
+        return x
+
+    for a, b in edges.cpu().tolist():
+        ra, rb = find(a), find(b)
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
+    return torch.tensor([find(x) for x in range(int(num_nodes))], dtype=torch.long)
+
+
+def views_per_component(labels: Tensor, mask_view: Tensor) -> Tensor:
+    """Distinct views among the masks of every component label (indexed by label). [M]"""
+    M = labels.numel()
+    V = int(mask_view.max()) + 1 if mask_view.numel() else 1
+    pairs = torch.unique(labels * V + mask_view.to(labels.device))
+    return torch.bincount(pairs // V, minlength=M)
+
+
+# ----------------------------------------------------------------------------------------------
+# Gaussians to parts
+# ----------------------------------------------------------------------------------------------
+@torch.no_grad()
+def assign_gaussians(votes: LiftVotes, part_of_mask: Tensor, num_parts: int,
+                     assign_share: float) -> Tuple[Tensor, Tensor]:
+    """Every Gaussian's part (module docstring, step 3; ties to the smaller part) and its share. [N] each"""
+    N = votes.total_weight.numel()
+    device = votes.total_weight.device
+    part = part_of_mask.to(device)[votes.mask]
+    ok = part >= 0
+    g, p, w = votes.gaussian[ok], part[ok], votes.weight[ok]
+    best_part = torch.full((N,), -1, dtype=torch.long, device=device)
+    best_share = torch.zeros(N, device=device)
+    if g.numel() == 0 or num_parts == 0:
+        return best_part, best_share
+    keys, inverse = torch.unique(g * num_parts + p, return_inverse=True)
+    sums = torch.zeros(keys.numel(), device=device).index_add_(0, inverse, w)
+    kg, kp = keys // num_parts, keys % num_parts
+    share = sums / votes.total_weight[kg].clamp_min(_EPS)
+    top = torch.full((N,), float("-inf"), device=device).scatter_reduce(0, kg, share, reduce="amax")
+    cand = torch.where(share == top[kg], kp, torch.full_like(kp, num_parts))
+    chosen = torch.full((N,), num_parts, dtype=torch.long, device=device).scatter_reduce(0, kg, cand, reduce="amin")
+    has = chosen < num_parts
+    best_share[has] = top[has]
+    keep = has & (best_share >= assign_share)
+    best_part[keep] = chosen[keep]
+    best_share[~keep] = 0.0
+    return best_part, best_share
+
+
+@torch.no_grad()
+def assign_gaussians_reference(votes: LiftVotes, part_of_mask: Tensor, num_parts: int,
+                               assign_share: float) -> Tuple[Tensor, Tensor]:
+    """:func:`assign_gaussians` with a dictionary of sums per Gaussian; the tests' reference."""
+    N = votes.total_weight.numel()
+    sums: List[Dict[int, float]] = [dict() for _ in range(N)]
+    parts = part_of_mask.cpu().tolist()
+    for g, a, w in zip(votes.gaussian.cpu().tolist(), votes.mask.cpu().tolist(), votes.weight.cpu().tolist()):
+        if parts[a] >= 0:
+            sums[g][parts[a]] = sums[g].get(parts[a], 0.0) + w
+    total = votes.total_weight.cpu().tolist()
+    best_part = torch.full((N,), -1, dtype=torch.long)
+    best_share = torch.zeros(N)
+    for g in range(N):
+        if not sums[g]:
+            continue
+        share, p = max((s / max(total[g], _EPS), -p) for p, s in sums[g].items())
+        if share >= assign_share:
+            best_part[g], best_share[g] = -p, share
+    return best_part, best_share
+
+
+# ----------------------------------------------------------------------------------------------
+# matches and the whole grouping
+# ----------------------------------------------------------------------------------------------
+def part_matches(votes: LiftVotes, part_of_mask: Tensor) -> Tuple[Tensor, Tensor]:
+    """(part, view, local mask) of every part's heaviest mask in every view, sorted by (part, view), and that
+    mask's member weight. [K, 3], [K]"""
+    device = part_of_mask.device
+    g, m, w = _members(votes)
+    weight = torch.zeros(votes.num_masks, device=device).index_add_(0, m.to(device), w.to(device))
+    a = torch.nonzero(part_of_mask >= 0).flatten()
+    if a.numel() == 0:
+        return torch.zeros(0, 3, dtype=torch.long, device=device), torch.zeros(0, device=device)
+    part, view = part_of_mask[a], votes.mask_view.to(device)[a]
+    V = int(votes.visible.shape[0])
+    # heaviest first within each (part, view), ties to the smaller mask id; then keep the first of each
+    order = torch.argsort(weight[a], descending=True, stable=True)
+    order = order[torch.argsort((part * V + view)[order], stable=True)]
+    key = (part * V + view)[order]
+    first = torch.ones_like(key, dtype=torch.bool)
+    first[1:] = key[1:] != key[:-1]
+    pick = a[order[first]]
+    out = torch.stack([part_of_mask[pick], votes.mask_view.to(device)[pick], votes.mask_local.to(device)[pick]], 1)
+    return out, weight[pick]
+
+
+@torch.no_grad()
+def group_masks(votes: LiftVotes, link_share: float, object_containment: float, object_min_share: float,
+                min_views: int, assign_share: float, reference: bool = False,
+                max_elements: int = 1 << 26) -> LiftGroups:
+    """Parts, objects, every Gaussian's part and the matches (the module docstring's four steps).
+
+    ``reference=True`` runs every step's reference (the tests compare the two)."""
+    t0 = time.perf_counter()
+    device = votes.visible.device
+    M = votes.num_masks
+    if reference:
+        shared, seen = (t.to(device) for t in mask_overlaps_reference(votes))
+    else:
+        shared, seen = mask_overlaps(votes, max_elements)
+    r = containment(shared, seen, votes.mask_view)
+    part_edges, object_edges = mask_links(r, link_share, object_containment, object_min_share)
+    components = connected_components_reference if reference else connected_components
+    part_label = components(M, part_edges).to(device)
+    object_label = components(M, object_edges).to(device)
+    # candidate parts: components seen in at least min_views views, numbered by their smallest mask
+    views = views_per_component(part_label, votes.mask_view)
+    candidate = torch.nonzero(views >= int(min_views)).flatten()
+    number = torch.full((M,), -1, dtype=torch.long, device=device)
+    number[candidate] = torch.arange(candidate.numel(), device=device)
+    part_of_mask = number[part_label]
+    assign = assign_gaussians_reference if reference else assign_gaussians
+    part, share = (t.to(device) for t in assign(votes, part_of_mask, int(candidate.numel()), assign_share))
+    # parts that got Gaussians, renumbered in order; their objects, renumbered in order of first part
+    used = torch.unique(part[part >= 0])
+    renumber = torch.full((max(1, int(candidate.numel())),), -1, dtype=torch.long, device=device)
+    renumber[used] = torch.arange(used.numel(), device=device)
+    part_of_mask = torch.where(part_of_mask >= 0, renumber[part_of_mask.clamp_min(0)], part_of_mask)
+    part = torch.where(part >= 0, renumber[part.clamp_min(0)], part)
+    first_mask = candidate[used]  # the smallest mask of each used part
+    obj_label = object_label[first_mask]
+    _, object_of_part = torch.unique(obj_label, return_inverse=True)
+    if object_of_part.numel():  # objects numbered in the order of their first part
+        firsts = torch.full((int(object_of_part.max()) + 1,), object_of_part.numel(), dtype=torch.long, device=device)
+        firsts.scatter_reduce_(0, object_of_part, torch.arange(object_of_part.numel(), device=device), reduce="amin")
+        rank = torch.argsort(torch.argsort(firsts))
+        object_of_part = rank[object_of_part]
+    matches, weight = part_matches(votes, part_of_mask)
+    return LiftGroups(part, share, object_of_part.long(), part_of_mask, matches, weight,
+                      num_links=int(part_edges.shape[0]), num_object_links=int(object_edges.shape[0]),
+                      seconds=time.perf_counter() - t0)
