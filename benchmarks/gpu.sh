@@ -59,7 +59,13 @@
 #                         with `whole` on the same warm machine goes on where this one stopped. WHOLE_NAME (default
 #                         whole) names the output folder, WHOLE_ARGS the script's arguments
 #                         (e.g. WHOLE_ARGS="--width 192 --height 144 --rgb 800 --layouts small ring --corrupt 0")
-#   all                   every part above but e2e and whole, in that order (about 2400 s: split it over several calls)
+#   lift*            all  the lifting path against the codebook path (benchmarks/lifting.py --out $WORK/$LIFT_NAME $LIFT_ARGS):
+#                         takes whatever the call has left; trained runs and measured rows are kept, so the next call
+#                         with `lift` on the same warm machine goes on where this one stopped. LIFT_NAME (default lift)
+#                         names the output folder, LIFT_ARGS the script's arguments (e.g. LIFT_ARGS="--views 100
+#                         --width 320 --height 240 --rgb 800 --corrupt 0.25"; add --timing-only with LIFT_NAME=lift_timing
+#                         --views 200 --width 1000 --height 730 for the lifting's time alone)
+#   all                   every part above but e2e, whole and lift, in that order (about 2400 s: split it over several calls)
 #
 # Environment it expects (relative paths are from the repository root):
 #   - python3 with torch and CUDA (PYTHON overrides the interpreter). If WHEELS (default .whl/) holds wheels,
@@ -109,8 +115,8 @@ ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded inst
            association train splatfacto stages uncached profile floor densified fox)
 declare -A ALLOW=([kmeans]=40 [query]=30 [nms]=50 [preprocess]=150 [sam_decoder]=40 [preprocess_worst]=90
                   [sharded]=120 [instance_losses]=40 [parity]=120 [tiny]=180 [scene]=150 [association]=120
-                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=240 [profile]=300 [floor]=300 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000)
-NEEDS_GSPLAT=" cudatests parity tiny association train splatfacto stages uncached profile floor densified fox e2e whole "
+                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=240 [profile]=300 [floor]=300 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000 [lift]=100000)
+NEEDS_GSPLAT=" cudatests parity tiny association train splatfacto stages uncached profile floor densified fox e2e whole lift "
 NEEDS_SCENE=" association train splatfacto stages uncached profile floor densified e2e "
 NEEDS_FOX=" preprocess preprocess_worst sharded fox "
 
@@ -412,12 +418,25 @@ part_whole() {
   return $rc
 }
 
+# the lifting benchmark, resumed across calls (see the part's line at the top)
+part_lift() {
+  local name=${LIFT_NAME:-lift} args=()
+  local out=$WORK/$name
+  read -r -a args <<< "${LIFT_ARGS:-}"
+  PART_END=$(( DEADLINE - 30 )) KILL_AFTER=20 APPEND_LOG=1 step 0 "$name" $PY benchmarks/lifting.py --out "$out" "${args[@]}"
+  local rc=$?
+  [[ -n $DRY_RUN ]] && return 0
+  cp "$out/lifting.json" "$R/$PART/lifting_$name.json" 2>/dev/null
+  grep -aE "trained run|RGB run|after the RGB stage|Lifted" "$LOGS/$name.log" > "$R/$PART/${name}_summary.txt" 2>/dev/null
+  return $rc
+}
+
 dry_scene=""
 scene_ready() { if [[ -n $DRY_RUN ]]; then [[ -n $dry_scene ]]; else [[ -f $SCENE_DIR/.complete ]]; fi; }
 
 # ---- the plan, then the parts ---------------------------------------------------------------------
 total=0
-for p in "${parts[@]}"; do [[ $p == e2e || $p == whole ]] || total=$(( total + ALLOW[$p] )); done
+for p in "${parts[@]}"; do [[ $p == e2e || $p == whole || $p == lift ]] || total=$(( total + ALLOW[$p] )); done
 note "budget $BUDGET s (parts until $DEADLINE s); parts: ${parts[*]}; their allowances add up to $total s"
 (( total > DEADLINE )) && note "the allowances exceed the budget: the last parts will be cut short or skipped"
 

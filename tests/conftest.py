@@ -69,6 +69,28 @@ def trained_run(tiny_scene, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def lifted_run(tiny_scene, tmp_path_factory):
+    """config.yml of one short lifting run (``--pipeline.model.mode lift``) on the synthetic tiny scene: the RGB
+    stage with Gaussian i = seed point i (no densification, frozen centres: the ScanNet point labels apply),
+    then the lifting. The codebook schedule's --max-num-iterations is cut to the RGB stage's steps."""
+    from oig_nerfstudio.scripts.schedules import synthetic_args
+
+    out = tmp_path_factory.mktemp("tiny_lift")
+    run_cli(["ns-train", *synthetic_args(tiny_scene, out), "--pipeline.model.mode", "lift",
+             "--pipeline.model.densify", "False", "--pipeline.model.freeze-coordinates", "True"])
+    return sorted(out.glob("**/config.yml"))[-1]
+
+
+@pytest.fixture(scope="session")
+def lifted_pipeline(lifted_run):
+    """The lifted pipeline loaded through nerfstudio's eval_setup (masks ready)."""
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    _, pipeline, _, _ = eval_setup(lifted_run, test_mode="val")
+    return pipeline
+
+
+@pytest.fixture(scope="session")
 def trained_pipeline(trained_run):
     """The trained pipeline loaded through nerfstudio's eval_setup (masks ready)."""
     from nerfstudio.utils.eval_utils import eval_setup
@@ -83,7 +105,7 @@ def cli():
     return run_cli
 
 
-TRAINING_FIXTURES = {"trained_run", "trained_pipeline", "fox_scene"}
+TRAINING_FIXTURES = {"trained_run", "trained_pipeline", "lifted_run", "lifted_pipeline", "fox_scene"}
 """Fixtures that train a model or run structure-from-motion: every test using one is in the slow lane."""
 
 

@@ -6,7 +6,9 @@
    at 96x72 by default (at 64x48 a floor Gaussian next to a 48-Gaussian object blends into enough of
    the object's few mask pixels to take its instance feature, so that object's leaf can be half floor);
 2. ``ns-train openinsgaussian`` trains RGB, instance features, the two-level codebook, then binds
-   language by attention (a compressed schedule, see :mod:`oig_nerfstudio.scripts.schedules`);
+   language by attention (a compressed schedule, see :mod:`oig_nerfstudio.scripts.schedules`); with
+   ``--lift``, the RGB stage only, then the training-free lifting (:mod:`oig_nerfstudio.model.lifting`)
+   and the same binding;
 3. every object's name is asked as a text query; the selection is drawn to ``<output>/queries/``;
 4. ``ns-eval`` reports the LeRF-OVS metrics (mIoU, mAcc@0.25) on the labelled frames.
 """
@@ -37,6 +39,8 @@ class DemoCommand:
     """Number of synthetic views."""
     seed: int = 0
     """Scene seed."""
+    lift: bool = False
+    """Train on the lifting path (the RGB stage, then the training-free lifting, no codebook stages) instead of the codebook's."""
 
 
 def _bin(name: str) -> str:
@@ -63,11 +67,20 @@ def run(cmd: DemoCommand) -> dict:
     print(f"[1/4] synthetic scene -> {out / 'scene'}", flush=True)
     scene = make_synthetic_scene(SyntheticSceneConfig(output=out / "scene", width=cmd.width, height=cmd.height,
                                                       num_views=cmd.views, seed=cmd.seed, overwrite=True))
-    print("[2/4] ns-train openinsgaussian (RGB -> instance features -> codebook -> language binding)", flush=True)
     t = time.perf_counter()
     runs = out / "runs"
-    config = run_ns_train(synthetic_args(scene, runs), runs)
+    args = synthetic_args(scene, runs)
+    if cmd.lift:
+        print("[2/4] ns-train openinsgaussian --pipeline.model.mode lift (RGB -> lifting -> language binding)",
+              flush=True)
+        args += ["--pipeline.model.mode", "lift"]
+    else:
+        print("[2/4] ns-train openinsgaussian (RGB -> instance features -> codebook -> language binding)", flush=True)
+    config = run_ns_train(args, runs)
     print(f"      trained in {time.perf_counter() - t:.0f} s: {config}", flush=True)
+    if cmd.lift:
+        stats = json.loads((config.parent / "stage_stats.json").read_text())
+        print(f"      lifting and language binding: {stats['notes']['lift_seconds']:.1f} s after the RGB stage")
 
     print("[3/4] text queries", flush=True)
     answers = _queries(config, scene, out / "queries")
