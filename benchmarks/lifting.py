@@ -6,12 +6,14 @@ answer, not how it does on real scenes.
 
 For every scene (seed, object layout) the RGB stage is trained ONCE, in one ``ns-train openinsgaussian`` run
 with the default cluster counts (k1 64, k2 10) and a compressed schedule
-(:mod:`oig_nerfstudio.scripts.schedules`), which saves a checkpoint at the RGB stage's end (``--steps-per-save``
-= the RGB steps: the first instance step trains only the instance features, so that checkpoint holds the RGB
-stage's Gaussians) and goes on through the codebook stages and the binding: (a) the codebook path. (b) The
-lifting path loads that RGB checkpoint and lifts (``model.mode = "lift"``, :func:`oig_nerfstudio.model.lifting.
-lift_instances`, then :func:`oig_nerfstudio.model.language.bind_language`), timed in process. Both are measured
-as ``ns-eval`` measures them:
+(:mod:`oig_nerfstudio.scripts.schedules`). It saves a checkpoint at the RGB stage's end (``--steps-per-save`` =
+the RGB steps; the first instance step trains only the instance features, so that checkpoint holds the RGB
+stage's Gaussians, and ``same_gaussians`` checks them against the last checkpoint's) and goes on through the
+codebook stages and the binding: (a) the codebook path. (b) The lifting path loads that RGB checkpoint (for a
+run trained without it, the last one, whose Gaussians are the same: ``lifted_from_step`` None) and lifts
+(``model.mode = "lift"``, :func:`oig_nerfstudio.model.lifting.lift_instances`, then
+:func:`oig_nerfstudio.model.language.bind_language`), timed in process. Both are measured as ``ns-eval``
+measures them:
 
 - LeRF-OVS mIoU and mAcc@0.25 of the objects' queries, reference keys (the reference query rule) and ``*_whole``
   keys (the whole-object selection), with ``--min-gaussians`` for the reference's 100 (sized for real scenes);
@@ -73,6 +75,7 @@ def train(a, scene: Path, runs: Path, rgb_only: bool = False) -> Path:
     args = synthetic_args(scene, runs, min_views=a.min_views, roots=64, fine=a.fine, rgb=a.rgb)
     args[args.index("--pipeline.model.fine-clusters") + 1] = "10"  # the default k2
     args[args.index("--steps-per-save") + 1] = str(a.rgb)  # the RGB stage's Gaussians, for the lifting
+    args += ["--save-only-latest-checkpoint", "False"]
     if rgb_only:
         args[args.index("--max-num-iterations") + 1] = str(a.rgb)
     config = run_ns_train(args, runs, log=runs.parent / ("train_rgb.log" if rgb_only else "train.log"))
@@ -138,6 +141,20 @@ def codebook_seconds(config: Path) -> Dict:
             "stages": {s: stages[s] for s in DEFAULT_STEPS if s in stages}}
 
 
+def same_geometry(config: Path, rgb: int):
+    """Whether the RGB stage's checkpoint (step ``rgb``) and the codebook path's last one hold the same Gaussians
+    (geometry and colour; the codebook stages train the instance features only); None without the RGB one."""
+    import torch
+
+    folder = config.parent / "nerfstudio_models"
+    first, last = folder / f"step-{rgb:09d}.ckpt", sorted(folder.glob("step-*.ckpt"))[-1]
+    if not first.exists():
+        return None
+    a, b = (torch.load(p, map_location="cpu", weights_only=False)["pipeline"] for p in (first, last))
+    keys = [k for k in a if "gauss_params" in k and "ins_feat" not in k]
+    return all(torch.equal(a[k], b[k]) for k in keys)
+
+
 def fraction(x, ceiling):
     return None if x is None or not ceiling else float(x) / float(ceiling)
 
@@ -157,11 +174,11 @@ def measure_scene(a, layout: str, seed: int) -> List[Dict]:
     cb_metrics = metrics(codebook, eval_kw)
     labels = pipeline_gaussian_labels(codebook, scene).cpu()
     ceiling = oracle_rows(codebook, labels, instance_names(scene), eval_kw)
-    cb_means = codebook.model.means.detach().cpu()
     del codebook
-    lifted = load(config, step=a.rgb, lift=True)
+    rgb_step = a.rgb if (config.parent / "nerfstudio_models" / f"step-{a.rgb:09d}.ckpt").exists() else None
+    lifted = load(config, step=rgb_step, lift=True)
     timing = lift(lifted)
-    same = bool(torch.equal(lifted.model.means.detach().cpu(), cb_means))
+    same = same_geometry(config, a.rgb)
     lift_metrics = metrics(lifted, eval_kw)
     rows = []
     for path, m, seconds in (("codebook", cb_metrics, codebook_seconds(config)), ("lift", lift_metrics, timing)):
@@ -171,7 +188,8 @@ def measure_scene(a, layout: str, seed: int) -> List[Dict]:
                      "macc_of_ceiling": fraction(m["macc@0.25"], ceiling["macc@0.25"]),
                      "miou_whole_of_ceiling": fraction(m["miou_whole"], ceiling["miou"]),
                      "macc_whole_of_ceiling": fraction(m["macc@0.25_whole"], ceiling["macc@0.25"]),
-                     "seconds_after_rgb": seconds["seconds"], "timing": seconds, "same_gaussians": same})
+                     "seconds_after_rgb": seconds["seconds"], "timing": seconds, "same_gaussians": same,
+                     "lifted_from_step": rgb_step if path == "lift" else None})
     return rows
 
 

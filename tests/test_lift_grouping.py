@@ -14,7 +14,7 @@ KW = dict(link_share=0.5, object_containment=0.8, object_min_share=0.15, min_vie
 
 @pytest.fixture(scope="module")
 def votes():
-    return LW.lift_votes("torch", cluttered_scene("iou"), 0.02, 0.1, 0.5, progress=False)
+    return LW.lift_votes("torch", cluttered_scene("iou"), 0.02, 0.5, progress=False)
 
 
 def hand_votes(view_masks, weights=None):
@@ -28,8 +28,9 @@ def hand_votes(view_masks, weights=None):
     w = torch.ones(len(rows)) if weights is None else weights
     mask_view = torch.repeat_interleave(torch.arange(V), torch.tensor(counts))
     mask_local = torch.cat([torch.arange(c) for c in counts])
-    return LW.LiftVotes(g, m, w, torch.ones(len(rows), dtype=torch.bool), torch.ones(V, N, dtype=torch.bool),
-                        torch.full((N,), float(V)), mask_view, mask_local)
+    ones = torch.ones(len(rows), dtype=torch.bool)
+    return LW.LiftVotes(g, m, w, ones, ones.clone(), torch.ones(V, N, dtype=torch.bool), torch.full((N,), float(V)),
+                        mask_view, mask_local)
 
 
 def test_mask_overlaps_equal_their_reference(votes):
@@ -126,7 +127,7 @@ def test_unclaimed_gaussians_stay_unassigned():
     votes = hand_votes([[0] * 6, [0] * 6])
     keep = votes.gaussian < 4  # G4, G5: no votes at all
     votes = LW.LiftVotes(votes.gaussian[keep], votes.mask[keep], votes.weight[keep], votes.member[keep],
-                         votes.visible, votes.total_weight, votes.mask_view, votes.mask_local)
+                         votes.centre[keep], votes.visible, votes.total_weight, votes.mask_view, votes.mask_local)
     votes.total_weight[3] = 100.0  # G3 blends mostly outside the masks
     groups = LG.group_masks(votes, **KW)
     assert groups.part_of_gaussian.tolist() == [0, 0, 0, -1, -1, -1]

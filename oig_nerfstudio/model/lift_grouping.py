@@ -1,8 +1,8 @@
 """Mask lifting, step 2: masks that hold the same Gaussians across views become one instance.
 
-Beyond the reference (the training-free lifting path, docs/method.md "Lifting"). From the votes of
+Beyond the reference (the training-free lifting path, docs/method.md "Lifting"). From the entries of
 :mod:`oig_nerfstudio.model.lift_weights` (entry (g, a, w): Gaussian g blends into mask a with weight w;
-``member`` when that is most of its weight in a's view):
+``member`` when that is most of its weight in a's view, ``centre`` when its projected centre lies on a):
 
 1. **Mask graph.** With ``A[a, g] = w`` for the members of mask a (0 otherwise), ``B[b, g] = 1`` for the
    members of mask b and ``Vis[v, g] = 1`` when g is visible in view v,
@@ -21,10 +21,14 @@ Beyond the reference (the training-free lifting path, docs/method.md "Lifting").
    the union-find :func:`connected_components_reference` as its reference; both label a component by its
    smallest node.
 3. **Gaussians.** A part seen in fewer than ``min_views`` views is dropped; every Gaussian goes to the part
-   that holds the largest share of its whole blending weight over all views,
-   ``sum_{(g, a) : a in part} w / sum_v W_g(v)`` (LUDVIG's normalisation), when that share reaches
-   ``assign_share``; the others stay unassigned (-1). :func:`assign_gaussians` (segment sums) has
-   :func:`assign_gaussians_reference` (a loop over Gaussians) as its reference.
+   that its centre votes for most: in each view where it is visible, its blending weight inside the mask under
+   its projected centre, as a share of its whole blending weight (LUDVIG's normalisation),
+   ``sum_{(g, a) : a in part, centre} w / sum_v W_g(v)``, when that share reaches ``assign_share``; the others
+   stay unassigned (-1). A Gaussian larger than a small object it sits on thus goes to the object (most of its
+   footprint lies on the floor, its centre does not), and one whose centre is hidden behind another object
+   votes for it with the little weight it has there.
+   :func:`assign_gaussians` (segment sums) has :func:`assign_gaussians_reference` (a loop over Gaussians) as
+   its reference.
 4. **Matches.** In every view, a part's matched mask is the part's mask there with the most member weight:
    the (leaf, view, mask) triples the language binding aggregates (:func:`part_matches`).
 """
@@ -207,7 +211,7 @@ def assign_gaussians(votes: LiftVotes, part_of_mask: Tensor, num_parts: int,
     N = votes.total_weight.numel()
     device = votes.total_weight.device
     part = part_of_mask.to(device)[votes.mask]
-    ok = part >= 0
+    ok = (part >= 0) & votes.centre
     g, p, w = votes.gaussian[ok], part[ok], votes.weight[ok]
     best_part = torch.full((N,), -1, dtype=torch.long, device=device)
     best_share = torch.zeros(N, device=device)
@@ -235,8 +239,9 @@ def assign_gaussians_reference(votes: LiftVotes, part_of_mask: Tensor, num_parts
     N = votes.total_weight.numel()
     sums: List[Dict[int, float]] = [dict() for _ in range(N)]
     parts = part_of_mask.cpu().tolist()
-    for g, a, w in zip(votes.gaussian.cpu().tolist(), votes.mask.cpu().tolist(), votes.weight.cpu().tolist()):
-        if parts[a] >= 0:
+    for g, a, w, on in zip(votes.gaussian.cpu().tolist(), votes.mask.cpu().tolist(), votes.weight.cpu().tolist(),
+                           votes.centre.cpu().tolist()):
+        if on and parts[a] >= 0:
             sums[g][parts[a]] = sums[g].get(parts[a], 0.0) + w
     total = votes.total_weight.cpu().tolist()
     best_part = torch.full((N,), -1, dtype=torch.long)

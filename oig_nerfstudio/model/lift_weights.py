@@ -20,9 +20,12 @@ mask, column k + 1: mask k):
   and transmittance accumulated in Python with gsplat's rules (alpha clamped to 0.999, skipped below
   1/255, the pixel done before the Gaussian that would bring T to 1e-4); slow and obviously right.
 
-:func:`lift_votes` turns the tables into sparse votes (as the lifting papers do: the Gaussian votes for
-the masks it blends into, weighted by its blending weight there), and :func:`lift_votes_reference`
-does the same from the reference tables, one (Gaussian, view) at a time.
+:func:`lift_votes` turns the tables into sparse votes: a Gaussian is a *member* of the mask that holds most of
+its weight in a view (the mask graph's evidence, :mod:`oig_nerfstudio.model.lift_grouping`), and it *votes*,
+in every view, for the mask under its projected centre, with its blending weight inside that mask (Occam's
+LGS picks the pixel under the centre; the weight here is the Gaussian's whole T alpha inside the mask there,
+so an occluded centre votes with about 0). :func:`lift_votes_reference` does the same from the reference
+tables, one (Gaussian, view) at a time.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Iterator, List, Optional
+from typing import Iterator, List, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -45,9 +48,9 @@ from oig_nerfstudio.model.torch_rasterizer import ALPHA_MAX, ALPHA_THRESHOLD, TR
 class LiftVotes:
     """Every Gaussian's votes for the masks it blends into (:func:`lift_votes`).
 
-    Masks are numbered globally: view v's mask k is ``mask_offset[v] + k``. An entry is a (Gaussian,
-    mask) pair of a view where the Gaussian is visible, kept when its weight in the mask is at least
-    ``vote_share`` of its weight in the view; entries are sorted by (Gaussian, mask).
+    Masks are numbered globally: view v's mask k is ``mask_offset[v] + k``. An entry is a (Gaussian, mask) pair
+    of a view where the Gaussian is visible and either a member of the mask or has its centre on it (or both);
+    entries are sorted by (Gaussian, mask).
     """
 
     gaussian: Tensor
@@ -58,10 +61,13 @@ class LiftVotes:
     """w_g(v, k), the Gaussian's blending weight inside the mask. [E] float32"""
     member: Tensor
     """The Gaussian belongs to the mask: w_g(v, k) >= member_share x W_g(v). [E] bool"""
+    centre: Tensor
+    """The Gaussian's projected centre lies on the mask: its vote. [E] bool"""
     visible: Tensor
     """Gaussian g is visible in view v: W_g(v) >= min_weight. [V, N] bool"""
     total_weight: Tensor
-    """sum_v W_g(v), every Gaussian's blending weight over all pixels of all views. [N]"""
+    """sum_v W_g(v) over the views where the Gaussian is visible: what its votes are shares of (LUDVIG's
+    normalisation). [N]"""
     mask_view: Tensor
     """View of every global mask. [M_total] int64"""
     mask_local: Tensor
@@ -107,8 +113,11 @@ def onehot_targets(mask_maps: Tensor, channels: int, sizes: Tensor) -> Tensor:
     return onehot * inside[..., None]
 
 
-def mask_weights(backend: str, inputs: AssociationInputs, views: Tensor, channels: Optional[int] = None) -> Tensor:
-    """The weight tables of several views of one size, by one rasterization and its backward pass. [B, N, K + 1]
+def mask_weights(backend: str, inputs: AssociationInputs, views: Tensor,
+                 channels: Optional[int] = None) -> Tuple[Tensor, Tensor]:
+    """The weight tables of several views of one size, by one rasterization and its backward pass, and the
+    column under every Gaussian's projected centre (0: no mask, k + 1: mask k; -1: not drawn or outside the
+    view). [B, N, K + 1], [B, N] int64
 
     Args:
         backend: concrete rasterizer backend.
@@ -126,26 +135,42 @@ def mask_weights(backend: str, inputs: AssociationInputs, views: Tensor, channel
     N = inputs.means.shape[0]
     colors = torch.zeros(views.numel(), N, channels, device=inputs.means.device, requires_grad=True)
     with torch.enable_grad():
-        render, _, _ = rendering.rasterization(
+        render, _, meta = rendering.rasterization(
             backend, means=inputs.means, quats=inputs.quats, scales=inputs.scales, opacities=inputs.opacities,
             colors=colors, viewmats=inputs.viewmats[views], Ks=inputs.Ks[views], width=W, height=H, packed=False,
             rasterize_mode=inputs.rasterize_mode,
         )
-        target = onehot_targets(inputs.mask_maps[views, :H, :W], channels, sizes)
+        maps = inputs.mask_maps[views, :H, :W]
+        target = onehot_targets(maps, channels, sizes)
         (grad,) = torch.autograd.grad(render, colors, grad_outputs=target)
-    return grad.detach()
+    return grad.detach(), centre_columns(meta["means2d"].detach(), meta["radii"], maps)
+
+
+def centre_columns(means2d: Tensor, radii: Tensor, maps: Tensor) -> Tensor:
+    """The weight-table column under every Gaussian's projected centre (its floor pixel): 0 no mask, k + 1 mask
+    k, -1 when the Gaussian is not drawn (radius 0) or its centre lies outside the view. [B, N] int64"""
+    B, H, W = maps.shape
+    if radii.dim() == 3:  # gsplat versions with a radius per axis
+        radii = radii.max(dim=-1).values
+    x, y = torch.floor(means2d[..., 0]).long(), torch.floor(means2d[..., 1]).long()
+    inside = (radii > 0) & (x >= 0) & (x < W) & (y >= 0) & (y < H)
+    b = torch.arange(B, device=maps.device)[:, None].expand_as(x)
+    col = maps[b, y.clamp(0, H - 1), x.clamp(0, W - 1)] + 1
+    return torch.where(inside, col, torch.full_like(col, -1))
 
 
 @torch.no_grad()
-def mask_weights_reference(inputs: AssociationInputs, view: int, tile: int = 16) -> Tensor:
+def mask_weights_reference(inputs: AssociationInputs, view: int, tile: int = 16) -> Tuple[Tensor, Tensor]:
     """:func:`mask_weights` of one view, one pixel and one Gaussian at a time (gsplat's compositing rules,
-    see the module docstring); the tests' reference. [N, K + 1]"""
+    see the module docstring), and the column under every Gaussian's centre; the tests' reference.
+    [N, K + 1], [N]"""
     W, H = int(inputs.sizes[view, 0]), int(inputs.sizes[view, 1])
     proj = rendering.project("torch", inputs.means.cpu(), inputs.quats.cpu(), inputs.scales.cpu(),
                              inputs.opacities.cpu(), inputs.viewmats[view : view + 1].cpu(),
                              inputs.Ks[view : view + 1].cpu(), W, H, rasterize_mode=inputs.rasterize_mode)
     radii, means2d, conics = proj.radii[0], proj.means2d[0], proj.conics[0]
     depths, opac = proj.depths[0], proj.opacities[0]
+    mask_map = inputs.mask_maps[view].cpu()
     channels = int(masks_per_view(inputs)[view]) + 1
     N = inputs.means.shape[0]
     out = torch.zeros(N, channels, dtype=torch.float64)
@@ -159,7 +184,11 @@ def mask_weights_reference(inputs: AssociationInputs, view: int, tile: int = 16)
     tmin_y = torch.floor((m[:, 1] - r) / tile).clamp(0, th)
     tmax_y = torch.ceil((m[:, 1] + r) / tile).clamp(0, th)
     order = torch.sort(depths[drawn], stable=True).indices  # front to back
-    mask_map = inputs.mask_maps[view].cpu()
+    centre = torch.full((N,), -1, dtype=torch.long)
+    for g in drawn.tolist():
+        x, y = math.floor(float(means2d[g, 0])), math.floor(float(means2d[g, 1]))
+        if 0 <= x < W and 0 <= y < H:
+            centre[g] = int(mask_map[y, x]) + 1
     for y in range(H):
         for x in range(W):
             tx, ty = x // tile, y // tile
@@ -179,7 +208,7 @@ def mask_weights_reference(inputs: AssociationInputs, view: int, tile: int = 16)
                     break
                 out[g, column] += T * alpha
                 T *= 1.0 - alpha
-    return out.float()
+    return out.float(), centre
 
 
 def view_batches(inputs: AssociationInputs, max_elements: int) -> Iterator[Tensor]:
@@ -197,25 +226,27 @@ def view_batches(inputs: AssociationInputs, max_elements: int) -> Iterator[Tenso
             yield group[s : s + per_batch]
 
 
-def _entries(w: Tensor, min_weight: float, vote_share: float, member_share: float):
-    """One view's table [N, K + 1] -> (Gaussian, local mask, weight, member) of its votes, and visibility [N]."""
+def _entries(w: Tensor, centre: Tensor, min_weight: float, member_share: float):
+    """One view's table [N, K + 1] and centre columns [N] -> (Gaussian, local mask, weight, member, centre) of its
+    entries, its visibility [N] and every visible Gaussian's whole weight W_g(v) [N]."""
     total = w.sum(1)
     visible = total >= min_weight
     masks = w[:, 1:]
-    keep = visible[:, None] & (masks > 0) & (masks >= vote_share * total[:, None])
-    g, k = torch.nonzero(keep, as_tuple=True)
-    weight = masks[g, k]
-    return g, k, weight, weight >= member_share * total[g], visible, total
+    member = visible[:, None] & (masks > 0) & (masks >= member_share * total[:, None])
+    on = torch.zeros_like(member)
+    has = visible & (centre >= 1)
+    on[torch.nonzero(has).flatten(), centre[has] - 1] = True
+    g, k = torch.nonzero(member | (on & (masks > 0)), as_tuple=True)
+    return g, k, masks[g, k], member[g, k], on[g, k], visible, torch.where(visible, total, torch.zeros_like(total))
 
 
 @torch.no_grad()
-def lift_votes(backend: str, inputs: AssociationInputs, min_weight: float, vote_share: float, member_share: float,
+def lift_votes(backend: str, inputs: AssociationInputs, min_weight: float, member_share: float,
                max_elements: int = 1 << 27, progress: bool = True) -> LiftVotes:
-    """Every Gaussian's votes in every view (see :class:`LiftVotes`), from :func:`mask_weights`.
+    """Every Gaussian's entries in every view (see :class:`LiftVotes`), from :func:`mask_weights`.
 
     Args:
         min_weight: a Gaussian is visible in a view when its whole blending weight there, W_g(v), is at least this.
-        vote_share: an entry is kept when w_g(v, k) >= vote_share x W_g(v).
         member_share: the Gaussian belongs to the mask when w_g(v, k) >= member_share x W_g(v).
         max_elements: weight-table entries (views x N x channels) computed at once (memory bound).
     """
@@ -223,18 +254,20 @@ def lift_votes(backend: str, inputs: AssociationInputs, min_weight: float, vote_
     device = inputs.means.device
     V, N = inputs.viewmats.shape[0], inputs.means.shape[0]
     mask_view, mask_local, offset = global_masks(inputs)
+    counts = masks_per_view(inputs).tolist()
     visible = torch.zeros(V, N, dtype=torch.bool, device=device)
     total = torch.zeros(N, device=device)
     parts: List = []
     with _progress("Lifting: blending weights per mask", V, progress) as advance:
         for views in view_batches(inputs, max_elements):
-            tables = mask_weights(backend, inputs, views)
+            tables, centres = mask_weights(backend, inputs, views)
             for i, v in enumerate(views.tolist()):
-                K = int(mask_view.eq(v).sum())
-                g, k, weight, member, vis, tot = _entries(tables[i, :, : K + 1], min_weight, vote_share, member_share)
-                parts.append((g, offset[v] + k, weight, member))
+                K = counts[v]
+                g, k, weight, member, on, vis, whole = _entries(tables[i, :, : K + 1], centres[i], min_weight,
+                                                                member_share)
+                parts.append((g, offset[v] + k, weight, member, on))
                 visible[v] = vis
-                total += tot
+                total += whole
             advance(views.numel())
     votes = _sorted_votes(parts, device)
     rendering.maybe_cuda_sync(device)
@@ -243,17 +276,17 @@ def lift_votes(backend: str, inputs: AssociationInputs, min_weight: float, vote_
 
 def _sorted_votes(parts, device):
     if parts:
-        g, m, w, member = (torch.cat([p[i] for p in parts]) for i in range(4))
+        g, m, w, member, centre = (torch.cat([p[i] for p in parts]) for i in range(5))
     else:
         g = m = torch.zeros(0, dtype=torch.long, device=device)
-        w, member = torch.zeros(0, device=device), torch.zeros(0, dtype=torch.bool, device=device)
+        w = torch.zeros(0, device=device)
+        member = centre = torch.zeros(0, dtype=torch.bool, device=device)
     order = torch.argsort(g * (int(m.max()) + 1 if m.numel() else 1) + m)
-    return g[order].long(), m[order].long(), w[order].float(), member[order]
+    return g[order].long(), m[order].long(), w[order].float(), member[order], centre[order]
 
 
 @torch.no_grad()
-def lift_votes_reference(inputs: AssociationInputs, min_weight: float, vote_share: float,
-                         member_share: float) -> LiftVotes:
+def lift_votes_reference(inputs: AssociationInputs, min_weight: float, member_share: float) -> LiftVotes:
     """:func:`lift_votes` from :func:`mask_weights_reference`, each (Gaussian, view) tested in Python."""
     V, N = inputs.viewmats.shape[0], inputs.means.shape[0]
     mask_view, mask_local, offset = (t.cpu() for t in global_masks(inputs))
@@ -261,20 +294,23 @@ def lift_votes_reference(inputs: AssociationInputs, min_weight: float, vote_shar
     total = torch.zeros(N)
     rows = []
     for v in range(V):
-        w = mask_weights_reference(inputs, v)
+        w, centre = mask_weights_reference(inputs, v)
         for g in range(N):
             whole = float(w[g].sum())
-            total[g] += whole
             if whole < min_weight:
                 continue
             visible[v, g] = True
+            total[g] += whole
+            c = int(centre[g])
             for k in range(w.shape[1] - 1):
                 x = float(w[g, k + 1])
-                if x > 0 and x >= vote_share * whole:
-                    rows.append((g, int(offset[v]) + k, x, x >= member_share * whole))
+                member, on = x > 0 and x >= member_share * whole, x > 0 and c == k + 1
+                if member or on:
+                    rows.append((g, int(offset[v]) + k, x, member, on))
     rows.sort(key=lambda r: (r[0], r[1]))
     g = torch.tensor([r[0] for r in rows], dtype=torch.long)
     m = torch.tensor([r[1] for r in rows], dtype=torch.long)
     w = torch.tensor([r[2] for r in rows], dtype=torch.float32)
     member = torch.tensor([r[3] for r in rows], dtype=torch.bool)
-    return LiftVotes(g, m, w, member, visible, total, mask_view, mask_local)
+    on = torch.tensor([r[4] for r in rows], dtype=torch.bool)
+    return LiftVotes(g, m, w, member, on, visible, total, mask_view, mask_local)

@@ -6,7 +6,7 @@ a splatfacto checkpoint or a 3DGS PLY), with no gradient step after the RGB stag
 1. mask lifting: every Gaussian's blending weight inside every mask of every training view, and its votes
    (:mod:`oig_nerfstudio.model.lift_weights`);
 2. instances: masks that hold the same Gaussians across views become parts, parts inside one another's
-   masks objects, every Gaussian goes to the part that holds most of its weight
+   masks objects, every Gaussian goes to the part its centre votes for most
    (:mod:`oig_nerfstudio.model.lift_grouping`);
 3. the two-level hierarchy as a :class:`~oig_nerfstudio.model.codebook.TwoLevelCodebook` (objects = roots,
    parts = leaves; the Gaussians no part claims form one more root with one leaf that gets no language),
@@ -157,7 +157,7 @@ def lift_instances(model, datamanager, reference: bool = False) -> Dict:
     model.eval()
     try:
         inputs = build_lift_inputs(model, datamanager, cfg.lift_downscale)
-        votes = lift_votes(model.backend, inputs, cfg.lift_min_weight, cfg.lift_vote_share, cfg.lift_member_share,
+        votes = lift_votes(model.backend, inputs, cfg.lift_min_weight, cfg.lift_member_share,
                            max_elements=int(cfg.lift_batch_elements))
         groups = group_masks(votes, cfg.lift_link_share, cfg.lift_object_containment, cfg.lift_object_min_share,
                              cfg.lift_min_views, cfg.lift_assign_share, reference=reference,

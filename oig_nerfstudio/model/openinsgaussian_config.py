@@ -160,8 +160,6 @@ class OpenInsGaussianSettings(SplatfactoModelConfig):
     """Lifting: blending weights and mask maps at 1/this of the training resolution."""
     lift_min_weight: float = 0.02
     """Lifting: a Gaussian is visible in a view when its blending weight summed over the view's pixels is at least this."""
-    lift_vote_share: float = 0.1
-    """Lifting: a Gaussian votes for a mask when its blending weight inside it is at least this share of its weight in the view."""
     lift_member_share: float = 0.5
     """Lifting: a Gaussian belongs to a mask (for linking masks across views) when the mask holds at least this share of its weight in the view."""
     lift_link_share: float = 0.5
@@ -173,7 +171,7 @@ class OpenInsGaussianSettings(SplatfactoModelConfig):
     lift_min_views: int = 2
     """Lifting: a part needs masks in at least this many views."""
     lift_assign_share: float = 0.3
-    """Lifting: a Gaussian joins the part holding the largest share of its blending weight over all views when that share reaches this; else it stays unassigned."""
+    """Lifting: a Gaussian joins the part holding the largest share of its centre votes (its weight in the mask under its centre, per view) when that share reaches this; else it stays unassigned."""
     lift_batch_elements: int = 1 << 27
     """Lifting: weight-table and mask-graph entries computed at once (memory bound)."""
 

@@ -76,7 +76,8 @@ def run(cmd: AblateCommand) -> List[dict]:
     from oig_nerfstudio.model.language import associate_leaves
     from oig_nerfstudio.model.language import bind_language
 
-    assoc = associate_leaves(model, dm, fast=True)  # the segmentation is fixed: associate once
+    # the segmentation is fixed: associate once (a lifted run's matches come from its lifting)
+    assoc = None if getattr(model, "lift_matches", None) is not None else associate_leaves(model, dm, fast=True)
     rows = []
     for alpha in alphas:
         if alpha is not None:
