@@ -23,7 +23,9 @@ What lives where (the paper's stages -> code; docs/method.md has the equations):
 - what a checkpoint holds besides the Gaussians, and the NaN checks when one is loaded:
   :mod:`~oig_nerfstudio.model.checkpoint_state`, mixed into the model;
 - the stage schedule: :mod:`~oig_nerfstudio.model.schedule`; the per-stage timings:
-  :mod:`~oig_nerfstudio.model.stage_stats`.
+  :mod:`~oig_nerfstudio.model.stage_stats`;
+- the training-free lifting path (``mode = "lift"``, beyond the reference: the RGB stage, then the masks
+  lifted onto the Gaussians instead of stages 1-2): :mod:`~oig_nerfstudio.model.lifting`.
 
 The rendered instance feature of a Gaussian is ``(normalize(f) + 1) / 2`` (in [0, 1]^6, as
 OpenGaussian renders it); it is alpha-blended in the same rasterization pass as colour.
@@ -69,9 +71,9 @@ STAGE_TITLES = {
     "fine": "fine codebook stage (k-means inside each root, L_p)",
     "done": "schedule end (language binding)",
 }
+"""How the stage-change log line names each stage."""
 STAGE_TITLES_LIFT = {"done": "lifting (masks onto the Gaussians, instances, language binding; no training)"}
 """The stage-change log line's names in the lifting mode."""
-"""How the stage-change log line names each stage."""
 
 
 @dataclass
