@@ -66,6 +66,15 @@ def test_assignment_equals_its_reference(votes):
     assert int((fast[0] >= 0).sum()) < int((LG.assign_gaussians(votes, part_of_mask, 4, 0.0)[0] >= 0).sum())
 
 
+def test_matches_equal_their_reference(votes):
+    g = torch.Generator().manual_seed(2)
+    part_of_mask = torch.randint(-1, 3, (votes.num_masks,), generator=g)
+    fast = LG.part_matches(votes, part_of_mask)
+    ref = LG.part_matches_reference(votes, part_of_mask)
+    assert fast[0].shape[0] >= 5 and torch.equal(fast[0], ref[0])
+    torch.testing.assert_close(fast[1].cpu(), ref[1], atol=1e-5, rtol=1e-5)
+
+
 def test_grouping_equals_its_reference(votes):
     fast = LG.group_masks(votes, **KW)
     ref = LG.group_masks(votes, reference=True, **KW)

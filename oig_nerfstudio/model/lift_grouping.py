@@ -30,7 +30,8 @@ Beyond the reference (the training-free lifting path, docs/method.md "Lifting").
    :func:`assign_gaussians` (segment sums) has :func:`assign_gaussians_reference` (a loop over Gaussians) as
    its reference.
 4. **Matches.** In every view, a part's matched mask is the part's mask there with the most member weight:
-   the (leaf, view, mask) triples the language binding aggregates (:func:`part_matches`).
+   the (leaf, view, mask) triples the language binding aggregates (:func:`part_matches`; its reference
+   :func:`part_matches_reference`).
 """
 
 from __future__ import annotations
@@ -280,6 +281,25 @@ def part_matches(votes: LiftVotes, part_of_mask: Tensor) -> Tuple[Tensor, Tensor
     return out, weight[pick]
 
 
+def part_matches_reference(votes: LiftVotes, part_of_mask: Tensor) -> Tuple[Tensor, Tensor]:
+    """:func:`part_matches` with a dictionary of each (part, view)'s heaviest mask; the tests' reference."""
+    weight: Dict[int, float] = {}
+    for a, w, member in zip(votes.mask.tolist(), votes.weight.tolist(), votes.member.tolist()):
+        if member:
+            weight[a] = weight.get(a, 0.0) + w
+    best: Dict[Tuple[int, int], Tuple[float, int]] = {}
+    views, parts = votes.mask_view.tolist(), part_of_mask.tolist()
+    for a in range(votes.num_masks):
+        if parts[a] < 0:
+            continue
+        key, cand = (parts[a], views[a]), (weight.get(a, 0.0), -a)  # heaviest, then the smaller mask id
+        if key not in best or cand > best[key]:
+            best[key] = cand
+    rows = sorted((p, v, int(votes.mask_local[-neg_mask]), w) for (p, v), (w, neg_mask) in best.items())
+    matches = torch.tensor([r[:3] for r in rows], dtype=torch.long).reshape(-1, 3)
+    return matches.to(part_of_mask.device), torch.tensor([r[3] for r in rows], dtype=torch.float32)
+
+
 @torch.no_grad()
 def group_masks(votes: LiftVotes, link_share: float, object_containment: float, object_min_share: float,
                 min_views: int, assign_share: float, reference: bool = False,
@@ -321,7 +341,7 @@ def group_masks(votes: LiftVotes, link_share: float, object_containment: float, 
         firsts.scatter_reduce_(0, object_of_part, torch.arange(object_of_part.numel(), device=device), reduce="amin")
         rank = torch.argsort(torch.argsort(firsts))
         object_of_part = rank[object_of_part]
-    matches, weight = part_matches(votes, part_of_mask)
+    matches, weight = (part_matches_reference if reference else part_matches)(votes, part_of_mask)
     return LiftGroups(part, share, object_of_part.long(), part_of_mask, matches, weight,
                       num_links=int(part_edges.shape[0]), num_object_links=int(object_edges.shape[0]),
                       seconds=time.perf_counter() - t0)
