@@ -25,7 +25,9 @@ with the coverage overlap (a fragment leaf inherits its object's language; rebou
 the model's binding used the IoU, then the model's own binding is restored) and queries expanded over
 the leaves whose language is close to the best leaf's (``whole_query``); the ScanNet point labels
 likewise (``scannetscene_miou_whole``, ...), through the same rebinding
-(:func:`evaluate_whole_objects`). The standard keys stay the reference's.
+(:func:`evaluate_whole_objects`). The standard keys stay the reference's. A lifted run
+(:mod:`oig_nerfstudio.model.lifting`) is not rebound: its matches come from the lifting, whatever the overlap;
+its standard keys are its own matches under the reference's selection rules.
 
 The standard keys always come from the reference's binding (:func:`evaluate_standard_keys`): when the model's
 language was bound with other settings (``--pipeline.model.association-rescue True``, a coverage overlap, the
@@ -53,7 +55,14 @@ from torch import Tensor
 from oig_nerfstudio.eval import lerf_ovs as L
 from oig_nerfstudio.eval import scannet as S
 from oig_nerfstudio.model import rendering
-from oig_nerfstudio.model.language import REFERENCE_BINDING, bind_language, binding_settings, non_reference_binding
+from oig_nerfstudio.model.language import (
+    LIFT_OVERLAP,
+    REFERENCE_BINDING,
+    bind_language,
+    binding_settings,
+    language_overlap,
+    non_reference_binding,
+)
 from oig_nerfstudio.query.field import QueryConfig, QueryError
 from oig_nerfstudio.query.session import QuerySession
 
@@ -349,7 +358,8 @@ def language_bound_with(pipeline, overlap: Optional[str] = None, settings: Optio
     wanted = dict(settings or {})
     if overlap is not None:
         wanted["association_overlap"] = overlap
-    if model.leaf_embeddings is None or model.codebook is None:
+    lifted = language_overlap(model) == LIFT_OVERLAP  # a lifted run's matches come from the lifting: never rebound
+    if model.leaf_embeddings is None or model.codebook is None or lifted:
         yield
         return
     current = binding_settings(model)
