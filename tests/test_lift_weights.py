@@ -93,3 +93,19 @@ def test_views_are_batched_by_size_within_the_memory_bound(scene):
         mixed = cluttered_scene("iou")
         mixed.sizes = torch.tensor([[32, 24], [16, 24], [32, 24]])
         LW.mask_weights("torch", mixed, torch.tensor([0, 1]))
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="gsplat's kernels need a CUDA GPU")
+def test_gsplat_weights_equal_the_torch_rasterizers(scene):
+    """The backward-pass weights through gsplat's CUDA kernels equal those through the torch rasterizer (whose
+    tables equal the per-pixel reference above)."""
+    from dataclasses import fields, replace
+
+    cuda = replace(scene, **{f.name: getattr(scene, f.name).cuda() for f in fields(scene)
+                             if isinstance(getattr(scene, f.name), torch.Tensor)})
+    views = torch.arange(scene.viewmats.shape[0])
+    ref, ref_centre = LW.mask_weights("torch", scene, views)
+    fast, centre = LW.mask_weights("gsplat", cuda, views.cuda())
+    torch.testing.assert_close(fast.cpu(), ref, atol=1e-4, rtol=1e-4)
+    assert torch.equal(centre.cpu(), ref_centre)
