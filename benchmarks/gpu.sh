@@ -43,6 +43,7 @@
 #   profile*+        300  torch.profiler windows in every stage of the `stages` schedule (benchmarks/profile_stages.py):
 #                         wall ms per step, GPU busy time, CPU/GPU ms per part of a step, synchronisations, launches
 #   profile_uncached*+ 240  the same windows in the instance, coarse and fine stages without the frozen-geometry cache
+#   figure*          150  the README's figure (docs/make_figure.py, FIGURE_WIDTH x FIGURE_HEIGHT, default 480 x 360): figure/figure.png
 #   floor*+          300  the raw gsplat loop (benchmarks/raw_gsplat_loop.py) then our RGB stage, FLOOR_STEPS (default 2000)
 #                         steps each at full resolution on the same scene, one after the other: the RGB step's ratio
 #   densified*+      430  peak memory at a densified Gaussian count: RGB to step 10000 (densification's end),
@@ -115,8 +116,8 @@ ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded inst
            association train splatfacto stages uncached profile profile_uncached floor densified fox)
 declare -A ALLOW=([kmeans]=40 [query]=30 [nms]=50 [preprocess]=150 [sam_decoder]=40 [preprocess_worst]=90
                   [sharded]=120 [instance_losses]=40 [parity]=120 [tiny]=180 [scene]=150 [association]=120
-                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=240 [profile]=300 [profile_uncached]=240 [floor]=300 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000 [lift]=100000)
-NEEDS_GSPLAT=" cudatests parity tiny association train splatfacto stages uncached profile profile_uncached floor densified fox e2e whole lift "
+                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=240 [profile]=300 [profile_uncached]=240 [figure]=150 [floor]=300 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000 [lift]=100000)
+NEEDS_GSPLAT=" cudatests figure parity tiny association train splatfacto stages uncached profile profile_uncached floor densified fox e2e whole lift "
 NEEDS_SCENE=" association train splatfacto stages uncached profile profile_uncached floor densified e2e "
 NEEDS_FOX=" preprocess preprocess_worst sharded fox "
 
@@ -357,6 +358,10 @@ part_profile_uncached() {
     openinsgaussian --data "$SCENE_DIR" --output-dir "$WORK/runs_profile_uncached" --vis tensorboard \
     --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.model.background-color white "${STAGES_ARGS[@]}" \
     --pipeline.model.frozen-geometry-cache-gb 0
+}
+part_figure() {  # the README's figure (docs/make_figure.py) on a GPU-trained synthetic scene: $R/figure/figure.png
+  step 0 figure $PY docs/make_figure.py --out "$R/$PART/figure.png" --device cuda --width "${FIGURE_WIDTH:-480}" \
+    --height "${FIGURE_HEIGHT:-360}" --work "$WORK/figure"
 }
 part_floor() {
   local n=${FLOOR_STEPS:-2000}
