@@ -145,7 +145,9 @@ def test_query_export_and_viewer_on_a_lifted_run(lifted_run, lifted_pipeline, ti
     g = read_3dgs_ply(ply)
     model = lifted_pipeline.model
     assert torch.equal(g["leaf_id"].long(), model.codebook.leaf_ids.cpu())
-    assert set(g["label"].tolist()) == {0, 1}
+    bound = model.leaf_valid.cpu()[model.codebook.leaf_ids.cpu()]  # Gaussians whose leaf has language
+    labels = g["label"].long()
+    assert bool((labels[~bound] == -1).all()) and set(labels[bound].tolist()) == {0, 1}
     # the viewer's controls (what ns-viewer's text box calls) and the selection output it shows
     status = model.query_controls.apply("purple egg")
     assert "best leaf" in status, status
