@@ -416,32 +416,24 @@ part_e2e() {
   return $(( rc == 143 ? 0 : rc ))
 }
 
-# the whole-object benchmark, resumed across calls (see the part's line at the top)
-part_whole() {
-  local name=${WHOLE_NAME:-whole} args=()
+# resumable SCRIPT NAME ARGS JSON GREP: a benchmark script that keeps its finished rows under $WORK/NAME and goes on
+# where an earlier call on the same warm machine stopped; SIGTERM 30 s before the call's deadline (a training in
+# progress saves a checkpoint and is trained again next time). Its JSON and the log lines matching GREP come back.
+resumable() {
+  local script=$1 name=$2 argline=$3 json=$4 pattern=$5 args=()
   local out=$WORK/$name
-  read -r -a args <<< "${WHOLE_ARGS:-}"
-  # SIGTERM 30 s before the call's deadline: a training in progress saves a checkpoint (and is trained again next
-  # time); the rows measured so far are already in whole_objects.json
-  PART_END=$(( DEADLINE - 30 )) KILL_AFTER=20 APPEND_LOG=1 step 0 "$name" $PY benchmarks/whole_objects.py --out "$out" "${args[@]}"
+  read -r -a args <<< "$argline"
+  PART_END=$(( DEADLINE - 30 )) KILL_AFTER=20 APPEND_LOG=1 step 0 "$name" $PY "benchmarks/$script" --out "$out" "${args[@]}"
   local rc=$?
   [[ -n $DRY_RUN ]] && return 0
-  cp "$out/whole_objects.json" "$R/$PART/whole_objects_$name.json" 2>/dev/null
-  grep -a "trained run" "$LOGS/$name.log" > "$R/$PART/${name}_training.txt" 2>/dev/null
+  cp "$out/$json.json" "$R/$PART/${json}_$name.json" 2>/dev/null
+  grep -aE "$pattern" "$LOGS/$name.log" > "$R/$PART/${name}_summary.txt" 2>/dev/null
   return $rc
 }
-
-# the lifting benchmark, resumed across calls (see the part's line at the top)
+# the whole-object and the lifting benchmarks (see their lines at the top)
+part_whole() { resumable whole_objects.py "${WHOLE_NAME:-whole}" "${WHOLE_ARGS:-}" whole_objects "trained run"; }
 part_lift() {
-  local name=${LIFT_NAME:-lift} args=()
-  local out=$WORK/$name
-  read -r -a args <<< "${LIFT_ARGS:-}"
-  PART_END=$(( DEADLINE - 30 )) KILL_AFTER=20 APPEND_LOG=1 step 0 "$name" $PY benchmarks/lifting.py --out "$out" "${args[@]}"
-  local rc=$?
-  [[ -n $DRY_RUN ]] && return 0
-  cp "$out/lifting.json" "$R/$PART/lifting_$name.json" 2>/dev/null
-  grep -aE "trained run|RGB run|after the RGB stage|Lifted" "$LOGS/$name.log" > "$R/$PART/${name}_summary.txt" 2>/dev/null
-  return $rc
+  resumable lifting.py "${LIFT_NAME:-lift}" "${LIFT_ARGS:-}" lifting "trained run|RGB run|after the RGB stage|Lifted"
 }
 
 dry_scene=""
