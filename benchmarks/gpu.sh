@@ -112,7 +112,7 @@ ASSOC_DOWNSCALE=${ASSOC_DOWNSCALE:-2}
 QUIET_PREPROCESS=${QUIET_PREPROCESS:-}
 B="$PY benchmarks/bench.py"
 
-ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded instance_losses cudatests parity tiny scene
+ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded instance_losses cudatests figure parity tiny scene
            association train splatfacto stages uncached profile profile_uncached floor densified fox)
 declare -A ALLOW=([kmeans]=40 [query]=30 [nms]=50 [preprocess]=150 [sam_decoder]=40 [preprocess_worst]=90
                   [sharded]=120 [instance_losses]=40 [parity]=120 [tiny]=180 [scene]=150 [association]=120
@@ -274,6 +274,7 @@ part_parity() {
 part_cudatests() {  # every test file with a CUDA case (a cuda mark or a skip without CUDA)
   local files
   mapfile -t files < <(grep -lE "mark\.cuda|not torch\.cuda\.is_available\(\)" tests/test_*.py)
+  (( ${#files[@]} )) || { note "cudatests: no test file with a CUDA case found under tests/"; return 1; }
   echo "${files[*]}" > "$R/$PART/files.txt"
   step 0 cudatests "$PY" -m pytest -q -p no:cacheprovider --junitxml="$R/$PART/junit.xml" "${files[@]}"
 }
@@ -416,22 +417,23 @@ part_e2e() {
   return $(( rc == 143 ? 0 : rc ))
 }
 
-# resumable SCRIPT NAME ARGS JSON GREP: a benchmark script that keeps its finished rows under $WORK/NAME and goes on
+# resumable SCRIPT NAME ARGS JSON GREP [LOG]: a benchmark script that keeps its finished rows under $WORK/NAME and goes on
 # where an earlier call on the same warm machine stopped; SIGTERM 30 s before the call's deadline (a training in
-# progress saves a checkpoint and is trained again next time). Its JSON and the log lines matching GREP come back.
+# progress saves a checkpoint and is trained again next time). Its JSON and the log lines matching GREP come back
+# (as NAME_LOG.txt, default NAME_summary.txt).
 resumable() {
-  local script=$1 name=$2 argline=$3 json=$4 pattern=$5 args=()
+  local script=$1 name=$2 argline=$3 json=$4 pattern=$5 logname=${6:-summary} args=()
   local out=$WORK/$name
   read -r -a args <<< "$argline"
   PART_END=$(( DEADLINE - 30 )) KILL_AFTER=20 APPEND_LOG=1 step 0 "$name" $PY "benchmarks/$script" --out "$out" "${args[@]}"
   local rc=$?
   [[ -n $DRY_RUN ]] && return 0
   cp "$out/$json.json" "$R/$PART/${json}_$name.json" 2>/dev/null
-  grep -aE "$pattern" "$LOGS/$name.log" > "$R/$PART/${name}_summary.txt" 2>/dev/null
+  grep -aE "$pattern" "$LOGS/$name.log" > "$R/$PART/${name}_${logname}.txt" 2>/dev/null
   return $rc
 }
 # the whole-object and the lifting benchmarks (see their lines at the top)
-part_whole() { resumable whole_objects.py "${WHOLE_NAME:-whole}" "${WHOLE_ARGS:-}" whole_objects "trained run"; }
+part_whole() { resumable whole_objects.py "${WHOLE_NAME:-whole}" "${WHOLE_ARGS:-}" whole_objects "trained run" training; }
 part_lift() {
   resumable lifting.py "${LIFT_NAME:-lift}" "${LIFT_ARGS:-}" lifting "trained run|RGB run|after the RGB stage|Lifted"
 }

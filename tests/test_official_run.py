@@ -195,6 +195,11 @@ def test_a_model_configured_with_another_pos_weight_is_warned(tmp_path):
         R.load_official_run(model, path)
 
 
+def test_an_official_run_and_the_lifting_mode_exclude_each_other(tmp_path):
+    with pytest.raises(ValueError, match="use one or the other"):
+        _model({}, official_run=tmp_path, mode="lift")
+
+
 def test_official_run_skips_every_stage_and_its_only_step_trains_nothing(tmp_path):
     model = _model({}, official_run=tmp_path)
     assert model.schedule.total_steps == 0 and model.stage_at(0) == "done"

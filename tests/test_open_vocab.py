@@ -239,6 +239,46 @@ def test_standard_keys_rebind_with_the_reference_settings_and_the_trained_bindin
     assert not any(s[0] == "bind" for s in seen)
 
 
+def test_a_lifted_run_is_re_aggregated_for_the_standard_keys_but_keeps_its_matches(monkeypatch):
+    """A lifted run bound with the mean: the standard keys re-aggregate its matches by attention (the reference's
+    aggregation); its association settings (the lifting's, overlap "lift") are not the association's to redo, and
+    a lifted run bound by attention is evaluated as it is, whatever its config says of the association."""
+    from oig_nerfstudio.eval import open_vocab as OV
+    from oig_nerfstudio.model.language import LIFT_OVERLAP
+
+    emb = torch.eye(3)
+    model = SimpleNamespace(leaf_embeddings=emb, leaf_num_views=torch.tensor([5, 5, 5]),
+                            leaf_valid=torch.ones(3, dtype=torch.bool), query_state=None, codebook=object(),
+                            gaussian_mask_votes=None,
+                            language_info={"association_overlap": LIFT_OVERLAP,
+                                           "binding": {"aggregation": "mean", "attention_temperature": 1.0}},
+                            config=SimpleNamespace(aggregation="mean", attention_temperature=1.0,
+                                                   association_overlap="coverage", association_rescue=True))
+    pipe = SimpleNamespace(model=model, datamanager=object())
+    binds = []
+
+    def fake_bind(m, dm, aggregation=None, mask_votes=None, purpose=None):
+        binds.append((aggregation, m.config.association_overlap, m.config.association_rescue))
+        m.language_info = {"association_overlap": LIFT_OVERLAP, "binding": {"aggregation": aggregation,
+                                                                            "attention_temperature": 1.0}}
+
+    def fake_lerf(p, config, output_path=None):
+        return OV.EvalOutcome(metrics={"lerf_ovs_miou": 0.6 if p.model.language_info["binding"]["aggregation"]
+                                       == "attention" else 0.5})
+
+    monkeypatch.setattr(OV, "bind_language", fake_bind)
+    monkeypatch.setattr(OV, "evaluate_lerf_ovs", fake_lerf)
+    monkeypatch.setattr(OV, "evaluate_scannet", lambda p, c: OV.EvalOutcome())
+    out = OV.evaluate_standard_keys(pipe, OpenVocabEvalConfig())
+    assert out.metrics == {"lerf_ovs_miou": 0.6, "lerf_ovs_miou_trained": 0.5}
+    assert binds == [("attention", "coverage", True)]  # only the aggregation set to the reference's
+    assert model.config.aggregation == "mean" and model.leaf_embeddings is emb
+    binds.clear()
+    model.language_info = {"association_overlap": LIFT_OVERLAP,
+                           "binding": {"aggregation": "attention", "attention_temperature": 1.0}}
+    assert OV.evaluate_standard_keys(pipe, OpenVocabEvalConfig()).metrics == {"lerf_ovs_miou": 0.6} and not binds
+
+
 def test_standard_keys_of_a_rescue_bound_model_are_the_reference_bindings(trained_pipeline):
     """The trained SYNTHETIC scene bound with the core rescue: ns-eval's standard keys equal those of the same model
     bound with the reference's settings; the rescue binding's own numbers are the *_trained keys; the model keeps

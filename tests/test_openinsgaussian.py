@@ -139,5 +139,9 @@ def test_a_training_views_mask_layout_is_made_once_and_remade_for_new_masks():
     assert m._mask_layout(batch, masks.long()) is first
     new = masks.clone()
     assert m._mask_layout({"image_idx": 1, "ins_mask": new}, new.long()) is not first
+    # with the datamanager's generation, a fresh device copy of the same masks (images cached on the host) keeps it
+    kept = m._mask_layout({"image_idx": 2, "ins_mask": masks.clone(), "ins_mask_generation": 1}, masks.long())
+    assert m._mask_layout({"image_idx": 2, "ins_mask": masks.clone(), "ins_mask_generation": 1}, masks.long()) is kept
+    assert m._mask_layout({"image_idx": 2, "ins_mask": masks.clone(), "ins_mask_generation": 2}, masks.long()) is not kept
     m.eval()
     assert m._mask_layout(batch, masks.long()) is None

@@ -28,3 +28,25 @@ def test_bad_arguments_fail_before_torch_is_imported(args, code, words, tmp_path
     assert words in said, said[-3000:]
     imported = _imported(proc.stderr)
     assert "tyro" in imported and "torch" not in imported and "numpy" not in imported
+
+
+def test_labels_output_must_lie_outside_the_scene_and_not_replace_labels(tmp_path):
+    """--labels-output puts the labels at <labels-output>/<scene name>: never the scene or a folder holding it,
+    and never over existing labels without --overwrite."""
+    from oig_nerfstudio.cli_args import CommandError
+    from oig_nerfstudio.scripts.synthetic import validate
+    from oig_nerfstudio.synthetic.config import SyntheticSceneConfig
+
+    scene = tmp_path / "data" / "syn"
+    with pytest.raises(CommandError, match="is the scene"):
+        validate(SyntheticSceneConfig(output=scene, labels_output=tmp_path / "data"))
+    nested = tmp_path / "syn" / "syn"
+    with pytest.raises(CommandError, match="holds it"):
+        validate(SyntheticSceneConfig(output=nested, labels_output=tmp_path))
+    labels = tmp_path / "label"
+    (labels / "syn").mkdir(parents=True)
+    (labels / "syn" / "frame_00000.json").write_text("{}")
+    with pytest.raises(CommandError, match="already holds files"):
+        validate(SyntheticSceneConfig(output=scene, labels_output=labels))
+    validate(SyntheticSceneConfig(output=scene, labels_output=labels, overwrite=True))
+    validate(SyntheticSceneConfig(output=scene, labels_output=tmp_path / "other"))

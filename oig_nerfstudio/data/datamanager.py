@@ -254,6 +254,7 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
             self._set_fused(fused)
         for c, m in zip(cached, maps):
             c["ins_mask"] = m
+        self.mask_generation = getattr(self, "mask_generation", 0) + 1  # what the model keeps per view is stale
         n_masks = [int(f.shape[0]) for f in self.train_mask_features]
         empty = sum(1 for n in n_masks if n == 0)
         CONSOLE.log(
@@ -326,13 +327,18 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         modifies it); so are the mask maps, next to the images that ``cache_images`` keeps there."""
         image_idx = self.train_view_at(step)
         cached = self.cached_train[image_idx]
+        device = torch.device(self.device)
         for key in ("image", "ins_mask"):
-            if key in cached and cached[key].device != self.device and self.config.cache_images == "gpu":
-                cached[key] = cached[key].to(self.device)
+            t = cached.get(key)
+            on_device = t is not None and t.device.type == device.type and device.index in (None, t.device.index)
+            if t is not None and not on_device and self.config.cache_images == "gpu":
+                cached[key] = t.to(device)
         data = cached.copy()  # a copy: the trainer's dict never reaches the cache
         data["image"] = data["image"].to(self.device)
         if "ins_mask" in data:
             data["ins_mask"] = data["ins_mask"].to(self.device)
+            # the model keeps what it derives from a view's masks (their layout) until the masks are set again
+            data["ins_mask_generation"] = getattr(self, "mask_generation", 0)
         cameras = getattr(self, "_device_cameras", None)
         if cameras is None:
             cameras = self._device_cameras = {}

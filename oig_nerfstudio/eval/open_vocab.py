@@ -26,8 +26,9 @@ the model's binding used the IoU, then the model's own binding is restored) and 
 the leaves whose language is close to the best leaf's (``whole_query``); the ScanNet point labels
 likewise (``scannetscene_miou_whole``, ...), through the same rebinding
 (:func:`evaluate_whole_objects`). The standard keys stay the reference's. A lifted run
-(:mod:`oig_nerfstudio.model.lifting`) is not rebound: its matches come from the lifting, whatever the overlap;
-its standard keys are its own matches under the reference's selection rules.
+(:mod:`oig_nerfstudio.model.lifting`) keeps its matches, which come from the lifting whatever the overlap: its
+standard keys are its matches under the reference's selection rules, re-aggregated with the reference's
+aggregation when it was bound with another.
 
 The standard keys always come from the reference's binding (:func:`evaluate_standard_keys`): when the model's
 language was bound with other settings (``--pipeline.model.association-rescue True``, a coverage overlap, the
@@ -56,6 +57,7 @@ from oig_nerfstudio.eval import lerf_ovs as L
 from oig_nerfstudio.eval import scannet as S
 from oig_nerfstudio.model import rendering
 from oig_nerfstudio.model.language import (
+    LIFT_BINDING_KEYS,
     LIFT_OVERLAP,
     REFERENCE_BINDING,
     bind_language,
@@ -358,8 +360,9 @@ def language_bound_with(pipeline, overlap: Optional[str] = None, settings: Optio
     wanted = dict(settings or {})
     if overlap is not None:
         wanted["association_overlap"] = overlap
-    lifted = language_overlap(model) == LIFT_OVERLAP  # a lifted run's matches come from the lifting: never rebound
-    if model.leaf_embeddings is None or model.codebook is None or lifted:
+    if language_overlap(model) == LIFT_OVERLAP:  # a lifted run's matches come from the lifting: only re-aggregated
+        wanted = {k: v for k, v in wanted.items() if k in LIFT_BINDING_KEYS}
+    if model.leaf_embeddings is None or model.codebook is None or not wanted:
         yield
         return
     current = binding_settings(model)

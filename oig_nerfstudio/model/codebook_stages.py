@@ -370,15 +370,16 @@ class CodebookStages:
         return self.render(camera, channels, rgb=False, subset=subset, scale_factor=factor)
 
     def root_members(self, root: int) -> Tensor:
-        """The Gaussians of one root, ascending indices on the model's device; found once per root and codebook
-        (the fine stage renders the current root at every step: a boolean selection would wait for the GPU)."""
-        book = self.codebook
+        """The Gaussians of one root, ascending indices on the model's device; found once per root and coarse
+        assignment (the fine stage renders the current root at every step: a boolean selection would wait for the
+        GPU)."""
+        ids = self.codebook.coarse_ids  # kept by the fine stage's refits (only a coarse refit replaces it)
         cache = getattr(self, "_root_members_cache", None)
-        if cache is None or cache[0] is not book:
-            cache = self._root_members_cache = (book, {})
+        if cache is None or cache[0] is not ids:
+            cache = self._root_members_cache = (ids, {})
         members = cache[1].get(root)
         if members is None:
-            members = cache[1][root] = (book.coarse_ids.to(self.device) == root).nonzero().squeeze(1)
+            members = cache[1][root] = (ids.to(self.device) == root).nonzero().squeeze(1)
         return members
 
     def root_occurs_in(self, view: int, root: int) -> bool:

@@ -54,8 +54,10 @@ addresses (most of the instance step's GPU time). On the CPU the scatter is sequ
 
 
 class MaskLayout(NamedTuple):
-    """What the losses need of one mask map, computed once per map (:func:`mask_layout`; the model keeps it
-    per training view, since a view's masks never change): every pixel's slot and the slots' pixel counts.
+    """What the losses need of one mask map beyond its pixels, computed once per map (:func:`mask_layout`; the
+    model keeps it per training view, since a view's masks never change): the number of slots, their pixel
+    counts and the masks. No per-pixel tensor is kept (a view's slots follow from its map in one pass), except
+    for maps whose ids are far sparser than their pixels.
 
     Pixels are addressed by *slot*: a mask's slot is its (dense) id, and every unmasked pixel goes to one extra
     slot ``S`` whose sums are computed and thrown away, so nothing is gathered, sorted or compacted per pixel
@@ -63,14 +65,13 @@ class MaskLayout(NamedTuple):
     time)."""
 
     shape: Tuple[int, int]  # (H, W) of the map
-    slot: Tensor  # [HW] int64 slot of every pixel: its mask's dense id, S where no mask covers it
-    spread: Tensor  # [HW] int64 slot + (S + 1) * (pixel % groups): the scatter's target among the interleaved copies
     groups: int  # interleaved copies of the slots the sums scatter into (1: a plain scatter)
     num_slots: int  # S
     counts_all: Tensor  # [S + 1] int64 pixels per slot
     rows: Tensor  # [M] int64 slot of every mask
     ids: Tensor  # [M] int64 mask id of every mask, ascending
     pixelless_ids: str  # the rule that chose the masks
+    dense_slot: Optional[Tensor] = None  # [HW] int64 slot per pixel, kept only for ids renumbered densely
 
 
 class MaskStats(NamedTuple):
@@ -81,18 +82,34 @@ class MaskStats(NamedTuple):
     ids: Tensor  # [M] int64 mask id of every row, ascending
     flat_feat: Tensor  # [HW, C] the feature map, flattened
     slot: Tensor  # [HW] int64 slot of every pixel: its mask's dense id, S where no mask covers it
+    spread: Tensor  # [HW] int64 the scatters' target: slot + (S + 1) * (pixel % groups)
     slot_means: Tensor  # [S + 1, C] mean feature per slot (0 for slots without valid pixels and for slot S)
     rows: Tensor  # [M] int64 slot of every row of ``means``
     layout: MaskLayout  # the map's layout
 
 
-def scatter_sum(values: Tensor, layout: MaskLayout) -> Tensor:
+def pixel_slots(mask_map: Tensor, layout: MaskLayout) -> Tuple[Tensor, Tensor]:
+    """Every pixel's slot [HW] and the scatters' target among the interleaved copies [HW] (int64), from the map
+    and its layout: a few elementwise passes, no host sync."""
+    if layout.dense_slot is not None:
+        slot = layout.dense_slot
+    else:
+        flat = mask_map.reshape(-1).long()
+        slot = torch.where(flat >= 0, flat, layout.num_slots)
+    if layout.groups <= 1:
+        return slot, slot
+    pixel = torch.arange(slot.numel(), device=slot.device)
+    return slot, slot + (layout.num_slots + 1) * (pixel % layout.groups)
+
+
+def scatter_sum(values: Tensor, spread: Tensor, layout: MaskLayout) -> Tensor:
     """Per-slot sums of per-pixel values: ``[HW, ...] -> [S + 1, ...]`` (differentiable), through the layout's
-    interleaved copies of the slots (the same sums, fewer colliding atomic additions on a GPU)."""
+    interleaved copies of the slots (``spread`` from :func:`pixel_slots`: the same sums, fewer colliding atomic
+    additions on a GPU)."""
     n = layout.num_slots + 1
     if layout.groups <= 1:
-        return values.new_zeros((n,) + tuple(values.shape[1:])).index_add_(0, layout.slot, values)
-    out = values.new_zeros((n * layout.groups,) + tuple(values.shape[1:])).index_add_(0, layout.spread, values)
+        return values.new_zeros((n,) + tuple(values.shape[1:])).index_add_(0, spread, values)
+    out = values.new_zeros((n * layout.groups,) + tuple(values.shape[1:])).index_add_(0, spread, values)
     return out.view((layout.groups, n) + tuple(values.shape[1:])).sum(0)
 
 
@@ -170,12 +187,8 @@ def mask_layout(mask_map: Tensor, pixelless_ids: PixellessIds = "count", groups:
     ids = rows if id_of_slot is None else id_of_slot[rows]
     if groups is None:
         groups = SCATTER_GROUPS_CUDA if mask_map.is_cuda else 1
-    groups = max(1, int(groups))
-    spread = slot
-    if groups > 1:
-        pixel = torch.arange(slot.numel(), device=slot.device)
-        spread = slot + (num_slots + 1) * (pixel % groups)
-    return MaskLayout(tuple(mask_map.shape), slot, spread, groups, num_slots, counts_all, rows, ids, pixelless_ids)
+    return MaskLayout(tuple(mask_map.shape), max(1, int(groups)), num_slots, counts_all, rows, ids, pixelless_ids,
+                      slot if id_of_slot is not None else None)
 
 
 def mask_stats(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor] = None,
@@ -188,26 +201,27 @@ def mask_stats(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor] = None,
         layout = mask_layout(mask_map, pixelless_ids)
     elif layout.pixelless_ids != pixelless_ids:
         raise ValueError(f"the mask layout counts pixel-less ids as {layout.pixelless_ids!r}, not {pixelless_ids!r}")
-    elif layout.shape != tuple(mask_map.shape) or layout.slot.device != feat.device:
-        raise ValueError(f"the mask layout was made for a {layout.shape} map on {layout.slot.device}, not this "
+    elif layout.shape != tuple(mask_map.shape) or layout.counts_all.device != feat.device:
+        raise ValueError(f"the mask layout was made for a {layout.shape} map on {layout.counts_all.device}, not this "
                          f"{tuple(mask_map.shape)} one on {feat.device}: make it from this map (mask_layout)")
     channels = feat.shape[-1]
     flat_feat = feat.reshape(-1, channels)
     num_slots = layout.num_slots
+    slot, spread = pixel_slots(mask_map, layout)
     if valid is None:
-        sums = scatter_sum(flat_feat, layout)
+        sums = scatter_sum(flat_feat, spread, layout)
         mean_counts = layout.counts_all
     else:  # the mean runs over the mask's valid pixels only (the reference's mask ∩ alpha > 0.7)
         flat_valid = valid.reshape(-1).to(flat_feat.dtype)
-        sums = scatter_sum(flat_feat * flat_valid.unsqueeze(-1), layout)
-        mean_counts = scatter_sum(flat_valid, layout)  # whole numbers, exact in floating point
+        sums = scatter_sum(flat_feat * flat_valid.unsqueeze(-1), spread, layout)
+        mean_counts = scatter_sum(flat_valid, spread, layout)  # whole numbers, exact in floating point
     # mbar_i = (B_i . V . M^f) / max(sum(B_i . V), 1): slots without (valid) pixels get 0, as the
     # reference's clamp(min=1) gives; the unmasked pixels' slot gets 0
     means_all = sums[:num_slots] / mean_counts[:num_slots].clamp_min(1).unsqueeze(-1).to(sums.dtype)
     slot_means = torch.cat([means_all, means_all.new_zeros(1, channels)])
     rows = layout.rows
     return MaskStats(slot_means.index_select(0, rows), layout.counts_all.index_select(0, rows), layout.ids, flat_feat,
-                     layout.slot, slot_means, rows, layout)
+                     slot, spread, slot_means, rows, layout)
 
 
 def mask_mean_features(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor] = None,
@@ -297,10 +311,10 @@ def _smoothing_from_stats(feat: Tensor, stats: MaskStats, form: SmoothingForm) -
     # ||M^f_p - mbar_i||^2 for every pixel p (of mask i); the unmasked pixels' slot is dropped below
     squared = (stats.flat_feat - stats.slot_means.index_select(0, stats.slot)).square().sum(-1)  # [HW]
     if form == "mean_squared":
-        per_slot = scatter_sum(squared, stats.layout)
+        per_slot = scatter_sum(squared, stats.spread, stats.layout)
         return per_slot.index_select(0, stats.rows).sum() / stats.counts.sum().to(squared.dtype)
     dist = _safe_norm(squared)  # [HW]
-    per_slot = scatter_sum(dist, stats.layout)
+    per_slot = scatter_sum(dist, stats.spread, stats.layout)
     # per mask: distances summed over its pixels / its pixel count clamped to 1 (a pixel-less id: 0)
     return (per_slot.index_select(0, stats.rows) / stats.counts.clamp_min(1).to(dist.dtype)).mean()
 

@@ -75,12 +75,19 @@ def binding_settings(model) -> Dict[str, object]:
     return out
 
 
+LIFT_BINDING_KEYS = ("aggregation", "attention_temperature")
+"""The :data:`REFERENCE_BINDING` settings a lifted run's binding uses: its matches come from the lifting, the
+association's settings do not apply."""
+
+
 def non_reference_binding(model) -> Dict[str, object]:
     """The settings where the model's current binding differs from :data:`REFERENCE_BINDING` ({} when it is the
-    reference's, or when no language is bound)."""
-    if getattr(model, "leaf_embeddings", None) is None or language_overlap(model) == LIFT_OVERLAP:
+    reference's, or when no language is bound); for a lifted run, only its aggregation's (:data:`LIFT_BINDING_KEYS`)."""
+    if getattr(model, "leaf_embeddings", None) is None:
         return {}
-    return {k: v for k, v in binding_settings(model).items() if v != REFERENCE_BINDING[k]}
+    settings = binding_settings(model)
+    keys = LIFT_BINDING_KEYS if language_overlap(model) == LIFT_OVERLAP else tuple(REFERENCE_BINDING)
+    return {k: settings[k] for k in keys if k in settings and settings[k] != REFERENCE_BINDING[k]}
 
 
 class LanguageBindingError(RuntimeError):
@@ -178,6 +185,7 @@ def bind_lifted_language(model, datamanager, aggregation: Optional[str] = None,
     info = _aggregate(model, datamanager, assoc, method, {
         "association_seconds": 0.0, "association_path": LIFT_OVERLAP, "association_overlap": LIFT_OVERLAP,
         "mask_votes": bool(votes), "association_rescue": None,
+        "binding": {"aggregation": str(method), "attention_temperature": float(model.config.attention_temperature)},
     }, purpose)
     info["binding_seconds"] = time.perf_counter() - t0
     info["lift"] = dict(getattr(model, "lift_info", {}))

@@ -118,6 +118,10 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
             schedule = StageSchedule(cfg.rgb_end_step, cfg.instance_end_step, cfg.coarse_end_step, cfg.fine_end_step)
         self.schedule = schedule.skip_rgb() if cfg.pretrained_gaussians is not None else schedule
         if getattr(cfg, "official_run", None) is not None:  # every stage ran in the official code (model/official_run.py)
+            if cfg.mode == "lift":
+                raise ValueError("--pipeline.model.official-run loads an official run's instance features and codebook, "
+                                 "--pipeline.model.mode lift replaces them by a lifting: use one or the other (to lift "
+                                 "the official Gaussians, pass their point cloud as --pipeline.model.pretrained-gaussians)")
             self.schedule = StageSchedule(0, 0, 0, 0)
 
         params = self._initial_gaussians()
@@ -207,7 +211,7 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
         # mask layout, the constant background and zero, and how often the trainer logs metrics (None: every step)
         self._view_cache: Dict[Tuple[int, int], Tuple[Tensor, Tensor, int, int]] = {}
         self._constants: Dict[Tuple[str, str], Tensor] = {}
-        self._mask_layouts: Dict[Tuple[int, str], Tuple[Tensor, il.MaskLayout]] = {}
+        self._mask_layouts: Dict[Tuple[int, str], Tuple[Tuple, Optional[Tensor], il.MaskLayout]] = {}
         self.metrics_every: Optional[int] = None
 
     def _initial_gaussians(self) -> Dict[str, Tensor]:
@@ -596,15 +600,21 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
 
     def _mask_layout(self, batch: Dict, mask: Tensor) -> Optional[il.MaskLayout]:
         """The slots of a training view's mask map (:func:`~oig_nerfstudio.model.instance_losses.mask_layout`),
-        made once per view while the datamanager hands out the same map; None outside training."""
+        made once per view and kept while the datamanager's masks stay the same (its ``ins_mask_generation``;
+        without one, while it hands out the same tensor); None outside training."""
         view, source = batch.get("image_idx"), batch.get("ins_mask")
         if not self.training or view is None or source is None:
             return None
+        generation = batch.get("ins_mask_generation")
+        # the tensor itself stays referenced beside its id, so the id cannot be reused by another tensor meanwhile
+        token = ("generation", int(generation)) if generation is not None else ("tensor", id(source))
         key = (int(view), self.config.instance_pixelless_ids)
         hit = self._mask_layouts.get(key)
-        if hit is None or hit[0] is not source or hit[1].shape != tuple(mask.shape) or hit[1].slot.device != mask.device:
-            hit = self._mask_layouts[key] = (source, il.mask_layout(mask, self.config.instance_pixelless_ids))
-        return hit[1]
+        if (hit is None or hit[0] != token or hit[2].shape != tuple(mask.shape)
+                or hit[2].counts_all.device != mask.device):
+            hit = self._mask_layouts[key] = (token, source if generation is None else None,
+                                             il.mask_layout(mask, self.config.instance_pixelless_ids))
+        return hit[2]
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
         """Training metrics (logged as plain numbers): PSNR in the RGB stage, the Gaussian count always. During

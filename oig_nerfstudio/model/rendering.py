@@ -60,12 +60,14 @@ def camera_intrinsics(camera, scale: float = 1.0) -> Tuple[Tensor, int, int]:
     its resolution, without touching the camera: the numbers nerfstudio's ``rescale_output_resolution`` followed
     by ``get_intrinsics_matrices`` give (focal lengths and principal point times the float32 factor, sizes
     floored), which mutate the camera instead (and do not restore a size that the factor does not divide)."""
+    # one read from the device: the four intrinsics (float32) and the two sizes (whole numbers, exact in float64)
+    values = torch.stack([getattr(camera, n).reshape(-1)[0].double() for n in ("fx", "fy", "cx", "cy", "width",
+                                                                                   "height")]).cpu()
     s = torch.tensor([float(scale)], dtype=torch.float32)
-    fx, fy, cx, cy = (getattr(camera, n).reshape(-1)[:1].cpu() * s for n in ("fx", "fy", "cx", "cy"))
+    fx, fy, cx, cy = (values[i : i + 1].float() * s for i in range(4))
     K = torch.zeros(1, 3, 3, dtype=torch.float32)
     K[0, 0, 0], K[0, 1, 1], K[0, 0, 2], K[0, 1, 2], K[0, 2, 2] = fx[0], fy[0], cx[0], cy[0], 1.0
-    width = int((camera.width.reshape(-1)[:1].cpu() * s).to(torch.int64)[0])
-    height = int((camera.height.reshape(-1)[:1].cpu() * s).to(torch.int64)[0])
+    width, height = (int((values[i : i + 1].to(torch.int64) * s).to(torch.int64)[0]) for i in (4, 5))
     return K.to(camera.device), width, height
 
 

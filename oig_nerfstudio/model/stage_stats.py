@@ -128,7 +128,6 @@ class StageStats:
         """Closes the open window and writes every stage's figures (the end of training)."""
         if self.enabled:
             self.close_window()
-            self._record_peak_memory()
         write_stage_stats(self.run_dir, self.stages, language_info, self.notes)
 
 

@@ -16,11 +16,24 @@ from oig_nerfstudio.synthetic.config import SyntheticSceneConfig
 
 
 def validate(config: SyntheticSceneConfig) -> None:
-    """The output folder must be writable, and empty unless ``--overwrite`` (raises :class:`CommandError`)."""
+    """The output folder must be writable, and empty unless ``--overwrite``; ``--labels-output``'s scene folder
+    (``<labels-output>/<output's name>``) must lie outside the scene and, unless ``--overwrite``, not exist yet
+    (raises :class:`CommandError`)."""
     require_writable_folder(config.output, "--output")
     if config.output.is_dir() and any(config.output.iterdir()) and not config.overwrite:
         raise CommandError(f"--output {config.output} is not empty: pass --overwrite (only the generator's own "
                            "files are replaced) or choose another folder")
+    if config.labels_output is not None:
+        target = (config.labels_output / config.output.name).resolve()
+        scene = config.output.resolve()
+        if target == scene or scene in target.parents or target in scene.parents:
+            raise CommandError(f"--labels-output {config.labels_output} would put the labels at {target}, which is "
+                               f"the scene {scene} or holds it: choose a folder beside the scene (e.g. its parent's "
+                               "label/)")
+        require_writable_folder(config.labels_output, "--labels-output")
+        if target.is_dir() and any(target.iterdir()) and not config.overwrite:
+            raise CommandError(f"{target} (--labels-output/<scene name>) already holds files: pass --overwrite to "
+                               "replace them, or choose another --labels-output")
 
 
 def main() -> None:
