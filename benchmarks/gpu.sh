@@ -54,7 +54,8 @@
 #                         takes whatever the call has left, then stops with SIGTERM (a checkpoint); the next call with
 #                         `e2e` on the same warm machine resumes it, until the language is bound. Each segment's wall
 #                         time goes to e2e_<name>_segments.txt. E2E_NAME (default e2e) names the run, E2E_ARGS adds
-#                         ns-train arguments (e.g. E2E_NAME=e2e_seq E2E_ARGS="--pipeline.datamanager.overlap-preprocessing False")
+#                         ns-train arguments (e.g. E2E_NAME=e2e_seq E2E_ARGS="--pipeline.datamanager.overlap-preprocessing False"),
+#                         E2E_METHOD the method (default openinsgaussian; E2E_NAME=e2e_fast E2E_METHOD=openinsgaussian-fast)
 #   whole*           all  the whole-object benchmark (benchmarks/whole_objects.py --out $WORK/$WHOLE_NAME $WHOLE_ARGS):
 #                         takes whatever the call has left; trained runs and measured rows are kept, so the next call
 #                         with `whole` on the same warm machine goes on where this one stopped. WHOLE_NAME (default
@@ -66,7 +67,11 @@
 #                         names the output folder, LIFT_ARGS the script's arguments (e.g. LIFT_ARGS="--views 100
 #                         --width 320 --height 240 --rgb 800 --corrupt 0.25"; add --timing-only with LIFT_NAME=lift_timing
 #                         --views 200 --width 1000 --height 730 for the lifting's time alone)
-#   all                   every part above but e2e, whole and lift, in that order (about 2400 s: split it over several calls)
+#   fast*            all  the fast schedule against the default one (benchmarks/fast_preset.py --out $WORK/$FAST_NAME $FAST_ARGS):
+#                         resumable as `lift` (a training cut short goes on from its checkpoint at the next call).
+#                         FAST_NAME (default fast) names the output folder, FAST_ARGS the script's arguments
+#                         (defaults: 100 views at 320x240, seeds 0-2 of the small and ring layouts, 25% corrupted)
+#   all                   every part above but e2e, whole, lift and fast, in that order (about 2400 s: split it over several calls)
 #
 # Environment it expects (relative paths are from the repository root):
 #   - python3 with torch and CUDA (PYTHON overrides the interpreter). If WHEELS (default .whl/) holds wheels,
@@ -116,8 +121,8 @@ ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded inst
            association train splatfacto stages uncached profile profile_uncached floor densified fox)
 declare -A ALLOW=([kmeans]=40 [query]=30 [nms]=50 [preprocess]=150 [sam_decoder]=40 [preprocess_worst]=90
                   [sharded]=120 [instance_losses]=40 [parity]=120 [tiny]=180 [scene]=150 [association]=120
-                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=240 [profile]=300 [profile_uncached]=240 [figure]=150 [floor]=300 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000 [lift]=100000)
-NEEDS_GSPLAT=" cudatests figure parity tiny association train splatfacto stages uncached profile profile_uncached floor densified fox e2e whole lift "
+                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=240 [profile]=300 [profile_uncached]=240 [figure]=150 [floor]=300 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000 [lift]=100000 [fast]=100000)
+NEEDS_GSPLAT=" cudatests figure parity tiny association train splatfacto stages uncached profile profile_uncached floor densified fox e2e whole lift fast "
 NEEDS_SCENE=" association train splatfacto stages uncached profile profile_uncached floor densified e2e "
 NEEDS_FOX=" preprocess preprocess_worst sharded fox "
 
@@ -397,7 +402,7 @@ part_e2e() {
   [[ -n $ckpt ]] && compgen -G "$ckpt/*.ckpt" > /dev/null && args=(--load-dir "$ckpt")
   local t0=$SECONDS
   # SIGTERM 40 s before the call's deadline: the step ends, a checkpoint is written, ns-train exits 143
-  PART_END=$(( DEADLINE - 40 )) KILL_AFTER=60 APPEND_LOG=1 step 0 "$name" ns-train openinsgaussian --data "$SCENE_DIR" \
+  PART_END=$(( DEADLINE - 40 )) KILL_AFTER=60 APPEND_LOG=1 step 0 "$name" ns-train "${E2E_METHOD:-openinsgaussian}" --data "$SCENE_DIR" \
     --output-dir "$run" --experiment-name "$name" --timestamp run --vis tensorboard \
     --steps-per-eval-image 1000000 --steps-per-eval-all-images 1000000 --pipeline.model.background-color white \
     --pipeline.datamanager.mask-source gt --pipeline.datamanager.cache-dir "$WORK/cache_$name" \
@@ -424,7 +429,7 @@ part_e2e() {
 resumable() {
   local script=$1 name=$2 argline=$3 json=$4 pattern=$5 logname=${6:-summary} args=()
   local out=$WORK/$name
-  read -r -a args <<< "$argline"
+  eval "args=($argline)"  # shell words: a quoted argument stays one
   PART_END=$(( DEADLINE - 30 )) KILL_AFTER=20 APPEND_LOG=1 step 0 "$name" $PY "benchmarks/$script" --out "$out" "${args[@]}"
   local rc=$?
   [[ -n $DRY_RUN ]] && return 0
@@ -434,6 +439,7 @@ resumable() {
 }
 # the whole-object and the lifting benchmarks (see their lines at the top)
 part_whole() { resumable whole_objects.py "${WHOLE_NAME:-whole}" "${WHOLE_ARGS:-}" whole_objects "trained run" training; }
+part_fast() { resumable fast_preset.py "${FAST_NAME:-fast}" "${FAST_ARGS:-}" fast_preset "trained run"; }
 part_lift() {
   resumable lifting.py "${LIFT_NAME:-lift}" "${LIFT_ARGS:-}" lifting "trained run|RGB run|after the RGB stage|Lifted"
 }
@@ -443,7 +449,7 @@ scene_ready() { if [[ -n $DRY_RUN ]]; then [[ -n $dry_scene ]]; else [[ -f $SCEN
 
 # ---- the plan, then the parts ---------------------------------------------------------------------
 total=0
-for p in "${parts[@]}"; do [[ $p == e2e || $p == whole || $p == lift ]] || total=$(( total + ALLOW[$p] )); done
+for p in "${parts[@]}"; do [[ $p == e2e || $p == whole || $p == lift || $p == fast ]] || total=$(( total + ALLOW[$p] )); done
 note "budget $BUDGET s (parts until $DEADLINE s); parts: ${parts[*]}; their allowances add up to $total s"
 (( total > DEADLINE )) && note "the allowances exceed the budget: the last parts will be cut short or skipped"
 

@@ -1,9 +1,11 @@
-"""Method registration: ``openinsgaussian`` (LeRF-OVS setting), ``openinsgaussian-scannet`` and
-``openinsgaussian-lift`` (the training-free lifting path, beyond the reference).
+"""Method registration: ``openinsgaussian`` (LeRF-OVS setting), ``openinsgaussian-scannet``,
+``openinsgaussian-lift`` (the training-free lifting path, beyond the reference) and
+``openinsgaussian-fast`` (a shorter schedule, beyond the reference).
 
 All are nerfstudio ``MethodSpecification`` objects found through the entry-point group
 ``nerfstudio.method_configs`` (see pyproject.toml). The ScanNet config is derived from the LeRF
-one (:func:`scannet_config`), as is the lifting one (:func:`lift_config`), not written twice.
+one (:func:`scannet_config`), as are the lifting one (:func:`lift_config`) and the fast one
+(:func:`fast_config`), not written twice.
 Importing this module is cheap: the model, the datamanager and their heavy dependencies (gsplat,
 SAM, open_clip) load only when a run starts.
 """
@@ -173,6 +175,48 @@ def lift_config(base: TrainerConfig) -> TrainerConfig:
     return cfg
 
 
+FAST_SCHEDULE = {
+    # the four stages' lengths: 7k RGB steps (3DGS's early evaluation point), the three instance stages at a
+    # fifth of the reference's 10k / 10k / 20k
+    "rgb_end_step": 7000,
+    "instance_end_step": 9000,
+    "coarse_end_step": 11000,
+    "fine_end_step": 15000,
+    # densification (reference: to 15k of 30k): to 4k, so that one opacity reset (every 3k) is followed by
+    # 1k steps of densification and the last 3k steps only refine
+    "stop_split_at": 4000,
+    "resolution_schedule": 1000,  # full resolution from step 2k (splatfacto: 3k per halving, full from 6k)
+    "sh_degree_interval": 500,  # degree 3 from step 1.5k (splatfacto: 3k)
+    # the instance and codebook stages' intervals at a fifth of the reference's
+    "contrast_rank_switch_step": 1000,
+    "coarse_update_every": 40,
+    "fine_update_every": 10,
+    "fine_root_every": 60,  # 64 roots x 60 steps fit the 4k fine steps, as 64 x 300 fit the reference's 20k
+}
+"""The model settings of ``openinsgaussian-fast`` (:func:`fast_config`); every other setting is the LeRF one's."""
+
+FAST_INSTANCE_LR = 0.005
+"""The instance features' learning rate in ``openinsgaussian-fast``: the reference's 0.001 times five, for a fifth of
+its steps."""
+
+
+def fast_config(base: TrainerConfig) -> TrainerConfig:
+    """A shorter schedule (beyond the reference), derived from ``base``: 15k steps instead of 70k, the same stages in
+    the same order (:data:`FAST_SCHEDULE`), the means' learning-rate decay over the shorter RGB stage and a larger
+    learning rate for the instance features (:data:`FAST_INSTANCE_LR`). The standard ``ns-eval`` keys keep their
+    rules; docs/benchmarks.md holds its quality beside the default schedule's."""
+    cfg = copy.deepcopy(base)
+    cfg.method_name = "openinsgaussian-fast"
+    m = cfg.pipeline.model
+    for name, value in FAST_SCHEDULE.items():
+        setattr(m, name, value)
+    cfg.max_num_iterations = m.fine_end_step
+    cfg.steps_per_save = 2500
+    cfg.optimizers = _optimizers(m.rgb_end_step)
+    cfg.optimizers["ins_feat"]["optimizer"].lr = FAST_INSTANCE_LR
+    return cfg
+
+
 openinsgaussian = MethodSpecification(
     config=lerf_config(),
     description="OpenInsGaussian (ICCV 2025): open-vocabulary instance segmentation of 3D Gaussians (LeRF-OVS setting)",
@@ -186,4 +230,9 @@ openinsgaussian_scannet = MethodSpecification(
 openinsgaussian_lift = MethodSpecification(
     config=lift_config(lerf_config()),
     description="OpenInsGaussian's language on a training-free lifting of the masks onto the RGB Gaussians (no codebook)",
+)
+
+openinsgaussian_fast = MethodSpecification(
+    config=fast_config(lerf_config()),
+    description="OpenInsGaussian on a 15k-step schedule (beyond the reference's 70k): the same stages, shorter",
 )

@@ -75,6 +75,30 @@ def test_lift_method_is_the_lerf_setting_in_the_lifting_mode():
     assert lift_config(lerf).pipeline.datamanager.mask_level == lerf.pipeline.datamanager.mask_level
 
 
+def test_fast_method_is_the_lerf_setting_on_a_shorter_schedule():
+    """openinsgaussian-fast: the LeRF setting with only the schedule's fields changed; its stages keep their
+    order, densification and the L_c rank switch end inside their stages, every root of the fine stage gets
+    its turn, the means' decay ends with the RGB stage; the codebook method's schedule stays the reference's."""
+    from oig_nerfstudio.configs import FAST_INSTANCE_LR, FAST_SCHEDULE, lerf_config, openinsgaussian_fast
+
+    fast, lerf = openinsgaussian_fast.config, lerf_config()
+    m = fast.pipeline.model
+    assert fast.method_name == "openinsgaussian-fast" and m.mode == "codebook"
+    assert 0 < m.rgb_end_step < m.instance_end_step < m.coarse_end_step < m.fine_end_step == fast.max_num_iterations
+    assert fast.max_num_iterations <= lerf.max_num_iterations / 4
+    assert m.warmup_length < m.stop_split_at < m.rgb_end_step
+    assert 0 < m.contrast_rank_switch_step < m.instance_end_step - m.rgb_end_step
+    assert m.coarse_clusters * m.fine_root_every <= m.fine_end_step - m.coarse_end_step
+    assert fast.optimizers["means"]["scheduler"].max_steps == m.rgb_end_step
+    assert fast.optimizers["ins_feat"]["optimizer"].lr == FAST_INSTANCE_LR
+    assert lerf.optimizers["ins_feat"]["optimizer"].lr == 0.001 and lerf.max_num_iterations == 70000
+    for f in dataclasses.fields(lerf.pipeline.model):  # every other model setting is LeRF's
+        if f.name not in FAST_SCHEDULE:
+            assert getattr(m, f.name) == getattr(lerf.pipeline.model, f.name), f.name
+    for name in ("features_dc", "opacities", "scales", "quats"):
+        assert fast.optimizers[name]["optimizer"].lr == lerf.optimizers[name]["optimizer"].lr
+
+
 def test_scannet_config_has_the_scannet_preset_values():
     """The ScanNet method sets the model fields of the official train_scannet.sh itself (k2 5, pos_weight 1.0,
     occurrence threshold 2), the same values as the 'scannet' scene preset; LeRF's are the figurines preset's."""

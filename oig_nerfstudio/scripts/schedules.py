@@ -73,16 +73,22 @@ def synthetic_args(data: Path, output: Path, method: str = "openinsgaussian", mi
 
 def synthetic_flags(min_views: int = 3, roots: int = 16, **schedule) -> List[str]:
     """The flags of :func:`synthetic_args` without the method, data and output (e.g. for ``oig-reproduce ... --``)."""
+    return [*synthetic_scene_flags(min_views, roots, fine_clusters=3), *short_schedule(roots=roots, **schedule)]
+
+
+def synthetic_scene_flags(min_views: int = 3, roots: int = 64, fine_clusters: int = 10) -> List[str]:
+    """The flags a synthetic scene needs whatever the schedule (:func:`synthetic_args`' docstring says why):
+    a white background, the cluster counts, ``min_views``, the association at full resolution and without its
+    root gate, no evaluation images and no checkpoints unless asked."""
     return [
         "--steps-per-eval-image", "100000",
         "--steps-per-save", "100000",
         "--pipeline.model.background-color", "white",
         "--pipeline.model.coarse-clusters", str(roots),
-        "--pipeline.model.fine-clusters", "3",
+        "--pipeline.model.fine-clusters", str(fine_clusters),
         "--pipeline.model.min-views", str(min_views),
         "--pipeline.model.association-downscale", "1",
         "--pipeline.model.association-root-gate", "False",
-        *short_schedule(roots=roots, **schedule),
     ]
 
 

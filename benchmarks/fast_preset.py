@@ -1,0 +1,178 @@
+"""The fast schedule (``openinsgaussian-fast``) against the default one (``openinsgaussian``), on the same scenes.
+
+SYNTHETIC scenes with stand-in embeddings (one vector per class plus noise; ``--corrupt``: that share of the
+mask embeddings replaced by a wrong class's vector): the figures say whether the shorter schedule recovers the
+same known answer as the reference's, not how either does on real scenes.
+
+For every scene (seed, object layout) both methods train from scratch with the same scene flags
+(:func:`oig_nerfstudio.scripts.schedules.synthetic_scene_flags`: k1 64, k2 10, a white background, the
+association without its root gate) and their own schedules (70k steps; :data:`oig_nerfstudio.configs.FAST_SCHEDULE`,
+15k). Each is measured as ``ns-eval`` measures it (``lifting.metrics``): LeRF-OVS mIoU and mAcc@0.25 on the
+reference and the ``*_whole`` keys, each mIoU also as a fraction of its own ceiling (its own Gaussians: every
+query answered with exactly its object's ground-truth Gaussians, ``whole_objects.oracle_rows``), and the
+training's wall seconds (every ns-train segment) and per-stage figures (``stage_stats.json``).
+
+Runs resume: a training cut short (SIGTERM: a checkpoint is saved) goes on from its last checkpoint at the next
+call, so the 70k schedule fits calls of a few minutes; finished runs (marked ``.trained``) and rows already in
+``<out>/fast_preset.json`` are kept. ``--variant NAME ARGS`` adds a method run under NAME with extra ns-train
+arguments (e.g. to try another fast schedule: ``--variant fast_lr2 "--optimizers.ins-feat.optimizer.lr 0.002"``
+trains ``openinsgaussian-fast`` with them).
+
+    python benchmarks/fast_preset.py --out /tmp/fast --views 100 --width 320 --height 240 --seeds 0 1 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Dict, List
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from lifting import fraction, load, make_scene, metrics  # noqa: E402
+from whole_objects import LAYOUTS, TRAINED, oracle_rows  # noqa: E402
+
+METHODS = {"default": ("openinsgaussian", []), "fast": ("openinsgaussian-fast", [])}
+"""Row name -> (method, extra ns-train arguments) of the runs every scene gets."""
+
+
+def train(a, method: str, extra: List[str], scene: Path, runs: Path) -> Path:
+    """The run's config.yml; a finished run is reused, one cut short resumed from its last checkpoint.
+
+    Each ns-train segment's wall seconds go to ``runs/segments.json``; a segment ended by SIGTERM (the call's
+    deadline: ns-train saves a checkpoint, this process ends) counts until its last checkpoint was written."""
+    from oig_nerfstudio.scripts.schedules import run_ns_train, synthetic_scene_flags
+
+    done = sorted(runs.glob(f"**/{TRAINED}"))
+    if done:
+        return done[-1].parent / "config.yml"
+    flags = synthetic_scene_flags(min_views=a.min_views)
+    flags[flags.index("--steps-per-save") + 1] = str(a.save_every)
+    args = [method, "--data", str(scene), "--output-dir", str(runs), "--experiment-name", "run", "--timestamp", "run",
+            "--vis", "tensorboard", *flags, *extra]
+    ckpts = sorted(runs.glob("**/nerfstudio_models/step-*.ckpt"))
+    if ckpts:
+        args += ["--load-dir", str(ckpts[-1].parent)]
+    log = runs / "segments.json"
+    segments = json.loads(log.read_text()) if log.exists() else []
+    for s in segments:
+        if "seconds" not in s:  # cut short: its work up to the checkpoint it saved
+            s["seconds"], s["cut"] = (max(0.0, ckpts[-1].stat().st_mtime - s["started"]) if ckpts else 0.0), True
+    segments.append({"started": time.time(), "resumed": bool(ckpts)})
+    runs.mkdir(parents=True, exist_ok=True)
+    log.write_text(json.dumps(segments))
+    config = run_ns_train(args, runs, log=runs.parent / f"train_{runs.name}.log")
+    segments[-1]["seconds"] = time.time() - segments[-1]["started"]
+    log.write_text(json.dumps(segments))
+    (config.parent / TRAINED).touch()
+    return config
+
+
+def stage_figures(config: Path) -> Dict:
+    stats = json.loads((config.parent / "stage_stats.json").read_text())
+    return {"stages": stats.get("stages", {}), "notes": stats.get("notes", {})}
+
+
+def measure_scene(a, layout: str, seed: int, variants: Dict[str, tuple]) -> List[Dict]:
+    from oig_nerfstudio.synthetic.ground_truth import instance_names, pipeline_gaussian_labels
+
+    base = a.out / f"{layout}_s{seed}"
+    scene = make_scene(a, base / "scene", layout, seed, a.corrupt)
+    eval_kw = {"lerf_min_gaussians": a.min_gaussians}
+    rows = []
+    for name, (method, extra) in variants.items():
+        runs = base / name
+        config = train(a, method, extra, scene, runs)
+        segments = json.loads((runs / "segments.json").read_text())
+        print(f"{layout} seed {seed}: trained run {name} ({sum(s['seconds'] for s in segments):.0f} s)", flush=True)
+        pipe = load(config)
+        m = metrics(pipe, eval_kw)
+        ceiling = oracle_rows(pipe, pipeline_gaussian_labels(pipe, scene).cpu(), instance_names(scene), eval_kw)
+        rows.append({"layout": layout, "seed": seed, "corrupt": a.corrupt, "run": name, "method": method,
+                     "extra": extra, **m, "ceiling_miou": ceiling["miou"],
+                     "miou_of_ceiling": fraction(m["miou"], ceiling["miou"]),
+                     "miou_whole_of_ceiling": fraction(m["miou_whole"], ceiling["miou"]),
+                     "train_seconds": sum(s["seconds"] for s in segments), "segments": segments,
+                     "num_gaussians": int(pipe.model.num_points), **stage_figures(config)})
+        del pipe
+    return rows
+
+
+def print_table(results: List[Dict]) -> None:
+    head = f"{'layout':6} {'seed':>4} {'run':10} {'mIoU':>5} {'mAcc':>5} {'mIoU_w':>6} {'mAcc_w':>6} {'/ceil':>5} {'train s':>8}"
+    print(head)
+    print("-" * len(head))
+    for r in sorted(results, key=lambda r: (r["layout"], r["seed"], r["run"])):
+        print(f"{r['layout']:6} {r['seed']:>4} {r['run']:10} {r['miou'] or 0:5.3f} {r['macc@0.25'] or 0:5.3f} "
+              f"{r['miou_whole'] or 0:6.3f} {r['macc@0.25_whole'] or 0:6.3f} {r['miou_of_ceiling'] or 0:5.3f} "
+              f"{r['train_seconds']:8.0f}")
+    runs = sorted({r["run"] for r in results})
+    scenes = {(r["layout"], r["seed"]) for r in results}
+    both = [s for s in scenes if all(any((r["layout"], r["seed"], r["run"]) == (*s, n) for r in results) for n in runs)]
+    for name in runs:
+        rs = [r for r in results if r["run"] == name and (r["layout"], r["seed"]) in both]
+        if not rs:
+            continue
+        mean = {k: statistics.mean(float(r[k] or 0) for r in rs)
+                for k in ("miou", "macc@0.25", "miou_whole", "macc@0.25_whole", "miou_of_ceiling", "train_seconds")}
+        print(f"{'mean':6} {len(rs):>4} {name:10} {mean['miou']:5.3f} {mean['macc@0.25']:5.3f} {mean['miou_whole']:6.3f} "
+              f"{mean['macc@0.25_whole']:6.3f} {mean['miou_of_ceiling']:5.3f} {mean['train_seconds']:8.0f}")
+    print(f"(means over the {len(both)} scenes every run finished)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--layouts", nargs="+", default=["small", "ring"], choices=sorted(LAYOUTS))
+    ap.add_argument("--corrupt", type=float, default=0.25, help="share of the mask embeddings given a wrong class")
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--views", type=int, default=100)
+    ap.add_argument("--points", type=int, default=3000)
+    ap.add_argument("--min-views", type=int, default=3)
+    ap.add_argument("--min-gaussians", type=int, default=10,
+                    help="the eval's lerf_min_gaussians (reference 100, sized for real scenes of 1e5-1e6 Gaussians)")
+    ap.add_argument("--save-every", type=int, default=2500, help="checkpoint interval (a cut-short run resumes there)")
+    ap.add_argument("--runs", nargs="*", default=list(METHODS),
+                    help=f"which of {', '.join(METHODS)} to train (none: only the --variant runs)")
+    ap.add_argument("--variant", nargs=2, action="append", default=[], metavar=("NAME", "ARGS"),
+                    help="also train openinsgaussian-fast with these extra ns-train arguments, under NAME")
+    ap.add_argument("--device", default="auto", help="where the synthetic scene is ray-cast (auto: CUDA if present)")
+    a = ap.parse_args()
+    unknown = [r for r in a.runs if r not in METHODS]
+    if unknown:
+        ap.error(f"unknown --runs {unknown}: use {', '.join(METHODS)}")
+    variants = {r: METHODS[r] for r in a.runs}
+    for name, argline in a.variant:
+        if name in variants:
+            ap.error(f"--variant {name}: that name is taken")
+        variants[name] = ("openinsgaussian-fast", shlex.split(argline))
+    if a.device == "auto":
+        import torch
+
+        a.device = "cuda" if torch.cuda.is_available() else "cpu"
+    a.out.mkdir(parents=True, exist_ok=True)
+    path = a.out / "fast_preset.json"
+    data = json.loads(path.read_text()) if path.exists() else {"results": []}
+    meta = {"synthetic": True, "note": "stand-in embeddings, not CLIP features",
+            "args": {k: str(v) for k, v in vars(a).items()}}
+    results = data["results"]
+    for layout in a.layouts:
+        for seed in a.seeds:
+            todo = {n: v for n, v in variants.items()
+                    if not any((r["layout"], r["seed"], r["corrupt"], r["run"]) == (layout, seed, a.corrupt, n)
+                               for r in results)}
+            if todo:
+                results += measure_scene(a, layout, seed, todo)
+                path.write_text(json.dumps({**data, "results": results, **meta}, indent=1))
+    print_table([r for r in results if r["corrupt"] == a.corrupt])
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
