@@ -1,5 +1,6 @@
 """Mask lifting's grouping: every kernel against its reference (mask overlaps, connected components, the
-Gaussians' parts, the whole grouping), hand-made part/object cases, and the parts of a SYNTHETIC cluttered
+Gaussians' parts, the whole grouping), the sparse mask graph against the dense one and the reference (several
+chunks, hand-made cases, no pairs, no masks), hand-made part/object cases, and the parts of a SYNTHETIC cluttered
 scene (tests/association_scenes.py) against its leaves."""
 
 import pytest
@@ -10,6 +11,7 @@ from oig_nerfstudio.model import lift_grouping as LG
 from oig_nerfstudio.model import lift_weights as LW
 
 KW = dict(link_share=0.5, object_containment=0.8, object_min_share=0.15, min_views=2, assign_share=0.3)
+KW_LINKS = (KW["link_share"], KW["object_containment"], KW["object_min_share"])
 
 
 @pytest.fixture(scope="module")
@@ -141,3 +143,233 @@ def test_unclaimed_gaussians_stay_unassigned():
     groups = LG.group_masks(votes, **KW)
     assert groups.part_of_gaussian.tolist() == [0, 0, 0, -1, -1, -1]
     assert groups.share.tolist()[:3] == [1.0, 1.0, 1.0] and groups.share.tolist()[3:] == [0.0, 0.0, 0.0]
+
+
+# ----------------------------------------------------------------------------------------------
+# the sparse mask graph against the dense one and the reference
+# ----------------------------------------------------------------------------------------------
+THRESHOLDS = [(0.5, 0.8, 0.15), (0.3, 0.6, 0.05), (0.7, 0.9, 0.3), (0.6, 1.0, 0.4), (0.0, 0.0, 0.0)]
+CUDA = pytest.param("cuda", marks=[pytest.mark.cuda, pytest.mark.skipif(not torch.cuda.is_available(),
+                                                                          reason="no CUDA")])
+
+
+def on(votes, device):
+    """The votes on ``device``."""
+    fields = (votes.gaussian, votes.mask, votes.weight, votes.member, votes.centre, votes.visible,
+              votes.total_weight, votes.mask_view, votes.mask_local)
+    return LW.LiftVotes(*(t.to(device) for t in fields))
+
+
+def counted_chunks(monkeypatch):
+    """Records the number of pair chunks of every :func:`LG.mask_overlaps_sparse` call."""
+    counts = []
+    chunks = LG._entry_chunks
+
+    def counting(*args):
+        ranges = chunks(*args)
+        counts.append(len(ranges))
+        return ranges
+
+    monkeypatch.setattr(LG, "_entry_chunks", counting)
+    return counts
+
+
+def sparse_as_dense(votes, max_elements):
+    """``shared`` [M, M] filled from the sparse pairs (0 elsewhere), and ``seen``; checks the pairs' order."""
+    pairs, ab, ba, seen = LG.mask_overlaps_sparse(votes, max_elements)
+    M = votes.num_masks
+    assert pairs.dtype == torch.long and pairs.shape == (ab.numel(), 2) == (ba.numel(), 2)
+    key = pairs[:, 0] * M + pairs[:, 1]
+    assert bool((pairs[:, 0] < pairs[:, 1]).all()) and bool((key[1:] > key[:-1]).all())  # row-major, no repeats
+    view = votes.mask_view.to(pairs.device)
+    assert bool((view[pairs[:, 0]] != view[pairs[:, 1]]).all())
+    shared = torch.zeros(M, M, dtype=ab.dtype, device=ab.device)
+    shared[pairs[:, 0], pairs[:, 1]] = ab
+    shared[pairs[:, 1], pairs[:, 0]] = ba
+    return shared, seen
+
+
+def assert_sparse_equals_reference(votes, max_elements):
+    """The sparse pairs are exactly the co-member pairs of different views, with the reference's values."""
+    shared, seen = sparse_as_dense(votes, max_elements)
+    ref_shared, ref_seen = LG.mask_overlaps_reference(votes)
+    other = votes.mask_view.cpu()[:, None] != votes.mask_view.cpu()[None, :]
+    ref_shared = ref_shared * other
+    assert torch.equal(shared.cpu() > 0, ref_shared > 0)
+    torch.testing.assert_close(shared.cpu(), ref_shared, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(seen.cpu(), ref_seen, atol=1e-6, rtol=1e-6)
+
+
+def assert_sparse_links_equal_dense(votes, max_elements, thresholds=THRESHOLDS, exact=True):
+    """The sparse links equal the dense ``mask_links(containment(...))`` exactly (count, values and order), for
+    every threshold set, on the reference's ``shared`` and ``seen`` and, where the dense products are ``exact``
+    (weights whose float32 sums round the same in any order), on those of :func:`LG.mask_overlaps`. Returns
+    the numbers of part and object links."""
+    sources = [LG.mask_overlaps_reference] + ([LG.mask_overlaps] if exact else [])
+    dense = [LG.containment(*(t.to(votes.visible.device) for t in f(votes)), votes.mask_view) for f in sources]
+    pairs, ab, ba, sparse_seen = LG.mask_overlaps_sparse(votes, max_elements)
+    r_ab, r_ba = LG.containment_sparse(pairs, ab, ba, sparse_seen, votes.mask_view)
+    for r in dense:  # r on the pairs, and 0 on every other pair
+        torch.testing.assert_close(r_ab, r[pairs[:, 0], pairs[:, 1]], atol=1e-6, rtol=1e-6)
+        torch.testing.assert_close(r_ba, r[pairs[:, 1], pairs[:, 0]], atol=1e-6, rtol=1e-6)
+        rest = r.clone()
+        rest[pairs[:, 0], pairs[:, 1]] = rest[pairs[:, 1], pairs[:, 0]] = 0.0
+        assert rest.numel() == 0 or float(rest.abs().max()) == 0.0
+    counts = []
+    for kw in thresholds:
+        part, obj = LG.mask_links_sparse(pairs, r_ab, r_ba, *kw)
+        for r in dense:
+            dense_part, dense_object = LG.mask_links(r, *kw)
+            assert torch.equal(part, dense_part), kw
+            assert torch.equal(obj, dense_object), kw
+        counts.append((part.shape[0], obj.shape[0]))
+    return counts
+
+
+@pytest.mark.parametrize("device", ["cpu", CUDA])
+def test_sparse_overlaps_equal_the_reference(votes, monkeypatch, device):
+    chunks = counted_chunks(monkeypatch)
+    votes = on(votes, device)
+    for max_elements in (1 << 26, 32 * 7, 32, 1):  # one chunk; 7 pairs a chunk; 1 pair a chunk (twice)
+        assert_sparse_equals_reference(votes, max_elements)
+    assert chunks[0] == 1 and chunks[1] > 3 and chunks[2] == chunks[3] > chunks[1]
+    shared, _ = sparse_as_dense(votes, 32 * 7)
+    assert int((shared > 0).sum()) >= 20
+
+
+def test_sparse_overlaps_of_entries_in_any_order(votes):
+    """Entries shuffled and weighted at random (a pair's smaller mask may come second): the reference's values."""
+    g = torch.Generator().manual_seed(3)
+    order = torch.randperm(votes.gaussian.numel(), generator=g)
+    weight = torch.rand(order.numel(), generator=g) + 0.1
+    shuffled = LW.LiftVotes(votes.gaussian[order], votes.mask[order], weight, votes.member[order],
+                            votes.centre[order], votes.visible, votes.total_weight, votes.mask_view, votes.mask_local)
+    assert_sparse_equals_reference(shuffled, 32 * 5)
+    a = LG.mask_overlaps_sparse(shuffled, 32 * 5)
+    b = LG.mask_overlaps_sparse(shuffled, 1 << 26)
+    assert torch.equal(a[0], b[0])
+    for x, y in zip(a[1:], b[1:]):
+        torch.testing.assert_close(x, y, atol=1e-6, rtol=1e-6)
+
+
+@pytest.mark.parametrize("device", ["cpu", CUDA])
+def test_sparse_links_equal_the_dense_links(votes, device):
+    votes = on(votes, device)
+    counts = assert_sparse_links_equal_dense(votes, 32 * 3)
+    assert counts[0][0] >= 5 and any(p < o for p, o in counts)  # part links, and containments beside them
+    assert assert_sparse_links_equal_dense(votes, 1 << 26) == counts
+
+
+HAND = {
+    "parts inside one object": [[0] * 10, [0] * 4 + [1] * 6, [0] * 4 + [1] * 6],
+    "a small object in a large mask": [[0] * 20, [0] * 2 + [1] * 18, [0] * 2 + [1] * 18],
+    "views cut differently": [[0] * 3 + [1] * 3 + [2] * 4, [0] * 5 + [1] * 5, [0, 1] * 5, [0] * 10,
+                              [2] * 3 + [0] * 3 + [1] * 4],
+}
+
+
+@pytest.mark.parametrize("case", sorted(HAND))
+@pytest.mark.parametrize("weighted", [False, True])
+def test_sparse_graph_of_hand_cases(case, weighted):
+    """Ties at the thresholds (r = 0.6, 0.4, 1.0 exactly) fall the same way as the reference's. With random
+    weights, the dense float32 products may round an r of 1 below 1 (the sparse sums, in float64, do not), so
+    they are compared on unit weights alone."""
+    votes = hand_votes(HAND[case])
+    if weighted:
+        g = torch.Generator().manual_seed(4)
+        votes = hand_votes(HAND[case], torch.rand(votes.gaussian.numel(), generator=g) + 0.1)
+    assert_sparse_equals_reference(votes, 32 * 2)
+    counts = assert_sparse_links_equal_dense(votes, 32 * 2, THRESHOLDS + [(0.4, 0.6, 0.1), (1.0, 1.0, 1.0)],
+                                             exact=not weighted)
+    assert counts[0][0] > 0 and counts[-1][0] > 0
+
+
+def hidden(votes, hide, drop_entries=True):
+    """The votes with Gaussian g not visible in view v where ``hide[v, g]``; its entries there left out too
+    (as lift_votes makes them), or, with ``drop_entries=False``, kept (members not visible in their view)."""
+    visible = votes.visible & ~hide
+    keep = visible[votes.mask_view[votes.mask], votes.gaussian] if drop_entries else torch.ones_like(votes.member)
+    return LW.LiftVotes(votes.gaussian[keep], votes.mask[keep], votes.weight[keep], votes.member[keep],
+                        votes.centre[keep], visible, votes.total_weight, votes.mask_view, votes.mask_local)
+
+
+@pytest.mark.parametrize("case", sorted(HAND))
+def test_sparse_graph_of_partly_visible_hand_cases(case):
+    """Gaussians hidden in some views: ``seen[a, v]`` depends on v, so r(a -> b) must divide by b's view."""
+    g = torch.Generator().manual_seed(5)
+    votes = hand_votes(HAND[case])
+    votes = hand_votes(HAND[case], torch.rand(votes.gaussian.numel(), generator=g) + 0.1)
+    votes = hidden(votes, torch.rand(votes.visible.shape, generator=g) < 0.3)
+    assert_sparse_equals_reference(votes, 32 * 2)
+    counts = assert_sparse_links_equal_dense(votes, 32 * 2, THRESHOLDS + [(0.4, 0.6, 0.1)], exact=False)
+    assert counts[0][0] > 0
+
+
+def test_a_pair_whose_members_are_not_seen_has_no_link():
+    """Members hidden in their own view (not as lift_votes makes them): their pair shares a Gaussian but has
+    ``seen`` 0 and r 0 both ways, so not even zero thresholds link it."""
+    votes = hand_votes([[0] * 4, [0] * 4, [0] * 2 + [1] * 2])
+    hide = torch.zeros_like(votes.visible)
+    hide[0, :] = hide[1, :] = True  # views 0 and 1 see none of their members
+    votes = hidden(votes, hide, drop_entries=False)
+    pairs, ab, ba, seen = LG.mask_overlaps_sparse(votes, 32)
+    r_ab, r_ba = LG.containment_sparse(pairs, ab, ba, seen, votes.mask_view)
+    assert pairs[0].tolist() == [0, 1] and float(ab[0]) == 4.0 and float(r_ab[0]) == float(r_ba[0]) == 0.0
+    assert_sparse_equals_reference(votes, 32)
+    counts = assert_sparse_links_equal_dense(votes, 32)
+    assert counts[-1] == (4, 4)  # zero thresholds: view 2's masks with views 0 and 1's (r > 0 one way), not (0, 1)
+
+
+def test_group_masks_is_the_same_for_any_chunk_budget(votes):
+    whole = LG.group_masks(votes, **KW)
+    for max_elements in (32, 32 * 11):
+        chunked = LG.group_masks(votes, max_elements=max_elements, **KW)
+        assert (chunked.num_links, chunked.num_object_links) == (whole.num_links, whole.num_object_links)
+        assert torch.equal(chunked.part_of_mask, whole.part_of_mask)
+        assert torch.equal(chunked.part_of_gaussian, whole.part_of_gaussian)
+        assert torch.equal(chunked.object_of_part, whole.object_of_part)
+
+
+def test_masks_sharing_no_gaussian_have_no_pair():
+    """View 0's masks hold G0-4, view 1's G5-9 (no pair across views); G0 is a member of two masks of view 0
+    (a pair within a view, never one of the graph)."""
+    votes = hand_votes([[0] * 3 + [1] * 7, [0] * 5 + [1] * 5])
+    keep = ((votes.mask_view[votes.mask] == 0) & (votes.gaussian < 5)) | (
+        (votes.mask_view[votes.mask] == 1) & (votes.gaussian >= 5))
+    g, m = votes.gaussian[keep], votes.mask[keep]
+    g, m = torch.cat([g, torch.tensor([0])]), torch.cat([m, torch.tensor([1])])  # G0 also in view 0's mask 1
+    order = torch.argsort(g * 10 + m)
+    g, m = g[order], m[order]
+    ones = torch.ones(g.numel(), dtype=torch.bool)
+    votes = LW.LiftVotes(g, m, torch.ones(g.numel()), ones, ones.clone(), votes.visible, votes.total_weight,
+                         votes.mask_view, votes.mask_local)
+    pairs, ab, ba, seen = LG.mask_overlaps_sparse(votes, 32)
+    assert pairs.shape == (0, 2) and ab.numel() == ba.numel() == 0
+    assert seen.tolist() == [[3.0, 3.0], [3.0, 3.0], [0.0, 0.0], [5.0, 5.0]]  # G0 counted in both view-0 masks
+    assert_sparse_equals_reference(votes, 32)
+    assert assert_sparse_links_equal_dense(votes, 32) == [(0, 0)] * len(THRESHOLDS)
+    dense, _ = LG.mask_overlaps(votes)
+    assert float(dense[0, 1]) == 1.0  # the dense products do see the pair within view 0
+
+
+def test_sparse_graph_without_masks_or_members():
+    # no mask at all
+    empty = torch.zeros(0, dtype=torch.long)
+    no_entry = torch.zeros(0, dtype=torch.bool)
+    votes = LW.LiftVotes(empty, empty.clone(), torch.zeros(0), no_entry, no_entry.clone(),
+                         torch.ones(2, 5, dtype=torch.bool), torch.ones(5), empty.clone(), empty.clone())
+    pairs, ab, ba, seen = LG.mask_overlaps_sparse(votes)
+    assert pairs.shape == (0, 2) and ab.numel() == ba.numel() == 0 and seen.shape == (0, 2)
+    part, obj = LG.mask_links_sparse(pairs, *LG.containment_sparse(pairs, ab, ba, seen, votes.mask_view), *KW_LINKS)
+    assert part.shape == obj.shape == (0, 2)
+    assert LG.group_masks(votes, **KW).num_parts == 0
+    # masks, but every entry only a centre vote (no member)
+    votes = hand_votes([[0] * 4 + [1] * 2, [0] * 6])
+    votes = LW.LiftVotes(votes.gaussian, votes.mask, votes.weight, torch.zeros_like(votes.member), votes.centre,
+                         votes.visible, votes.total_weight, votes.mask_view, votes.mask_local)
+    pairs, ab, ba, seen = LG.mask_overlaps_sparse(votes)
+    assert pairs.shape == (0, 2) and torch.equal(seen, torch.zeros(3, 2))
+    assert assert_sparse_links_equal_dense(votes, 32) == [(0, 0)] * len(THRESHOLDS)
+    groups = LG.group_masks(votes, **KW)
+    assert groups.num_links == 0 and groups.part_of_mask.tolist() == [-1, -1, -1]
+

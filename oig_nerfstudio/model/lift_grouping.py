@@ -10,9 +10,17 @@ Beyond the reference (the training-free lifting path, docs/method.md "Lifting").
        shared[a, b] = sum_g A[a, g] B[b, g],      seen[a, v] = sum_g A[a, g] Vis[v, g],
        r(a -> b) = shared[a, b] / seen[a, view(b)]
 
-   is the share of mask a's lifted weight, among its Gaussians visible in b's view, that lies in mask b
-   (:func:`mask_overlaps`: dense products over chunks of Gaussians; :func:`mask_overlaps_reference`: one
-   entry at a time). Masks of one view are never linked.
+   is the share of mask a's lifted weight, among its Gaussians visible in b's view, that lies in mask b.
+   Masks of one view are never linked. Member weights are positive, so ``shared[a, b] > 0`` exactly when a
+   and b have a member in common, and only such pairs can be linked: :func:`mask_overlaps_sparse` computes
+   ``shared[a, b]`` and ``shared[b, a]`` on the pairs a < b of masks from different views with a common
+   member alone (each Gaussian pairs its member entries; chunks of a bounded number of pairs are summed by
+   the key ``a * M + b`` and merged), and ``seen`` from the member entries times their Gaussians'
+   visibility, so that memory grows with the pairs, not with M^2 (M: the masks of all views).
+   :func:`containment_sparse` and :func:`mask_links_sparse` give r and the links below on those pairs. The
+   dense :func:`mask_overlaps` (products over chunks of Gaussians), :func:`containment` and
+   :func:`mask_links` are their cross-check (the same links, in the same order), and
+   :func:`mask_overlaps_reference` (one entry at a time) the reference.
 2. **Parts** (leaves): connected components of the masks linked both ways, ``min(r(a -> b), r(b -> a)) >=
    link_share``: the same segment seen from two views. **Objects** (roots): components of those links plus
    the containment links ``max(r) >= object_containment`` with ``min(r) >= object_min_share`` (a part's mask
@@ -88,7 +96,8 @@ def _members(votes: LiftVotes) -> Tuple[Tensor, Tensor, Tensor]:
 @torch.no_grad()
 def mask_overlaps(votes: LiftVotes, max_elements: int = 1 << 26) -> Tuple[Tensor, Tensor]:
     """``shared`` [M, M] and ``seen`` [M, V] of the module docstring, as dense products over chunks of
-    Gaussians (each chunk's ``A`` is [M, n] with ``M x n <= max_elements``)."""
+    Gaussians (each chunk's ``A`` is [M, n] with ``M x n <= max_elements``): the cross-check of
+    :func:`mask_overlaps_sparse`, which :func:`group_masks` uses."""
     g, m, w = _members(votes)
     device = votes.visible.device
     M, (V, N) = votes.num_masks, votes.visible.shape
@@ -146,6 +155,130 @@ def mask_links(r: Tensor, link_share: float, object_containment: float,
     part = upper & (lo >= link_share) & (hi > 0)
     obj = part | (upper & (hi >= object_containment) & (lo >= object_min_share) & (hi > 0))
     return torch.nonzero(part), torch.nonzero(obj)
+
+
+# sparse mask graph: only the pairs of masks from different views that share a member
+_PAIRS_PER = 32  # a chunk enumerates max_elements // _PAIRS_PER pairs: each holds some 32 floats of indices, keys, sums
+
+
+def _sorted_members(votes: LiftVotes) -> Tuple[Tensor, Tensor, Tensor]:
+    """The member entries with a positive weight (the only ones that add to ``shared`` and ``seen``), sorted by
+    Gaussian. [E'] each"""
+    g, m, w = _members(votes)
+    keep = w > 0
+    g, m, w = g[keep], m[keep], w[keep]
+    if g.numel() > 1 and not bool((g[1:] >= g[:-1]).all()):
+        order = torch.argsort(g, stable=True)
+        g, m, w = g[order], m[order], w[order]
+    return g, m, w
+
+
+def _entry_chunks(counts: Tensor, budget: int) -> List[Tuple[int, int]]:
+    """Consecutive ranges ``[lo, hi)`` of entries whose ``counts`` add up to at most ``budget`` (an entry with
+    more is a range of its own); entries counting 0 are left out where a range would hold nothing else."""
+    cum = torch.cumsum(counts.cpu(), 0)
+    total = int(cum[-1]) if cum.numel() else 0
+    ranges: List[Tuple[int, int]] = []
+    lo, done = 0, 0
+    while done < total:
+        lo = int(torch.searchsorted(cum, done, right=True))  # the first entry with a count left to enumerate
+        hi = max(lo + 1, int(torch.searchsorted(cum, done + int(budget), right=True)))
+        ranges.append((lo, hi))
+        done = int(cum[hi - 1])
+    return ranges
+
+
+@torch.no_grad()
+def mask_overlaps_sparse(votes: LiftVotes, max_elements: int = 1 << 26) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``shared`` of the module docstring on the pairs of masks from different views that share a member
+    Gaussian (every other pair of masks from different views has ``shared`` 0 both ways), and the dense ``seen``.
+
+    Each Gaussian's member entries (sorted by Gaussian) form its mask pairs: entry i pairs with the entries j > i
+    of its Gaussian. Chunks of entries enumerate at most ``max_elements // 32`` pairs at once (an entry with more
+    partners than that, a chunk of its own); each chunk's pairs are reduced by the key ``a * M + b``
+    (``torch.unique`` and ``index_add_``), and the chunks' sums are merged the same way whenever the pending ones
+    outgrow the merged ones. ``seen`` adds every member entry's weight times its Gaussian's visibility row,
+    ``max_elements // 4`` (entry, view) values at a time. Both sum in float64 and return float32: the
+    reference's values, so an r that is exactly a threshold (1, say) stays exact, where the dense float32
+    products of :func:`mask_overlaps` may round it below.
+
+    Returns:
+        pairs ``(a, b)``, ``a < b``, sorted row-major (as ``torch.nonzero`` on an upper triangle sorts them)
+        [P, 2] int64; ``shared[a, b]`` [P]; ``shared[b, a]`` [P]; ``seen`` [M, V].
+    """
+    device = votes.visible.device
+    M, (V, N) = votes.num_masks, votes.visible.shape
+    g, m, w = (t.to(device) for t in _sorted_members(votes))
+    seen = torch.zeros(M, V, dtype=torch.float64, device=device)
+    empty = torch.zeros(0, device=device)
+    if M == 0 or g.numel() == 0:
+        return torch.zeros(0, 2, dtype=torch.long, device=device), empty, empty.clone(), seen.float()
+    w64 = w.double()
+    rows = max(1, int(max_elements) // (4 * max(1, V)))
+    for lo in range(0, g.numel(), rows):
+        vis = votes.visible[:, g[lo : lo + rows]].T.to(torch.float64)
+        seen.index_add_(0, m[lo : lo + rows], vis * w64[lo : lo + rows, None])
+    # entry i's partners: the entries after it of the same Gaussian
+    per_gaussian = torch.bincount(g, minlength=N)
+    first = torch.cumsum(per_gaussian, 0) - per_gaussian
+    index = torch.arange(g.numel(), device=device)
+    rest = per_gaussian[g] - 1 - (index - first[g])
+    view = votes.mask_view.to(device)
+    keys = torch.zeros(0, dtype=torch.long, device=device)
+    ab = ba = torch.zeros(0, dtype=torch.float64, device=device)
+    pending: List[Tuple[Tensor, Tensor, Tensor]] = []
+
+    def merge(parts: List[Tuple[Tensor, Tensor, Tensor]]) -> Tuple[Tensor, Tensor, Tensor]:
+        k, x, y = (torch.cat(t) for t in zip(*parts))
+        unique, inverse = torch.unique(k, return_inverse=True)
+        zeros = torch.zeros(unique.numel(), dtype=torch.float64, device=device)
+        return unique, zeros.index_add(0, inverse, x), zeros.index_add(0, inverse, y)
+
+    for lo, hi in _entry_chunks(rest, max(1, int(max_elements) // _PAIRS_PER)):
+        count = rest[lo:hi]
+        n = int(count.sum())
+        i = torch.repeat_interleave(index[lo:hi], count, output_size=n)
+        start = torch.repeat_interleave(torch.cumsum(count, 0) - count, count, output_size=n)
+        j = i + 1 + (torch.arange(n, device=device) - start)
+        a, b = m[i], m[j]
+        other = view[a] != view[b]  # masks of one view are never linked
+        i, j, a, b = i[other], j[other], a[other], b[other]
+        if a.numel() == 0:
+            continue
+        swap = a > b
+        low, high = torch.where(swap, b, a), torch.where(swap, a, b)
+        w_low, w_high = torch.where(swap, w64[j], w64[i]), torch.where(swap, w64[i], w64[j])
+        pending.append(merge([(low * M + high, w_low, w_high)]))
+        if sum(p[0].numel() for p in pending) >= max(int(max_elements) // _PAIRS_PER, keys.numel()):
+            keys, ab, ba = merge([(keys, ab, ba)] + pending)
+            pending = []
+    if pending:
+        keys, ab, ba = merge([(keys, ab, ba)] + pending)
+    pairs = torch.stack([keys // M, keys % M], 1)
+    return pairs, ab.float(), ba.float(), seen.float()
+
+
+def containment_sparse(pairs: Tensor, shared_ab: Tensor, shared_ba: Tensor, seen: Tensor,
+                       mask_view: Tensor) -> Tuple[Tensor, Tensor]:
+    """:func:`containment` on the pairs of :func:`mask_overlaps_sparse`: ``r(a -> b)`` and ``r(b -> a)``, with
+    the same float32 operations (so the same values bit for bit). [P] each"""
+    view = mask_view.to(seen.device)
+    a, b = pairs[:, 0], pairs[:, 1]
+
+    def ratio(shared: Tensor, den: Tensor) -> Tensor:
+        return torch.where(den > 0, shared / den.clamp_min(_EPS), torch.zeros_like(shared))
+
+    return ratio(shared_ab, seen[a, view[b]]), ratio(shared_ba, seen[b, view[a]])
+
+
+def mask_links_sparse(pairs: Tensor, r_ab: Tensor, r_ba: Tensor, link_share: float, object_containment: float,
+                      object_min_share: float) -> Tuple[Tensor, Tensor]:
+    """:func:`mask_links` on the pairs of :func:`mask_overlaps_sparse` (every other pair has r 0 both ways, so
+    no link): the same part and object links, in the same order. [E, 2] each"""
+    lo, hi = torch.minimum(r_ab, r_ba), torch.maximum(r_ab, r_ba)
+    part = (lo >= link_share) & (hi > 0)
+    obj = part | ((hi >= object_containment) & (lo >= object_min_share) & (hi > 0))
+    return pairs[part], pairs[obj]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -304,7 +437,8 @@ def part_matches_reference(votes: LiftVotes, part_of_mask: Tensor) -> Tuple[Tens
 def group_masks(votes: LiftVotes, link_share: float, object_containment: float, object_min_share: float,
                 min_views: int, assign_share: float, reference: bool = False,
                 max_elements: int = 1 << 26) -> LiftGroups:
-    """Parts, objects, every Gaussian's part and the matches (the module docstring's four steps).
+    """Parts, objects, every Gaussian's part and the matches (the module docstring's four steps); the mask
+    graph from :func:`mask_overlaps_sparse` (``max_elements`` bounds its chunks).
 
     ``reference=True`` runs every step's reference (the tests compare the two)."""
     t0 = time.perf_counter()
@@ -312,10 +446,13 @@ def group_masks(votes: LiftVotes, link_share: float, object_containment: float, 
     M = votes.num_masks
     if reference:
         shared, seen = (t.to(device) for t in mask_overlaps_reference(votes))
+        r = containment(shared, seen, votes.mask_view)
+        part_edges, object_edges = mask_links(r, link_share, object_containment, object_min_share)
     else:
-        shared, seen = mask_overlaps(votes, max_elements)
-    r = containment(shared, seen, votes.mask_view)
-    part_edges, object_edges = mask_links(r, link_share, object_containment, object_min_share)
+        pairs, shared_ab, shared_ba, seen = mask_overlaps_sparse(votes, max_elements)
+        r_ab, r_ba = containment_sparse(pairs, shared_ab, shared_ba, seen, votes.mask_view)
+        part_edges, object_edges = mask_links_sparse(pairs, r_ab, r_ba, link_share, object_containment,
+                                                     object_min_share)
     components = connected_components_reference if reference else connected_components
     part_label = components(M, part_edges).to(device)
     object_label = components(M, object_edges).to(device)
