@@ -77,14 +77,28 @@ def test_matches_equal_their_reference(votes):
     torch.testing.assert_close(fast[1].cpu(), ref[1], atol=1e-5, rtol=1e-5)
 
 
-def test_grouping_equals_its_reference(votes):
-    fast = LG.group_masks(votes, **KW)
+@pytest.mark.parametrize("graph", ["auto", "dense", "sparse"])
+def test_grouping_equals_its_reference(votes, graph):
+    fast = LG.group_masks(votes, graph=graph, **KW)
     ref = LG.group_masks(votes, reference=True, **KW)
     assert fast.num_parts >= 3
     assert torch.equal(fast.part_of_gaussian, ref.part_of_gaussian)
     assert torch.equal(fast.object_of_part, ref.object_of_part)
     assert torch.equal(fast.part_of_mask, ref.part_of_mask)
     assert torch.equal(fast.matches, ref.matches)
+
+
+def test_auto_graph_is_dense_within_the_budget_and_sparse_beyond(votes, monkeypatch):
+    """``graph="auto"``: the dense products while M * M fits ``max_elements``, the co-member pairs beyond."""
+    calls = []
+    for name in ("mask_overlaps", "mask_overlaps_sparse"):
+        monkeypatch.setattr(LG, name, lambda *a, _f=getattr(LG, name), _n=name, **k: calls.append(_n) or _f(*a, **k))
+    M = votes.num_masks
+    LG.group_masks(votes, max_elements=M * M, **KW)
+    LG.group_masks(votes, max_elements=M * M - 1, **KW)
+    assert calls == ["mask_overlaps", "mask_overlaps_sparse"]
+    with pytest.raises(ValueError, match="graph must be"):
+        LG.group_masks(votes, graph="csr", **KW)
 
 
 def test_parts_recover_the_cluttered_scenes_leaves(votes):
@@ -321,9 +335,9 @@ def test_a_pair_whose_members_are_not_seen_has_no_link():
 
 
 def test_group_masks_is_the_same_for_any_chunk_budget(votes):
-    whole = LG.group_masks(votes, **KW)
+    whole = LG.group_masks(votes, graph="dense", **KW)
     for max_elements in (32, 32 * 11):
-        chunked = LG.group_masks(votes, max_elements=max_elements, **KW)
+        chunked = LG.group_masks(votes, max_elements=max_elements, graph="sparse", **KW)
         assert (chunked.num_links, chunked.num_object_links) == (whole.num_links, whole.num_object_links)
         assert torch.equal(chunked.part_of_mask, whole.part_of_mask)
         assert torch.equal(chunked.part_of_gaussian, whole.part_of_gaussian)

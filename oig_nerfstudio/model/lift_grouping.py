@@ -19,8 +19,9 @@ Beyond the reference (the training-free lifting path, docs/method.md "Lifting").
    visibility, so that memory grows with the pairs, not with M^2 (M: the masks of all views).
    :func:`containment_sparse` and :func:`mask_links_sparse` give r and the links below on those pairs. The
    dense :func:`mask_overlaps` (products over chunks of Gaussians), :func:`containment` and
-   :func:`mask_links` are their cross-check (the same links, in the same order), and
-   :func:`mask_overlaps_reference` (one entry at a time) the reference.
+   :func:`mask_links` give the same links in the same order; they are faster while the [M, M] matrices are
+   small, and :func:`group_masks` uses them while ``M * M`` fits its element budget, the sparse path beyond.
+   :func:`mask_overlaps_reference` (one entry at a time) is the reference.
 2. **Parts** (leaves): connected components of the masks linked both ways, ``min(r(a -> b), r(b -> a)) >=
    link_share``: the same segment seen from two views. **Objects** (roots): components of those links plus
    the containment links ``max(r) >= object_containment`` with ``min(r) >= object_min_share`` (a part's mask
@@ -436,11 +437,14 @@ def part_matches_reference(votes: LiftVotes, part_of_mask: Tensor) -> Tuple[Tens
 @torch.no_grad()
 def group_masks(votes: LiftVotes, link_share: float, object_containment: float, object_min_share: float,
                 min_views: int, assign_share: float, reference: bool = False,
-                max_elements: int = 1 << 26) -> LiftGroups:
-    """Parts, objects, every Gaussian's part and the matches (the module docstring's four steps); the mask
-    graph from :func:`mask_overlaps_sparse` (``max_elements`` bounds its chunks).
+                max_elements: int = 1 << 26, graph: str = "auto") -> LiftGroups:
+    """Parts, objects, every Gaussian's part and the matches (the module docstring's four steps).
 
-    ``reference=True`` runs every step's reference (the tests compare the two)."""
+    The mask graph: ``graph="dense"`` (:func:`mask_overlaps`, [M, M] products over chunks of Gaussians: fastest
+    while few masks pair with many Gaussians), ``"sparse"`` (:func:`mask_overlaps_sparse`, only the co-member
+    pairs: memory bounded for any number of masks), ``"auto"`` dense while ``M * M <= max_elements``, else
+    sparse. ``max_elements`` also bounds every chunk. ``reference=True`` runs every step's reference (the
+    tests compare the two)."""
     t0 = time.perf_counter()
     device = votes.visible.device
     M = votes.num_masks
@@ -448,11 +452,18 @@ def group_masks(votes: LiftVotes, link_share: float, object_containment: float, 
         shared, seen = (t.to(device) for t in mask_overlaps_reference(votes))
         r = containment(shared, seen, votes.mask_view)
         part_edges, object_edges = mask_links(r, link_share, object_containment, object_min_share)
-    else:
+    elif graph == "dense" or (graph == "auto" and M * M <= int(max_elements)):
+        shared, seen = mask_overlaps(votes, max_elements)
+        r = containment(shared, seen, votes.mask_view)
+        part_edges, object_edges = mask_links(r, link_share, object_containment, object_min_share)
+        del shared, r
+    elif graph in ("auto", "sparse"):
         pairs, shared_ab, shared_ba, seen = mask_overlaps_sparse(votes, max_elements)
         r_ab, r_ba = containment_sparse(pairs, shared_ab, shared_ba, seen, votes.mask_view)
         part_edges, object_edges = mask_links_sparse(pairs, r_ab, r_ba, link_share, object_containment,
                                                      object_min_share)
+    else:
+        raise ValueError(f"graph must be 'auto', 'dense' or 'sparse', got {graph!r}")
     components = connected_components_reference if reference else connected_components
     part_label = components(M, part_edges).to(device)
     object_label = components(M, object_edges).to(device)
