@@ -8,6 +8,7 @@
     python benchmarks/bench.py association --out DIR --config <config.yml> [--reference-leaves 16]
     python benchmarks/bench.py viewer --out DIR --config <config.yml> --text "red ball"
     python benchmarks/bench.py adaptive_k2 --out DIR --config <config.yml>
+    python benchmarks/bench.py lift_graph --out DIR [--views 200 --gaussians 50000 --objects 10 50 100]
 
 Timings use CUDA synchronisation (median of repeats after warm-up). Scenes made by ``oig-synthetic``
 are SYNTHETIC with stand-in embeddings; real photographs (the fox capture) are used with random
@@ -18,6 +19,7 @@ mask-dependent stages run on a fixed, reported number of masks.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import time
@@ -535,11 +537,86 @@ def bench_viewer(a):
                            "set_query_ms_including_text_lookup": 1000 * t_q})
 
 
+# ----------------------------------------------------------------------------------------------
+def lift_graph_votes(views: int, gaussians: int, objects: int, visible: float, seed: int = 0):
+    """SYNTHETIC lifting votes: every Gaussian belongs to one of ``objects`` objects; in each view it is visible
+    with probability ``visible``, and each object's visible Gaussians are one mask of that view (a member,
+    weight in (0.5, 1], its centre on it): ``views x objects`` masks."""
+    from oig_nerfstudio.model.lift_weights import LiftVotes
+
+    g = torch.Generator().manual_seed(seed)
+    obj = torch.randint(0, objects, (gaussians,), generator=g)
+    vis = torch.rand(views, gaussians, generator=g) < visible
+    gi, v = torch.nonzero(vis.T, as_tuple=True)  # sorted by Gaussian
+    mask = v * objects + obj[gi]
+    weight = 0.5 + 0.5 * torch.rand(gi.numel(), generator=g)
+    ones = torch.ones(gi.numel(), dtype=torch.bool)
+    total = torch.zeros(gaussians).index_add_(0, gi, weight)
+    mask_view = torch.arange(views).repeat_interleave(objects)
+    return LiftVotes(gi, mask, weight, ones, ones.clone(), vis, total, mask_view, torch.arange(objects).repeat(views))
+
+
+def _lift_graph_child(args, queue):
+    import resource
+
+    views, gaussians, objects, visible, graph, max_elements, device = args
+    from oig_nerfstudio.model.lift_grouping import group_masks
+
+    votes = lift_graph_votes(views, gaussians, objects, visible)
+    if device == "cuda":
+        votes = dataclasses.replace(votes, **{k: v.cuda() for k, v in vars(votes).items() if torch.is_tensor(v)})
+        torch.cuda.reset_peak_memory_stats()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    sync()
+    t = time.perf_counter()
+    try:
+        groups = group_masks(votes, 0.5, 0.8, 0.15, 2, 0.3, max_elements=max_elements, graph=graph)
+    except (RuntimeError, MemoryError) as err:  # out of memory
+        queue.put({"error": str(err).splitlines()[0][:200]})
+        return
+    sync()
+    seconds = time.perf_counter() - t
+    peak = (torch.cuda.max_memory_allocated() if device == "cuda"
+            else (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) * 1024)
+    queue.put({"seconds": seconds, "peak_bytes": int(peak), "num_links": groups.num_links,
+               "num_parts": groups.num_parts, "num_objects": groups.num_objects,
+               "part_of_gaussian_sum": int(groups.part_of_gaussian.sum())})
+
+
+def bench_lift_graph(a):
+    """The lifting's mask graph, the dense [M, M] products against the sparse co-member pairs, on SYNTHETIC votes
+    (:func:`lift_graph_votes`): wall seconds of ``group_masks`` and its peak memory (CUDA: allocated, votes
+    included; CPU: the growth of the process's resident high-water mark past the votes), each run in a fresh
+    process; both must give the same grouping."""
+    import multiprocessing as mp
+
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    ctx = mp.get_context("spawn")
+    rows = []
+    for objects in a.objects:
+        first = None
+        for graph in a.graphs:
+            q = ctx.Queue()
+            proc = ctx.Process(target=_lift_graph_child,
+                               args=((a.views, a.gaussians, objects, a.visible, graph, a.max_elements, device), q))
+            proc.start()
+            proc.join()
+            res = q.get() if not q.empty() else {"error": f"the process ended with exit code {proc.exitcode}"}
+            row = {"views": a.views, "gaussians": a.gaussians, "masks": a.views * objects, "graph": graph, **res}
+            if "error" not in res:
+                first = first or res
+                row["same_grouping"] = all(res[k] == first[k] for k in ("num_links", "num_parts", "part_of_gaussian_sum"))
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    save(a.out, "lift_graph", {"visible": a.visible, "max_elements": a.max_elements, "synthetic": True, "rows": rows})
+
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     for name in ("kmeans", "query", "nms", "preprocess", "sam_decoder", "association", "association_gt", "viewer",
-                 "instance_losses", "adaptive_k2"):
+                 "instance_losses", "adaptive_k2", "lift_graph"):
         p = sub.add_parser(name)
         p.add_argument("--out", type=Path, required=True)
         if name == "kmeans":
@@ -584,6 +661,13 @@ def main():
             p.add_argument("--scale", type=float, default=0.01)
             p.add_argument("--batch-pixels", type=int, default=1 << 25)
             p.add_argument("--reference-leaves", type=int, default=12)
+        if name == "lift_graph":
+            p.add_argument("--views", type=int, default=200)
+            p.add_argument("--gaussians", type=int, default=50_000)
+            p.add_argument("--objects", type=int, nargs="+", default=[10, 50, 100], help="masks per view")
+            p.add_argument("--visible", type=float, default=0.3, help="chance that a Gaussian is visible in a view")
+            p.add_argument("--graphs", nargs="+", default=["dense", "sparse"], choices=["dense", "sparse"])
+            p.add_argument("--max-elements", type=int, default=1 << 27, help="model.lift_batch_elements")
     a = ap.parse_args()
     globals()[f"bench_{a.cmd}"](a)
 

@@ -88,15 +88,31 @@ def test_grouping_equals_its_reference(votes, graph):
     assert torch.equal(fast.matches, ref.matches)
 
 
-def test_auto_graph_is_dense_within_the_budget_and_sparse_beyond(votes, monkeypatch):
-    """``graph="auto"``: the dense products while M * M fits ``max_elements``, the co-member pairs beyond."""
+def test_auto_graph_takes_the_cheaper_path_within_the_memory_budget(votes, monkeypatch):
+    """``graph="auto"``: dense while its M^2 N operations cost at most the exchange rate times the co-member
+    pairs and M * M fits ``max_elements``; sparse otherwise. The pairs counted by hand on a hand case."""
     calls = []
     for name in ("mask_overlaps", "mask_overlaps_sparse"):
         monkeypatch.setattr(LG, name, lambda *a, _f=getattr(LG, name), _n=name, **k: calls.append(_n) or _f(*a, **k))
-    M = votes.num_masks
+    M, N = votes.num_masks, votes.visible.shape[1]
+    k = torch.bincount(votes.gaussian[votes.member], minlength=N).double()
+    rate = 2.0 * M * M * N / float((k * (k - 1) / 2).sum())  # the rate at which both cost the same
+    monkeypatch.setitem(LG.DENSE_FLOPS_PER_PAIR, "cpu", rate * 1.01)
     LG.group_masks(votes, max_elements=M * M, **KW)
-    LG.group_masks(votes, max_elements=M * M - 1, **KW)
-    assert calls == ["mask_overlaps", "mask_overlaps_sparse"]
+    LG.group_masks(votes, max_elements=M * M - 1, **KW)  # the [M, M] matrices do not fit
+    monkeypatch.setitem(LG.DENSE_FLOPS_PER_PAIR, "cpu", rate * 0.99)
+    LG.group_masks(votes, max_elements=M * M, **KW)
+    assert calls == ["mask_overlaps", "mask_overlaps_sparse", "mask_overlaps_sparse"]
+    # G0-G3 members of a mask in each of 3 views: 3 pairs each; G4 of 2 masks: 1 pair; 12 + 1 = 13 pairs
+    hand = hand_votes([[0, 0, 1, 1, 1], [0, 0, 0, 1, 1], [1, 1, 0, 0, 2]])
+    keep = ~((hand.gaussian == 4) & (hand.mask_view[hand.mask] == 2))
+    hand = LW.LiftVotes(hand.gaussian[keep], hand.mask[keep], hand.weight[keep], hand.member[keep], hand.centre[keep],
+                        hand.visible, hand.total_weight, hand.mask_view, hand.mask_local)
+    M = hand.num_masks  # 2 + 2 + 3
+    monkeypatch.setitem(LG.DENSE_FLOPS_PER_PAIR, "cpu", 2.0 * M * M * 5 / 13)
+    assert LG.choose_graph(hand, 1 << 20) == "dense"
+    monkeypatch.setitem(LG.DENSE_FLOPS_PER_PAIR, "cpu", 2.0 * M * M * 5 / 13.5)
+    assert LG.choose_graph(hand, 1 << 20) == "sparse"
     with pytest.raises(ValueError, match="graph must be"):
         LG.group_masks(votes, graph="csr", **KW)
 

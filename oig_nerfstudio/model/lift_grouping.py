@@ -20,7 +20,7 @@ Beyond the reference (the training-free lifting path, docs/method.md "Lifting").
    :func:`containment_sparse` and :func:`mask_links_sparse` give r and the links below on those pairs. The
    dense :func:`mask_overlaps` (products over chunks of Gaussians), :func:`containment` and
    :func:`mask_links` give the same links in the same order; they are faster while the [M, M] matrices are
-   small, and :func:`group_masks` uses them while ``M * M`` fits its element budget, the sparse path beyond.
+   small, and :func:`group_masks` takes the cheaper path by a cost estimate (:func:`choose_graph`).
    :func:`mask_overlaps_reference` (one entry at a time) is the reference.
 2. **Parts** (leaves): connected components of the masks linked both ways, ``min(r(a -> b), r(b -> a)) >=
    link_share``: the same segment seen from two views. **Objects** (roots): components of those links plus
@@ -160,6 +160,27 @@ def mask_links(r: Tensor, link_share: float, object_containment: float,
 
 # sparse mask graph: only the pairs of masks from different views that share a member
 _PAIRS_PER = 32  # a chunk enumerates max_elements // _PAIRS_PER pairs: each holds some 32 floats of indices, keys, sums
+
+
+DENSE_FLOPS_PER_PAIR = {"cpu": 24000.0, "cuda": 250000.0}
+"""How many floating-point operations of the dense products cost as much as one co-member pair of the sparse path
+(its enumeration, sort and sums), per device type: :func:`choose_graph`'s exchange rate. The CPU's is measured
+(``benchmarks/bench.py lift_graph``, docs/benchmarks.md); the CUDA one is an estimate from the cards' FP32 matmul
+and sort rates until that benchmark runs on a GPU."""
+
+
+def choose_graph(votes: LiftVotes, max_elements: int) -> str:
+    """"dense" or "sparse" for :func:`group_masks`' ``graph="auto"``: the dense [M, M] products cost about
+    2 M^2 N operations and the [M, M] matrices must fit ``max_elements``; the sparse path costs one unit per
+    co-member pair, sum_g k_g (k_g - 1) / 2 for a Gaussian that is a member of k_g masks. Dense when it fits and
+    its operations are at most :data:`DENSE_FLOPS_PER_PAIR` times the pairs."""
+    M, N = votes.num_masks, votes.visible.shape[1]
+    if M * M > int(max_elements):
+        return "sparse"
+    k = torch.bincount(votes.gaussian[votes.member], minlength=N).double()
+    pairs = float((k * (k - 1) / 2).sum())
+    rate = DENSE_FLOPS_PER_PAIR["cuda" if votes.visible.is_cuda else "cpu"]
+    return "dense" if 2.0 * M * M * N <= rate * pairs else "sparse"
 
 
 def _sorted_members(votes: LiftVotes) -> Tuple[Tensor, Tensor, Tensor]:
@@ -442,8 +463,8 @@ def group_masks(votes: LiftVotes, link_share: float, object_containment: float, 
 
     The mask graph: ``graph="dense"`` (:func:`mask_overlaps`, [M, M] products over chunks of Gaussians: fastest
     while few masks pair with many Gaussians), ``"sparse"`` (:func:`mask_overlaps_sparse`, only the co-member
-    pairs: memory bounded for any number of masks), ``"auto"`` dense while ``M * M <= max_elements``, else
-    sparse. ``max_elements`` also bounds every chunk. ``reference=True`` runs every step's reference (the
+    pairs: memory bounded for any number of masks), ``"auto"`` the cheaper of the two by a cost estimate
+    (:func:`choose_graph`). ``max_elements`` also bounds every chunk. ``reference=True`` runs every step's reference (the
     tests compare the two)."""
     t0 = time.perf_counter()
     device = votes.visible.device
@@ -452,7 +473,7 @@ def group_masks(votes: LiftVotes, link_share: float, object_containment: float, 
         shared, seen = (t.to(device) for t in mask_overlaps_reference(votes))
         r = containment(shared, seen, votes.mask_view)
         part_edges, object_edges = mask_links(r, link_share, object_containment, object_min_share)
-    elif graph == "dense" or (graph == "auto" and M * M <= int(max_elements)):
+    elif graph == "dense" or (graph == "auto" and choose_graph(votes, max_elements) == "dense"):
         shared, seen = mask_overlaps(votes, max_elements)
         r = containment(shared, seen, votes.mask_view)
         part_edges, object_edges = mask_links(r, link_share, object_containment, object_min_share)
