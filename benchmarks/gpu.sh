@@ -24,6 +24,7 @@
 #   preprocess_worst  90  preprocessing with every SAM candidate passing the filters (bench.py preprocess --all-pass)
 #   sharded          120  sharded preprocessing of 12 fox images, 1 vs 2 worker processes (sharded_preprocess.py)
 #   instance_losses   40  instance-stage losses of one 1080x1920 view, forward + backward (bench.py instance_losses)
+#   lift_graph       200  the lifting's mask graph, dense vs sparse, 200 views x 2x10^5 Gaussians, 10/50/150 masks per view (bench.py lift_graph)
 #   cudatests*       240  every test file with CUDA cases (a cuda mark, or a skip without CUDA), whole (pytest -q; junit XML)
 #   parity*          120  the torch rasterizer against gsplat's kernels (tests/test_gsplat_parity.py, error report), and
 #                         the frozen-geometry cache against the uncached render on gsplat (tests/test_frozen_geometry.py)
@@ -117,10 +118,10 @@ ASSOC_DOWNSCALE=${ASSOC_DOWNSCALE:-2}
 QUIET_PREPROCESS=${QUIET_PREPROCESS:-}
 B="$PY benchmarks/bench.py"
 
-ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded instance_losses cudatests figure parity tiny scene
+ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded instance_losses lift_graph cudatests figure parity tiny scene
            association train splatfacto stages uncached profile profile_uncached floor densified fox)
 declare -A ALLOW=([kmeans]=40 [query]=30 [nms]=50 [preprocess]=150 [sam_decoder]=40 [preprocess_worst]=90
-                  [sharded]=120 [instance_losses]=40 [parity]=120 [tiny]=180 [scene]=150 [association]=120
+                  [sharded]=120 [instance_losses]=40 [lift_graph]=200 [parity]=120 [tiny]=180 [scene]=150 [association]=120
                   [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=240 [profile]=300 [profile_uncached]=240 [figure]=150 [floor]=300 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000 [lift]=100000 [fast]=100000)
 NEEDS_GSPLAT=" cudatests figure parity tiny association train splatfacto stages uncached profile profile_uncached floor densified fox e2e whole lift fast "
 NEEDS_SCENE=" association train splatfacto stages uncached profile profile_uncached floor densified e2e "
@@ -271,6 +272,7 @@ part_preprocess() {
 part_sam_decoder() { step 0 sam_decoder $B sam_decoder --out "$R/$PART"; }
 part_preprocess_worst() { step 0 preprocess_all_pass $B preprocess --out "$R/$PART" --images "$FOX/images" --num 2 --masks 100 --all-pass; }
 part_sharded() { step 0 sharded $PY benchmarks/sharded_preprocess.py --images "$FOX/images" --num 12 --workers 1 2 --out "$R/$PART"; }
+part_lift_graph() { step 0 lift_graph $B lift_graph --out "$R/$PART" --gaussians 200000 --objects 10 50 150; }
 part_instance_losses() { step 0 instance_losses $B instance_losses --out "$R/$PART"; }
 part_parity() {
   OIG_PARITY_REPORT=$R/$PART/parity.jsonl step 0 parity "$PY" -m pytest -q -p no:cacheprovider tests/test_gsplat_parity.py \
