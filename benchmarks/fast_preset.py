@@ -77,13 +77,13 @@ def stage_figures(config: Path) -> Dict:
     return {"stages": stats.get("stages", {}), "notes": stats.get("notes", {})}
 
 
-def measure_scene(a, layout: str, seed: int, variants: Dict[str, tuple]) -> List[Dict]:
+def measure_scene(a, layout: str, seed: int, variants: Dict[str, tuple], keep) -> None:
+    """Train and measure every run of one scene; ``keep(row)`` saves each row as soon as it is measured."""
     from oig_nerfstudio.synthetic.ground_truth import instance_names, pipeline_gaussian_labels
 
     base = a.out / f"{layout}_s{seed}"
     scene = make_scene(a, base / "scene", layout, seed, a.corrupt)
     eval_kw = {"lerf_min_gaussians": a.min_gaussians}
-    rows = []
     for name, (method, extra) in variants.items():
         runs = base / name
         config = train(a, method, extra, scene, runs)
@@ -92,14 +92,13 @@ def measure_scene(a, layout: str, seed: int, variants: Dict[str, tuple]) -> List
         pipe = load(config)
         m = metrics(pipe, eval_kw)
         ceiling = oracle_rows(pipe, pipeline_gaussian_labels(pipe, scene).cpu(), instance_names(scene), eval_kw)
-        rows.append({"layout": layout, "seed": seed, "corrupt": a.corrupt, "run": name, "method": method,
-                     "extra": extra, **m, "ceiling_miou": ceiling["miou"],
-                     "miou_of_ceiling": fraction(m["miou"], ceiling["miou"]),
-                     "miou_whole_of_ceiling": fraction(m["miou_whole"], ceiling["miou"]),
-                     "train_seconds": sum(s["seconds"] for s in segments), "segments": segments,
-                     "num_gaussians": int(pipe.model.num_points), **stage_figures(config)})
+        keep({"layout": layout, "seed": seed, "corrupt": a.corrupt, "run": name, "method": method,
+              "extra": extra, **m, "ceiling_miou": ceiling["miou"],
+              "miou_of_ceiling": fraction(m["miou"], ceiling["miou"]),
+              "miou_whole_of_ceiling": fraction(m["miou_whole"], ceiling["miou"]),
+              "train_seconds": sum(s["seconds"] for s in segments), "segments": segments,
+              "num_gaussians": int(pipe.model.num_points), **stage_figures(config)})
         del pipe
-    return rows
 
 
 def print_table(results: List[Dict]) -> None:
@@ -162,14 +161,18 @@ def main() -> None:
     meta = {"synthetic": True, "note": "stand-in embeddings, not CLIP features",
             "args": {k: str(v) for k, v in vars(a).items()}}
     results = data["results"]
+
+    def keep(row: Dict) -> None:
+        results.append(row)
+        path.write_text(json.dumps({**data, "results": results, **meta}, indent=1))
+
     for layout in a.layouts:
         for seed in a.seeds:
             todo = {n: v for n, v in variants.items()
                     if not any((r["layout"], r["seed"], r["corrupt"], r["run"]) == (layout, seed, a.corrupt, n)
                                for r in results)}
             if todo:
-                results += measure_scene(a, layout, seed, todo)
-                path.write_text(json.dumps({**data, "results": results, **meta}, indent=1))
+                measure_scene(a, layout, seed, todo, keep)
     print_table([r for r in results if r["corrupt"] == a.corrupt])
     print(f"wrote {path}")
 
