@@ -33,8 +33,8 @@ from pathlib import Path
 from typing import Dict, List
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from lifting import fraction, load, make_scene, metrics  # noqa: E402
-from whole_objects import LAYOUTS, TRAINED, oracle_rows  # noqa: E402
+from lifting import add_scene_arguments, fraction, load, make_scene, metrics, resolve_device  # noqa: E402
+from whole_objects import TRAINED, oracle_rows  # noqa: E402
 
 METHODS = {"default": ("openinsgaussian", []), "fast": ("openinsgaussian-fast", [])}
 """Row name -> (method, extra ns-train arguments) of the runs every scene gets."""
@@ -125,24 +125,13 @@ def print_table(results: List[Dict]) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--layouts", nargs="+", default=["small", "ring"], choices=sorted(LAYOUTS))
-    ap.add_argument("--corrupt", type=float, default=0.25, help="share of the mask embeddings given a wrong class")
-    ap.add_argument("--width", type=int, default=320)
-    ap.add_argument("--height", type=int, default=240)
-    ap.add_argument("--views", type=int, default=100)
-    ap.add_argument("--points", type=int, default=3000)
-    ap.add_argument("--min-views", type=int, default=3)
-    ap.add_argument("--min-gaussians", type=int, default=10,
-                    help="the eval's lerf_min_gaussians (reference 100, sized for real scenes of 1e5-1e6 Gaussians)")
+    add_scene_arguments(ap, width=320, height=240, views=100)
     ap.add_argument("--save-every", type=int, default=2500, help="checkpoint interval (a cut-short run resumes there)")
     ap.add_argument("--runs", nargs="*", default=list(METHODS),
                     help=f"which of {', '.join(METHODS)} to train (none: only the --variant runs)")
     ap.add_argument("--variant", nargs=2, action="append", default=[], metavar=("NAME", "ARGS"),
                     help="also train openinsgaussian-fast with these extra ns-train arguments, under NAME")
-    ap.add_argument("--device", default="auto", help="where the synthetic scene is ray-cast (auto: CUDA if present)")
-    a = ap.parse_args()
+    a = resolve_device(ap.parse_args())
     unknown = [r for r in a.runs if r not in METHODS]
     if unknown:
         ap.error(f"unknown --runs {unknown}: use {', '.join(METHODS)}")
@@ -151,10 +140,6 @@ def main() -> None:
         if name in variants:
             ap.error(f"--variant {name}: that name is taken")
         variants[name] = ("openinsgaussian-fast", shlex.split(argline))
-    if a.device == "auto":
-        import torch
-
-        a.device = "cuda" if torch.cuda.is_available() else "cpu"
     a.out.mkdir(parents=True, exist_ok=True)
     path = a.out / "fast_preset.json"
     data = json.loads(path.read_text()) if path.exists() else {"results": []}

@@ -234,28 +234,38 @@ def print_table(results: List[Dict]) -> None:
               f"~{d:.0f} s ({d / s:.0f}x) estimated at the default one")
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_scene_arguments(ap: argparse.ArgumentParser, width: int, height: int, views: int) -> None:
+    """The arguments of these benchmarks' synthetic scenes, their model's ``min_views`` and the eval's setting."""
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--layouts", nargs="+", default=["small", "ring"], choices=sorted(LAYOUTS))
     ap.add_argument("--corrupt", type=float, default=0.25, help="share of the mask embeddings given a wrong class")
-    ap.add_argument("--width", type=int, default=96)
-    ap.add_argument("--height", type=int, default=72)
-    ap.add_argument("--views", type=int, default=32)
+    ap.add_argument("--width", type=int, default=width)
+    ap.add_argument("--height", type=int, default=height)
+    ap.add_argument("--views", type=int, default=views)
     ap.add_argument("--points", type=int, default=3000)
-    ap.add_argument("--rgb", type=int, default=200, help="RGB-stage steps (trained once per scene)")
-    ap.add_argument("--fine", type=int, default=128, help="the codebook path's fine-stage steps (2 per root with k1 64)")
     ap.add_argument("--min-views", type=int, default=3)
     ap.add_argument("--min-gaussians", type=int, default=10,
                     help="the eval's lerf_min_gaussians (reference 100, sized for real scenes of 1e5-1e6 Gaussians)")
     ap.add_argument("--device", default="auto", help="where the synthetic scene is ray-cast (auto: CUDA if present)")
-    ap.add_argument("--timing-only", action="store_true", help="one scene: the RGB stage, then the lifting, timed")
-    a = ap.parse_args()
+
+
+def resolve_device(a: argparse.Namespace) -> argparse.Namespace:
+    """``--device auto``: CUDA where there is one, else the CPU."""
     if a.device == "auto":
         import torch
 
         a.device = "cuda" if torch.cuda.is_available() else "cpu"
+    return a
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_scene_arguments(ap, width=96, height=72, views=32)
+    ap.add_argument("--rgb", type=int, default=200, help="RGB-stage steps (trained once per scene)")
+    ap.add_argument("--fine", type=int, default=128, help="the codebook path's fine-stage steps (2 per root with k1 64)")
+    ap.add_argument("--timing-only", action="store_true", help="one scene: the RGB stage, then the lifting, timed")
+    a = resolve_device(ap.parse_args())
     a.out.mkdir(parents=True, exist_ok=True)
     path = a.out / "lifting.json"
     data = json.loads(path.read_text()) if path.exists() else {"results": []}
