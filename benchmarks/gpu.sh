@@ -65,9 +65,10 @@
 #   lift*            all  the lifting path against the codebook path (benchmarks/lifting.py --out $WORK/$LIFT_NAME $LIFT_ARGS):
 #                         takes whatever the call has left; trained runs and measured rows are kept, so the next call
 #                         with `lift` on the same warm machine goes on where this one stopped. LIFT_NAME (default lift)
-#                         names the output folder, LIFT_ARGS the script's arguments (e.g. LIFT_ARGS="--views 100
-#                         --width 320 --height 240 --rgb 800 --corrupt 0.25"; add --timing-only with LIFT_NAME=lift_timing
-#                         --views 200 --width 1000 --height 730 for the lifting's time alone)
+#                         names the output folder, LIFT_ARGS the script's arguments (default: 100 views at 320x240,
+#                         800 RGB steps, seeds 0-2 of the small and ring layouts, 25% corrupted)
+#   lift_timing      360  the lifting's time alone after an 800-step RGB stage, 200 views at 1000x730, 2x10^5 points
+#                         (benchmarks/lifting.py --timing-only; resumable as `lift`)
 #   fast*            all  the fast schedule against the default one (benchmarks/fast_preset.py --out $WORK/$FAST_NAME $FAST_ARGS):
 #                         resumable as `lift` (a training cut short goes on from its checkpoint at the next call).
 #                         FAST_NAME (default fast) names the output folder, FAST_ARGS the script's arguments
@@ -122,8 +123,8 @@ ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded inst
            association train splatfacto stages uncached profile profile_uncached floor densified fox)
 declare -A ALLOW=([kmeans]=40 [query]=30 [nms]=50 [preprocess]=150 [sam_decoder]=40 [preprocess_worst]=90
                   [sharded]=120 [instance_losses]=40 [lift_graph]=200 [parity]=120 [tiny]=180 [scene]=150 [association]=120
-                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=240 [profile]=300 [profile_uncached]=240 [figure]=150 [floor]=300 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000 [lift]=100000 [fast]=100000)
-NEEDS_GSPLAT=" cudatests figure parity tiny association train splatfacto stages uncached profile profile_uncached floor densified fox e2e whole lift fast "
+                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=240 [profile]=300 [profile_uncached]=240 [figure]=150 [floor]=300 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000 [lift]=100000 [lift_timing]=360 [fast]=100000)
+NEEDS_GSPLAT=" cudatests figure parity tiny association train splatfacto stages uncached profile profile_uncached floor densified fox e2e whole lift lift_timing fast "
 NEEDS_SCENE=" association train splatfacto stages uncached profile profile_uncached floor densified e2e "
 NEEDS_FOX=" preprocess preprocess_worst sharded fox "
 
@@ -432,7 +433,9 @@ resumable() {
   local script=$1 name=$2 argline=$3 json=$4 pattern=$5 logname=${6:-summary} args=()
   local out=$WORK/$name
   eval "args=($argline)"  # shell words: a quoted argument stays one
-  PART_END=$(( DEADLINE - 30 )) KILL_AFTER=20 APPEND_LOG=1 step 0 "$name" $PY "benchmarks/$script" --out "$out" "${args[@]}"
+  local end=$(( DEADLINE - 30 ))
+  (( ALLOW[$PART] < 100000 )) && end=$PART_END  # a part with an allowance keeps to it
+  PART_END=$end KILL_AFTER=20 APPEND_LOG=1 step 0 "$name" $PY "benchmarks/$script" --out "$out" "${args[@]}"
   local rc=$?
   [[ -n $DRY_RUN ]] && return 0
   cp "$out/$json.json" "$R/$PART/${json}_$name.json" 2>/dev/null
@@ -442,8 +445,13 @@ resumable() {
 # the whole-object and the lifting benchmarks (see their lines at the top)
 part_whole() { resumable whole_objects.py "${WHOLE_NAME:-whole}" "${WHOLE_ARGS:-}" whole_objects "trained run" training; }
 part_fast() { resumable fast_preset.py "${FAST_NAME:-fast}" "${FAST_ARGS:-}" fast_preset "trained run"; }
+LIFT_DEFAULT="--views 100 --width 320 --height 240 --rgb 800 --seeds 0 1 2 --layouts small ring --corrupt 0.25"
 part_lift() {
-  resumable lifting.py "${LIFT_NAME:-lift}" "${LIFT_ARGS:-}" lifting "trained run|RGB run|after the RGB stage|Lifted"
+  resumable lifting.py "${LIFT_NAME:-lift}" "${LIFT_ARGS:-$LIFT_DEFAULT}" lifting "trained run|RGB run|after the RGB stage|Lifted"
+}
+part_lift_timing() {
+  resumable lifting.py lift_timing "--timing-only --views 200 --width 1000 --height 730 --points 200000 --rgb 800 \
+--layouts small --seeds 0" lifting "RGB run|after the RGB stage|Lifted"
 }
 
 dry_scene=""
