@@ -157,6 +157,8 @@ def test_defaults_follow_the_reference():
     assert cfg.association_min_visible == 10 and cfg.association_mask_variance == 0.006
     assert cfg.association_leaf_feature == "continuous" and cfg.association_mask_feature == "final"
     assert cfg.association_unpremultiply is False and cfg.association_threshold == 0.2
+    assert cfg.association_root_gate is True  # the reference's bClusterOccur gate (its rule: test_root_gate_*)
+    assert cfg.near_plane == 0.2 and cfg.instance_pixelless_ids == "count"
     assert MS.LARGE_MASK_RATIO == 0.8
 
 
