@@ -66,7 +66,7 @@
 #                         takes whatever the call has left; trained runs and measured rows are kept, so the next call
 #                         with `lift` on the same warm machine goes on where this one stopped. LIFT_NAME (default lift)
 #                         names the output folder, LIFT_ARGS the script's arguments (default: 100 views at 320x240,
-#                         800 RGB steps, seeds 0-2 of the small and ring layouts, 25% corrupted)
+#                         800 RGB steps, seeds 0-2 of the small and ring layouts, 25% corrupted, 3 scenes at a time)
 #   lift_timing      360  the lifting's time alone after an 800-step RGB stage, 200 views at 1000x730, 2x10^5 points
 #                         (benchmarks/lifting.py --timing-only; resumable as `lift`)
 #   fast*            all  the fast schedule against the default one (benchmarks/fast_preset.py --out $WORK/$FAST_NAME $FAST_ARGS):
@@ -445,9 +445,9 @@ resumable() {
 # the whole-object and the lifting benchmarks (see their lines at the top)
 part_whole() { resumable whole_objects.py "${WHOLE_NAME:-whole}" "${WHOLE_ARGS:-}" whole_objects "trained run" training; }
 part_fast() { resumable fast_preset.py "${FAST_NAME:-fast}" "${FAST_ARGS:-}" fast_preset "trained run"; }
-LIFT_DEFAULT="--views 100 --width 320 --height 240 --rgb 800 --seeds 0 1 2 --layouts small ring --corrupt 0.25"
+LIFT_DEFAULT="--views 100 --width 320 --height 240 --rgb 800 --seeds 0 1 2 --layouts small ring --corrupt 0.25 --jobs 3"
 part_lift() {
-  resumable lifting.py "${LIFT_NAME:-lift}" "${LIFT_ARGS:-$LIFT_DEFAULT}" lifting "trained run|RGB run|after the RGB stage|Lifted"
+  resumable lifting.py "${LIFT_NAME:-lift}" "${LIFT_ARGS:-$LIFT_DEFAULT}" lifting "trained run|RGB run|after the RGB stage|Lifted|own process|measured"
 }
 part_lift_timing() {
   resumable lifting.py lift_timing "--timing-only --views 200 --width 1000 --height 730 --points 200000 --rgb 800 \
