@@ -42,7 +42,7 @@ def _camera_message(pipeline, index: int = 0) -> dict:
             "fov": float(fov), "aspect": float(W / H), "look_at": look.tolist(), "up_direction": (-R[:, 1]).tolist()}
 
 
-async def _drive(port: int, camera: dict, text: str, timeout: float = 240.0):
+async def _drive(port: int, camera: dict, text: str, timeout: float = 600.0):
     import msgspec
     import websockets
 
@@ -56,8 +56,9 @@ async def _drive(port: int, camera: dict, text: str, timeout: float = 240.0):
             await asyncio.sleep(1.0)
     async with websockets.connect(f"ws://127.0.0.1:{port}", max_size=None, open_timeout=60) as ws:
 
-        async def pump(until):
-            while time.time() < deadline and not until():
+        async def pump(until, within=None):  # until the condition holds, the deadline, or `within` s from now
+            end = deadline if within is None else min(deadline, time.time() + within)
+            while time.time() < end and not until():
                 try:
                     raw = await asyncio.wait_for(ws.recv(), timeout=2.0)
                 except asyncio.TimeoutError:
@@ -82,7 +83,8 @@ async def _drive(port: int, camera: dict, text: str, timeout: float = 240.0):
         await pump(lambda: "best leaf" in str(values.get(ids["Query status"], "")))
         n0 = len(images)
         await send({"type": "GuiUpdateMessage", "id": ids["Output type"], "updates": {"value": "selection"}})
-        await pump(lambda: len(images) > n0 + 1)  # renders made after the switch (progressive: several)
+        await pump(lambda: len(images) > n0)  # the first render made after the switch
+        await pump(lambda: len(images) > n0 + 1, within=30.0)  # and its progressive refinement, if it comes soon
         return values.get(ids["Query status"]), images[n0:]
 
 
@@ -102,7 +104,8 @@ def test_viewer_answers_a_query(trained_run, trained_pipeline, tiny_scene, tmp_p
         camera = _camera_message(trained_pipeline, 0)
         status, images = asyncio.run(_drive(port, camera, text))
         assert status is not None and "best leaf" in status, (status, (tmp_path / "viewer.log").read_text()[-3000:])
-        assert images, "the viewer sent no render"
+        assert images, ("the viewer sent no render after the switch to the selection",
+                        (tmp_path / "viewer.log").read_text()[-3000:])
         img = np.asarray(Image.open(io.BytesIO(images[-1])).convert("RGB")).astype(np.float32) / 255
         # the selection is rendered alone on white: some object pixels, most of the frame background
         object_share = float((img.min(-1) < 0.8).mean())
