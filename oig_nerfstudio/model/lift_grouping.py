@@ -162,11 +162,11 @@ def mask_links(r: Tensor, link_share: float, object_containment: float,
 _PAIRS_PER = 32  # a chunk enumerates max_elements // _PAIRS_PER pairs: each holds some 32 floats of indices, keys, sums
 
 
-DENSE_FLOPS_PER_PAIR = {"cpu": 24000.0, "cuda": 250000.0}
+DENSE_FLOPS_PER_PAIR = {"cpu": 24000.0, "cuda": 4200.0}
 """How many floating-point operations of the dense products cost as much as one co-member pair of the sparse path
-(its enumeration, sort and sums), per device type: :func:`choose_graph`'s exchange rate. The CPU's is measured
-(``benchmarks/bench.py lift_graph``, docs/benchmarks.md); the CUDA one is an estimate from the cards' FP32 matmul
-and sort rates until that benchmark runs on a GPU."""
+(its enumeration, sort and sums), per device type: :func:`choose_graph`'s exchange rate, measured with
+``benchmarks/bench.py lift_graph`` (docs/benchmarks.md). On CUDA the sparse path is about as fast as the dense one
+at the smallest measured size and faster above it, so the rate is the one at that size."""
 
 
 def choose_graph(votes: LiftVotes, max_elements: int) -> str:
