@@ -413,7 +413,7 @@ part_e2e() {
     "${extra[@]}" "${args[@]}"
   local rc=$?
   [[ -n $DRY_RUN ]] && return 0
-  echo "segment $(( $(wc -l < "$seg" 2>/dev/null || echo 0) + 1 )): $(( SECONDS - t0 )) s wall, exit $rc, resumed ${args[*]:+yes}" >> "$seg"
+  echo "segment $(( $( { [[ -f $seg ]] && wc -l < "$seg"; } || echo 0) + 1 )): $(( SECONDS - t0 )) s wall, exit $rc, resumed ${args[*]:+yes}" >> "$seg"
   (( rc == 0 )) && touch "$run/.done"
   cp "$seg" "$R/$PART/"
   cp "$(find "$run" -name stage_stats.json | head -1)" "$R/$PART/stage_stats_$name.json" 2>/dev/null
