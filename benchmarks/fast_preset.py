@@ -19,6 +19,9 @@ arguments (e.g. to try another fast schedule: ``--variant fast_lr2 "--optimizers
 trains ``openinsgaussian-fast`` with them).
 
     python benchmarks/fast_preset.py --out /tmp/fast --views 100 --width 320 --height 240 --seeds 0 1 2
+
+``--jobs N`` trains N scenes at once, each in its own process (``scene_jobs``): their training seconds then come
+from a shared GPU and host.
 """
 
 from __future__ import annotations
@@ -33,7 +36,8 @@ from pathlib import Path
 from typing import Dict, List
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from lifting import add_scene_arguments, fraction, load, make_scene, metrics, resolve_device  # noqa: E402
+from lifting import fraction, load, make_scene, metrics  # noqa: E402
+from scene_jobs import add_scene_arguments, measure_in_parallel, resolve_device  # noqa: E402
 from whole_objects import TRAINED, oracle_rows  # noqa: E402
 
 METHODS = {"default": ("openinsgaussian", []), "fast": ("openinsgaussian-fast", [])}
@@ -151,13 +155,23 @@ def main() -> None:
         results.append(row)
         path.write_text(json.dumps({**data, "results": results, **meta}, indent=1))
 
-    for layout in a.layouts:
-        for seed in a.seeds:
-            todo = {n: v for n, v in variants.items()
-                    if not any((r["layout"], r["seed"], r["corrupt"], r["run"]) == (layout, seed, a.corrupt, n)
-                               for r in results)}
-            if todo:
-                measure_scene(a, layout, seed, todo, keep)
+    def missing(layout: str, seed: int) -> Dict[str, tuple]:
+        return {n: v for n, v in variants.items()
+                if not any((r["layout"], r["seed"], r["corrupt"], r["run"]) == (layout, seed, a.corrupt, n)
+                           for r in results)}
+
+    scenes = [(layout, seed) for layout in a.layouts for seed in a.seeds if missing(layout, seed)]
+    if a.jobs > 1 and len(scenes) > 1:
+        extra = ["--save-every", str(a.save_every), "--runs", *a.runs]
+        for name, argline in a.variant:
+            extra += ["--variant", name, argline]
+        for rows in measure_in_parallel(Path(__file__).resolve(), a, scenes, extra, "fast_preset.json"):
+            for row in rows:
+                if row["run"] in missing(row["layout"], row["seed"]):
+                    keep(row)
+    else:
+        for layout, seed in scenes:
+            measure_scene(a, layout, seed, missing(layout, seed), keep)
     print_table([r for r in results if r["corrupt"] == a.corrupt])
     print(f"wrote {path}")
 

@@ -26,9 +26,8 @@ measures them:
   plus the binding).
 
 A trained run found under ``--out`` (marked ``.trained``) is reused; rows already in the json are kept.
-``--jobs N`` measures N scenes at once, each in its own process (``<out>/jobs/<layout>_s<seed>``): for a GPU that
-one small scene leaves idle. Its rows say ``jobs`` N, since their seconds then come from a shared GPU and host;
-time the lifting alone with ``--timing-only`` (or ``--jobs 1``).
+``--jobs N`` measures N scenes at once, each in its own process (:mod:`scene_jobs`); their rows say ``jobs`` N,
+since their seconds then come from a shared GPU and host: time the lifting alone with ``--timing-only``.
 
     python benchmarks/lifting.py --out /tmp/lift --seeds 0 1 2 --layouts small ring --corrupt 0.25
     python benchmarks/lifting.py --out /tmp/lift --jobs 3 --views 100 --width 320 --height 240 --rgb 800
@@ -43,15 +42,14 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import signal
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Dict, Iterator, List
+from typing import Dict, List
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from scene_jobs import add_scene_arguments, measure_in_parallel, resolve_device  # noqa: E402
 from whole_objects import LAYOUTS, TRAINED, oracle_rows  # noqa: E402
 
 DEFAULT_STEPS = {"instance": 10000, "coarse": 10000, "fine": 20000}
@@ -211,54 +209,6 @@ def timing_only(a) -> Dict:
     return info
 
 
-def child_command(a, layout: str, seed: int) -> List[str]:
-    """This script for one scene, with this call's settings, in its own folder under ``<out>/jobs``."""
-    out = a.out / "jobs" / f"{layout}_s{seed}"
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--out", str(out), "--layouts", layout, "--seeds", str(seed)]
-    for name in ("corrupt", "width", "height", "views", "points", "min_views", "min_gaussians", "device", "rgb", "fine"):
-        cmd += ["--" + name.replace("_", "-"), str(getattr(a, name))]
-    return cmd
-
-
-def measure_in_parallel(a, todo: List) -> Iterator[List[Dict]]:
-    """Every (layout, seed) of ``todo`` in its own process, ``a.jobs`` at a time; yields each scene's rows as its
-    process ends (a failed one is reported and left out, so the next call measures it again)."""
-    pending, running = list(todo), []
-
-    def stop(signum, frame):  # pass SIGTERM on (each ns-train saves a checkpoint), then end as the signal asks
-        for *_, proc in running:
-            proc.send_signal(signal.SIGTERM)
-        for *_, proc in running:
-            proc.wait()
-        raise SystemExit(128 + signum)
-
-    signal.signal(signal.SIGTERM, stop)
-    while pending or running:
-        while pending and len(running) < a.jobs:
-            layout, seed = pending.pop(0)
-            cmd = child_command(a, layout, seed)
-            Path(cmd[3]).mkdir(parents=True, exist_ok=True)
-            log = open(Path(cmd[3]) / "log.txt", "a")
-            running.append((layout, seed, Path(cmd[3]), log, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)))
-            print(f"{layout} seed {seed}: started in its own process ({cmd[3]}/log.txt)", flush=True)
-        time.sleep(1.0)
-        for item in list(running):
-            layout, seed, out, log, proc = item
-            if proc.poll() is None:
-                continue
-            running.remove(item)
-            log.close()
-            rows_file = out / "lifting.json"
-            rows = json.loads(rows_file.read_text())["results"] if rows_file.exists() else []
-            rows = [r for r in rows if r["layout"] == layout and r["seed"] == seed and r["corrupt"] == a.corrupt]
-            if proc.returncode != 0 or not rows:
-                print(f"{layout} seed {seed}: its process ended with {proc.returncode} and no rows; see {out}/log.txt",
-                      flush=True)
-                continue
-            print(f"{layout} seed {seed}: measured ({len(rows)} rows)", flush=True)
-            yield [{**r, "jobs": a.jobs} for r in rows]
-
-
 def print_table(results: List[Dict]) -> None:
     head = (f"{'layout':6} {'seed':>4} {'path':9} {'mIoU':>5} {'mAcc':>5} {'mIoU_w':>6} {'mAcc_w':>6} "
             f"{'ceil':>5} {'/ceil':>5} {'/ceil_w':>7} {'s after RGB':>11}")
@@ -288,38 +238,12 @@ def print_table(results: List[Dict]) -> None:
               f"~{d:.0f} s ({d / s:.0f}x) estimated at the default one")
 
 
-def add_scene_arguments(ap: argparse.ArgumentParser, width: int, height: int, views: int) -> None:
-    """The arguments of these benchmarks' synthetic scenes, their model's ``min_views`` and the eval's setting."""
-    ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--layouts", nargs="+", default=["small", "ring"], choices=sorted(LAYOUTS))
-    ap.add_argument("--corrupt", type=float, default=0.25, help="share of the mask embeddings given a wrong class")
-    ap.add_argument("--width", type=int, default=width)
-    ap.add_argument("--height", type=int, default=height)
-    ap.add_argument("--views", type=int, default=views)
-    ap.add_argument("--points", type=int, default=3000)
-    ap.add_argument("--min-views", type=int, default=3)
-    ap.add_argument("--min-gaussians", type=int, default=10,
-                    help="the eval's lerf_min_gaussians (reference 100, sized for real scenes of 1e5-1e6 Gaussians)")
-    ap.add_argument("--device", default="auto", help="where the synthetic scene is ray-cast (auto: CUDA if present)")
-
-
-def resolve_device(a: argparse.Namespace) -> argparse.Namespace:
-    """``--device auto``: CUDA where there is one, else the CPU."""
-    if a.device == "auto":
-        import torch
-
-        a.device = "cuda" if torch.cuda.is_available() else "cpu"
-    return a
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_scene_arguments(ap, width=96, height=72, views=32)
     ap.add_argument("--rgb", type=int, default=200, help="RGB-stage steps (trained once per scene)")
     ap.add_argument("--fine", type=int, default=128, help="the codebook path's fine-stage steps (2 per root with k1 64)")
     ap.add_argument("--timing-only", action="store_true", help="one scene: the RGB stage, then the lifting, timed")
-    ap.add_argument("--jobs", type=int, default=1, help="scenes measured at once, each in its own process")
     a = resolve_device(ap.parse_args())
     a.out.mkdir(parents=True, exist_ok=True)
     path = a.out / "lifting.json"
@@ -338,7 +262,8 @@ def main() -> None:
     todo = [(layout, seed) for layout in a.layouts for seed in a.seeds
             if not any(r["layout"] == layout and r["seed"] == seed and r["corrupt"] == a.corrupt for r in results)]
     if a.jobs > 1 and len(todo) > 1:
-        for rows in measure_in_parallel(a, todo):
+        extra = ["--rgb", str(a.rgb), "--fine", str(a.fine)]
+        for rows in measure_in_parallel(Path(__file__).resolve(), a, todo, extra, "lifting.json"):
             results += rows
             path.write_text(json.dumps({**data, "results": results, **meta}, indent=1))
     else:
