@@ -96,6 +96,8 @@
 #     ASSOC_DOWNSCALE (default 2) is the association's resolution divisor (use 1 with a 960x540 scene).
 #   - QUIET_PREPROCESS=1: `preprocess` first waits for a running gsplat build to end (out of the budget, not
 #     of its allowance), so that its figures come from a quiet host.
+#   - COMMIT: the commit summary.txt records (default: `git rev-parse` there, which names the copy's last commit,
+#     not uncommitted or newer work a tool copied over it: pass it when the tree travels without its history).
 # Measured figures go to docs/benchmarks.md, with the card, the commit and the date.
 set -u -o pipefail
 
