@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -38,6 +37,7 @@ from typing import Dict, List
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from lifting import fraction, load, make_scene, metrics  # noqa: E402
 from scene_jobs import add_scene_arguments, measure_in_parallel, resolve_device  # noqa: E402
+from scene_jobs import print_table as print_rows  # noqa: E402
 from whole_objects import TRAINED, oracle_rows  # noqa: E402
 
 METHODS = {"default": ("openinsgaussian", []), "fast": ("openinsgaussian-fast", [])}
@@ -105,25 +105,17 @@ def measure_scene(a, layout: str, seed: int, variants: Dict[str, tuple], keep) -
         del pipe
 
 
+FAST_COLUMNS = [("mIoU", "miou", "5.3f"), ("mAcc", "macc@0.25", "5.3f"), ("mIoU_w", "miou_whole", "6.3f"),
+                ("mAcc_w", "macc@0.25_whole", "6.3f"), ("/ceil", "miou_of_ceiling", "5.3f"),
+                ("train s", "train_seconds", "8.0f")]
+
+
 def print_table(results: List[Dict]) -> None:
-    head = f"{'layout':6} {'seed':>4} {'run':10} {'mIoU':>5} {'mAcc':>5} {'mIoU_w':>6} {'mAcc_w':>6} {'/ceil':>5} {'train s':>8}"
-    print(head)
-    print("-" * len(head))
-    for r in sorted(results, key=lambda r: (r["layout"], r["seed"], r["run"])):
-        print(f"{r['layout']:6} {r['seed']:>4} {r['run']:10} {r['miou'] or 0:5.3f} {r['macc@0.25'] or 0:5.3f} "
-              f"{r['miou_whole'] or 0:6.3f} {r['macc@0.25_whole'] or 0:6.3f} {r['miou_of_ceiling'] or 0:5.3f} "
-              f"{r['train_seconds']:8.0f}")
     runs = sorted({r["run"] for r in results})
     scenes = {(r["layout"], r["seed"]) for r in results}
     both = [s for s in scenes if all(any((r["layout"], r["seed"], r["run"]) == (*s, n) for r in results) for n in runs)]
-    for name in runs:
-        rs = [r for r in results if r["run"] == name and (r["layout"], r["seed"]) in both]
-        if not rs:
-            continue
-        mean = {k: statistics.mean(float(r[k] or 0) for r in rs)
-                for k in ("miou", "macc@0.25", "miou_whole", "macc@0.25_whole", "miou_of_ceiling", "train_seconds")}
-        print(f"{'mean':6} {len(rs):>4} {name:10} {mean['miou']:5.3f} {mean['macc@0.25']:5.3f} {mean['miou_whole']:6.3f} "
-              f"{mean['macc@0.25_whole']:6.3f} {mean['miou_of_ceiling']:5.3f} {mean['train_seconds']:8.0f}")
+    groups = [(name, [r for r in results if r["run"] == name and (r["layout"], r["seed"]) in both]) for name in runs]
+    print_rows(results, "run", 10, FAST_COLUMNS, groups)
     print(f"(means over the {len(both)} scenes every run finished)")
 
 

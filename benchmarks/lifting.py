@@ -50,6 +50,7 @@ from typing import Dict, List
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from scene_jobs import add_scene_arguments, measure_in_parallel, resolve_device  # noqa: E402
+from scene_jobs import print_table as print_rows  # noqa: E402
 from whole_objects import LAYOUTS, TRAINED, oracle_rows  # noqa: E402
 
 DEFAULT_STEPS = {"instance": 10000, "coarse": 10000, "fine": 20000}
@@ -209,25 +210,15 @@ def timing_only(a) -> Dict:
     return info
 
 
+LIFT_COLUMNS = [("mIoU", "miou", "5.3f"), ("mAcc", "macc@0.25", "5.3f"), ("mIoU_w", "miou_whole", "6.3f"),
+                ("mAcc_w", "macc@0.25_whole", "6.3f"), ("ceil", "ceiling_miou", "5.3f"),
+                ("/ceil", "miou_of_ceiling", "5.3f"), ("/ceil_w", "miou_whole_of_ceiling", "7.3f"),
+                ("s after RGB", "seconds_after_rgb", "11.2f")]
+
+
 def print_table(results: List[Dict]) -> None:
-    head = (f"{'layout':6} {'seed':>4} {'path':9} {'mIoU':>5} {'mAcc':>5} {'mIoU_w':>6} {'mAcc_w':>6} "
-            f"{'ceil':>5} {'/ceil':>5} {'/ceil_w':>7} {'s after RGB':>11}")
-    print(head)
-    print("-" * len(head))
-    for r in sorted(results, key=lambda r: (r["layout"], r["seed"], r["path"])):
-        print(f"{r['layout']:6} {r['seed']:>4} {r['path']:9} {r['miou'] or 0:5.3f} {r['macc@0.25'] or 0:5.3f} "
-              f"{r['miou_whole'] or 0:6.3f} {r['macc@0.25_whole'] or 0:6.3f} {r['ceiling_miou'] or 0:5.3f} "
-              f"{r['miou_of_ceiling'] or 0:5.3f} {r['miou_whole_of_ceiling'] or 0:7.3f} {r['seconds_after_rgb']:11.2f}")
-    for path in ("codebook", "lift"):
-        rs = [r for r in results if r["path"] == path]
-        if not rs:
-            continue
-        mean = {k: statistics.mean(float(r[k] or 0) for r in rs) for k in
-                ("miou", "macc@0.25", "miou_whole", "macc@0.25_whole", "miou_of_ceiling", "miou_whole_of_ceiling",
-                 "seconds_after_rgb")}
-        print(f"{'mean':6} {len(rs):>4} {path:9} {mean['miou']:5.3f} {mean['macc@0.25']:5.3f} "
-              f"{mean['miou_whole']:6.3f} {mean['macc@0.25_whole']:6.3f} {'':5} {mean['miou_of_ceiling']:5.3f} "
-              f"{mean['miou_whole_of_ceiling']:7.3f} {mean['seconds_after_rgb']:11.2f}")
+    groups = [(path, [r for r in results if r["path"] == path]) for path in ("codebook", "lift")]
+    print_rows(results, "path", 9, LIFT_COLUMNS, groups, mean_blank=("ceiling_miou",))
     cb = [r for r in results if r["path"] == "codebook"]
     lf = [r for r in results if r["path"] == "lift"]
     if cb and lf:

@@ -14,11 +14,12 @@ import argparse
 import json
 import os
 import signal
+import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Dict, Iterator, List, Sequence, Tuple
+from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 
 SCENE_ARGUMENTS = ("corrupt", "width", "height", "views", "points", "min_views", "min_gaussians", "device")
 """The attributes :func:`add_scene_arguments` sets, passed on to every scene's process."""
@@ -115,3 +116,37 @@ def measure_in_parallel(script: Path, a, todo: Sequence[Tuple[str, int]], extra:
                 print(f"{layout} seed {seed}: measured ({len(rows)} rows)", flush=True)
             if rows:
                 yield [{**r, "jobs": a.jobs} for r in rows]
+
+
+Column = Tuple[str, Optional[str], str]
+"""A table column: its header, the row key it shows (None: blank), and its format (width, precision)."""
+
+
+def print_table(results: List[Dict], name_key: str, name_width: int, columns: Sequence[Column],
+                groups: Sequence[Tuple[str, List[Dict]]], mean_blank: Sequence[str] = ()) -> None:
+    """One line per row (layout, seed, ``row[name_key]`` in ``name_width`` characters, then ``columns``), sorted,
+    then one line of means per group (name, its rows; an empty group is left out); the keys in ``mean_blank`` are
+    left blank in the means."""
+
+    def cells(values: Dict, blank: Sequence[str] = ()) -> str:
+        out = []
+        for header, key, fmt in columns:
+            w = fmt.split(".")[0]
+            if key is None or key in blank:
+                out.append(f"{'':{w}}")
+            else:
+                out.append(f"{values[key] or 0:{fmt}}")
+        return " ".join(out)
+
+    head = f"{'layout':6} {'seed':>4} {name_key:{name_width}} " + " ".join(
+        f"{h:>{fmt.split('.')[0]}}" for h, _, fmt in columns)
+    print(head)
+    print("-" * len(head))
+    for r in sorted(results, key=lambda r: (r["layout"], r["seed"], r[name_key])):
+        print(f"{r['layout']:6} {r['seed']:>4} {r[name_key]:{name_width}} {cells(r)}")
+    for name, rs in groups:
+        if not rs:
+            continue
+        mean = {k: statistics.mean(float(r[k] or 0) for r in rs) for _, k, _ in columns
+                if k is not None and k not in mean_blank}
+        print(f"{'mean':6} {len(rs):>4} {name:{name_width}} {cells(mean, mean_blank)}")
