@@ -106,6 +106,8 @@ class OIGPipeline(VanillaPipeline):
         self.model.query_controls.set_text_source(
             data_dir=Path(dm.config.dataparser.data), preprocess=getattr(dm.config, "preprocess", None)
         )
+        if hasattr(dm, "masked_steps_from"):  # the stages after RGB draw only views with masks (mask_every)
+            dm.masked_steps_from = int(self.model.schedule.rgb_end)
         self._trainer = None
         self._final_step: Optional[int] = None
         self._total_steps: Optional[int] = None

@@ -144,6 +144,8 @@ class OIGDataManagerConfig(FullImageDatamanagerConfig):
     """Compute SAM + CLIP preprocessing in a background process while the RGB stage trains (sources sam, gt)."""
     view_order_seed: int = 0
     """Seed of the training views' order (a permutation per pass over the images, fixed by the step)."""
+    mask_every: int = 1
+    """Masks for every n-th training view only (1: all, the reference); the rest train RGB only, SAM runs n times less."""
 
 
 class OIGDataManager(FullImageDatamanager[InputDataset]):
@@ -156,6 +158,9 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
                  local_rank: int = 0, **kwargs):
         if not 0.0 <= config.fusion_alpha <= 1.0:
             raise ValueError(f"fusion_alpha must be in [0, 1], got {config.fusion_alpha}")
+        if int(config.mask_every) != config.mask_every or config.mask_every < 1:
+            raise ValueError(f"mask_every must be a whole number >= 1 (1: masks on every training view), got "
+                             f"{config.mask_every}")
         super().__init__(config, device=device, test_mode=test_mode, world_size=world_size,
                          local_rank=local_rank, **kwargs)
         self._original_cameras = copy.deepcopy(self.train_dataset.cameras)
@@ -164,6 +169,7 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         self.mask_source: Optional[str] = None
         self._background: Optional[BackgroundPreprocess] = None
         self.preprocess_wait_seconds: Optional[float] = None
+        self.masked_steps_from: Optional[int] = None  # the pipeline sets it: the first step past the RGB stage
         if test_mode == "val" and not self._can_overlap():
             self.prepare_masks()  # everything is ready before the first step (else: on first use, or overlapped)
 
@@ -176,6 +182,11 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
     @train_mask_maps.setter
     def train_mask_maps(self, maps: List[Tensor]) -> None:
         self._train_mask_maps = maps
+
+    def masked_views(self) -> List[int]:
+        """The training views that get masks: every ``mask_every``-th one in file order, from the first (all of
+        them with ``mask_every`` 1). The others keep an empty mask map and no embeddings."""
+        return list(range(0, len(self.train_dataset), int(self.config.mask_every)))
 
     def _resolve_source(self) -> str:
         return resolve_mask_source(self.config.mask_source, Path(self.config.dataparser.data),
@@ -199,12 +210,13 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         source = self._resolve_source()
         data = Path(self.config.dataparser.data)
         names = [Path(p).stem for p in self.train_dataset.image_filenames]
-        images, cfg, cache_dir, given = self._preprocess_inputs(data, names, self.cached_train, source)
+        images, names, cfg, cache_dir, given = self._preprocess_inputs(data, names, self.cached_train, source)
         # missing weights stop the run now, not at the instance stage
         check_weights(cfg, sam=needs_sam(cfg, given is not None), flags=NS_TRAIN_FLAGS)
         threads = max(1, (os.cpu_count() or 2) // 2) if torch.device(self.device).type != "cuda" else 0
         self._background = BackgroundPreprocess.start(images, names, cfg, cache_dir, self.device, given, threads)
-        CONSOLE.log(f"Preprocessing {len(images)} images in the background while the RGB stage trains")
+        CONSOLE.log(f"Preprocessing {len(images)} images in the background while the RGB stage trains"
+                    + self._subset_note())
         return True
 
     # ------------------------------------------------------------------------------------------
@@ -255,12 +267,14 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         for c, m in zip(cached, maps):
             c["ins_mask"] = m
         self.mask_generation = getattr(self, "mask_generation", 0) + 1  # what the model keeps per view is stale
-        n_masks = [int(f.shape[0]) for f in self.train_mask_features]
+        keep = set(self.masked_views())
+        n_masks = [int(f.shape[0]) for v, f in enumerate(self.train_mask_features) if v in keep]
         empty = sum(1 for n in n_masks if n == 0)
         CONSOLE.log(
-            f"Masks ready for {len(maps)} training images ({source}, level {self.config.mask_level}): "
+            f"Masks ready for {len(n_masks)} training images ({source}, level {self.config.mask_level}): "
             f"{sum(n_masks)} masks, {np.mean(n_masks) if n_masks else 0:.1f} per image"
             + (f"; {empty} image(s) without any mask (they add no instance loss)" if empty else "")
+            + self._subset_note()
         )
         self._masks_ready = True
 
@@ -311,14 +325,20 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
     # ------------------------------------------------------------------------------------------
     def train_view_at(self, step: int) -> int:
         """The training image of a step: a fresh permutation of the images per pass, seeded by the pass's
-        number, so the order depends on the step alone and a resumed run sees the same views."""
-        n = len(self.train_dataset)
-        epoch, k = divmod(int(step), n)
+        number, so the order depends on the step alone and a resumed run sees the same views. From
+        ``masked_steps_from`` on (the stages after RGB) with ``mask_every`` > 1, the passes go over the views
+        with masks only, counted from that step."""
+        step = int(step)
+        first, views = 0, None
+        if self.config.mask_every > 1 and self.masked_steps_from is not None and step >= self.masked_steps_from:
+            first, views = int(self.masked_steps_from), self.masked_views()
+        n = len(self.train_dataset) if views is None else len(views)
+        epoch, k = divmod(step - first, n)
         order = getattr(self, "_view_order", None)
-        if order is None or order[0] != (epoch, n):
+        if order is None or order[0] != (first, epoch, n):
             gen = torch.Generator().manual_seed(int(self.config.view_order_seed) + epoch)
-            order = self._view_order = ((epoch, n), torch.randperm(n, generator=gen).tolist())
-        return order[1][k]
+            order = self._view_order = ((first, epoch, n), torch.randperm(n, generator=gen).tolist())
+        return order[1][k] if views is None else views[order[1][k]]
 
     def next_train(self, step: int) -> Tuple[Cameras, Dict]:
         """One training image (with its ``ins_mask``) and its camera, as nerfstudio's, in step order.
@@ -362,14 +382,21 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         level = self.config.mask_level
         split = all((folder / f"{n}_local.npy").exists() and (folder / f"{n}_context.npy").exists() for n in names)
         maps, feats, local, context = [], [], [], []
+        keep = set(self.masked_views())
         for i, (name, size) in enumerate(zip(names, sizes)):
             m, f = read_langsplat(folder, name, level, numbering="reference")  # the official code's mask ids
+            f = torch.as_tensor(f).float()
+            if i not in keep:  # a view without masks (mask_every > 1)
+                maps.append(torch.full(size, -1, dtype=torch.int16))
+                for out in (local, context) if split else (feats,):
+                    out.append(f.new_zeros((0, f.shape[1])))
+                continue
             maps.append(self._to_training_frame(np.asarray(m), i, size))
             if split:
                 local.append(torch.as_tensor(read_langsplat(folder, name, level, "local", "reference")[1]).float())
                 context.append(torch.as_tensor(read_langsplat(folder, name, level, "context", "reference")[1]).float())
             else:
-                feats.append(torch.as_tensor(f).float())
+                feats.append(f)
         if split:
             CONSOLE.log(f"LangSplat layout with separate local / context features: fused with alpha {self.config.fusion_alpha}")
             return maps, local, context, None
@@ -377,9 +404,20 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
             CONSOLE.log("[yellow]fusion_alpha is ignored for LangSplat features: they come fused")
         return maps, None, None, feats
 
+    def _subset_note(self) -> str:
+        """A log line's tail naming the views without masks (``mask_every`` > 1), else empty."""
+        n, k = len(self.train_dataset), int(self.config.mask_every)
+        if k == 1:
+            return ""
+        kept = len(self.masked_views())
+        return f" (mask_every {k}: {kept} of {n} training views get masks, the other {n - kept} train RGB only)"
+
     def _preprocess_inputs(self, data: Path, names, cached, source: str):
-        """What preprocess_images takes: uint8 images, the config at our mask level, the cache folder, and the
-        given masks (ground truth, for source 'gt')."""
+        """What preprocess_images takes, for the views that get masks (:meth:`masked_views`): uint8 images, their
+        names, the config at our mask level, the cache folder, and the given masks (ground truth, for source 'gt')."""
+        views = self.masked_views()
+        names = [names[v] for v in views]
+        cached = [cached[v] for v in views]
         cfg = copy.deepcopy(self.config.preprocess)
         cfg.level = self.config.mask_level
         given_masks = None
@@ -389,7 +427,7 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         if images and images[0].dtype != np.uint8:
             images = [np.clip(im * 255.0 + 0.5, 0, 255).astype(np.uint8) for im in images]
         cache_dir = self.config.cache_dir if self.config.cache_dir is not None else data / "oig_cache"
-        return images, cfg, cache_dir, given_masks
+        return images, names, cfg, cache_dir, given_masks
 
     @contextmanager
     def _interrupt_names_the_cache(self) -> Iterator[None]:
@@ -406,16 +444,23 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
             raise PreprocessingInterrupted(stop.signum, cache_dir, done, len(names)) from None
 
     def _run_preprocessing(self, data: Path, names, sizes, cached, source: str):
-        images, cfg, cache_dir, given_masks = self._preprocess_inputs(data, names, cached, source)
+        images, kept_names, cfg, cache_dir, given_masks = self._preprocess_inputs(data, names, cached, source)
         try:
             with self._interrupt_names_the_cache():
-                results = preprocess_images(images, names, cfg, cache_dir=cache_dir, device=self.device,
+                results = preprocess_images(images, kept_names, cfg, cache_dir=cache_dir, device=self.device,
                                             masks=given_masks)
         except WeightsNotFoundError:
             check_weights(cfg, sam=needs_sam(cfg, given_masks is not None), flags=NS_TRAIN_FLAGS)  # the flags' names
             raise
+        by_view = dict(zip(self.masked_views(), results))
         maps, local, context = [], [], []
-        for r, size in zip(results, sizes):
+        for v, size in enumerate(sizes):
+            r = by_view.get(v)
+            if r is None:  # a view without masks (mask_every > 1): an empty map, no embeddings
+                maps.append(torch.full(size, -1, dtype=torch.int16))
+                local.append(_no_rows(results, "local"))
+                context.append(_no_rows(results, "context"))
+                continue
             maps.append(resize_label_map(torch.as_tensor(np.asarray(r.mask_map)), size))
             local.append(None if r.local is None else torch.as_tensor(r.local))
             context.append(None if r.context is None else torch.as_tensor(r.context))
@@ -444,6 +489,17 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         if dist is not None and bool(torch.any(dist != 0)):
             m = _undistort_label_map(m, cam, self.train_dataset.cameras[index])
         return resize_label_map(torch.from_numpy(m), size)
+
+
+def _no_rows(results, kind: str) -> Optional[Tensor]:
+    """An empty [0, D] feature table matching the results' ``kind`` ('local' or 'context') features, or None
+    when they have none."""
+    for r in results:
+        f = getattr(r, kind)
+        if f is not None:
+            f = torch.as_tensor(f)
+            return f.new_zeros((0, *f.shape[1:]))
+    return None
 
 
 def resize_label_map(mask_map: Tensor, size: Tuple[int, int]) -> Tensor:
