@@ -139,6 +139,24 @@ def test_fast_root_mask_counts_equal_the_per_root_reference():
         assert torch.equal(fast_counts, counts) and torch.equal(fast_occurs, occurs)
 
 
+def test_fast_root_mask_counts_skip_a_view_without_masks_and_still_equal_the_reference():
+    """A view whose masks are gone (as ``mask_every`` leaves a view: an empty map, no table rows) counts nothing
+    and is not rendered by the fast path; both rules give the same counts and occurrences."""
+    from oig_nerfstudio.model.adaptive_k2 import root_mask_counts, root_mask_counts_fast
+
+    model, cams, maps, tables, keeps = _root_scene()
+    maps, tables, keeps = list(maps), list(tables), list(keeps)
+    maps[1] = torch.full_like(maps[1], -1)
+    tables[1], keeps[1] = tables[1][:0], keeps[1][:0]
+    counts, occurs = root_mask_counts(model, cams, maps, tables, keeps)
+    assert not bool(occurs[1].any()) and bool(occurs[0].any())
+    seen = []
+    fast_counts, fast_occurs = root_mask_counts_fast(model, cams, maps, tables, keeps, views_per_group=1,
+                                                     progress=seen.append)
+    assert torch.equal(fast_counts, counts) and torch.equal(fast_occurs, occurs)
+    assert len(seen) == len(maps)  # the progress still counts every view
+
+
 def test_fast_root_mask_counts_refuse_mask_maps_at_another_resolution():
     from oig_nerfstudio.model.adaptive_k2 import root_mask_counts_fast
 

@@ -283,13 +283,18 @@ def root_mask_counts_fast(model, cameras, mask_maps: Sequence[Tensor], tables: S
             raise ValueError(f"view {v}: the render is {(H, W)} but its mask map {tuple(mask_maps[v].shape)}: "
                              "the mask maps must be at the training resolution")
         views.append((viewmat[0], K[0], W, H))
-    v0 = 0
-    while v0 < V:
-        W, H = views[v0][2], views[v0][3]
-        v1 = v0 + 1
-        while v1 < V and v1 - v0 < views_per_group and views[v1][2:] == (W, H):
-            v1 += 1
-        vs = list(range(v0, v1))
+    # a view without a kept mask (e.g. one of the views mask_every leaves out) counts nothing: not rendered
+    active = [v for v in range(V) if bool(keeps[v].any())]
+    if progress is not None:
+        for _ in range(V - len(active)):
+            progress(1)
+    a0 = 0
+    while a0 < len(active):
+        W, H = views[active[a0]][2], views[active[a0]][3]
+        a1 = a0 + 1
+        while a1 < len(active) and a1 - a0 < views_per_group and views[active[a1]][2:] == (W, H):
+            a1 += 1
+        vs = active[a0:a1]
         proj = rendering.project(model.backend, means, quats, scales, opac,
                                  torch.stack([views[v][0] for v in vs]), torch.stack([views[v][1] for v in vs]),
                                  W, H, rasterize_mode=model.config.rasterize_mode, near_plane=model.scene_near_plane())
@@ -336,5 +341,5 @@ def root_mask_counts_fast(model, cameras, mask_maps: Sequence[Tensor], tables: S
         if progress is not None:
             for _ in vs:
                 progress(1)
-        v0 = v1
+        a0 = a1
     return counts, occurs
