@@ -7,7 +7,8 @@ same known answer as the reference's, not how either does on real scenes.
 For every scene (seed, object layout) both methods train from scratch with the same scene flags
 (:func:`oig_nerfstudio.scripts.schedules.synthetic_scene_flags`: k1 64, k2 10, a white background, the
 association without its root gate) and their own schedules (70k steps; :data:`oig_nerfstudio.configs.FAST_SCHEDULE`,
-15k). Each is measured as ``ns-eval`` measures it (``lifting.metrics``): LeRF-OVS mIoU and mAcc@0.25 on the
+15k, with masks on every second view, :data:`~oig_nerfstudio.configs.FAST_MASK_EVERY`; ``--variant fast_every_view
+"--pipeline.datamanager.mask-every 1"`` adds the fast schedule with masks on every view). Each is measured as ``ns-eval`` measures it (``lifting.metrics``): LeRF-OVS mIoU and mAcc@0.25 on the
 reference and the ``*_whole`` keys, each mIoU also as a fraction of its own ceiling (its own Gaussians: every
 query answered with exactly its object's ground-truth Gaussians, ``whole_objects.oracle_rows``), and the
 training's wall seconds (every ns-train segment) and per-stage figures (``stage_stats.json``).

@@ -72,8 +72,9 @@
 #   fast*            all  the fast schedule against the default one (benchmarks/fast_preset.py --out $WORK/$FAST_NAME $FAST_ARGS):
 #                         resumable as `lift` (a training cut short goes on from its checkpoint at the next call).
 #                         FAST_NAME (default fast) names the output folder, FAST_ARGS the script's arguments
-#                         (default --jobs 6: the script's 100 views at 320x240, seeds 0-2 of the small and ring
-#                         layouts, 25% corrupted, all six scenes at once)
+#                         (default --jobs 6 and the fast schedule with masks on every view beside it, fast_every_view:
+#                         the script's 100 views at 320x240, seeds 0-2 of the small and ring layouts, 25% corrupted,
+#                         all six scenes at once)
 #   all                   every part above but e2e, whole, lift and fast, in that order (about 2400 s: split it over several calls)
 #
 # Environment it expects (relative paths are from the repository root):
@@ -425,7 +426,8 @@ part_e2e() {
     | tail -30 > "$R/$PART/${name}_summary.txt"
   console_steps "$name"
   nvidia-smi --query-gpu=memory.used,memory.total --format=csv >> "$R/$PART/${name}_summary.txt" 2>/dev/null
-  return $(( rc == 143 ? 0 : rc ))
+  # timeout's 124 (it sent the SIGTERM) or ns-train's own 143: cut short with a checkpoint, the next call resumes
+  return $(( rc == 124 || rc == 143 ? 0 : rc ))
 }
 
 # resumable SCRIPT NAME ARGS JSON GREP [LOG]: a benchmark script that keeps its finished rows under $WORK/NAME and goes on
@@ -447,7 +449,7 @@ resumable() {
 }
 # the whole-object and the lifting benchmarks (see their lines at the top)
 part_whole() { resumable whole_objects.py "${WHOLE_NAME:-whole}" "${WHOLE_ARGS:-}" whole_objects "trained run" training; }
-part_fast() { resumable fast_preset.py "${FAST_NAME:-fast}" "${FAST_ARGS:---jobs 6}" fast_preset "trained run|own process|measured"; }
+part_fast() { resumable fast_preset.py "${FAST_NAME:-fast}" "${FAST_ARGS:---jobs 6 --variant fast_every_view '--pipeline.datamanager.mask-every 1'}" fast_preset "trained run|own process|measured"; }
 LIFT_DEFAULT="--views 100 --width 320 --height 240 --rgb 800 --seeds 0 1 2 --layouts small ring --corrupt 0.25 --jobs 3"
 part_lift() {
   resumable lifting.py "${LIFT_NAME:-lift}" "${LIFT_ARGS:-$LIFT_DEFAULT}" lifting "trained run|RGB run|after the RGB stage|Lifted|own process|measured"

@@ -199,12 +199,17 @@ FAST_INSTANCE_LR = 0.005
 """The instance features' learning rate in ``openinsgaussian-fast``: the reference's 0.001 times five, for a fifth of
 its steps."""
 
+FAST_MASK_EVERY = 2
+"""``openinsgaussian-fast`` gives masks to every second training view only (``datamanager.mask_every``): SAM, not the
+training, bounds a short schedule's time to answer, and half the views keep it beside the 7k-step RGB stage."""
+
 
 def fast_config(base: TrainerConfig) -> TrainerConfig:
     """A shorter schedule (beyond the reference), derived from ``base``: 15k steps instead of 70k, the same stages in
-    the same order (:data:`FAST_SCHEDULE`), the means' learning-rate decay over the shorter RGB stage and a larger
-    learning rate for the instance features (:data:`FAST_INSTANCE_LR`). The standard ``ns-eval`` keys keep their
-    rules; docs/benchmarks.md holds its quality beside the default schedule's."""
+    the same order (:data:`FAST_SCHEDULE`), the means' learning-rate decay over the shorter RGB stage, a larger
+    learning rate for the instance features (:data:`FAST_INSTANCE_LR`) and masks on every second training view
+    (:data:`FAST_MASK_EVERY`). The standard ``ns-eval`` keys keep their rules; docs/benchmarks.md holds its time
+    and its quality beside the default schedule's."""
     cfg = copy.deepcopy(base)
     cfg.method_name = "openinsgaussian-fast"
     m = cfg.pipeline.model
@@ -214,6 +219,7 @@ def fast_config(base: TrainerConfig) -> TrainerConfig:
     cfg.steps_per_save = 2500
     cfg.optimizers = _optimizers(m.rgb_end_step)
     cfg.optimizers["ins_feat"]["optimizer"].lr = FAST_INSTANCE_LR
+    cfg.pipeline.datamanager.mask_every = FAST_MASK_EVERY
     return cfg
 
 
@@ -234,5 +240,5 @@ openinsgaussian_lift = MethodSpecification(
 
 openinsgaussian_fast = MethodSpecification(
     config=fast_config(lerf_config()),
-    description="OpenInsGaussian on a 15k-step schedule (beyond the reference's 70k): the same stages, shorter",
+    description="OpenInsGaussian on a 15k-step schedule (beyond the reference's 70k), masks on every second view",
 )

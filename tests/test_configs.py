@@ -76,10 +76,10 @@ def test_lift_method_is_the_lerf_setting_in_the_lifting_mode():
 
 
 def test_fast_method_is_the_lerf_setting_on_a_shorter_schedule():
-    """openinsgaussian-fast: the LeRF setting with only the schedule's fields changed; its stages keep their
+    """openinsgaussian-fast: the LeRF setting with only the schedule's fields and mask_every changed; its stages keep their
     order, densification and the L_c rank switch end inside their stages, every root of the fine stage gets
     its turn, the means' decay ends with the RGB stage; the codebook method's schedule stays the reference's."""
-    from oig_nerfstudio.configs import FAST_INSTANCE_LR, FAST_SCHEDULE, lerf_config, openinsgaussian_fast
+    from oig_nerfstudio.configs import FAST_INSTANCE_LR, FAST_MASK_EVERY, FAST_SCHEDULE, lerf_config, openinsgaussian_fast
 
     fast, lerf = openinsgaussian_fast.config, lerf_config()
     m = fast.pipeline.model
@@ -97,6 +97,11 @@ def test_fast_method_is_the_lerf_setting_on_a_shorter_schedule():
             assert getattr(m, f.name) == getattr(lerf.pipeline.model, f.name), f.name
     for name in ("features_dc", "opacities", "scales", "quats"):
         assert fast.optimizers[name]["optimizer"].lr == lerf.optimizers[name]["optimizer"].lr
+    # masks on every second view; every other datamanager setting is LeRF's (the default: every view)
+    assert fast.pipeline.datamanager.mask_every == FAST_MASK_EVERY == 2 and lerf.pipeline.datamanager.mask_every == 1
+    for f in dataclasses.fields(lerf.pipeline.datamanager):
+        if f.name != "mask_every":
+            assert getattr(fast.pipeline.datamanager, f.name) == getattr(lerf.pipeline.datamanager, f.name), f.name
 
 
 def test_scannet_config_has_the_scannet_preset_values():
