@@ -84,3 +84,9 @@ def test_mask_every_preprocesses_only_the_views_with_masks(tiny_scene, tmp_path)
     for v, m in enumerate(maps):
         assert bool((m >= 0).any()) == (v % 4 == 0)
         assert (dm.train_mask_features[v].shape[0] > 0) == (v % 4 == 0)
+
+
+def test_the_pipeline_tells_the_datamanager_where_the_rgb_stage_ends(trained_pipeline):
+    """The switch to the views with masks (``mask_every``) is the first step past the RGB stage, set by the pipeline."""
+    dm, model = trained_pipeline.datamanager, trained_pipeline.model
+    assert dm.masked_steps_from == model.schedule.rgb_end > 0
