@@ -329,16 +329,18 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         ``masked_steps_from`` on (the stages after RGB) with ``mask_every`` > 1, the passes go over the views
         with masks only, counted from that step."""
         step = int(step)
-        first, views = 0, None
-        if self.config.mask_every > 1 and self.masked_steps_from is not None and step >= self.masked_steps_from:
-            first, views = int(self.masked_steps_from), self.masked_views()
-        n = len(self.train_dataset) if views is None else len(views)
+        every, first, n = int(self.config.mask_every), 0, len(self.train_dataset)
+        if every > 1 and self.masked_steps_from is not None and step >= self.masked_steps_from:
+            first, n = int(self.masked_steps_from), len(range(0, n, every))  # the views masked_views() lists
+        else:
+            every = 1
         epoch, k = divmod(step - first, n)
         order = getattr(self, "_view_order", None)
-        if order is None or order[0] != (first, epoch, n):
+        if order is None or order[0] != (first, epoch, n):  # a new pass: its permutation, as view indices
             gen = torch.Generator().manual_seed(int(self.config.view_order_seed) + epoch)
-            order = self._view_order = ((first, epoch, n), torch.randperm(n, generator=gen).tolist())
-        return order[1][k] if views is None else views[order[1][k]]
+            perm = torch.randperm(n, generator=gen).tolist()
+            order = self._view_order = ((first, epoch, n), [i * every for i in perm])
+        return order[1][k]
 
     def next_train(self, step: int) -> Tuple[Cameras, Dict]:
         """One training image (with its ``ins_mask``) and its camera, as nerfstudio's, in step order.
@@ -384,19 +386,22 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         maps, feats, local, context = [], [], [], []
         keep = set(self.masked_views())
         for i, (name, size) in enumerate(zip(names, sizes)):
-            m, f = read_langsplat(folder, name, level, numbering="reference")  # the official code's mask ids
-            f = torch.as_tensor(f).float()
-            if i not in keep:  # a view without masks (mask_every > 1)
+            if i not in keep:  # a view without masks (mask_every > 1): filled in below, its files not read
                 maps.append(torch.full(size, -1, dtype=torch.int16))
                 for out in (local, context) if split else (feats,):
-                    out.append(f.new_zeros((0, f.shape[1])))
+                    out.append(None)
                 continue
+            m, f = read_langsplat(folder, name, level, numbering="reference")  # the official code's mask ids
+            f = torch.as_tensor(f).float()
             maps.append(self._to_training_frame(np.asarray(m), i, size))
             if split:
                 local.append(torch.as_tensor(read_langsplat(folder, name, level, "local", "reference")[1]).float())
                 context.append(torch.as_tensor(read_langsplat(folder, name, level, "context", "reference")[1]).float())
             else:
                 feats.append(f)
+        for out in (local, context) if split else (feats,):  # the skipped views: no rows, the kept views' width
+            width = next(f.shape[1] for f in out if f is not None)
+            out[:] = [torch.zeros(0, width) if f is None else f for f in out]
         if split:
             CONSOLE.log(f"LangSplat layout with separate local / context features: fused with alpha {self.config.fusion_alpha}")
             return maps, local, context, None
