@@ -478,6 +478,12 @@ def bench_instance_losses(a):
     t_sep, t_one = timeit(separate, repeat=a.repeat), timeit(one_pass, repeat=a.repeat)
     t_kept, t_kept_plain = timeit(one_pass_kept(kept), repeat=a.repeat), timeit(one_pass_kept(kept_plain), repeat=a.repeat)
     t_sorted = timeit(sorted_one_pass, repeat=a.repeat)
+    interleaved_gather = il.gather_slots
+    il.gather_slots = lambda values, slot, spread, layout: values.index_select(0, slot)  # the gather as it was
+    try:
+        t_kept_plain_gather = timeit(one_pass_kept(kept), repeat=a.repeat)
+    finally:
+        il.gather_slots = interleaved_gather
     separate()
     g_sep = feat.grad.clone()
     sorted_one_pass()
@@ -487,7 +493,7 @@ def bench_instance_losses(a):
         "resolution": [H, W], "masks": a.masks, "masked_fraction": float((mask_map >= 0).float().mean()),
         "separate_ms": 1000 * t_sep, "one_pass_ms": 1000 * t_one, "speedup": t_sep / t_one,
         "sorted_one_pass_ms": 1000 * t_sorted, "speedup_over_sorted": t_sorted / t_one,
-        "kept_layout_ms": 1000 * t_kept, "kept_layout_groups": kept.groups, "kept_layout_plain_scatter_ms": 1000 * t_kept_plain,
+        "kept_layout_ms": 1000 * t_kept, "kept_layout_groups": kept.groups, "kept_layout_plain_scatter_ms": 1000 * t_kept_plain, "kept_layout_plain_gather_ms": 1000 * t_kept_plain_gather,
         "max_abs_grad_difference": float((feat.grad - g_sep).abs().max()),
         "max_abs_grad_difference_sorted": float((feat.grad - g_sorted).abs().max())})
 

@@ -50,7 +50,8 @@ LATE_RANK_WEIGHT_CUT = 0.9
 SCATTER_GROUPS_CUDA = 64
 """On CUDA, per-mask sums scatter into this many interleaved copies of the slots, added up afterwards: a view has
 a few dozen masks over a million pixels, and the atomic additions of one plain scatter queue up on a few
-addresses (most of the instance step's GPU time). On the CPU the scatter is sequential: one copy."""
+addresses (most of the instance step's GPU time). The per-pixel gather of the means reads the same copies, so its
+backward scatters as little into one address. On the CPU the scatter is sequential: one copy."""
 
 
 class MaskLayout(NamedTuple):
@@ -111,6 +112,17 @@ def scatter_sum(values: Tensor, spread: Tensor, layout: MaskLayout) -> Tensor:
         return values.new_zeros((n,) + tuple(values.shape[1:])).index_add_(0, spread, values)
     out = values.new_zeros((n * layout.groups,) + tuple(values.shape[1:])).index_add_(0, spread, values)
     return out.view((layout.groups, n) + tuple(values.shape[1:])).sum(0)
+
+
+def gather_slots(slot_values: Tensor, slot: Tensor, spread: Tensor, layout: MaskLayout) -> Tensor:
+    """Every pixel's row of per-slot values: ``[S + 1, ...] -> [HW, ...]`` (differentiable). The gather reads the
+    layout's interleaved copies of the slots (``spread``), so that its backward, a scatter of every pixel's
+    gradient into the slots, has as few colliding atomic additions as :func:`scatter_sum`; the copies' gradients
+    are added up by the tiling's backward."""
+    if layout.groups <= 1:
+        return slot_values.index_select(0, slot)
+    tiled = slot_values.repeat((layout.groups,) + (1,) * (slot_values.dim() - 1))
+    return tiled.index_select(0, spread)
 
 
 def _check_feature_and_mask_maps(feat: Tensor, mask_map: Tensor) -> None:
@@ -309,7 +321,8 @@ def _smoothing_from_stats(feat: Tensor, stats: MaskStats, form: SmoothingForm) -
     if stats.rows.numel() == 0:
         return feat.sum() * 0.0
     # ||M^f_p - mbar_i||^2 for every pixel p (of mask i); the unmasked pixels' slot is dropped below
-    squared = (stats.flat_feat - stats.slot_means.index_select(0, stats.slot)).square().sum(-1)  # [HW]
+    mean_of_pixel = gather_slots(stats.slot_means, stats.slot, stats.spread, stats.layout)  # [HW, C]
+    squared = (stats.flat_feat - mean_of_pixel).square().sum(-1)  # [HW]
     if form == "mean_squared":
         per_slot = scatter_sum(squared, stats.spread, stats.layout)
         return per_slot.index_select(0, stats.rows).sum() / stats.counts.sum().to(squared.dtype)
