@@ -572,7 +572,8 @@ def test_model_passes_the_reference_settings(monkeypatch, pretrained):
 
 def test_a_kept_layout_and_interleaved_scatters_give_the_same_losses_and_gradients():
     """The model keeps each view's mask layout (no host sync per step) and, on CUDA, scatters into interleaved
-    copies of the slots: the losses and their gradients are those of the plain path."""
+    copies of the slots (the sums' scatters and the means' gather alike): the losses and their gradients are those of
+    the plain path, for both smoothing forms."""
     from oig_nerfstudio.model.instance_losses import instance_stage_losses, mask_layout
 
     gen = torch.Generator().manual_seed(3)
@@ -580,16 +581,17 @@ def test_a_kept_layout_and_interleaved_scatters_give_the_same_losses_and_gradien
     masks[masks == 4] = -1  # a pixel-less id inside the range
     valid = torch.rand(23, 31, generator=gen) > 0.3
     base = torch.rand(23, 31, 6, generator=gen)
-    results = []
-    for layout in (None, mask_layout(masks), mask_layout(masks, groups=7)):
-        feat = base.clone().requires_grad_(True)
-        ls, lc = instance_stage_losses(feat, masks, valid=valid, layout=layout)
-        (0.1 * ls + lc).backward()
-        results.append((ls.detach(), lc.detach(), feat.grad))
-    for ls, lc, grad in results[1:]:
-        torch.testing.assert_close(ls, results[0][0])
-        torch.testing.assert_close(lc, results[0][1])
-        torch.testing.assert_close(grad, results[0][2])
+    for form in ("mean_l2", "mean_squared"):
+        results = []
+        for layout in (None, mask_layout(masks), mask_layout(masks, groups=7)):
+            feat = base.clone().requires_grad_(True)
+            ls, lc = instance_stage_losses(feat, masks, smooth_form=form, valid=valid, layout=layout)
+            (0.1 * ls + lc).backward()
+            results.append((ls.detach(), lc.detach(), feat.grad))
+        for ls, lc, grad in results[1:]:
+            torch.testing.assert_close(ls, results[0][0])
+            torch.testing.assert_close(lc, results[0][1])
+            torch.testing.assert_close(grad, results[0][2])
     with pytest.raises(ValueError, match="pixel-less ids"):
         instance_stage_losses(base, masks, layout=mask_layout(masks, pixelless_ids="skip"))
     with pytest.raises(ValueError, match="made for a"):
