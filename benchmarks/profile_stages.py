@@ -1,6 +1,6 @@
 """Where a training step's time goes, per stage: torch.profiler windows inside a real ``ns-train`` run.
 
-    python benchmarks/profile_stages.py --out DIR --windows 250 550 750 950 --steps 20 -- \
+    python benchmarks/profile_stages.py --out DIR --windows 200 500 650 850 --steps 20 -- \
         openinsgaussian --data SCENE ... (the ns-train arguments)
 
 The run is nerfstudio's own training entry point, in this process. At each window start step S the
