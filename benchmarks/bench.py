@@ -426,7 +426,9 @@ def bench_association_gt(a):
 def bench_instance_losses(a):
     """The instance stage's losses on one view, forward + backward: the two separate functions (the
     reference) against ``instance_stage_losses`` (one pass), and that one pass as it was before its
-    statistics went sort-free (``sorted_one_pass``: masked pixels gathered, ids numbered by a sort). SYNTHETIC
+    statistics went sort-free (``sorted_one_pass``: masked pixels gathered, ids numbered by a sort); with the
+    view's layout kept (training), the hand-written backward (the library's) against autograd's, at full size and on
+    a 16x16 map (``tiny_*``: next to no kernel work, so the host's cost per call). SYNTHETIC
     mask map: ``--masks`` random rectangles painted largest first (78% of the pixels covered at 960x540)."""
     from oig_nerfstudio.model import instance_losses as il
 
@@ -468,16 +470,34 @@ def bench_instance_losses(a):
     kept = il.mask_layout(mask_map)  # what training does: the view's layout made once
     kept_plain = il.mask_layout(mask_map, groups=1)
 
-    def one_pass_kept(layout):
+    def one_pass_kept_on(layout, f, masks):
         def run():
-            feat.grad = None
-            ls, lc = il.instance_stage_losses(feat, mask_map, layout=layout)
+            f.grad = None
+            ls, lc = il.instance_stage_losses(f, masks, layout=layout)
             (0.1 * ls + lc).backward()
         return run
+
+    def one_pass_kept(layout):
+        return one_pass_kept_on(layout, feat, mask_map)
 
     t_sep, t_one = timeit(separate, repeat=a.repeat), timeit(one_pass, repeat=a.repeat)
     t_kept, t_kept_plain = timeit(one_pass_kept(kept), repeat=a.repeat), timeit(one_pass_kept(kept_plain), repeat=a.repeat)
     t_sorted = timeit(sorted_one_pass, repeat=a.repeat)
+
+    def autograd_kept(layout, f, masks):
+        def run():
+            f.grad = None
+            ls, lc = il._instance_stage_losses_autograd(f, masks, layout=layout)
+            (0.1 * ls + lc).backward()
+        return run
+
+    t_autograd = timeit(autograd_kept(kept, feat, mask_map), repeat=a.repeat)
+    # the host's share: the same losses on a 16x16 map (their kernels take next to nothing there)
+    tiny_masks = mask_map[:: max(1, H // 16), :: max(1, W // 16)][:16, :16].contiguous()
+    tiny_feat = torch.rand(*tiny_masks.shape, 6, generator=g).to(dev).requires_grad_(True)
+    tiny_layout = il.mask_layout(tiny_masks)
+    t_tiny_fused = timeit(one_pass_kept_on(tiny_layout, tiny_feat, tiny_masks), repeat=a.repeat * 5)
+    t_tiny_autograd = timeit(autograd_kept(tiny_layout, tiny_feat, tiny_masks), repeat=a.repeat * 5)
     interleaved_gather = il.gather_slots
     il.gather_slots = lambda values, slot, spread, layout: values.index_select(0, slot)  # the gather as it was
     try:
@@ -494,6 +514,8 @@ def bench_instance_losses(a):
         "separate_ms": 1000 * t_sep, "one_pass_ms": 1000 * t_one, "speedup": t_sep / t_one,
         "sorted_one_pass_ms": 1000 * t_sorted, "speedup_over_sorted": t_sorted / t_one,
         "kept_layout_ms": 1000 * t_kept, "kept_layout_groups": kept.groups, "kept_layout_plain_scatter_ms": 1000 * t_kept_plain, "kept_layout_plain_gather_ms": 1000 * t_kept_plain_gather,
+        "kept_layout_autograd_backward_ms": 1000 * t_autograd, "tiny_map": list(tiny_masks.shape),
+        "tiny_fused_ms": 1000 * t_tiny_fused, "tiny_autograd_backward_ms": 1000 * t_tiny_autograd,
         "max_abs_grad_difference": float((feat.grad - g_sep).abs().max()),
         "max_abs_grad_difference_sorted": float((feat.grad - g_sorted).abs().max())})
 

@@ -596,3 +596,56 @@ def test_a_kept_layout_and_interleaved_scatters_give_the_same_losses_and_gradien
         instance_stage_losses(base, masks, layout=mask_layout(masks, pixelless_ids="skip"))
     with pytest.raises(ValueError, match="made for a"):
         instance_stage_losses(base[:20], masks[:20], layout=mask_layout(masks))
+
+
+@pytest.mark.parametrize("form", ["inverse_square_plus_one", "inverse_square"])
+@pytest.mark.parametrize("variant", ["reference", "reference_late", "paper"])
+def test_the_contrastive_gradient_in_closed_form_is_autograds(form, variant):
+    """contrastive_loss_and_gradient (what the fused losses use) gives the value of inter_mask_contrastive_loss
+    and the gradient autograd finds for it, with two coinciding means (a zero distance: the guard of the
+    paper's form holds it, and its pair gets no gradient)."""
+    from oig_nerfstudio.model.instance_losses import contrastive_loss_and_gradient
+
+    g = torch.Generator().manual_seed(11)
+    means = torch.rand(9, 6, generator=g, dtype=torch.float64)
+    means[4] = means[2]
+    opts = dict(rank_weighted=variant != "paper", late_rank_weights=variant == "reference_late",
+                normalization="paper" if variant == "paper" else "pairs")
+    leaf = means.clone().requires_grad_(True)
+    ref = inter_mask_contrastive_loss(leaf, form, **opts)
+    ref.backward()
+    value, grad = contrastive_loss_and_gradient(means, form, 1e-2, **opts)
+    torch.testing.assert_close(value, ref.detach())
+    torch.testing.assert_close(grad, leaf.grad)
+    one_value, one_grad = contrastive_loss_and_gradient(means[:1], form)
+    assert one_value.item() == 0.0 and one_grad.abs().max() == 0
+
+
+@pytest.mark.parametrize("smooth_form", ["mean_l2", "mean_squared"])
+@pytest.mark.parametrize("with_valid", [False, True])
+def test_the_fused_losses_pass_gradcheck_and_equal_autograds_one_pass(smooth_form, with_valid):
+    """The hand-written backward of instance_stage_losses against finite differences (float64, interleaved slot
+    copies, a pixel-less id, unmasked pixels), and its values and gradients against the same one pass with its
+    backward left to autograd, under both upstream weights at once (0.1 L_s + L_c)."""
+    from oig_nerfstudio.model.instance_losses import _instance_stage_losses_autograd, instance_stage_losses, mask_layout
+
+    g = torch.Generator().manual_seed(4)
+    masks = torch.randint(-1, 6, (7, 9), generator=g)
+    masks[masks == 3] = -1
+    valid = (torch.rand(7, 9, generator=g) > 0.3) if with_valid else None
+    layout = mask_layout(masks, groups=5)
+    feat = torch.rand(7, 9, 4, generator=g, dtype=torch.float64, requires_grad=True)
+
+    def both(f):
+        ls, lc = instance_stage_losses(f, masks, smooth_form=smooth_form, valid=valid, layout=layout)
+        return 0.1 * ls + lc
+
+    assert torch.autograd.gradcheck(both, (feat,))
+    fused = both(feat)
+    fused.backward()
+    grad = feat.grad.clone()
+    feat.grad = None
+    ls, lc = _instance_stage_losses_autograd(feat, masks, smooth_form=smooth_form, valid=valid, layout=layout)
+    (0.1 * ls + lc).backward()
+    torch.testing.assert_close(fused.detach(), (0.1 * ls + lc).detach())
+    torch.testing.assert_close(grad, feat.grad)

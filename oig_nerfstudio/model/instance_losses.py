@@ -356,6 +356,20 @@ def rank_weights(kernel: Tensor, late: bool = False) -> Tensor:
     return weight.to(kernel.dtype)
 
 
+def _check_contrastive_args(means: Tensor, form: str, eps: float, rank_weighted: bool, late_rank_weights: bool,
+                            normalization: str) -> None:
+    if form not in ("inverse_square_plus_one", "inverse_square"):
+        raise ValueError(f"form must be 'inverse_square_plus_one' or 'inverse_square', got {form!r}")
+    if normalization not in ("pairs", "paper"):
+        raise ValueError(f"normalization must be 'pairs' (m(m-1)) or 'paper' (m(m+1)), got {normalization!r}")
+    if late_rank_weights and not rank_weighted:
+        raise ValueError("late_rank_weights changes the rank weights: it needs rank_weighted=True")
+    if means.dim() != 2:
+        raise ValueError(f"means must be [M, C], got shape {tuple(means.shape)}")
+    if form == "inverse_square" and not eps > 0:
+        raise ValueError(f"eps must be > 0 for the 'inverse_square' form, got {eps}")
+
+
 def inter_mask_contrastive_loss(
     means: Tensor,
     form: ContrastiveForm = "inverse_square_plus_one",
@@ -400,16 +414,7 @@ def inter_mask_contrastive_loss(
         means, _, _ = mask_mean_features(feat_map, mask_map, accumulation[..., 0] > 0.7)
         loss = inter_mask_contrastive_loss(means, late_rank_weights=step - instance_start >= 5000)
     """
-    if form not in ("inverse_square_plus_one", "inverse_square"):
-        raise ValueError(f"form must be 'inverse_square_plus_one' or 'inverse_square', got {form!r}")
-    if normalization not in ("pairs", "paper"):
-        raise ValueError(f"normalization must be 'pairs' (m(m-1)) or 'paper' (m(m+1)), got {normalization!r}")
-    if late_rank_weights and not rank_weighted:
-        raise ValueError("late_rank_weights changes the rank weights: it needs rank_weighted=True")
-    if means.dim() != 2:
-        raise ValueError(f"means must be [M, C], got shape {tuple(means.shape)}")
-    if form == "inverse_square" and not eps > 0:
-        raise ValueError(f"eps must be > 0 for the 'inverse_square' form, got {eps}")
+    _check_contrastive_args(means, form, eps, rank_weighted, late_rank_weights, normalization)
     m = means.shape[0]
     if m < 2:
         return means.sum() * 0.0
@@ -426,6 +431,124 @@ def inter_mask_contrastive_loss(
     return kernel.sum() / pairs
 
 
+def contrastive_loss_and_gradient(
+    means: Tensor,
+    form: ContrastiveForm = "inverse_square_plus_one",
+    eps: float = 1e-2,
+    rank_weighted: bool = True,
+    late_rank_weights: bool = False,
+    normalization: ContrastiveNormalization = "pairs",
+) -> Tuple[Tensor, Tensor]:
+    """:func:`inter_mask_contrastive_loss` and its gradient w.r.t. ``means`` [M, C], in closed form (no autograd
+    graph: what the fused instance losses use). With ``d2_ij = ||mbar_i - mbar_j||^2`` and ``Z`` the pair count,
+    ``dL/dd2_ij = w_ij g'(d2_ij) / Z`` (``g' = -1 / (d2 + 1)^2``, or ``-1 / d2^2`` where ``d2 > eps`` and 0 where the
+    guard holds it), and ``dL/dmbar_i = 2 sum_j (dL/dd2_ij + dL/dd2_ji) (mbar_i - mbar_j)``; the rank weights are
+    constants, as in the autograd form."""
+    _check_contrastive_args(means, form, eps, rank_weighted, late_rank_weights, normalization)
+    m = means.shape[0]
+    if m < 2:
+        return means.new_zeros(()), torch.zeros_like(means)
+    diff = means.unsqueeze(1) - means.unsqueeze(0)  # [M, M, C] mbar_i - mbar_j
+    d2 = diff.square().sum(-1)
+    off_diagonal = ~torch.eye(m, dtype=torch.bool, device=means.device)
+    if form == "inverse_square":
+        guarded = d2.clamp_min(eps)
+        kernel = 1.0 / guarded
+        slope = torch.where(d2 >= eps, -kernel.square(), torch.zeros_like(d2))
+    else:
+        kernel = 1.0 / (d2 + 1.0)
+        slope = -kernel.square()
+    kernel = torch.where(off_diagonal, kernel, torch.zeros_like(kernel))
+    slope = torch.where(off_diagonal, slope, torch.zeros_like(slope))
+    if rank_weighted:
+        weight = rank_weights(kernel, late=late_rank_weights)
+        kernel, slope = kernel * weight, slope * weight
+    pairs = m * (m - 1) if normalization == "pairs" else m * (m + 1)
+    coef = (slope + slope.T) * (2.0 / pairs)  # [M, M] dL/dd2_ij + dL/dd2_ji, times 2
+    return kernel.sum() / pairs, (coef.unsqueeze(-1) * diff).sum(1)
+
+
+class _FusedInstanceLosses(torch.autograd.Function):
+    """``(L_s, L_c)`` with a hand-written backward (:func:`instance_stage_losses`): the forward runs without an
+    autograd graph and the backward is a few passes over the pixels, where autograd would replay every
+    elementwise step of the forward (each a kernel launch and an autograd node: host time the GPU waits for)."""
+
+    @staticmethod
+    def forward(ctx, flat_feat: Tensor, flat_valid: Optional[Tensor], mask_map: Tensor, layout: MaskLayout,
+                smooth_form: str, contrast_args: Tuple) -> Tuple[Tensor, Tensor]:
+        num_slots, channels = layout.num_slots, flat_feat.shape[-1]
+        slot, spread = pixel_slots(mask_map, layout)
+        if flat_valid is None:
+            sums = scatter_sum(flat_feat, spread, layout)
+            mean_counts = layout.counts_all
+        else:
+            sums = scatter_sum(flat_feat * flat_valid.unsqueeze(-1), spread, layout)
+            mean_counts = scatter_sum(flat_valid, spread, layout)
+        denom = mean_counts[:num_slots].clamp_min(1).to(sums.dtype)  # [S]
+        slot_means = torch.cat([sums[:num_slots] / denom.unsqueeze(-1), sums.new_zeros(1, channels)])  # [S + 1, C]
+        rows = layout.rows
+        counts = layout.counts_all.index_select(0, rows).clamp_min(1).to(flat_feat.dtype)  # [M]
+        diff = flat_feat - gather_slots(slot_means, slot, spread, layout)  # [HW, C] M^f_p - mbar_i
+        squared = diff.square().sum(-1)  # [HW]
+        slot_weight = flat_feat.new_zeros(num_slots + 1)  # dL_s / d(per-pixel term), per slot (0 for slot S)
+        if smooth_form == "mean_squared":
+            per_slot = scatter_sum(squared, spread, layout)
+            total = layout.counts_all.index_select(0, rows).sum().to(squared.dtype)
+            ls = per_slot.index_select(0, rows).sum() / total
+            slot_weight.index_fill_(0, rows, 1.0).div_(total)
+            pixel_scale = 2.0 * gather_slots(slot_weight, slot, spread, layout)  # d ||x||^2 / dx = 2 x
+        else:
+            dist = squared.sqrt()  # no autograd here: sqrt's infinite slope at 0 never enters
+            per_slot = scatter_sum(dist, spread, layout)
+            ls = (per_slot.index_select(0, rows) / counts).mean()
+            slot_weight.index_copy_(0, rows, 1.0 / (counts * rows.numel()))
+            # d ||x|| / dx = x / ||x||; where x = 0 the pixel's diff is 0, so any finite scale gives _safe_norm's
+            # zero gradient
+            inverse = torch.where(dist > 0, dist, 1.0).reciprocal_()
+            pixel_scale = gather_slots(slot_weight, slot, spread, layout).mul_(inverse)
+        lc, mean_grad = contrastive_loss_and_gradient(slot_means.index_select(0, rows), *contrast_args)
+        ctx.save_for_backward(diff, pixel_scale, mean_grad, denom, flat_valid)
+        ctx.layout, ctx.slot, ctx.spread = layout, slot, spread
+        return ls, lc
+
+    @staticmethod
+    def backward(ctx, grad_ls: Tensor, grad_lc: Tensor):
+        diff, pixel_scale, mean_grad, denom, flat_valid = ctx.saved_tensors
+        layout, slot, spread = ctx.layout, ctx.slot, ctx.spread
+        num_slots = layout.num_slots
+        direct = diff * (pixel_scale * grad_ls).unsqueeze(-1)  # dL/dM^f_p through the pixel's own term
+        # dL/dmbar_i: -(the pixels' terms summed over the mask) + L_c's gradient
+        grad_means = scatter_sum(direct, spread, layout).neg_()
+        grad_means.index_add_(0, layout.rows, mean_grad * grad_lc)
+        # mbar_i = sums_i / denom_i: each (valid) pixel of the mask receives dL/dmbar_i / denom_i
+        per_slot = torch.cat([grad_means[:num_slots] / denom.unsqueeze(-1), grad_means.new_zeros(1, diff.shape[-1])])
+        through_mean = gather_slots(per_slot, slot, spread, layout)
+        if flat_valid is not None:
+            through_mean = through_mean * flat_valid.unsqueeze(-1)
+        return direct + through_mean, None, None, None, None, None
+
+
+def _instance_stage_losses_autograd(
+    feat: Tensor,
+    mask_map: Tensor,
+    smooth_form: SmoothingForm = "mean_l2",
+    contrast_form: ContrastiveForm = "inverse_square_plus_one",
+    valid: Optional[Tensor] = None,
+    rank_weighted: bool = True,
+    late_rank_weights: bool = False,
+    contrast_normalization: ContrastiveNormalization = "pairs",
+    pixelless_ids: PixellessIds = "count",
+    layout: Optional[MaskLayout] = None,
+) -> Tuple[Tensor, Tensor]:
+    """The same one pass as :func:`instance_stage_losses` (same arguments), its backward left to autograd: the
+    baseline that ``benchmarks/bench.py instance_losses`` times the hand-written backward against."""
+    _check_smoothing_form(smooth_form)
+    stats = mask_stats(feat, mask_map, valid, pixelless_ids, layout)
+    lc = inter_mask_contrastive_loss(stats.means, contrast_form, rank_weighted=rank_weighted,
+                                     late_rank_weights=late_rank_weights, normalization=contrast_normalization)
+    return _smoothing_from_stats(feat, stats, smooth_form), lc
+
+
 def instance_stage_losses(
     feat: Tensor,
     mask_map: Tensor,
@@ -438,13 +561,15 @@ def instance_stage_losses(
     pixelless_ids: PixellessIds = "count",
     layout: Optional[MaskLayout] = None,
 ) -> Tuple[Tensor, Tensor]:
-    """``(L_s, L_c)`` of one view from a single pass over its masked pixels.
+    """``(L_s, L_c)`` of one view from a single pass over its masked pixels, with a hand-written backward.
 
     The same values and gradients as ``intra_mask_smoothing_loss(feat, mask_map, smooth_form, valid)``
     and ``inter_mask_contrastive_loss(mask_mean_features(feat, mask_map, valid)[0], contrast_form,
     rank_weighted=..., late_rank_weights=..., normalization=...)`` (the reference, compared in the
     tests), but the per-mask statistics (every pixel's slot, the scatter of the sums and counts) are
-    computed once instead of twice.
+    computed once instead of twice, and the gradient is written out (:class:`_FusedInstanceLosses`): about
+    a fifth of the operations autograd would replay, a difference that counts where the step waits on the host.
+    Both losses are differentiable w.r.t. ``feat`` only (no double backward).
 
     Args:
         valid: optional bool map [H, W] of the pixels the mask means average (training passes the
@@ -460,7 +585,21 @@ def instance_stage_losses(
         loss = 0.1 * ls + lc
     """
     _check_smoothing_form(smooth_form)
-    stats = mask_stats(feat, mask_map, valid, pixelless_ids, layout)
-    lc = inter_mask_contrastive_loss(stats.means, contrast_form, rank_weighted=rank_weighted,
-                                     late_rank_weights=late_rank_weights, normalization=contrast_normalization)
-    return _smoothing_from_stats(feat, stats, smooth_form), lc
+    _check_feature_and_mask_maps(feat, mask_map)
+    _check_valid(valid, mask_map)
+    _check_pixelless_ids(pixelless_ids)
+    contrast_args = (contrast_form, 1e-2, rank_weighted, late_rank_weights, contrast_normalization)
+    _check_contrastive_args(feat.new_zeros(0, feat.shape[-1]), *contrast_args)
+    if layout is None:
+        layout = mask_layout(mask_map, pixelless_ids)
+    elif layout.pixelless_ids != pixelless_ids:
+        raise ValueError(f"the mask layout counts pixel-less ids as {layout.pixelless_ids!r}, not {pixelless_ids!r}")
+    elif layout.shape != tuple(mask_map.shape) or layout.counts_all.device != feat.device:
+        raise ValueError(f"the mask layout was made for a {layout.shape} map on {layout.counts_all.device}, not this "
+                         f"{tuple(mask_map.shape)} one on {feat.device}: make it from this map (mask_layout)")
+    if layout.rows.numel() == 0:  # no mask: two differentiable zeros
+        zero = feat.sum() * 0.0
+        return zero, zero.clone()
+    flat_valid = None if valid is None else valid.reshape(-1).to(feat.dtype)
+    return _FusedInstanceLosses.apply(feat.reshape(-1, feat.shape[-1]), flat_valid, mask_map, layout, smooth_form,
+                                      contrast_args)
