@@ -145,3 +145,23 @@ def test_a_training_views_mask_layout_is_made_once_and_remade_for_new_masks():
     assert m._mask_layout({"image_idx": 2, "ins_mask": masks.clone(), "ins_mask_generation": 2}, masks.long()) is not kept
     m.eval()
     assert m._mask_layout(batch, masks.long()) is None
+
+
+def test_the_frozen_geometry_cache_is_released_where_no_stage_renders_over_it():
+    """The default fine stage renders one root's Gaussians at a time, which the cached views do not hold: at its
+    start the cache is emptied (its memory goes back); a fine stage that renders every Gaussian keeps it."""
+    from types import SimpleNamespace
+
+    no_optimisers = SimpleNamespace(optimizers={}, schedulers={})
+    for fine_root_every, kept in ((1000, False), (0, True)):
+        m = make_model(num_downscales=0, fine_root_every=fine_root_every)
+        m.train()
+        m.step_cb(no_optimisers, m.schedule.start_of("instance"))
+        with torch.no_grad():
+            m.render_frozen(camera(), {"f": torch.rand(m.num_points, 3)})
+        assert len(m.frozen_cache.views) == 1
+        m.step_cb(no_optimisers, m.schedule.start_of("coarse"))
+        assert len(m.frozen_cache.views) == 1 and m.stage_uses_frozen_geometry("coarse")
+        m.step_cb(no_optimisers, m.schedule.start_of("fine"))
+        assert (len(m.frozen_cache.views) == 1) == kept and m.stage_uses_frozen_geometry("fine") == kept
+        assert not m.stage_uses_frozen_geometry("rgb") and not m.stage_uses_frozen_geometry("done")

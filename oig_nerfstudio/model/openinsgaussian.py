@@ -360,6 +360,16 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
             and "cam_idx" in camera.metadata
         )
 
+    def stage_uses_frozen_geometry(self, stage: Stage) -> bool:
+        """Whether a training stage's renders can use the frozen-geometry cache: the instance and coarse stages,
+        and the fine stage only where it renders all Gaussians (``fine_root_every <= 0`` or another ``fine_loss``);
+        the default fine stage renders one root's Gaussians at a time, which the cached views do not hold."""
+        if stage in ("instance", "coarse"):
+            return True
+        if stage == "fine":
+            return not (self.config.fine_loss == "root_l2" and int(self.config.fine_root_every) > 0)
+        return False
+
     def render_frozen(self, camera: Cameras, channels: Dict[str, Tensor]) -> Dict[str, Tensor]:
         """Render per-Gaussian channels over the view's cached projection and tile sort (the same values as
         :meth:`render` with ``rgb=False``; see :mod:`~oig_nerfstudio.model.frozen_geometry`)."""
@@ -711,6 +721,8 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
                 titles = {**STAGE_TITLES, **STAGE_TITLES_LIFT} if self.config.mode == "lift" else STAGE_TITLES
                 CONSOLE.log(f"Step {step}: {titles.get(stage, stage)} starts")
             self._logged_stage = stage
+            if not self.stage_uses_frozen_geometry(stage):
+                self.frozen_cache.clear()  # nothing renders over it any more: its memory goes back to the stage
         self.stats.begin_step(stage, self.device, self.language_info)
 
     def stats_cb(self, step: int) -> None:
