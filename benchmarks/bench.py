@@ -470,10 +470,10 @@ def bench_instance_losses(a):
     kept = il.mask_layout(mask_map)  # what training does: the view's layout made once
     kept_plain = il.mask_layout(mask_map, groups=1)
 
-    def one_pass_kept_on(layout, f, masks):
+    def one_pass_kept_on(layout, f, masks, backward="written"):
         def run():
             f.grad = None
-            ls, lc = il.instance_stage_losses(f, masks, layout=layout)
+            ls, lc = il.instance_stage_losses(f, masks, layout=layout, backward=backward)
             (0.1 * ls + lc).backward()
         return run
 
@@ -484,20 +484,13 @@ def bench_instance_losses(a):
     t_kept, t_kept_plain = timeit(one_pass_kept(kept), repeat=a.repeat), timeit(one_pass_kept(kept_plain), repeat=a.repeat)
     t_sorted = timeit(sorted_one_pass, repeat=a.repeat)
 
-    def autograd_kept(layout, f, masks):
-        def run():
-            f.grad = None
-            ls, lc = il._instance_stage_losses_autograd(f, masks, layout=layout)
-            (0.1 * ls + lc).backward()
-        return run
-
-    t_autograd = timeit(autograd_kept(kept, feat, mask_map), repeat=a.repeat)
+    t_autograd = timeit(one_pass_kept_on(kept, feat, mask_map, "autograd"), repeat=a.repeat)
     # the host's share: the same losses on a 16x16 map (their kernels take next to nothing there)
     tiny_masks = mask_map[:: max(1, H // 16), :: max(1, W // 16)][:16, :16].contiguous()
     tiny_feat = torch.rand(*tiny_masks.shape, 6, generator=g).to(dev).requires_grad_(True)
     tiny_layout = il.mask_layout(tiny_masks)
     t_tiny_fused = timeit(one_pass_kept_on(tiny_layout, tiny_feat, tiny_masks), repeat=a.repeat * 5)
-    t_tiny_autograd = timeit(autograd_kept(tiny_layout, tiny_feat, tiny_masks), repeat=a.repeat * 5)
+    t_tiny_autograd = timeit(one_pass_kept_on(tiny_layout, tiny_feat, tiny_masks, "autograd"), repeat=a.repeat * 5)
     interleaved_gather = il.gather_slots
     il.gather_slots = lambda values, slot, spread, layout: values.index_select(0, slot)  # the gather as it was
     try:

@@ -596,6 +596,8 @@ def test_a_kept_layout_and_interleaved_scatters_give_the_same_losses_and_gradien
         instance_stage_losses(base, masks, layout=mask_layout(masks, pixelless_ids="skip"))
     with pytest.raises(ValueError, match="made for a"):
         instance_stage_losses(base[:20], masks[:20], layout=mask_layout(masks))
+    with pytest.raises(ValueError, match="backward must be"):
+        instance_stage_losses(base, masks, backward="numeric")
 
 
 @pytest.mark.parametrize("form", ["inverse_square_plus_one", "inverse_square"])
@@ -627,7 +629,7 @@ def test_the_fused_losses_pass_gradcheck_and_equal_autograds_one_pass(smooth_for
     """The hand-written backward of instance_stage_losses against finite differences (float64, interleaved slot
     copies, a pixel-less id, unmasked pixels), and its values and gradients against the same one pass with its
     backward left to autograd, under both upstream weights at once (0.1 L_s + L_c)."""
-    from oig_nerfstudio.model.instance_losses import _instance_stage_losses_autograd, instance_stage_losses, mask_layout
+    from oig_nerfstudio.model.instance_losses import instance_stage_losses, mask_layout
 
     g = torch.Generator().manual_seed(4)
     masks = torch.randint(-1, 6, (7, 9), generator=g)
@@ -645,7 +647,8 @@ def test_the_fused_losses_pass_gradcheck_and_equal_autograds_one_pass(smooth_for
     fused.backward()
     grad = feat.grad.clone()
     feat.grad = None
-    ls, lc = _instance_stage_losses_autograd(feat, masks, smooth_form=smooth_form, valid=valid, layout=layout)
+    ls, lc = instance_stage_losses(feat, masks, smooth_form=smooth_form, valid=valid, layout=layout,
+                                   backward="autograd")
     (0.1 * ls + lc).backward()
     torch.testing.assert_close(fused.detach(), (0.1 * ls + lc).detach())
     torch.testing.assert_close(grad, feat.grad)

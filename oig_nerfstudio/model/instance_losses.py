@@ -203,19 +203,26 @@ def mask_layout(mask_map: Tensor, pixelless_ids: PixellessIds = "count", groups:
                       slot if id_of_slot is not None else None)
 
 
+def _checked_layout(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor], pixelless_ids: str,
+                    layout: Optional[MaskLayout]) -> MaskLayout:
+    """Checks the maps, and the caller's layout against them (made from the map when None)."""
+    _check_feature_and_mask_maps(feat, mask_map)
+    _check_valid(valid, mask_map)
+    if layout is None:
+        return mask_layout(mask_map, pixelless_ids)
+    if layout.pixelless_ids != pixelless_ids:
+        raise ValueError(f"the mask layout counts pixel-less ids as {layout.pixelless_ids!r}, not {pixelless_ids!r}")
+    if layout.shape != tuple(mask_map.shape) or layout.counts_all.device != feat.device:
+        raise ValueError(f"the mask layout was made for a {layout.shape} map on {layout.counts_all.device}, not this "
+                         f"{tuple(mask_map.shape)} one on {feat.device}: make it from this map (mask_layout)")
+    return layout
+
+
 def mask_stats(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor] = None,
                pixelless_ids: PixellessIds = "count", layout: Optional[MaskLayout] = None) -> MaskStats:
     """The per-mask statistics (:class:`MaskStats`) of one view; ``pixelless_ids`` says which ids are masks
     (module docstring). ``layout``: the map's :func:`mask_layout`, when the caller keeps it (then no host sync)."""
-    _check_feature_and_mask_maps(feat, mask_map)
-    _check_valid(valid, mask_map)
-    if layout is None:
-        layout = mask_layout(mask_map, pixelless_ids)
-    elif layout.pixelless_ids != pixelless_ids:
-        raise ValueError(f"the mask layout counts pixel-less ids as {layout.pixelless_ids!r}, not {pixelless_ids!r}")
-    elif layout.shape != tuple(mask_map.shape) or layout.counts_all.device != feat.device:
-        raise ValueError(f"the mask layout was made for a {layout.shape} map on {layout.counts_all.device}, not this "
-                         f"{tuple(mask_map.shape)} one on {feat.device}: make it from this map (mask_layout)")
+    layout = _checked_layout(feat, mask_map, valid, pixelless_ids, layout)
     channels = feat.shape[-1]
     flat_feat = feat.reshape(-1, channels)
     num_slots = layout.num_slots
@@ -528,27 +535,6 @@ class _FusedInstanceLosses(torch.autograd.Function):
         return direct + through_mean, None, None, None, None, None
 
 
-def _instance_stage_losses_autograd(
-    feat: Tensor,
-    mask_map: Tensor,
-    smooth_form: SmoothingForm = "mean_l2",
-    contrast_form: ContrastiveForm = "inverse_square_plus_one",
-    valid: Optional[Tensor] = None,
-    rank_weighted: bool = True,
-    late_rank_weights: bool = False,
-    contrast_normalization: ContrastiveNormalization = "pairs",
-    pixelless_ids: PixellessIds = "count",
-    layout: Optional[MaskLayout] = None,
-) -> Tuple[Tensor, Tensor]:
-    """The same one pass as :func:`instance_stage_losses` (same arguments), its backward left to autograd: the
-    baseline that ``benchmarks/bench.py instance_losses`` times the hand-written backward against."""
-    _check_smoothing_form(smooth_form)
-    stats = mask_stats(feat, mask_map, valid, pixelless_ids, layout)
-    lc = inter_mask_contrastive_loss(stats.means, contrast_form, rank_weighted=rank_weighted,
-                                     late_rank_weights=late_rank_weights, normalization=contrast_normalization)
-    return _smoothing_from_stats(feat, stats, smooth_form), lc
-
-
 def instance_stage_losses(
     feat: Tensor,
     mask_map: Tensor,
@@ -560,6 +546,7 @@ def instance_stage_losses(
     contrast_normalization: ContrastiveNormalization = "pairs",
     pixelless_ids: PixellessIds = "count",
     layout: Optional[MaskLayout] = None,
+    backward: Literal["written", "autograd"] = "written",
 ) -> Tuple[Tensor, Tensor]:
     """``(L_s, L_c)`` of one view from a single pass over its masked pixels, with a hand-written backward.
 
@@ -578,6 +565,8 @@ def instance_stage_losses(
         pixelless_ids: ``"count"``: every id 0..max of the map is a mask (the reference: an id without
             pixels has the mean 0, enters L_c's pairs and m (m - 1), and L_s's mean with a 0); ``"skip"``.
         layout: the mask map's :func:`mask_layout` (made with the same ``pixelless_ids``), kept by the caller.
+        backward: ``"written"`` (the hand-written one) or ``"autograd"``: the same pass with its backward left to
+            autograd (the baseline of ``benchmarks/bench.py instance_losses``; the same values and gradients).
 
     Example::
 
@@ -585,18 +574,17 @@ def instance_stage_losses(
         loss = 0.1 * ls + lc
     """
     _check_smoothing_form(smooth_form)
-    _check_feature_and_mask_maps(feat, mask_map)
-    _check_valid(valid, mask_map)
     _check_pixelless_ids(pixelless_ids)
     contrast_args = (contrast_form, 1e-2, rank_weighted, late_rank_weights, contrast_normalization)
     _check_contrastive_args(feat.new_zeros(0, feat.shape[-1]), *contrast_args)
-    if layout is None:
-        layout = mask_layout(mask_map, pixelless_ids)
-    elif layout.pixelless_ids != pixelless_ids:
-        raise ValueError(f"the mask layout counts pixel-less ids as {layout.pixelless_ids!r}, not {pixelless_ids!r}")
-    elif layout.shape != tuple(mask_map.shape) or layout.counts_all.device != feat.device:
-        raise ValueError(f"the mask layout was made for a {layout.shape} map on {layout.counts_all.device}, not this "
-                         f"{tuple(mask_map.shape)} one on {feat.device}: make it from this map (mask_layout)")
+    if backward == "autograd":
+        stats = mask_stats(feat, mask_map, valid, pixelless_ids, layout)
+        lc = inter_mask_contrastive_loss(stats.means, contrast_form, rank_weighted=rank_weighted,
+                                         late_rank_weights=late_rank_weights, normalization=contrast_normalization)
+        return _smoothing_from_stats(feat, stats, smooth_form), lc
+    if backward != "written":
+        raise ValueError(f"backward must be 'written' or 'autograd', got {backward!r}")
+    layout = _checked_layout(feat, mask_map, valid, pixelless_ids, layout)
     if layout.rows.numel() == 0:  # no mask: two differentiable zeros
         zero = feat.sum() * 0.0
         return zero, zero.clone()
