@@ -554,9 +554,9 @@ def instance_stage_losses(
     and ``inter_mask_contrastive_loss(mask_mean_features(feat, mask_map, valid)[0], contrast_form,
     rank_weighted=..., late_rank_weights=..., normalization=...)`` (the reference, compared in the
     tests), but the per-mask statistics (every pixel's slot, the scatter of the sums and counts) are
-    computed once instead of twice, and the gradient is written out (:class:`_FusedInstanceLosses`): about
-    a fifth of the operations autograd would replay, a difference that counts where the step waits on the host.
-    Both losses are differentiable w.r.t. ``feat`` only (no double backward).
+    computed once instead of twice, and the gradient is written out (:class:`_FusedInstanceLosses`): one autograd
+    node in place of the few dozen autograd would record and replay, host time that counts where the step waits on
+    the host. Both losses are differentiable w.r.t. ``feat`` only (no double backward).
 
     Args:
         valid: optional bool map [H, W] of the pixels the mask means average (training passes the
