@@ -652,3 +652,14 @@ def test_the_fused_losses_pass_gradcheck_and_equal_autograds_one_pass(smooth_for
     (0.1 * ls + lc).backward()
     torch.testing.assert_close(fused.detach(), (0.1 * ls + lc).detach())
     torch.testing.assert_close(grad, feat.grad)
+
+
+def test_the_fused_losses_refuse_unknown_contrastive_options_before_any_work():
+    """The training path checks its contrastive options once per call (no tensor made for it), and refuses the same
+    options the separate loss does, with its message."""
+    feat, mask = torch.rand(4, 5, 6), torch.randint(-1, 3, (4, 5))
+    for options, message in ((dict(contrast_form="inverse_cube"), "form must be"),
+                             (dict(rank_weighted=False, late_rank_weights=True), "needs rank_weighted"),
+                             (dict(contrast_normalization="masks"), "normalization must be")):
+        with pytest.raises(ValueError, match=message):
+            instance_stage_losses(feat, mask, **options)

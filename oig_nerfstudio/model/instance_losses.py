@@ -363,18 +363,23 @@ def rank_weights(kernel: Tensor, late: bool = False) -> Tensor:
     return weight.to(kernel.dtype)
 
 
-def _check_contrastive_args(means: Tensor, form: str, eps: float, rank_weighted: bool, late_rank_weights: bool,
-                            normalization: str) -> None:
+def _check_contrastive_options(form: str, eps: float, rank_weighted: bool, late_rank_weights: bool,
+                               normalization: str) -> None:
     if form not in ("inverse_square_plus_one", "inverse_square"):
         raise ValueError(f"form must be 'inverse_square_plus_one' or 'inverse_square', got {form!r}")
     if normalization not in ("pairs", "paper"):
         raise ValueError(f"normalization must be 'pairs' (m(m-1)) or 'paper' (m(m+1)), got {normalization!r}")
     if late_rank_weights and not rank_weighted:
         raise ValueError("late_rank_weights changes the rank weights: it needs rank_weighted=True")
-    if means.dim() != 2:
-        raise ValueError(f"means must be [M, C], got shape {tuple(means.shape)}")
     if form == "inverse_square" and not eps > 0:
         raise ValueError(f"eps must be > 0 for the 'inverse_square' form, got {eps}")
+
+
+def _check_contrastive_args(means: Tensor, form: str, eps: float, rank_weighted: bool, late_rank_weights: bool,
+                            normalization: str) -> None:
+    _check_contrastive_options(form, eps, rank_weighted, late_rank_weights, normalization)
+    if means.dim() != 2:
+        raise ValueError(f"means must be [M, C], got shape {tuple(means.shape)}")
 
 
 def inter_mask_contrastive_loss(
@@ -452,6 +457,12 @@ def contrastive_loss_and_gradient(
     guard holds it), and ``dL/dmbar_i = 2 sum_j (dL/dd2_ij + dL/dd2_ji) (mbar_i - mbar_j)``; the rank weights are
     constants, as in the autograd form."""
     _check_contrastive_args(means, form, eps, rank_weighted, late_rank_weights, normalization)
+    return _contrastive_closed_form(means, form, eps, rank_weighted, late_rank_weights, normalization)
+
+
+def _contrastive_closed_form(means: Tensor, form: str, eps: float, rank_weighted: bool, late_rank_weights: bool,
+                             normalization: str) -> Tuple[Tensor, Tensor]:
+    """:func:`contrastive_loss_and_gradient` with its arguments already checked (the fused losses check once)."""
     m = means.shape[0]
     if m < 2:
         return means.new_zeros(()), torch.zeros_like(means)
@@ -513,7 +524,7 @@ class _FusedInstanceLosses(torch.autograd.Function):
             # zero gradient
             inverse = torch.where(dist > 0, dist, 1.0).reciprocal_()
             pixel_scale = gather_slots(slot_weight, slot, spread, layout).mul_(inverse)
-        lc, mean_grad = contrastive_loss_and_gradient(slot_means.index_select(0, rows), *contrast_args)
+        lc, mean_grad = _contrastive_closed_form(slot_means.index_select(0, rows), *contrast_args)
         ctx.save_for_backward(diff, pixel_scale, mean_grad, denom, flat_valid)
         ctx.layout, ctx.slot, ctx.spread = layout, slot, spread
         return ls, lc
@@ -576,7 +587,7 @@ def instance_stage_losses(
     _check_smoothing_form(smooth_form)
     _check_pixelless_ids(pixelless_ids)
     contrast_args = (contrast_form, 1e-2, rank_weighted, late_rank_weights, contrast_normalization)
-    _check_contrastive_args(feat.new_zeros(0, feat.shape[-1]), *contrast_args)
+    _check_contrastive_options(*contrast_args)  # no tensor made for it: this runs at every training step
     if backward == "autograd":
         stats = mask_stats(feat, mask_map, valid, pixelless_ids, layout)
         lc = inter_mask_contrastive_loss(stats.means, contrast_form, rank_weighted=rank_weighted,
