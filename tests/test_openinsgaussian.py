@@ -164,4 +164,8 @@ def test_the_frozen_geometry_cache_is_released_where_no_stage_renders_over_it():
         assert len(m.frozen_cache.views) == 1 and m.stage_uses_frozen_geometry("coarse")
         m.step_cb(no_optimisers, m.schedule.start_of("fine"))
         assert (len(m.frozen_cache.views) == 1) == kept and m.stage_uses_frozen_geometry("fine") == kept
+        # the fine stage's own renders (its pseudo ground truth, its training views) fill the cache only where kept
+        assert m._uses_frozen_geometry(camera()) == kept
+        m.build_pseudo_gt(lambda: (camera(), [torch.zeros(16, 16, dtype=torch.long)]), "fine")
+        assert (len(m.frozen_cache.views) == 1) == kept and len(m.pseudo_gt_tables) == 1
         assert not m.stage_uses_frozen_geometry("rgb") and not m.stage_uses_frozen_geometry("done")

@@ -348,11 +348,12 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
         return view
 
     def _uses_frozen_geometry(self, camera: Cameras) -> bool:
-        """Whether a training render can reuse the view's cached geometry: a stage with frozen Gaussians and
-        fixed cameras, a known view index."""
+        """Whether a training render can reuse the view's cached geometry: a stage that renders over it
+        (:meth:`stage_uses_frozen_geometry`; a stage that never does renders uncached, so its own pseudo ground
+        truth does not fill the cache again), fixed cameras, a known view index."""
         return (
             self.training
-            and self.stage in ("instance", "coarse", "fine")
+            and self.stage_uses_frozen_geometry(self.stage)
             and self.config.frozen_geometry_cache_gb > 0
             and self.config.camera_optimizer.mode == "off"
             and self.crop_box is None
