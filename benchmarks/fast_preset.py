@@ -23,13 +23,20 @@ trains ``openinsgaussian-fast`` with them).
 
 ``--jobs N`` trains N scenes at once, each in its own process (``scene_jobs``): their training seconds then come
 from a shared GPU and host.
+
+``--rows FILE...`` takes rows measured by an earlier call on another machine (its ``fast_preset.json``, or a
+scene's under ``jobs/``) as they are: their runs are not trained again. A file whose scene arguments (size, views,
+corruption, eval setting) differ from this call's is refused. Every row names the commit (``COMMIT``, else
+``git rev-parse``) and the card that measured it, so a table that joins calls says where each figure came from.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -37,7 +44,7 @@ from typing import Dict, List
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from lifting import fraction, load, make_scene, metrics  # noqa: E402
-from scene_jobs import add_scene_arguments, measure_in_parallel, resolve_device  # noqa: E402
+from scene_jobs import SCENE_ARGUMENTS, add_scene_arguments, measure_in_parallel, resolve_device  # noqa: E402
 from scene_jobs import print_table as print_rows  # noqa: E402
 from whole_objects import TRAINED, oracle_rows  # noqa: E402
 
@@ -80,6 +87,42 @@ def train(a, method: str, extra: List[str], scene: Path, runs: Path) -> Path:
 def stage_figures(config: Path) -> Dict:
     stats = json.loads((config.parent / "stage_stats.json").read_text())
     return {"stages": stats.get("stages", {}), "notes": stats.get("notes", {})}
+
+
+def provenance() -> Dict[str, str]:
+    """The commit (``COMMIT``, else ``git rev-parse --short HEAD``, else "unknown") and the card of this call."""
+    commit = os.environ.get("COMMIT", "")
+    if not commit:
+        try:
+            commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                    cwd=Path(__file__).resolve().parent, timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            commit = ""
+    import torch
+
+    card = torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu"
+    return {"commit": commit or "unknown", "card": card}
+
+
+def imported_rows(paths: List[Path], a) -> List[Dict]:
+    """The rows of earlier calls' ``fast_preset.json`` files, each checked to come from this call's scenes.
+
+    Raises:
+        SystemExit: a file that is missing, is not such a json, or was measured with other scene arguments."""
+    rows: List[Dict] = []
+    for path in paths:
+        try:
+            data = json.loads(Path(path).read_text())
+            found, args = data["results"], data.get("args", {})
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise SystemExit(f"--rows {path}: not a fast_preset.json of an earlier call ({err})") from err
+        differ = [n for n in SCENE_ARGUMENTS if n != "device" and n in args and args[n] != str(getattr(a, n))]
+        if differ:
+            raise SystemExit(f"--rows {path}: measured with other scene arguments than this call "
+                             f"({', '.join(f'{n} {args[n]} here {getattr(a, n)}' for n in differ)}); "
+                             f"pass the same arguments or leave the file out")
+        rows += [r for r in found if r.get("corrupt") == a.corrupt]
+    return rows
 
 
 def measure_scene(a, layout: str, seed: int, variants: Dict[str, tuple], keep) -> None:
@@ -128,6 +171,8 @@ def main() -> None:
                     help=f"which of {', '.join(METHODS)} to train (none: only the --variant runs)")
     ap.add_argument("--variant", nargs=2, action="append", default=[], metavar=("NAME", "ARGS"),
                     help="also train openinsgaussian-fast with these extra ns-train arguments, under NAME")
+    ap.add_argument("--rows", type=Path, nargs="+", default=[],
+                    help="fast_preset.json files of earlier calls: their rows are kept and their runs not trained")
     a = resolve_device(ap.parse_args())
     unknown = [r for r in a.runs if r not in METHODS]
     if unknown:
@@ -143,19 +188,28 @@ def main() -> None:
     meta = {"synthetic": True, "note": "stand-in embeddings, not CLIP features",
             "args": {k: str(v) for k, v in vars(a).items()}}
     results = data["results"]
+    here = provenance()
+
+    def key(r: Dict) -> tuple:
+        return r["layout"], r["seed"], r["corrupt"], r["run"]
 
     def keep(row: Dict) -> None:
-        results.append(row)
+        results.append({**here, **row})  # a row from elsewhere keeps its own commit and card
         path.write_text(json.dumps({**data, "results": results, **meta}, indent=1))
+
+    for row in imported_rows(a.rows, a):
+        if row["layout"] in a.layouts and row["seed"] in a.seeds and key(row) not in {key(r) for r in results}:
+            keep({"commit": "unknown", "card": "unknown", **row})
 
     def missing(layout: str, seed: int) -> Dict[str, tuple]:
         return {n: v for n, v in variants.items()
-                if not any((r["layout"], r["seed"], r["corrupt"], r["run"]) == (layout, seed, a.corrupt, n)
-                           for r in results)}
+                if not any(key(r) == (layout, seed, a.corrupt, n) for r in results)}
 
     scenes = [(layout, seed) for layout in a.layouts for seed in a.seeds if missing(layout, seed)]
     if a.jobs > 1 and len(scenes) > 1:
         extra = ["--save-every", str(a.save_every), "--runs", *a.runs]
+        if path.exists():  # the rows kept so far: a scene's process trains none of their runs again
+            extra += ["--rows", str(path)]
         for name, argline in a.variant:
             extra += ["--variant", name, argline]
         for rows in measure_in_parallel(Path(__file__).resolve(), a, scenes, extra, "fast_preset.json"):

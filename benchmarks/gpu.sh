@@ -76,7 +76,9 @@
 #                         FAST_NAME (default fast) names the output folder, FAST_ARGS the script's arguments
 #                         (default --jobs 6 and the fast schedule with masks on every view beside it, fast_every_view:
 #                         the script's 100 views at 320x240, seeds 0-2 of the small and ring layouts, 25% corrupted,
-#                         all six scenes at once)
+#                         all six scenes at once). Every scene's rows come back as they are measured
+#                         (fast_preset_<name>_<scene>.json); FAST_ROWS names such files (carried to the machine) whose
+#                         rows are kept and whose runs are not trained again (fast_preset.py --rows)
 #   all                   every part above but e2e, whole, lift and fast, in that order (about 2400 s: split it over several calls)
 #
 # Environment it expects (relative paths are from the repository root):
@@ -446,12 +448,20 @@ resumable() {
   local rc=$?
   [[ -n $DRY_RUN ]] && return 0
   cp "$out/$json.json" "$R/$PART/${json}_$name.json" 2>/dev/null
+  local j  # the rows of scenes still training (--jobs): measured runs come back even where the machine does not
+  for j in "$out"/jobs/*/"$json.json"; do
+    [[ -f $j ]] && cp "$j" "$R/$PART/${json}_${name}_$(basename "$(dirname "$j")").json"
+  done
   grep -aE "$pattern" "$LOGS/$name.log" > "$R/$PART/${name}_${logname}.txt" 2>/dev/null
   return $rc
 }
 # the whole-object and the lifting benchmarks (see their lines at the top)
 part_whole() { resumable whole_objects.py "${WHOLE_NAME:-whole}" "${WHOLE_ARGS:-}" whole_objects "trained run" training; }
-part_fast() { resumable fast_preset.py "${FAST_NAME:-fast}" "${FAST_ARGS:---jobs 6 --variant fast_every_view '--pipeline.datamanager.mask-every 1'}" fast_preset "trained run|own process|measured"; }
+part_fast() {
+  resumable fast_preset.py "${FAST_NAME:-fast}" \
+    "${FAST_ARGS:---jobs 6 --variant fast_every_view '--pipeline.datamanager.mask-every 1'}${FAST_ROWS:+ --rows $FAST_ROWS}" \
+    fast_preset "trained run|own process|measured"
+}
 LIFT_DEFAULT="--views 100 --width 320 --height 240 --rgb 800 --seeds 0 1 2 --layouts small ring --corrupt 0.25 --jobs 3"
 part_lift() {
   resumable lifting.py "${LIFT_NAME:-lift}" "${LIFT_ARGS:-$LIFT_DEFAULT}" lifting "trained run|RGB run|after the RGB stage|Lifted|own process|measured"
