@@ -252,6 +252,7 @@ class OIGPipeline(VanillaPipeline):
             return
         model = self.model
         model.stats.close_window()  # the last stage's last window, without the binding's time
+        model.record_frozen_cache_figures()
         if model.config.mode == "lift":
             self.lift()
         elif model.codebook is None:

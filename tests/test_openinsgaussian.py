@@ -169,3 +169,24 @@ def test_the_frozen_geometry_cache_is_released_where_no_stage_renders_over_it():
         m.build_pseudo_gt(lambda: (camera(), [torch.zeros(16, 16, dtype=torch.long)]), "fine")
         assert (len(m.frozen_cache.views) == 1) == kept and len(m.pseudo_gt_tables) == 1
         assert not m.stage_uses_frozen_geometry("rgb") and not m.stage_uses_frozen_geometry("done")
+
+
+def test_each_stage_records_how_often_the_frozen_geometry_cache_served_its_steps():
+    """``stage_stats`` of a stage that renders over the cache: the steps served from it, the steps that built their
+    view, the views and GB held; the counts restart with every stage."""
+    from types import SimpleNamespace
+
+    no_optimisers = SimpleNamespace(optimizers={}, schedulers={})
+    m = make_model(num_downscales=0)
+    m.train()
+    start = m.schedule.start_of("instance")
+    m.step_cb(no_optimisers, start)
+    for step in range(start, start + 3):  # one view: built once, then served twice
+        with torch.no_grad():
+            m.render_frozen(camera(), {"f": torch.rand(m.num_points, 3)})
+        m.stats_cb(step)
+    m.step_cb(no_optimisers, m.schedule.start_of("coarse"))
+    figures = m.stats.stages["instance"]
+    assert (figures["frozen_cache_hits"], figures["frozen_cache_misses"], figures["frozen_cache_views"]) == (2, 1, 1)
+    assert 0 < figures["frozen_cache_gb"] < 1e-3
+    assert (m.frozen_cache.hits, m.frozen_cache.misses) == (0, 0)

@@ -718,6 +718,7 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
         self._set_ins_feat_lr(optimizers, step)
         stage = self.stage_at(step)
         if stage != self._logged_stage:
+            self.record_frozen_cache_figures()  # the stage that ends
             if self._logged_stage is not None or step > 0:
                 titles = {**STAGE_TITLES, **STAGE_TITLES_LIFT} if self.config.mode == "lift" else STAGE_TITLES
                 CONSOLE.log(f"Step {step}: {titles.get(stage, stage)} starts")
@@ -725,6 +726,14 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
             if not self.stage_uses_frozen_geometry(stage):
                 self.frozen_cache.clear()  # nothing renders over it any more: its memory goes back to the stage
         self.stats.begin_step(stage, self.device, self.language_info)
+
+    def record_frozen_cache_figures(self) -> None:
+        """Adds the frozen-geometry cache's figures for the stage timed now to its ``stage_stats`` entry (views
+        held, GB, steps served from the cache and steps that built their view), then restarts the counts."""
+        cache, stage = self.frozen_cache, self.stats.stages.get(self.stats.current_stage or "")
+        if stage is not None and cache.budget_bytes > 0 and (cache.hits or cache.misses):
+            stage.update({f"frozen_cache_{k}": v for k, v in cache.summary().items()})
+        cache.hits = cache.misses = 0
 
     def stats_cb(self, step: int) -> None:
         """After a step: its wall time (forward, backward, optimiser, callbacks) and peak memory by stage

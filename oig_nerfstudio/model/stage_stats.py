@@ -2,7 +2,9 @@
 
 The figures are what the benchmarks read (see docs/benchmarks.md): per stage, the number of timed
 steps, their total seconds, the first step alone (lazy loads, e.g. gsplat's CUDA build in the RGB
-stage's first step), the mean of the later steps, the peak GPU memory and the Gaussian count.
+stage's first step), the mean of the later steps, the peak GPU memory and the Gaussian count; in the
+stages that render over the frozen-geometry cache, the model adds the cache's figures (``frozen_cache_*``:
+views held, GB, steps served from it and steps that built their view).
 
 CUDA is synchronised after a stage's first step, every :data:`STATS_WINDOW` steps and when a stage
 ends, never at every step: a per-step wait would keep the host from queueing work ahead and slow
@@ -65,6 +67,11 @@ class StageStats:
         self._first_pending = False
         self._window_steps = 0
         self._device: Optional[torch.device] = None
+
+    @property
+    def current_stage(self) -> Optional[str]:
+        """The stage being timed (None before the first step or when not recording)."""
+        return self._stage
 
     def begin_step(self, stage: str, device: torch.device, language_info: Dict) -> None:
         """Before a training step: at a stage change, close the finished stage (its figures go to disk)
