@@ -493,8 +493,8 @@ def bench_instance_losses(a):
     t_tiny_autograd = timeit(one_pass_kept_on(tiny_layout, tiny_feat, tiny_masks, "autograd"), repeat=a.repeat * 5)
     interleaved_gather = il.gather_slots
     il.gather_slots = lambda values, slot, spread, layout: values.index_select(0, slot)  # the gather as it was
-    try:
-        t_kept_plain_gather = timeit(one_pass_kept(kept), repeat=a.repeat)
+    try:  # on autograd's path, whose backward scatters through the gather (the written backward never does)
+        t_kept_plain_gather = timeit(one_pass_kept_on(kept, feat, mask_map, "autograd"), repeat=a.repeat)
     finally:
         il.gather_slots = interleaved_gather
     separate()
@@ -506,7 +506,8 @@ def bench_instance_losses(a):
         "resolution": [H, W], "masks": a.masks, "masked_fraction": float((mask_map >= 0).float().mean()),
         "separate_ms": 1000 * t_sep, "one_pass_ms": 1000 * t_one, "speedup": t_sep / t_one,
         "sorted_one_pass_ms": 1000 * t_sorted, "speedup_over_sorted": t_sorted / t_one,
-        "kept_layout_ms": 1000 * t_kept, "kept_layout_groups": kept.groups, "kept_layout_plain_scatter_ms": 1000 * t_kept_plain, "kept_layout_plain_gather_ms": 1000 * t_kept_plain_gather,
+        "kept_layout_ms": 1000 * t_kept, "kept_layout_groups": kept.groups, "kept_layout_plain_scatter_ms": 1000 * t_kept_plain,
+        "kept_layout_autograd_plain_gather_ms": 1000 * t_kept_plain_gather,
         "kept_layout_autograd_backward_ms": 1000 * t_autograd, "tiny_map": list(tiny_masks.shape),
         "tiny_fused_ms": 1000 * t_tiny_fused, "tiny_autograd_backward_ms": 1000 * t_tiny_autograd,
         "max_abs_grad_difference": float((feat.grad - g_sep).abs().max()),

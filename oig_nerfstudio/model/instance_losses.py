@@ -118,7 +118,8 @@ def gather_slots(slot_values: Tensor, slot: Tensor, spread: Tensor, layout: Mask
     """Every pixel's row of per-slot values: ``[S + 1, ...] -> [HW, ...]`` (differentiable). The gather reads the
     layout's interleaved copies of the slots (``spread``), so that its backward, a scatter of every pixel's
     gradient into the slots, has as few colliding atomic additions as :func:`scatter_sum`; the copies' gradients
-    are added up by the tiling's backward."""
+    are added up by the tiling's backward. (Autograd's path; the written backward of :func:`instance_stage_losses`
+    scatters nothing through its gathers, so it reads the plain slots.)"""
     if layout.groups <= 1:
         return slot_values.index_select(0, slot)
     tiled = slot_values.repeat((layout.groups,) + (1,) * (slot_values.dim() - 1))
@@ -506,7 +507,9 @@ class _FusedInstanceLosses(torch.autograd.Function):
         slot_means = torch.cat([sums[:num_slots] / denom.unsqueeze(-1), sums.new_zeros(1, channels)])  # [S + 1, C]
         rows = layout.rows
         counts = layout.counts_all.index_select(0, rows).clamp_min(1).to(flat_feat.dtype)  # [M]
-        diff = flat_feat - gather_slots(slot_means, slot, spread, layout)  # [HW, C] M^f_p - mbar_i
+        # the gathers read the plain slots: nothing scatters back through them here (the backward is written out),
+        # so the interleaved copies gather_slots reads for autograd's scatter would only cost a tiling each
+        diff = flat_feat - slot_means.index_select(0, slot)  # [HW, C] M^f_p - mbar_i
         squared = diff.square().sum(-1)  # [HW]
         slot_weight = flat_feat.new_zeros(num_slots + 1)  # dL_s / d(per-pixel term), per slot (0 for slot S)
         if smooth_form == "mean_squared":
@@ -514,7 +517,7 @@ class _FusedInstanceLosses(torch.autograd.Function):
             total = layout.counts_all.index_select(0, rows).sum().to(squared.dtype)
             ls = per_slot.index_select(0, rows).sum() / total
             slot_weight.index_fill_(0, rows, 1.0).div_(total)
-            pixel_scale = 2.0 * gather_slots(slot_weight, slot, spread, layout)  # d ||x||^2 / dx = 2 x
+            pixel_scale = 2.0 * slot_weight.index_select(0, slot)  # d ||x||^2 / dx = 2 x
         else:
             dist = squared.sqrt()  # no autograd here: sqrt's infinite slope at 0 never enters
             per_slot = scatter_sum(dist, spread, layout)
@@ -523,7 +526,7 @@ class _FusedInstanceLosses(torch.autograd.Function):
             # d ||x|| / dx = x / ||x||; where x = 0 the pixel's diff is 0, so any finite scale gives _safe_norm's
             # zero gradient
             inverse = torch.where(dist > 0, dist, 1.0).reciprocal_()
-            pixel_scale = gather_slots(slot_weight, slot, spread, layout).mul_(inverse)
+            pixel_scale = slot_weight.index_select(0, slot).mul_(inverse)
         lc, mean_grad = _contrastive_closed_form(slot_means.index_select(0, rows), *contrast_args)
         ctx.save_for_backward(diff, pixel_scale, mean_grad, denom, flat_valid)
         ctx.layout, ctx.slot, ctx.spread = layout, slot, spread
@@ -540,7 +543,7 @@ class _FusedInstanceLosses(torch.autograd.Function):
         grad_means.index_add_(0, layout.rows, mean_grad * grad_lc)
         # mbar_i = sums_i / denom_i: each (valid) pixel of the mask receives dL/dmbar_i / denom_i
         per_slot = torch.cat([grad_means[:num_slots] / denom.unsqueeze(-1), grad_means.new_zeros(1, diff.shape[-1])])
-        through_mean = gather_slots(per_slot, slot, spread, layout)
+        through_mean = per_slot.index_select(0, slot)
         if flat_valid is not None:
             through_mean = through_mean * flat_valid.unsqueeze(-1)
         return direct + through_mean, None, None, None, None, None
