@@ -729,7 +729,8 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
 
     def record_frozen_cache_figures(self) -> None:
         """Adds the frozen-geometry cache's figures for the stage timed now to its ``stage_stats`` entry (views
-        held, GB, steps served from the cache and steps that built their view), then restarts the counts."""
+        held, GB, renders served from the cache and renders that built their view, counted since this process
+        entered the stage: a resumed stage counts from the resume), then restarts the counts."""
         cache, stage = self.frozen_cache, self.stats.stages.get(self.stats.current_stage or "")
         if stage is not None and cache.budget_bytes > 0 and (cache.hits or cache.misses):
             stage.update({f"frozen_cache_{k}": v for k, v in cache.summary().items()})
