@@ -43,8 +43,10 @@
 #                         the baseline of the cached instance, coarse and fine steps of `stages`
 #   profile*+        300  torch.profiler windows in every stage of the `stages` schedule (benchmarks/profile_stages.py):
 #                         wall ms per step, GPU busy time, CPU/GPU ms per part of a step, synchronisations, launches;
-#                         the instance window starts 200 steps into its stage, after every training view's first visit
-#                         (which builds the view's cached geometry and mask layout), so it times the steady state
+#                         the instance window starts at step 545, after every training view's first visit in the stage
+#                         (the datamanager's passes over the 180 views count from step 0, so the first whole pass inside
+#                         the instance stage, 300-599, is 360-539; a first visit builds the view's cached geometry and
+#                         mask layout), so it times the steady state; each window reports its first visits per step
 #   profile_uncached*+ 240  the same windows in the instance, coarse and fine stages without the frozen-geometry cache
 #   figure*          150  the README's figure (docs/make_figure.py, FIGURE_WIDTH x FIGURE_HEIGHT, default 480 x 360): figure/figure.png
 #   floor*+          300  the raw gsplat loop (benchmarks/raw_gsplat_loop.py) then our RGB stage, FLOOR_STEPS (default 2000)
@@ -361,7 +363,7 @@ STAGES_ARGS=(--pipeline.model.num-downscales 0 --pipeline.model.rgb-end-step 300
 part_uncached() { train_oig 0 stages_uncached "${STAGES_ARGS[@]}" --pipeline.model.frozen-geometry-cache-gb 0; }
 part_profile() {
   run_setup rm -rf "$WORK/runs_profile"
-  step 0 profile $PY benchmarks/profile_stages.py --out "$R/$PART" --windows 200 500 650 850 --steps 20 --trace -- \
+  step 0 profile $PY benchmarks/profile_stages.py --out "$R/$PART" --windows 200 545 650 850 --steps 20 --trace -- \
     openinsgaussian --data "$SCENE_DIR" --output-dir "$WORK/runs_profile" --vis tensorboard \
     --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.model.background-color white "${STAGES_ARGS[@]}" \
     ${PROFILE_ARGS:-}
@@ -371,7 +373,7 @@ part_profile() {
 }
 part_profile_uncached() {
   run_setup rm -rf "$WORK/runs_profile_uncached"
-  step 0 profile_uncached $PY benchmarks/profile_stages.py --out "$R/$PART" --windows 500 650 850 --steps 20 -- \
+  step 0 profile_uncached $PY benchmarks/profile_stages.py --out "$R/$PART" --windows 545 650 850 --steps 20 -- \
     openinsgaussian --data "$SCENE_DIR" --output-dir "$WORK/runs_profile_uncached" --vis tensorboard \
     --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.model.background-color white "${STAGES_ARGS[@]}" \
     --pipeline.model.frozen-geometry-cache-gb 0

@@ -15,7 +15,9 @@ Per window, ``DIR/profile_<stage>_<S>.json`` holds: the wall ms per step (unprof
 the GPU's busy share (the union of kernel intervals over the profiled wall time), the CPU and GPU ms
 per step of each label, the host-device synchronisations (``cudaStreamSynchronize`` and friends, and
 ``aten::_local_scalar_dense`` = ``.item()``/``bool(tensor)``) per step with the label that caused
-them, kernel launches per step, and the top kernels and CPU operators. ``DIR/profile_summary.md`` is
+them, kernel launches per step, the top kernels and CPU operators, and the window's first visits per step
+(steps whose view the stage had not seen yet: they build the view's cached geometry and mask layout, so
+a window with any does not time the steady state). ``DIR/profile_summary.md`` is
 one table over all windows. ``--trace`` also writes each profiled window as a Chrome trace
 (``trace_<stage>_<S>.json.gz``).
 """
@@ -145,10 +147,18 @@ class Windows:
         self.timed_ms = 0.0
         self.prof = None
         self.rows: List[Dict] = []
+        self.builds_at_start: Optional[tuple] = None
+
+    @staticmethod
+    def builds(model) -> tuple:
+        """(frozen-geometry cache builds, mask layouts kept) so far: their growth over a window is its first visits."""
+        cache = getattr(model, "frozen_cache", None)
+        return (cache.misses if cache is not None else 0, len(getattr(model, "_mask_layouts", {}) or {}))
 
     def before(self, trainer, step: int) -> None:
         if self.state is None and self.plan and step >= self.plan[0]:
             self.plan.pop(0)
+            self.builds_at_start = self.builds(trainer.pipeline.model)
             self.state, self.start, self.t0 = "timing", step, _sync()
         elif self.state == "timing" and step == self.start + self.steps:
             self.timed_ms = (_sync() - self.t0) * 1000.0 / self.steps
@@ -160,8 +170,14 @@ class Windows:
             self.prof.__exit__(None, None, None)
             model = trainer.pipeline.model
             stage = model.stage_at(self.start) if hasattr(model, "stage_at") else "rgb"
+            # a step that visits its view for the first time in the stage builds the view's cached geometry (or,
+            # without the cache, its mask layout): a window with such steps does not time the steady state
+            (c0, l0), (c1, l1) = self.builds_at_start, self.builds(model)
             row = {"stage": stage, "start_step": self.start, "steps": self.steps, "wall_ms_per_step": self.timed_ms,
-                   "gaussians": int(model.num_points), **summarize(self.prof, self.steps, wall)}
+                   "gaussians": int(model.num_points),
+                   "geometry_builds_per_step": (c1 - c0) / (2 * self.steps) if c1 >= c0 else None,
+                   "new_mask_layouts_per_step": (l1 - l0) / (2 * self.steps),
+                   **summarize(self.prof, self.steps, wall)}
             name = f"{stage}_{self.start}"
             (self.out / f"profile_{name}.json").write_text(json.dumps(row, indent=1))
             if self.trace:
@@ -180,15 +196,22 @@ class Windows:
 
     def write_summary(self) -> None:
         lines = ["| stage | step | Gaussians | wall ms/step | GPU busy ms | busy share | launches | syncs/step | "
-                 "largest parts (CPU ms / GPU ms per step) |", "|---|---|---|---|---|---|---|---|---|"]
+                 "first visits/step | largest parts (CPU ms / GPU ms per step) |", "|---|---|---|---|---|---|---|---|---|---|"]
         for r in self.rows:
             parts = sorted(r["labels"].items(), key=lambda kv: -kv[1]["cpu_ms"])[:6]
             ptxt = ", ".join(f"{k} {v['cpu_ms']:.2f}/{v['gpu_ms']:.2f}" for k, v in parts)
             nsync = sum(v["per_step"] for k, v in r["syncs"].items() if k.split(" <- ")[0] in SYNC_EVENTS)
             lines.append(f"| {r['stage']} | {r['start_step']} | {r['gaussians']} | {r['wall_ms_per_step']:.2f} | "
                          f"{r['gpu_busy_ms_per_step']:.2f} | {r['gpu_busy_share']:.2f} | "
-                         f"{r['kernel_launches_per_step']:.0f} | {nsync:.1f} | {ptxt} |")
+                         f"{r['kernel_launches_per_step']:.0f} | {nsync:.1f} | {first_visits(r)} | {ptxt} |")
         (self.out / "profile_summary.md").write_text("\n".join(lines) + "\n")
+
+
+def first_visits(row: Dict) -> str:
+    """A window's first visits per step: its geometry builds, or its new mask layouts where nothing was cached."""
+    builds, layouts = row.get("geometry_builds_per_step"), row.get("new_mask_layouts_per_step", 0.0)
+    value = max(builds or 0.0, layouts or 0.0)
+    return f"{value:.2f}"
 
 
 def install(windows: Windows) -> None:
