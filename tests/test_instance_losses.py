@@ -663,3 +663,26 @@ def test_the_fused_losses_refuse_unknown_contrastive_options_before_any_work():
                              (dict(contrast_normalization="masks"), "normalization must be")):
         with pytest.raises(ValueError, match=message):
             instance_stage_losses(feat, mask, **options)
+
+
+@pytest.mark.parametrize("dtype", [torch.int64, torch.int32, torch.int16])
+@pytest.mark.parametrize("groups", [1, 4])
+def test_pixel_slots_by_the_remainder_equal_the_plain_rule(dtype, groups):
+    """A map whose ids lie in -1 .. S - 1 gets its slots as id mod (S + 1); other maps (ids below -1) keep the plain
+    rule: both give every masked pixel its id's slot, every other pixel slot S, and the interleaved targets
+    slot + (S + 1) * (pixel % groups)."""
+    from oig_nerfstudio.model import instance_losses as il
+
+    g = torch.Generator().manual_seed(3)
+    for low in (-1, -3):
+        mask_map = torch.randint(low, 7, (9, 11), generator=g).to(dtype)
+        mask_map[0, 0] = 6  # the largest id is present
+        layout = il.mask_layout(mask_map, groups=groups)
+        assert layout.ids_from_minus_one == (low == -1)
+        slot, spread = il.pixel_slots(mask_map, layout)
+        flat = mask_map.reshape(-1).long()
+        want = torch.where(flat >= 0, flat, layout.num_slots)
+        assert slot.dtype == torch.long and torch.equal(slot, want)
+        pixel = torch.arange(flat.numel())
+        assert torch.equal(spread, want + (layout.num_slots + 1) * (pixel % groups))
+        assert torch.equal(mask_map.reshape(-1).long(), flat)  # the map is left as it was

@@ -31,6 +31,7 @@ Example::
 
 from __future__ import annotations
 
+import functools
 from typing import Literal, NamedTuple, Optional, Tuple
 
 import torch
@@ -73,6 +74,7 @@ class MaskLayout(NamedTuple):
     ids: Tensor  # [M] int64 mask id of every mask, ascending
     pixelless_ids: str  # the rule that chose the masks
     dense_slot: Optional[Tensor] = None  # [HW] int64 slot per pixel, kept only for ids renumbered densely
+    ids_from_minus_one: bool = False  # every id of the map in -1 .. S - 1 (then a pixel's slot is its id mod S + 1)
 
 
 class MaskStats(NamedTuple):
@@ -89,18 +91,28 @@ class MaskStats(NamedTuple):
     layout: MaskLayout  # the map's layout
 
 
+@functools.lru_cache(maxsize=4)
+def _pixel_groups(num_pixels: int, groups: int, device: torch.device) -> Tensor:
+    """``arange(num_pixels) % groups`` [HW] int64, made once per map size (shared by every view of that size; read
+    only)."""
+    return torch.arange(num_pixels, device=device) % groups
+
+
 def pixel_slots(mask_map: Tensor, layout: MaskLayout) -> Tuple[Tensor, Tensor]:
     """Every pixel's slot [HW] and the scatters' target among the interleaved copies [HW] (int64), from the map
-    and its layout: a few elementwise passes, no host sync."""
+    and its layout: one or two elementwise passes (the training step's), no host sync."""
+    num_slots = layout.num_slots
     if layout.dense_slot is not None:
         slot = layout.dense_slot
+    elif layout.ids_from_minus_one:  # ids in -1 .. S - 1: -1 mod (S + 1) is S, the unmasked pixels' slot
+        flat = mask_map.reshape(-1)
+        slot = flat.remainder(num_slots + 1) if flat.dtype == torch.long else flat.long().remainder_(num_slots + 1)
     else:
         flat = mask_map.reshape(-1).long()
-        slot = torch.where(flat >= 0, flat, layout.num_slots)
+        slot = torch.where(flat >= 0, flat, num_slots)
     if layout.groups <= 1:
         return slot, slot
-    pixel = torch.arange(slot.numel(), device=slot.device)
-    return slot, slot + (layout.num_slots + 1) * (pixel % layout.groups)
+    return slot, torch.add(slot, _pixel_groups(slot.numel(), layout.groups, slot.device), alpha=num_slots + 1)
 
 
 def scatter_sum(values: Tensor, spread: Tensor, layout: MaskLayout) -> Tensor:
@@ -161,7 +173,7 @@ def _check_pixelless_ids(pixelless_ids: str) -> None:
 
 def mask_layout(mask_map: Tensor, pixelless_ids: PixellessIds = "count", groups: Optional[int] = None) -> MaskLayout:
     """The slots of one mask map (:class:`MaskLayout`): what the losses need of it, whatever the features.
-    Reads the largest id back from the device (a host sync): compute it once per map.
+    Reads the largest and the smallest id back from the device (one host sync): compute it once per map.
 
     Args:
         mask_map: mask id per pixel, ``-1`` = no mask. [H, W] integer
@@ -175,7 +187,8 @@ def mask_layout(mask_map: Tensor, pixelless_ids: PixellessIds = "count", groups:
     flat_mask = mask_map.reshape(-1).long()
     masked = flat_mask >= 0
     id_of_slot = None
-    num_slots = int(flat_mask.max()) + 1 if flat_mask.numel() else 0  # (one host sync)
+    largest, smallest = torch.stack([flat_mask.max(), flat_mask.min()]).tolist() if flat_mask.numel() else (-1, -1)
+    num_slots = int(largest) + 1  # (one host sync, for both ends)
     if num_slots > max(flat_mask.numel(), 1 << 16):
         if pixelless_ids == "count":
             raise ValueError(
@@ -201,7 +214,7 @@ def mask_layout(mask_map: Tensor, pixelless_ids: PixellessIds = "count", groups:
     if groups is None:
         groups = SCATTER_GROUPS_CUDA if mask_map.is_cuda else 1
     return MaskLayout(tuple(mask_map.shape), max(1, int(groups)), num_slots, counts_all, rows, ids, pixelless_ids,
-                      slot if id_of_slot is not None else None)
+                      slot if id_of_slot is not None else None, ids_from_minus_one=int(smallest) >= -1)
 
 
 def _checked_layout(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor], pixelless_ids: str,
