@@ -686,3 +686,18 @@ def test_pixel_slots_by_the_remainder_equal_the_plain_rule(dtype, groups):
         pixel = torch.arange(flat.numel())
         assert torch.equal(spread, want + (layout.num_slots + 1) * (pixel % groups))
         assert torch.equal(mask_map.reshape(-1).long(), flat)  # the map is left as it was
+
+
+def test_rank_weights_equal_the_references_double_argsort_with_ties():
+    """The ranks come from one argsort and the scatter of its inverse permutation; the reference ranks by a second
+    stable argsort. The two agree, ties included (kernels drawn from four values), before and after the switch."""
+    g = torch.Generator().manual_seed(5)
+    for m in (2, 3, 9, 33):
+        kernel = torch.randint(1, 5, (m, m), generator=g).float() / 4
+        kernel.fill_diagonal_(0.0)
+        rank = kernel.argsort(dim=1, stable=True).argsort(dim=1, stable=True).float()
+        for late in (False, True):
+            want = (rank / (m - 1)) * 0.9 + 0.1
+            if late:
+                want = torch.where(want < 0.9, torch.full_like(want, 0.1), want)
+            assert torch.equal(rank_weights(kernel, late=late), want)

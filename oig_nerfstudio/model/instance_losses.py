@@ -370,7 +370,10 @@ def rank_weights(kernel: Tensor, late: bool = False) -> Tensor:
     """
     m = kernel.shape[0]
     with torch.no_grad():
-        rank = kernel.argsort(dim=1, stable=True).argsort(dim=1, stable=True).float()
+        order = kernel.argsort(dim=1, stable=True)
+        # the rank of every entry in its row: the inverse permutation of the order, which is what a second stable
+        # argsort gives (a permutation has no ties), written as one scatter
+        rank = torch.empty_like(order).scatter_(1, order, torch.arange(m, device=kernel.device).expand(m, m)).float()
         weight = (rank / (m - 1)) * (1.0 - RANK_WEIGHT_MIN) + RANK_WEIGHT_MIN
         if late:
             weight = torch.where(weight < LATE_RANK_WEIGHT_CUT, torch.full_like(weight, RANK_WEIGHT_MIN), weight)
@@ -482,7 +485,6 @@ def _contrastive_closed_form(means: Tensor, form: str, eps: float, rank_weighted
         return means.new_zeros(()), torch.zeros_like(means)
     diff = means.unsqueeze(1) - means.unsqueeze(0)  # [M, M, C] mbar_i - mbar_j
     d2 = diff.square().sum(-1)
-    off_diagonal = ~torch.eye(m, dtype=torch.bool, device=means.device)
     if form == "inverse_square":
         guarded = d2.clamp_min(eps)
         kernel = 1.0 / guarded
@@ -490,8 +492,8 @@ def _contrastive_closed_form(means: Tensor, form: str, eps: float, rank_weighted
     else:
         kernel = 1.0 / (d2 + 1.0)
         slope = -kernel.square()
-    kernel = torch.where(off_diagonal, kernel, torch.zeros_like(kernel))
-    slope = torch.where(off_diagonal, slope, torch.zeros_like(slope))
+    kernel.fill_diagonal_(0.0)  # no pair of a mask with itself (both are fresh tensors: nothing else reads them)
+    slope.fill_diagonal_(0.0)
     if rank_weighted:
         weight = rank_weights(kernel, late=late_rank_weights)
         kernel, slope = kernel * weight, slope * weight
