@@ -701,3 +701,26 @@ def test_rank_weights_equal_the_references_double_argsort_with_ties():
             if late:
                 want = torch.where(want < 0.9, torch.full_like(want, 0.1), want)
             assert torch.equal(rank_weights(kernel, late=late), want)
+
+
+def test_one_kept_layout_serves_every_form_and_dtype_as_a_fresh_one():
+    """The written-out losses keep per-mask constants in the layout (counts, L_s's slot weights), per dtype and
+    smoothing form: a layout used for one form and dtype gives the others the same values and gradients as a layout
+    made for them alone."""
+    from oig_nerfstudio.model.instance_losses import mask_layout
+
+    g = torch.Generator().manual_seed(11)
+    masks = torch.randint(-1, 6, (7, 9), generator=g)
+    kept = mask_layout(masks)
+    for dtype in (torch.float32, torch.float64, torch.float32):
+        for form in ("mean_l2", "mean_squared", "mean_l2"):
+            base = torch.rand(7, 9, 3, generator=g).to(dtype)
+            got, want = [], []
+            for layout, out in ((kept, got), (mask_layout(masks), want)):
+                feat = base.clone().requires_grad_(True)
+                ls, lc = instance_stage_losses(feat, masks, smooth_form=form, layout=layout)
+                (0.1 * ls + lc).backward()
+                out += [ls.detach(), lc.detach(), feat.grad]
+            for a, b in zip(got, want):
+                assert a.dtype == dtype and torch.equal(a, b)
+    assert len(kept.constants) == 4  # two dtypes x two forms

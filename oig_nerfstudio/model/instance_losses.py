@@ -32,7 +32,7 @@ Example::
 from __future__ import annotations
 
 import functools
-from typing import Literal, NamedTuple, Optional, Tuple
+from typing import Dict, Literal, NamedTuple, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -75,6 +75,7 @@ class MaskLayout(NamedTuple):
     pixelless_ids: str  # the rule that chose the masks
     dense_slot: Optional[Tensor] = None  # [HW] int64 slot per pixel, kept only for ids renumbered densely
     ids_from_minus_one: bool = False  # every id of the map in -1 .. S - 1 (then a pixel's slot is its id mod S + 1)
+    constants: Optional[Dict] = None  # per-mask constants of the written-out losses, made at their first use
 
 
 class MaskStats(NamedTuple):
@@ -214,7 +215,7 @@ def mask_layout(mask_map: Tensor, pixelless_ids: PixellessIds = "count", groups:
     if groups is None:
         groups = SCATTER_GROUPS_CUDA if mask_map.is_cuda else 1
     return MaskLayout(tuple(mask_map.shape), max(1, int(groups)), num_slots, counts_all, rows, ids, pixelless_ids,
-                      slot if id_of_slot is not None else None, ids_from_minus_one=int(smallest) >= -1)
+                      slot if id_of_slot is not None else None, ids_from_minus_one=int(smallest) >= -1, constants={})
 
 
 def _checked_layout(feat: Tensor, mask_map: Tensor, valid: Optional[Tensor], pixelless_ids: str,
@@ -502,6 +503,28 @@ def _contrastive_closed_form(means: Tensor, form: str, eps: float, rank_weighted
     return kernel.sum() / pairs, (coef.unsqueeze(-1) * diff).sum(1)
 
 
+def _mask_constants(layout: MaskLayout, dtype: torch.dtype, smooth_form: str) -> Tuple[Tensor, Tensor, Optional[Tensor]]:
+    """What the written-out losses need of a layout whatever the features, made once per layout, dtype and form
+    (read only): the masks' pixel counts clamped to 1 [M], L_s's weight per slot [S + 1] (d L_s / d of a pixel's
+    term; 0 for slot S) and, for ``mean_squared``, its total pixel count."""
+    key = (dtype, smooth_form)
+    hit = layout.constants.get(key) if layout.constants is not None else None
+    if hit is None:
+        rows = layout.rows
+        counts = layout.counts_all.index_select(0, rows).clamp_min(1).to(dtype)  # [M]
+        slot_weight = torch.zeros(layout.num_slots + 1, dtype=dtype, device=rows.device)
+        total = None
+        if smooth_form == "mean_squared":
+            total = layout.counts_all.index_select(0, rows).sum().to(dtype)
+            slot_weight.index_fill_(0, rows, 1.0).div_(total)
+        else:
+            slot_weight.index_copy_(0, rows, 1.0 / (counts * rows.numel()))
+        hit = (counts, slot_weight, total)
+        if layout.constants is not None:
+            layout.constants[key] = hit
+    return hit
+
+
 class _FusedInstanceLosses(torch.autograd.Function):
     """``(L_s, L_c)`` with a hand-written backward (:func:`instance_stage_losses`): the forward runs without an
     autograd graph and the backward is a few passes over the pixels, where autograd would replay every
@@ -521,23 +544,19 @@ class _FusedInstanceLosses(torch.autograd.Function):
         denom = mean_counts[:num_slots].clamp_min(1).to(sums.dtype)  # [S]
         slot_means = torch.cat([sums[:num_slots] / denom.unsqueeze(-1), sums.new_zeros(1, channels)])  # [S + 1, C]
         rows = layout.rows
-        counts = layout.counts_all.index_select(0, rows).clamp_min(1).to(flat_feat.dtype)  # [M]
+        counts, slot_weight, total = _mask_constants(layout, flat_feat.dtype, smooth_form)
         # the gathers read the plain slots: nothing scatters back through them here (the backward is written out),
         # so the interleaved copies gather_slots reads for autograd's scatter would only cost a tiling each
         diff = flat_feat - slot_means.index_select(0, slot)  # [HW, C] M^f_p - mbar_i
         squared = diff.square().sum(-1)  # [HW]
-        slot_weight = flat_feat.new_zeros(num_slots + 1)  # dL_s / d(per-pixel term), per slot (0 for slot S)
         if smooth_form == "mean_squared":
             per_slot = scatter_sum(squared, spread, layout)
-            total = layout.counts_all.index_select(0, rows).sum().to(squared.dtype)
             ls = per_slot.index_select(0, rows).sum() / total
-            slot_weight.index_fill_(0, rows, 1.0).div_(total)
             pixel_scale = 2.0 * slot_weight.index_select(0, slot)  # d ||x||^2 / dx = 2 x
         else:
             dist = squared.sqrt()  # no autograd here: sqrt's infinite slope at 0 never enters
             per_slot = scatter_sum(dist, spread, layout)
             ls = (per_slot.index_select(0, rows) / counts).mean()
-            slot_weight.index_copy_(0, rows, 1.0 / (counts * rows.numel()))
             # d ||x|| / dx = x / ||x||; where x = 0 the pixel's diff is 0, so any finite scale gives _safe_norm's
             # zero gradient
             inverse = torch.where(dist > 0, dist, 1.0).reciprocal_()
