@@ -90,3 +90,26 @@ def test_cache_keeps_what_fits_and_rebuilds_the_rest():
     cache.get(0, ("other Gaussians",), build)  # a new key (e.g. a loaded checkpoint) empties the cache
     assert cache.misses == 5 and list(cache.views) == [0]
     assert FrozenGeometryCache(0).get(0, ("key",), build) is not None  # budget 0: nothing kept, still renders
+
+
+def test_the_models_cached_render_splits_several_channel_groups_as_it_renders_one():
+    """OpenInsGaussianModel.render_frozen: one channel group comes back as rendered; several are rendered in one pass
+    and split, each equal to its own render, and each group's gradient reaches only its own input."""
+    from oig_test_helpers import camera, make_model
+
+    torch.manual_seed(0)
+    m = make_model(num_downscales=0)
+    m.train()
+    a = torch.rand(m.num_points, 3, requires_grad=True)
+    b = torch.rand(m.num_points, 2, requires_grad=True)
+    both = m.render_frozen(camera(), {"a": a, "b": b})
+    alone_a, alone_b = m.render_frozen(camera(), {"a": a})["a"], m.render_frozen(camera(), {"b": b})["b"]
+    torch.testing.assert_close(both["a"], alone_a)
+    torch.testing.assert_close(both["b"], alone_b)
+    assert both["a"].shape[-1] == 3 and both["b"].shape[-1] == 2 and both["accumulation"].shape[-1] == 1
+    (both["a"].sum() + 2 * both["b"].sum()).backward()
+    grad_a, grad_b = a.grad.clone(), b.grad.clone()
+    a.grad = b.grad = None
+    (alone_a.sum() + 2 * alone_b.sum()).backward()
+    torch.testing.assert_close(grad_a, a.grad)
+    torch.testing.assert_close(grad_b, b.grad)

@@ -724,3 +724,22 @@ def test_one_kept_layout_serves_every_form_and_dtype_as_a_fresh_one():
             for a, b in zip(got, want):
                 assert a.dtype == dtype and torch.equal(a, b)
     assert len(kept.constants) == 4  # two dtypes x two forms
+
+
+@pytest.mark.parametrize("backward", ["written", "autograd"])
+def test_a_view_without_masks_gives_zero_instance_losses_that_still_reach_the_features(monkeypatch, backward):
+    """get_loss_dict in the instance stage on a view whose mask map holds no mask: both losses are 0 and keep a graph
+    (the trainer's backward reaches the features with zero gradients instead of failing), on either backward."""
+    from oig_nerfstudio.model import openinsgaussian as O
+    from oig_nerfstudio.model.schedule import StageSchedule
+
+    real = O.il.instance_stage_losses
+    monkeypatch.setattr(O.il, "instance_stage_losses", lambda *a, **k: real(*a, **k, backward=backward))
+    schedule = StageSchedule(30000, 40000, 50000, 70000)
+    feat = torch.rand(2, 3, 6, requires_grad=True)
+    outputs = {"instance_feature": feat, "accumulation": torch.ones(2, 3, 1)}
+    batch = {"ins_mask": torch.full((2, 3), -1, dtype=torch.long)}
+    losses = O.OpenInsGaussianModel.get_loss_dict(_FakeModel(schedule.start_of("instance"), schedule), outputs, batch)
+    assert [float(v) for v in losses.values()] == [0.0, 0.0]
+    sum(losses.values()).backward()
+    assert feat.grad is not None and feat.grad.abs().max() == 0

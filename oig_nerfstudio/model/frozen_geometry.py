@@ -115,7 +115,7 @@ def render_cached(backend: str, geom: ViewGeometry, colors: Tensor) -> Tuple[Ten
             geom.means2d[None], geom.conics[None], cols[None], geom.opacities[None], geom.radii[None],
             geom.depths[None], geom.width, geom.height, tile_size=TILE_SIZE,
         )
-    return render[0], alpha[0]
+    return render.squeeze(0), alpha.squeeze(0)  # views: their backward copies nothing (a select's would)
 
 
 class FrozenGeometryCache:

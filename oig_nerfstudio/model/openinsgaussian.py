@@ -388,12 +388,17 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
 
         geom = self.frozen_cache.get(view, key, build)
         names = list(channels)
-        sizes = [channels[k].shape[-1] for k in names]
-        render, alpha = render_cached(self.backend, geom, torch.cat([channels[k] for k in names], dim=-1))
+        # one channel group (the instance stage's) is rendered as it is: no copy into a concatenation, no slice
+        colors = channels[names[0]] if len(names) == 1 else torch.cat([channels[k] for k in names], dim=-1)
+        render, alpha = render_cached(self.backend, geom, colors)
         self.last_size = (geom.height, geom.width)
         out: Dict[str, Tensor] = {"accumulation": alpha}
+        if len(names) == 1:
+            out[names[0]] = render
+            return out
         start = 0
-        for name, size in zip(names, sizes):
+        for name in names:
+            size = channels[name].shape[-1]
             out[name] = render[..., start : start + size]
             start += size
         return out
@@ -588,8 +593,7 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
                 "the batch has no 'ins_mask': the instance stages need the openinsgaussian datamanager, which supplies "
                 "SAM masks per training image"
             )
-        zero = feat.sum() * 0.0  # keeps a graph even for a view without masks
-        if stage == "instance":
+        if stage == "instance":  # (the losses keep a graph of their own for a view without masks)
             cfg = self.config
             valid = None
             if cfg.instance_mean_alpha_threshold is not None:
@@ -603,10 +607,8 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
                 contrast_normalization=cfg.contrast_loss_normalization, pixelless_ids=cfg.instance_pixelless_ids,
                 layout=self._mask_layout(batch, mask),
             )
-            return {
-                "smooth_loss": self.config.smooth_loss_weight * ls + zero,
-                "contrast_loss": self.config.contrast_loss_weight * lc + zero,
-            }
+            return {"smooth_loss": cfg.smooth_loss_weight * ls, "contrast_loss": cfg.contrast_loss_weight * lc}
+        zero = feat.sum() * 0.0  # keeps a graph even for a view without masks
         return self._codebook_loss(stage, feat, mask, outputs, batch, zero)
 
     def _mask_layout(self, batch: Dict, mask: Tensor) -> Optional[il.MaskLayout]:
