@@ -38,7 +38,6 @@ from pathlib import Path
 from typing import Dict, List, Optional, Tuple, Type, Union
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 from torch.nn import Parameter
 
@@ -57,6 +56,7 @@ from oig_nerfstudio.model.checkpoint_state import CheckpointState
 from oig_nerfstudio.model.codebook_stages import CodebookStages
 from oig_nerfstudio.model.frozen_geometry import FrozenGeometryCache, build_view_geometry, render_cached
 from oig_nerfstudio.model.gaussian_io import GAUSSIAN_KEYS, load_gaussians, transform_gaussians
+from oig_nerfstudio.model.instance_features import half_normalized
 from oig_nerfstudio.model.openinsgaussian_config import OpenInsGaussianSettings, apply_scene_preset
 from oig_nerfstudio.model.rendering import camera_intrinsics, get_viewmat
 from oig_nerfstudio.model.schedule import Stage, StageSchedule
@@ -299,7 +299,7 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
     def rendered_instance_features(self, feat: Optional[Tensor] = None) -> Tensor:
         """Per-Gaussian rendered instance feature (normalize(f) + 1) / 2. [N, C]"""
         f = self.ins_feat if feat is None else feat
-        return (F.normalize(f, dim=-1) + 1.0) / 2.0
+        return half_normalized(f)
 
     def _get_downscale_factor(self) -> int:
         # the coarse-to-fine resolution schedule only applies to the RGB stage
