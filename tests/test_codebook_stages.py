@@ -218,3 +218,26 @@ def test_coarse_positions_are_in_source_units():
     assert m.source_scale() == 2.0
     scene = make_model(metadata={"dataparser_transform": T, "dataparser_scale": 2.0}, codebook_position_units="scene")
     torch.testing.assert_close(scene.source_positions(), scene.means.detach())
+
+
+def test_tables_built_from_the_views_masks_are_not_checked_again_in_training(monkeypatch):
+    """build_pseudo_gt makes each view's table from that view's own mask map, so the training steps after it read
+    the table without checking it against the map (a host sync per view); a table set from elsewhere is checked at
+    its first use, and one that does not fit the map is refused."""
+    from oig_nerfstudio.model import codebook_stages as CS
+
+    m = make_model(num_downscales=0)
+    m.train()
+    m.step = m.schedule.start_of("coarse")
+    mask_map = torch.tensor([[0, 1], [1, -1]]).repeat(8, 8)  # 16 x 16, the helper camera's size
+    m.build_pseudo_gt(lambda: (camera(), [mask_map]), "coarse")
+    checks = []
+    real = CS.pseudo_gt_from_table
+    monkeypatch.setattr(CS, "pseudo_gt_from_table", lambda t, mm, check=True: checks.append(check) or real(t, mm, check))
+    outputs, batch = {"accumulation": torch.ones(16, 16, 1)}, {"image_idx": 0}
+    m._pseudo_gt_map(outputs, batch, mask_map)
+    assert checks == [False]
+    m.pseudo_gt_tables = [torch.zeros(1, 6)]  # from elsewhere, and too short for mask id 1
+    with pytest.raises(ValueError, match="has no row"):
+        m._pseudo_gt_map(outputs, batch, mask_map)
+    assert checks == [False, True]

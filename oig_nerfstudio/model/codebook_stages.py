@@ -182,6 +182,8 @@ class CodebookStages:
                 keeps.append(keep)
                 advance()
         self.pseudo_gt_tables, self.pseudo_gt_keep, self.pseudo_gt_stage = tables, keeps, stage
+        # each table was made from its view's own mask map, so it fits that map: training need not check it again
+        self._pseudo_gt_checked = dict(enumerate(tables))
         kept, total = sum(int(k.sum()) for k in keeps), sum(int(k.numel()) for k in keeps)
         CONSOLE.log(f"Pseudo ground truth for the {stage} stage: {len(maps)} views, {kept} of {total} masks kept "
                     f"(feature variance <= {self.config.pseudo_gt_variance} or large)")
