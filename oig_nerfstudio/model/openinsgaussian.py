@@ -453,8 +453,9 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
         if sel is not None:
             # ascending indices (what a mask selects, in the same order): one host sync for a mask, none for indices
             idx = sel.nonzero().squeeze(1) if sel.dtype == torch.bool else sel
-            means, scales, quats, opac, fdc, frest = (t.index_select(0, idx) for t in (means, scales, quats, opac, fdc,
-                                                                                        frest))
+            means, scales, quats, opac = (t.index_select(0, idx) for t in (means, scales, quats, opac))
+            if rgb:  # the colour's coefficients only where colour is rendered
+                fdc, frest = fdc.index_select(0, idx), frest.index_select(0, idx)
             channels = {k: v.index_select(0, idx) for k, v in channels.items()}
 
         names, pieces = [], []
@@ -474,7 +475,7 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
             if not pieces:
                 names, pieces = ["_alpha"], [torch.ones_like(means[:, :1])]
             sizes = [x.shape[-1] for x in pieces]
-            colors = torch.cat(pieces, dim=-1)
+            colors = pieces[0] if len(pieces) == 1 else torch.cat(pieces, dim=-1)  # one piece: no copy
 
         render_mode = "RGB+ED" if depth else "RGB"
         render, alpha, info = rendering.rasterization(
@@ -497,17 +498,23 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
             absgrad=self.config.use_absgrad and train_geometry,
             rasterize_mode=self.config.rasterize_mode,
         )
-        out: Dict[str, Tensor] = {"accumulation": alpha[0], "info": info}
-        start = 0
-        for name, size in zip(names, sizes):
-            out[name] = render[0, ..., start : start + size]
-            start += size
+        # squeezed and sliced as views (their backward copies nothing; a select's and a slice's would), and a single
+        # piece without its depth channel is the render itself
+        image, alpha = render.squeeze(0), alpha.squeeze(0)
+        out: Dict[str, Tensor] = {"accumulation": alpha, "info": info}
+        if len(names) == 1 and not depth:
+            out[names[0]] = image
+        else:
+            start = 0
+            for name, size in zip(names, sizes):
+                out[name] = image[..., start : start + size]
+                start += size
         if depth:
-            d = render[0, ..., -1:]
-            out["depth"] = torch.where(alpha[0] > 0, d, d.detach().max())
+            d = image[..., -1:]
+            out["depth"] = torch.where(alpha > 0, d, d.detach().max())
         if "rgb" in out:
             bg = background if background is not None else self.background_color.to(self.device)
-            out["rgb"] = torch.clamp(out["rgb"] + (1 - alpha[0]) * bg, 0.0, 1.0)
+            out["rgb"] = torch.clamp(out["rgb"] + (1 - alpha) * bg, 0.0, 1.0)
         out.pop("_alpha", None)
         return out
 
