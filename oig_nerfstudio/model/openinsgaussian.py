@@ -389,7 +389,7 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
         geom = self.frozen_cache.get(view, key, build)
         names = list(channels)
         # one channel group (the instance stage's) is rendered as it is: no copy into a concatenation, no slice
-        colors = channels[names[0]] if len(names) == 1 else torch.cat([channels[k] for k in names], dim=-1)
+        colors = channels[names[0]].contiguous() if len(names) == 1 else torch.cat([channels[k] for k in names], dim=-1)
         render, alpha = render_cached(self.backend, geom, colors)
         self.last_size = (geom.height, geom.width)
         out: Dict[str, Tensor] = {"accumulation": alpha}
@@ -475,7 +475,8 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
             if not pieces:
                 names, pieces = ["_alpha"], [torch.ones_like(means[:, :1])]
             sizes = [x.shape[-1] for x in pieces]
-            colors = pieces[0] if len(pieces) == 1 else torch.cat(pieces, dim=-1)  # one piece: no copy
+            # one piece: no copy where it is contiguous already (the kernels want contiguous colours, as a cat gives)
+            colors = pieces[0].contiguous() if len(pieces) == 1 else torch.cat(pieces, dim=-1)
 
         render_mode = "RGB+ED" if depth else "RGB"
         render, alpha, info = rendering.rasterization(
