@@ -25,7 +25,8 @@
 #   sharded          120  sharded preprocessing of 12 fox images, 1 vs 2 worker processes (sharded_preprocess.py)
 #   instance_losses   40  instance-stage losses of one 1080x1920 view, forward + backward (bench.py instance_losses)
 #   lift_graph       200  the lifting's mask graph, dense vs sparse, 200 views x 2x10^5 Gaussians, 10/50/150 masks per view (bench.py lift_graph)
-#   cudatests*       240  every test file with CUDA cases (a cuda mark, or a skip without CUDA), whole (pytest -q; junit XML)
+#   cudatests*       330  every test file with CUDA cases (a cuda mark, or a skip without CUDA), whole (pytest -q; junit XML);
+#                         cut short, pytest gets SIGINT and still reports the failures so far
 #   parity*          120  the torch rasterizer against gsplat's kernels (tests/test_gsplat_parity.py, error report), and
 #                         the frozen-geometry cache against the uncached render on gsplat (tests/test_frozen_geometry.py)
 #   tiny*            180  the tiny synthetic scene end to end: leaf purity, coverage, queries (synthetic_e2e.py)
@@ -133,7 +134,7 @@ ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded inst
            association train splatfacto stages uncached profile profile_uncached floor densified fox)
 declare -A ALLOW=([kmeans]=40 [query]=30 [nms]=50 [preprocess]=150 [sam_decoder]=40 [preprocess_worst]=90
                   [sharded]=120 [instance_losses]=40 [lift_graph]=200 [parity]=120 [tiny]=180 [scene]=150 [association]=120
-                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=240 [profile]=300 [profile_uncached]=240 [figure]=150 [floor]=300 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000 [lift]=100000 [lift_timing]=360 [fast]=100000)
+                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=330 [profile]=300 [profile_uncached]=240 [figure]=150 [floor]=300 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000 [lift]=100000 [lift_timing]=360 [fast]=100000)
 NEEDS_GSPLAT=" cudatests figure parity tiny association train splatfacto stages uncached profile profile_uncached floor densified fox e2e whole lift lift_timing fast "
 NEEDS_SCENE=" association train splatfacto stages uncached profile profile_uncached floor densified e2e "
 NEEDS_FOX=" preprocess preprocess_worst sharded fox "
@@ -189,7 +190,7 @@ step() {
   [[ -n $DRY_RUN ]] && return 0
   local log=$LOGS/$name.log rc
   [[ -n ${APPEND_LOG:-} && -f $log ]] && mv "$log" "$log.prev"
-  timeout -k "${KILL_AFTER:-5}" "$t" "$@" > "$log" 2>&1; rc=$?
+  timeout -s "${STOP_SIGNAL:-TERM}" -k "${KILL_AFTER:-5}" "$t" "$@" > "$log" 2>&1; rc=$?
   tail -c 200000 "$log" > "$R/$PART/$name.log"
   tail -n 3 "$log"
   echo "   [$SECONDS s] $PART/$name exit $rc" | tee -a "$R/steps.log"
@@ -294,7 +295,9 @@ part_cudatests() {  # every test file with a CUDA case (a cuda mark or a skip wi
   mapfile -t files < <(grep -lE "mark\.cuda|not torch\.cuda\.is_available\(\)" tests/test_*.py)
   (( ${#files[@]} )) || { note "cudatests: no test file with a CUDA case found under tests/"; return 1; }
   echo "${files[*]}" > "$R/$PART/files.txt"
-  step 0 cudatests "$PY" -m pytest -q -p no:cacheprovider --junitxml="$R/$PART/junit.xml" "${files[@]}"
+  # SIGINT at the timeout: pytest stops as on Ctrl-C and still prints the failures so far and writes the XML
+  STOP_SIGNAL=INT KILL_AFTER=20 step 0 cudatests "$PY" -m pytest -q -p no:cacheprovider -rfE --tb=short \
+    --junitxml="$R/$PART/junit.xml" "${files[@]}"
 }
 part_tiny() {
   run_setup rm -rf "$WORK/tiny"

@@ -27,7 +27,8 @@ def test_values_equal_the_plain_expression_to_the_bit_and_gradients_to_rounding(
     (y1, g1), (y2, g2) = grads
     assert torch.equal(y1, y2)
     torch.testing.assert_close(g1, g2, rtol=1e-5, atol=1e-6)
-    assert torch.equal(g1[:3], up[:3] / (2 * NORMALIZE_EPS))  # the clamped rows: g / (2 eps)
+    # the clamped rows: g / (2 eps), to rounding (CUDA divides by a Python scalar as a product with its reciprocal)
+    torch.testing.assert_close(g1[:3], up[:3] / (2 * NORMALIZE_EPS), rtol=1e-6, atol=0.0)
 
 
 def test_gradcheck_in_float64():
