@@ -37,11 +37,11 @@ from dataclasses import dataclass, fields, replace
 from typing import Dict, Literal, Optional, Tuple, Union
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
-from oig_nerfstudio.model.mask_statistics import MASK_VARIANCE, keep_masks, mask_feature_statistics
+from oig_nerfstudio.model.instance_features import half_normalized_reference
 from oig_nerfstudio.model.instance_losses import mask_stats
+from oig_nerfstudio.model.mask_statistics import MASK_VARIANCE, keep_masks, mask_feature_statistics
 from oig_nerfstudio.model.kmeans import (
     EmptyRule,
     InitMethod,
@@ -191,7 +191,7 @@ class TwoLevelCodebook:
         """Every Gaussian's leaf centre as the renderer shows it, ``(normalize(c) + 1) / 2`` for a raw-space
         codebook (the centre itself for a rendered-space one). [N, C]"""
         c = self.leaf_features()
-        return (F.normalize(c, dim=-1) + 1.0) / 2.0 if self.feature_space == "raw" else c
+        return half_normalized_reference(c) if self.feature_space == "raw" else c
 
     # ---- persistence --------------------------------------------------------------------------
     def state_dict(self) -> Dict[str, Tensor]:

@@ -388,20 +388,9 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
 
         geom = self.frozen_cache.get(view, key, build)
         names = list(channels)
-        # one channel group (the instance stage's) is rendered as it is: no copy into a concatenation, no slice
-        colors = channels[names[0]].contiguous() if len(names) == 1 else torch.cat([channels[k] for k in names], dim=-1)
-        render, alpha = render_cached(self.backend, geom, colors)
+        render, alpha = render_cached(self.backend, geom, rendering.join_channels([channels[k] for k in names]))
         self.last_size = (geom.height, geom.width)
-        out: Dict[str, Tensor] = {"accumulation": alpha}
-        if len(names) == 1:
-            out[names[0]] = render
-            return out
-        start = 0
-        for name in names:
-            size = channels[name].shape[-1]
-            out[name] = render[..., start : start + size]
-            start += size
-        return out
+        return {"accumulation": alpha, **rendering.split_channels(render, names, [channels[k].shape[-1] for k in names])}
 
     def render(
         self,
@@ -475,8 +464,7 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
             if not pieces:
                 names, pieces = ["_alpha"], [torch.ones_like(means[:, :1])]
             sizes = [x.shape[-1] for x in pieces]
-            # one piece: no copy where it is contiguous already (the kernels want contiguous colours, as a cat gives)
-            colors = pieces[0].contiguous() if len(pieces) == 1 else torch.cat(pieces, dim=-1)
+            colors = rendering.join_channels(pieces)
 
         render_mode = "RGB+ED" if depth else "RGB"
         render, alpha, info = rendering.rasterization(
@@ -499,17 +487,9 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
             absgrad=self.config.use_absgrad and train_geometry,
             rasterize_mode=self.config.rasterize_mode,
         )
-        # squeezed and sliced as views (their backward copies nothing; a select's and a slice's would), and a single
-        # piece without its depth channel is the render itself
+        # squeezed as a view (its backward copies nothing; a select's would)
         image, alpha = render.squeeze(0), alpha.squeeze(0)
-        out: Dict[str, Tensor] = {"accumulation": alpha, "info": info}
-        if len(names) == 1 and not depth:
-            out[names[0]] = image
-        else:
-            start = 0
-            for name, size in zip(names, sizes):
-                out[name] = image[..., start : start + size]
-                start += size
+        out: Dict[str, Tensor] = {"accumulation": alpha, "info": info, **rendering.split_channels(image, names, sizes)}
         if depth:
             d = image[..., -1:]
             out["depth"] = torch.where(alpha > 0, d, d.detach().max())

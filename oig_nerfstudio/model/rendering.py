@@ -13,7 +13,7 @@ its own subset (see :mod:`oig_nerfstudio.model.association`).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, Optional, Tuple
+from typing import Dict, List, Literal, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor
@@ -69,6 +69,26 @@ def camera_intrinsics(camera, scale: float = 1.0) -> Tuple[Tensor, int, int]:
     K[0, 0, 0], K[0, 1, 1], K[0, 0, 2], K[0, 1, 2], K[0, 2, 2] = fx[0], fy[0], cx[0], cy[0], 1.0
     width, height = (int((values[i : i + 1].to(torch.int64) * s).to(torch.int64)[0]) for i in (4, 5))
     return K.to(camera.device), width, height
+
+
+def join_channels(pieces: Sequence[Tensor]) -> Tensor:
+    """Per-Gaussian channel groups side by side [N, sum of D], as the kernels want them (contiguous): one group is
+    handed over as it is (no copy where it is contiguous already), several are concatenated."""
+    return pieces[0].contiguous() if len(pieces) == 1 else torch.cat(list(pieces), dim=-1)
+
+
+def split_channels(image: Tensor, names: List[str], sizes: List[int]) -> Dict[str, Tensor]:
+    """A render's channel groups by name [..., D_k], the inverse of :func:`join_channels`: views (their backward
+    copies nothing), and a render that holds exactly one group is that group itself. Channels past the groups (a
+    depth channel) are left out."""
+    if len(names) == 1 and image.shape[-1] == sizes[0]:
+        return {names[0]: image}
+    out: Dict[str, Tensor] = {}
+    start = 0
+    for name, size in zip(names, sizes):
+        out[name] = image[..., start : start + size]
+        start += size
+    return out
 
 
 def rasterization(backend: str, **kwargs):
