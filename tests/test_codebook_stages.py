@@ -182,6 +182,38 @@ def test_codebook_render_uses_the_current_root_and_the_scale_factor(monkeypatch)
     assert seen["subset"] is None and seen["scale_factor"] == 0.25
 
 
+def test_the_fine_stage_renders_its_root_over_the_cached_views_as_it_renders_the_root_alone(monkeypatch):
+    """``fine_root_over_cache`` (default): the current root over the view's cached geometry, the other Gaussians at
+    zero opacity, gives the image, alpha and instance-feature gradient of the root projected alone (False), and the
+    view's geometry is cached; a scale-augmented step still projects the root alone."""
+    got = []
+    for over_cache in (True, False):
+        m = make_model(num_downscales=0, fine_root_over_cache=over_cache)
+        m.train()
+        m.step = 50000 + 650  # root 2 of 3
+        m.codebook = tiny_book(m, k1=3)
+        monkeypatch.setattr(m, "scale_augmentation_factor", lambda: 1.0)
+        out = m._codebook_stage_render(camera(), "fine")
+        w = torch.linspace(0.5, 1.5, out["instance_feature"].numel()).reshape(out["instance_feature"].shape)
+        (out["instance_feature"] * w).sum().backward()
+        got.append((out["instance_feature"].detach(), out["accumulation"].detach(), m.ins_feat.grad.clone(),
+                    len(m.frozen_cache.views)))
+    (img_a, alpha_a, grad_a, views_a), (img_b, alpha_b, grad_b, views_b) = got
+    assert (views_a, views_b) == (1, 0) and float(alpha_b.max()) > 0.1
+    torch.testing.assert_close(img_a, img_b, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(alpha_a, alpha_b, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(grad_a, grad_b, atol=1e-6, rtol=1e-5)
+    members = m.codebook.coarse_ids == 2
+    assert float(grad_b[members].abs().sum()) > 0 and float(grad_a[~members].abs().sum()) == 0.0
+    seen = {}
+    monkeypatch.setattr(m, "render", lambda cam, channels, rgb=True, subset=None, scale_factor=1.0, **kw: seen.update(
+        subset=subset, scale_factor=scale_factor) or {"accumulation": torch.zeros(16, 16, 1)})
+    m.config.fine_root_over_cache = True
+    monkeypatch.setattr(m, "scale_augmentation_factor", lambda: 0.25)
+    m._codebook_stage_render(camera(), "fine")
+    assert seen["scale_factor"] == 0.25 and torch.equal(seen["subset"], members.nonzero().squeeze(1))
+
+
 def test_scale_augmentation_probability_and_factor():
     torch.manual_seed(0)
     off = make_model(scale_augmentation=0.0)

@@ -73,6 +73,42 @@ def test_cached_equals_uncached_on_gsplat(mode, channels):
     compare("gsplat", "cuda", mode, channels)
 
 
+def compare_subset(backend, device, mode):
+    """A subset rendered over the whole view's cached geometry, its members at opacity factor 1 and the others at 0,
+    against the subset projected and rendered alone: the same image, alpha and member gradients, none for the
+    others."""
+    tensors, size = scene(channels=6, device=device)
+    means, quats, scales, opac, feats, viewmat, K = tensors
+    g = torch.Generator().manual_seed(3)
+    members = torch.randperm(means.shape[0], generator=g)[:120].sort().values.to(device)
+    alone = [t.index_select(0, members) for t in (means, quats, scales, opac, feats)] + [viewmat, K]
+    img_a, alpha_a, fa = uncached(backend, alone, size, mode)
+    geom = build_view_geometry(backend, means, quats, scales, opac, viewmat, K, size[0], size[1], mode)
+    weights = torch.zeros(means.shape[0], device=device).index_fill_(0, members, 1.0)
+    fb = feats.clone().requires_grad_(True)
+    img_b, alpha_b = render_cached(backend, geom, fb, weights)
+    assert float(alpha_a.sum()) > 0 and float((alpha_b - render_cached(backend, geom, feats)[1]).abs().max()) > 0.1
+    torch.testing.assert_close(img_b, img_a, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(alpha_b, alpha_a, atol=1e-6, rtol=1e-5)
+    w = torch.linspace(0.5, 1.5, img_a.numel(), device=device).reshape(img_a.shape)
+    (img_a * w).sum().backward()
+    (img_b * w).sum().backward()
+    torch.testing.assert_close(fb.grad.index_select(0, members), fa.grad, atol=1e-6, rtol=1e-5)
+    others = torch.ones(means.shape[0], dtype=torch.bool, device=device).index_fill_(0, members, False)
+    assert float(fa.grad.abs().sum()) > 0 and torch.equal(fb.grad[others], torch.zeros_like(fb.grad[others]))
+
+
+@pytest.mark.parametrize("mode", ["classic", "antialiased"])
+def test_a_subset_over_the_cached_view_equals_its_own_render_on_the_torch_rasterizer(mode):
+    compare_subset("torch", "cpu", mode)
+
+
+@cuda
+@pytest.mark.parametrize("mode", ["classic", "antialiased"])
+def test_a_subset_over_the_cached_view_equals_its_own_render_on_gsplat(mode):
+    compare_subset("gsplat", "cuda", mode)
+
+
 def test_cache_keeps_what_fits_and_rebuilds_the_rest():
     tensors, size = scene()
     means, quats, scales, opac, _, viewmat, K = tensors

@@ -367,8 +367,8 @@ class CodebookStages:
             absent = view is not None and not self.root_occurs_in(int(view), root)
             if absent or subset.numel() == 0:
                 return self._empty_render(camera, channels)
-        if subset is None and factor == 1.0 and self._uses_frozen_geometry(camera):
-            return self.render_frozen(camera, channels)
+        if factor == 1.0 and self._uses_frozen_geometry(camera):
+            return self.render_frozen(camera, channels, None if subset is None else self.root_weights(root))
         return self.render(camera, channels, rgb=False, subset=subset, scale_factor=factor)
 
     def root_members(self, root: int) -> Tensor:
@@ -383,6 +383,16 @@ class CodebookStages:
         if members is None:
             members = cache[1][root] = (ids.to(self.device) == root).nonzero().squeeze(1)
         return members
+
+    def root_weights(self, root: int) -> Tensor:
+        """1 for the Gaussians of one root and 0 for the others [N] (opacity factors that render the root alone over
+        the cached views), kept beside :meth:`root_members` for the root the fine stage works on."""
+        members = self.root_members(root)
+        kept = getattr(self, "_root_weights_cache", None)
+        if kept is None or kept[0] is not members:
+            weights = torch.zeros(self.num_points, device=self.device).index_fill_(0, members, 1.0)
+            kept = self._root_weights_cache = (members, weights)
+        return kept[1]
 
     def root_occurs_in(self, view: int, root: int) -> bool:
         """Whether the adaptive k2 found ``root`` present in training view ``view`` (True where it did not run),

@@ -93,26 +93,32 @@ def build_view_geometry(backend: str, means: Tensor, quats: Tensor, scales: Tens
     return geom
 
 
-def render_cached(backend: str, geom: ViewGeometry, colors: Tensor) -> Tuple[Tensor, Tensor]:
+def render_cached(backend: str, geom: ViewGeometry, colors: Tensor,
+                  weights: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
     """Composite per-Gaussian values over a view's cached geometry.
 
     Args:
         colors: [N, D] for all Gaussians (gradients flow back to it).
+        weights: optional [N] factors of the Gaussians' opacities. 1 for the members of a subset and 0 for the
+            others renders the subset alone, exactly: a Gaussian of zero opacity composites nothing and leaves the
+            transmittance, the tile lists keep the members in the order of their own sort, and the zero-opacity
+            Gaussians receive no gradient.
 
     Returns:
         render [H, W, D] and alpha [H, W, 1] (no background).
     """
     cols = colors.index_select(0, geom.gaussian_ids)
+    opacities = geom.opacities if weights is None else geom.opacities * weights.index_select(0, geom.gaussian_ids)
     if backend == "gsplat":
         from gsplat import rasterize_to_pixels
 
         render, alpha = rasterize_to_pixels(
-            geom.means2d[None], geom.conics[None], cols[None].contiguous(), geom.opacities[None],
+            geom.means2d[None], geom.conics[None], cols[None].contiguous(), opacities[None],
             geom.width, geom.height, TILE_SIZE, geom.isect_offsets, geom.flatten_ids, packed=False,
         )
     else:
         render, alpha = torch_rasterizer.rasterize_to_pixels(
-            geom.means2d[None], geom.conics[None], cols[None], geom.opacities[None], geom.radii[None],
+            geom.means2d[None], geom.conics[None], cols[None], opacities[None], geom.radii[None],
             geom.depths[None], geom.width, geom.height, tile_size=TILE_SIZE,
         )
     return render.squeeze(0), alpha.squeeze(0)  # views: their backward copies nothing (a select's would)

@@ -363,17 +363,21 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
 
     def stage_uses_frozen_geometry(self, stage: Stage) -> bool:
         """Whether a training stage's renders can use the frozen-geometry cache: the instance and coarse stages,
-        and the fine stage only where it renders all Gaussians (``fine_root_every <= 0`` or another ``fine_loss``);
-        the default fine stage renders one root's Gaussians at a time, which the cached views do not hold."""
+        and the fine stage where it renders all Gaussians (``fine_root_every <= 0`` or another ``fine_loss``) or
+        renders its root over the cached views (``fine_root_over_cache``, the root's members at their opacity and
+        the other Gaussians at zero)."""
         if stage in ("instance", "coarse"):
             return True
         if stage == "fine":
-            return not (self.config.fine_loss == "root_l2" and int(self.config.fine_root_every) > 0)
+            one_root = self.config.fine_loss == "root_l2" and int(self.config.fine_root_every) > 0
+            return not one_root or bool(self.config.fine_root_over_cache)
         return False
 
-    def render_frozen(self, camera: Cameras, channels: Dict[str, Tensor]) -> Dict[str, Tensor]:
+    def render_frozen(self, camera: Cameras, channels: Dict[str, Tensor],
+                      weights: Optional[Tensor] = None) -> Dict[str, Tensor]:
         """Render per-Gaussian channels over the view's cached projection and tile sort (the same values as
-        :meth:`render` with ``rgb=False``; see :mod:`~oig_nerfstudio.model.frozen_geometry`)."""
+        :meth:`render` with ``rgb=False``; see :mod:`~oig_nerfstudio.model.frozen_geometry`). ``weights`` [N]
+        scale the opacities: a subset's 0/1 membership renders the subset alone (:meth:`render` with ``subset``)."""
         view = int(camera.metadata["cam_idx"])
         p = self.gauss_params
         key = (self.num_points, p["means"].data_ptr(), str(self.device))
@@ -388,7 +392,8 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
 
         geom = self.frozen_cache.get(view, key, build)
         names = list(channels)
-        render, alpha = render_cached(self.backend, geom, rendering.join_channels([channels[k] for k in names]))
+        render, alpha = render_cached(self.backend, geom, rendering.join_channels([channels[k] for k in names]),
+                                      weights)
         self.last_size = (geom.height, geom.width)
         return {"accumulation": alpha, **rendering.split_channels(render, names, [channels[k].shape[-1] for k in names])}
 
