@@ -49,8 +49,8 @@
 #                         the instance stage, 300-599, is 360-539; a first visit builds the view's cached geometry and
 #                         mask layout), so it times the steady state; each window reports its first visits per step
 #   profile_uncached*+ 240  the same windows in the instance, coarse and fine stages without the frozen-geometry cache
-#   profile_projected*+ 240 the same windows in the coarse and fine stages with the fine stage's root projected alone at every
-#                         step (--pipeline.model.fine-root-over-cache False), the baseline of the fine row of `profile`
+#   profile_over_cache*+ 240 the same windows in the coarse and fine stages with the fine stage's root rendered over the
+#                         cached views (--pipeline.model.fine-root-over-cache True), beside the fine row of `profile`
 #   figure*          150  the README's figure (docs/make_figure.py, FIGURE_WIDTH x FIGURE_HEIGHT, default 480 x 360): figure/figure.png
 #   floor*+          300  the raw gsplat loop (benchmarks/raw_gsplat_loop.py) then our RGB stage, FLOOR_STEPS (default 2000)
 #                         steps each at full resolution on the same scene, one after the other: the RGB step's ratio
@@ -133,12 +133,12 @@ QUIET_PREPROCESS=${QUIET_PREPROCESS:-}
 B="$PY benchmarks/bench.py"
 
 ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded instance_losses lift_graph cudatests figure parity tiny scene
-           association train splatfacto stages uncached profile profile_uncached profile_projected floor densified fox)
+           association train splatfacto stages uncached profile profile_uncached profile_over_cache floor densified fox)
 declare -A ALLOW=([kmeans]=40 [query]=30 [nms]=50 [preprocess]=150 [sam_decoder]=40 [preprocess_worst]=90
                   [sharded]=120 [instance_losses]=40 [lift_graph]=200 [parity]=120 [tiny]=180 [scene]=150 [association]=120
-                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=330 [profile]=300 [profile_uncached]=240 [profile_projected]=240 [figure]=150 [floor]=300 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000 [lift]=100000 [lift_timing]=360 [fast]=100000)
-NEEDS_GSPLAT=" cudatests figure parity tiny association train splatfacto stages uncached profile profile_uncached profile_projected floor densified fox e2e whole lift lift_timing fast "
-NEEDS_SCENE=" association train splatfacto stages uncached profile profile_uncached profile_projected floor densified e2e "
+                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=330 [profile]=300 [profile_uncached]=240 [profile_over_cache]=240 [figure]=150 [floor]=300 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000 [lift]=100000 [lift_timing]=360 [fast]=100000)
+NEEDS_GSPLAT=" cudatests figure parity tiny association train splatfacto stages uncached profile profile_uncached profile_over_cache floor densified fox e2e whole lift lift_timing fast "
+NEEDS_SCENE=" association train splatfacto stages uncached profile profile_uncached profile_over_cache floor densified e2e "
 NEEDS_FOX=" preprocess preprocess_worst sharded fox "
 
 usage() { sed -n '2,/^set -u/p' "$0" | sed '$d' | sed 's/^# \{0,1\}//'; }
@@ -383,15 +383,15 @@ part_profile_uncached() {
     --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.model.background-color white "${STAGES_ARGS[@]}" \
     --pipeline.model.frozen-geometry-cache-gb 0
 }
-part_profile_projected() {
-  run_setup rm -rf "$WORK/runs_profile_projected"
-  step 0 profile_projected $PY benchmarks/profile_stages.py --out "$R/$PART" --windows 650 850 --steps 20 -- \
-    openinsgaussian --data "$SCENE_DIR" --output-dir "$WORK/runs_profile_projected" --vis tensorboard \
+part_profile_over_cache() {
+  run_setup rm -rf "$WORK/runs_profile_over_cache"
+  step 0 profile_over_cache $PY benchmarks/profile_stages.py --out "$R/$PART" --windows 650 850 --steps 20 -- \
+    openinsgaussian --data "$SCENE_DIR" --output-dir "$WORK/runs_profile_over_cache" --vis tensorboard \
     --steps-per-eval-image 100000 --steps-per-save 100000 --pipeline.model.background-color white "${STAGES_ARGS[@]}" \
-    --pipeline.model.fine-root-over-cache False
+    --pipeline.model.fine-root-over-cache True
   local rc=$?
-  [[ -n $DRY_RUN ]] || cp "$(find "$WORK/runs_profile_projected" -name stage_stats.json | head -1)" \
-    "$R/$PART/stage_stats_profile_projected.json" 2>/dev/null
+  [[ -n $DRY_RUN ]] || cp "$(find "$WORK/runs_profile_over_cache" -name stage_stats.json | head -1)" \
+    "$R/$PART/stage_stats_profile_over_cache.json" 2>/dev/null
   return $rc
 }
 part_figure() {  # the README's figure (docs/make_figure.py) on a GPU-trained synthetic scene: $R/figure/figure.png

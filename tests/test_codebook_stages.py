@@ -183,9 +183,9 @@ def test_codebook_render_uses_the_current_root_and_the_scale_factor(monkeypatch)
 
 
 def test_the_fine_stage_renders_its_root_over_the_cached_views_as_it_renders_the_root_alone(monkeypatch):
-    """``fine_root_over_cache`` (default): the current root over the view's cached geometry, the other Gaussians at
-    zero opacity, gives the image, alpha and instance-feature gradient of the root projected alone (False), and the
-    view's geometry is cached; a scale-augmented step still projects the root alone."""
+    """``fine_root_over_cache`` (an option): the current root over the view's cached geometry, the other Gaussians
+    at zero opacity, gives the image, alpha and instance-feature gradient of the root projected alone (False, the
+    default), and the view's geometry is cached; a scale-augmented step still projects the root alone."""
     got = []
     for over_cache in (True, False):
         m = make_model(num_downscales=0, fine_root_over_cache=over_cache)

@@ -148,12 +148,13 @@ def test_a_training_views_mask_layout_is_made_once_and_remade_for_new_masks():
 
 
 def test_the_frozen_geometry_cache_is_released_where_no_stage_renders_over_it():
-    """The default fine stage renders its root over the cached views (``fine_root_over_cache``) and keeps the cache,
-    as a fine stage that renders every Gaussian does; one that projects each root's Gaussians alone empties it at
-    its start (its memory goes back)."""
+    """The default fine stage projects each root's Gaussians alone and empties the cache at its start (its memory
+    goes back); one that renders its root over the cached views (``fine_root_over_cache``) keeps it, as a fine stage
+    that renders every Gaussian does."""
     from types import SimpleNamespace
 
     no_optimisers = SimpleNamespace(optimizers={}, schedulers={})
+    assert make_model().config.fine_root_over_cache is False
     for fine_root_every, over_cache, kept in ((1000, True, True), (1000, False, False), (0, False, True)):
         m = make_model(num_downscales=0, fine_root_every=fine_root_every, fine_root_over_cache=over_cache)
         m.train()

@@ -364,8 +364,8 @@ class OpenInsGaussianModel(CheckpointState, CodebookStages, SplatfactoModel):
     def stage_uses_frozen_geometry(self, stage: Stage) -> bool:
         """Whether a training stage's renders can use the frozen-geometry cache: the instance and coarse stages,
         and the fine stage where it renders all Gaussians (``fine_root_every <= 0`` or another ``fine_loss``) or
-        renders its root over the cached views (``fine_root_over_cache``, the root's members at their opacity and
-        the other Gaussians at zero)."""
+        renders its root over the cached views (``fine_root_over_cache``, an option: the root's members at their
+        opacity and the other Gaussians at zero)."""
         if stage in ("instance", "coarse"):
             return True
         if stage == "fine":

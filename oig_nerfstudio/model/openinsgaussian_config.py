@@ -160,8 +160,8 @@ class OpenInsGaussianSettings(SplatfactoModelConfig):
     """Gaussians nearer the camera than this (source units, x the dataparser scale in scene units) are not drawn: training renders, association, adaptive k2 (reference rasterizer: 0.2)."""
     frozen_geometry_cache_gb: float = 4.0
     """Memory (GB) for each training view's cached projection and tile sort in the stages that render over it (0: none)."""
-    fine_root_over_cache: bool = True
-    """Fine stage: render the current root over the cached views of all Gaussians, the others at zero opacity (the same image); False: project the root's Gaussians alone at every step, and free the cache."""
+    fine_root_over_cache: bool = False
+    """Fine stage: True renders the current root over the cached views of all Gaussians, the others at zero opacity (the same image; holds the cache through the stage); False: project the root's Gaussians alone at every step."""
     record_stage_stats: bool = True
     """Record wall time per step and peak GPU memory per stage (synchronises CUDA every 100 steps); saved as stage_stats.json."""
     mode: Literal["codebook", "lift"] = "codebook"
