@@ -158,6 +158,34 @@ def test_fine_loss_is_l2_over_the_root_and_skips_an_unseen_root():
     assert m.get_loss_dict(outputs, batch)["pseudo_gt_loss"].item() == pytest.approx(2.0 / 3.0)
 
 
+def test_a_fine_step_whose_view_lacks_the_root_skips_without_reading_the_alpha_back(monkeypatch):
+    """A view the adaptive k2 found without the current root renders nothing (``rendered_nothing``): its fine loss
+    is the gradient-free zero of a root that never reaches alpha 0.8, with no read of the alpha (a host sync on a
+    GPU) and no pseudo ground truth made; the same empty render without the mark takes the alpha path to the
+    same zero."""
+    m = make_model(num_downscales=0)
+    m.train()
+    m.step = 50000 + 650  # root 2 of 3
+    m.codebook = tiny_book(m, k1=3)
+    m.root_occurs = torch.tensor([[True, True, False], [True, True, True]])
+    out = m._codebook_stage_render(camera(), "fine")
+    assert out["rendered_nothing"] is True
+    batch = {"ins_mask": torch.zeros(16, 16, dtype=torch.long), "image_idx": 0}
+    made = []
+    monkeypatch.setattr(m, "_pseudo_gt_map", lambda *a: made.append(1) or torch.zeros(16, 16, 6))
+
+    class NoRead(torch.Tensor):
+        def __float__(self):
+            raise AssertionError("the alpha was read back")
+
+    outputs = {**out, "accumulation": out["accumulation"].as_subclass(NoRead)}
+    loss = m.get_loss_dict(outputs, batch)["pseudo_gt_loss"]
+    assert float(loss) == 0.0 and loss.requires_grad and not made
+    unmarked = {k: v for k, v in out.items() if k != "rendered_nothing"}
+    again = m.get_loss_dict(unmarked, batch)["pseudo_gt_loss"]
+    assert float(again) == 0.0 and again.requires_grad and not made
+
+
 def test_codebook_render_uses_the_current_root_and_the_scale_factor(monkeypatch):
     m = make_model()
     m.step = 50000 + 650  # root 2 of 3

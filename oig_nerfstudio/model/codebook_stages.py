@@ -405,11 +405,12 @@ class CodebookStages:
             host = self._root_occurs_host = (occurs, occurs.detach().cpu())
         return bool(host[1][view, root])
 
-    def _empty_render(self, camera: Cameras, channels: Dict[str, Tensor]) -> Dict[str, Tensor]:
-        """What a render of no Gaussian gives: zero alpha and channels at the camera's size."""
+    def _empty_render(self, camera: Cameras, channels: Dict[str, Tensor]) -> Dict[str, Union[Tensor, bool]]:
+        """What a render of no Gaussian gives: zero alpha and channels at the camera's size, and
+        ``rendered_nothing`` (True) for the loss, which then needs no look at the alpha."""
         _, _, W, H = self._view(camera)
         self.last_size = (H, W)
-        out = {"accumulation": torch.zeros(H, W, 1, device=self.device)}
+        out = {"accumulation": torch.zeros(H, W, 1, device=self.device), "rendered_nothing": True}
         for name, values in channels.items():
             out[name] = torch.zeros(H, W, values.shape[-1], device=self.device)
         return out
@@ -427,18 +428,20 @@ class CodebookStages:
         """L_p of the coarse and fine stages (docs/fidelity.md 6.3, 6.4): the render of the quantised features
         against the pseudo ground truth over the pixels of rendered alpha > 0.7, channel-summed L1 (coarse) or,
         for the current root rendered alone, L2 (fine); a view where that root never reaches alpha 0.8 gives
-        no gradient at all (no optimiser step, as the reference skips the backward)."""
+        no gradient at all (no optimiser step, as the reference skips the backward). A view without the root
+        (:meth:`_empty_render`) is skipped so without reading its alpha back from the device."""
         cfg = self.config
-        pseudo = self._pseudo_gt_map(outputs, batch, mask)
         alpha = outputs["accumulation"][..., 0].detach()
         if stage == "fine" and cfg.fine_loss == "root_l2" and self.fine_root_at(self.step) is not None:
-            if not float(alpha.max()) > cfg.fine_root_min_alpha:
+            if outputs.get("rendered_nothing") or not float(alpha.max()) > cfg.fine_root_min_alpha:
                 return {"pseudo_gt_loss": torch.zeros((), device=feat.device, requires_grad=True)}
+            pseudo = self._pseudo_gt_map(outputs, batch, mask)
             lp = masked_pixel_loss(feat, pseudo, alpha > cfg.pseudo_gt_alpha_threshold, "l2")
         elif cfg.pseudo_gt_pixels == "alpha":
+            pseudo = self._pseudo_gt_map(outputs, batch, mask)
             lp = masked_pixel_loss(feat, pseudo, alpha > cfg.pseudo_gt_alpha_threshold, "l1")
         elif cfg.pseudo_gt_pixels == "masks":
-            lp = pseudo_gt_l1_loss(feat, pseudo, mask >= 0)
+            lp = pseudo_gt_l1_loss(feat, self._pseudo_gt_map(outputs, batch, mask), mask >= 0)
         else:
             raise ValueError(f"pseudo_gt_pixels must be 'alpha' or 'masks', got {cfg.pseudo_gt_pixels!r}")
         return {"pseudo_gt_loss": cfg.pseudo_gt_loss_weight * lp + zero}
