@@ -429,7 +429,7 @@ class CodebookStages:
         against the pseudo ground truth over the pixels of rendered alpha > 0.7, channel-summed L1 (coarse) or,
         for the current root rendered alone, L2 (fine); a view where that root never reaches alpha 0.8 gives
         no gradient at all (no optimiser step, as the reference skips the backward). A view without the root
-        (:meth:`_empty_render`) is skipped so without reading its alpha back from the device."""
+        (:meth:`_empty_render`) is skipped without reading its alpha back from the device."""
         cfg = self.config
         alpha = outputs["accumulation"][..., 0].detach()
         if stage == "fine" and cfg.fine_loss == "root_l2" and self.fine_root_at(self.step) is not None:
