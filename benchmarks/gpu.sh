@@ -441,6 +441,14 @@ part_e2e() {
   [[ -n $DRY_RUN ]] && return 0
   echo "segment $(( $( { [[ -f $seg ]] && wc -l < "$seg"; } || echo 0) + 1 )): $(( SECONDS - t0 )) s wall, exit $rc, resumed ${args[*]:+yes}" >> "$seg"
   (( rc == 0 )) && touch "$run/.done"
+  if (( rc == 0 )); then  # the total, and the total less the resumed processes' start-ups (stage_stats.json's notes)
+    $PY -c 'import json, re, sys
+walls = [int(w) for w in re.findall(r"segment \d+: (\d+) s wall", open(sys.argv[1]).read())]
+starts = json.load(open(sys.argv[2])).get("notes", {}).get("startup_seconds", [])
+print(f"total: {sum(walls)} s in {len(walls)} segment(s); start-ups {starts} s; "
+      f"less the resumed ones: {sum(walls) - sum(starts[1:]):.0f} s")' "$seg" "$(find "$run" -name stage_stats.json | head -1)" \
+      >> "$seg" 2>&1
+  fi
   cp "$seg" "$R/$PART/"
   cp "$(find "$run" -name stage_stats.json | head -1)" "$R/$PART/stage_stats_$name.json" 2>/dev/null
   cp "$(find "$run" -name config.yml | head -1)" "$R/$PART/config_$name.yml" 2>/dev/null

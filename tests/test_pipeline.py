@@ -96,6 +96,9 @@ def test_sigterm_saves_and_resume_equals_the_uninterrupted_run(tiny_scene, tmp_p
     for k, v in ea["codebook"].items():
         assert torch.equal(v, eb["codebook"][k]), k
     assert list(ea["stage_stats"]) == list(eb["stage_stats"]) == ["rgb", "instance", "coarse", "fine"]
+    # each process notes its start-up: one for the uninterrupted run, the cut one's and the resumed one's here
+    startups = ea["stage_notes"]["startup_seconds"], eb["stage_notes"]["startup_seconds"]
+    assert len(startups[0]) == 1 and len(startups[1]) == 2 and all(0 < s < 600 for s in startups[0] + startups[1])
     assert ea["language_info"]["num_bound_leaves"] == eb["language_info"]["num_bound_leaves"] > 0
 
 

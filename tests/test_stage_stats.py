@@ -72,3 +72,38 @@ def test_disabled_records_nothing(tmp_path):
     _run(stats, lambda step: "rgb", 5)
     stats.write({})
     assert clock.calls == 0 and stats.stages == {} and not (tmp_path / "stage_stats.json").exists()
+
+
+def test_each_process_notes_its_start_up_once():
+    """The first step of a process notes the process's age (its start-up); later steps and stages add nothing,
+    and a resumed run (its notes from the checkpoint) appends its own start-up to the first process's."""
+    ages = iter([12.5, 30.25])
+    stats = StageStats(True, CountingClock(), process_age=lambda: next(ages))
+    _run(stats, lambda step: "rgb" if step < 2 else "instance", 4)
+    assert stats.notes["startup_seconds"] == [12.5]
+    resumed = StageStats(True, CountingClock(), process_age=lambda: next(ages))
+    resumed.notes = dict(stats.notes)  # what load_state_dict restores
+    _run(resumed, lambda step: "instance", 3)
+    assert resumed.notes["startup_seconds"] == [12.5, 30.25]
+    assert stats.notes["startup_seconds"] == [12.5]  # the first process's notes are not shared
+
+
+def test_no_start_up_note_where_the_platform_gives_no_process_age():
+    stats = StageStats(True, CountingClock(), process_age=lambda: None)
+    _run(stats, lambda step: "rgb", 2)
+    assert "startup_seconds" not in stats.notes
+
+
+def test_process_age_counts_from_the_process_start():
+    """A fresh interpreter that sleeps 1 s before asking reports at least that (and not the machine's uptime)."""
+    import subprocess
+    import sys
+
+    from oig_nerfstudio.model.stage_stats import process_age_seconds
+
+    if process_age_seconds() is None:
+        pytest.skip("this platform gives no process start time")
+    code = ("import time; time.sleep(1.0); from oig_nerfstudio.model.stage_stats import process_age_seconds; "
+            "print(process_age_seconds())")
+    age = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    assert 1.0 <= age < 60.0

@@ -4,7 +4,11 @@ The figures are what the benchmarks read (see docs/benchmarks.md): per stage, th
 steps, their total seconds, the first step alone (lazy loads, e.g. gsplat's CUDA build in the RGB
 stage's first step), the mean of the later steps, the peak GPU memory and the Gaussian count; in the
 stages that render over the frozen-geometry cache, the model adds the cache's figures (``frozen_cache_*``:
-views held, GB, steps served from it and steps that built their view).
+views held, GB, steps served from it and steps that built their view). Its notes hold
+``startup_seconds``, one entry per process that trained the run (the first, then one per resume from a
+checkpoint): the seconds from the process's start to its first training step. A run resumed across
+processes is timed end to end as the sum of its processes' wall times; less the resumed processes' start-ups,
+that is the time of the same run uninterrupted, up to the work a cut repeats.
 
 CUDA is synchronised after a stage's first step, every :data:`STATS_WINDOW` steps and when a stage
 ends, never at every step: a per-step wait would keep the host from queueing work ahead and slow
@@ -15,14 +19,34 @@ time limit, an interrupt) keeps the finished stages' figures.
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
-from typing import Callable, Dict, Optional
+from typing import Any, Callable, Dict, Optional
 
 import torch
 
 STATS_WINDOW = 100
 """Steps timed together between two CUDA synchronisations."""
+
+
+def process_age_seconds() -> Optional[float]:
+    """Seconds since this process started, from the kernel's record of its start (Linux ``/proc``: its start in
+    clock ticks after boot against the time since boot); psutil's record elsewhere, when installed; None where
+    neither says."""
+    try:
+        with open("/proc/self/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()  # after "pid (comm)": fields 3 onwards of proc(5)
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        return max(0.0, uptime - int(fields[19]) / os.sysconf("SC_CLK_TCK"))  # field 22: starttime
+    except (OSError, ValueError, IndexError, AttributeError):
+        pass
+    try:
+        import psutil
+    except ImportError:
+        return None
+    return max(0.0, time.time() - psutil.Process().create_time())
 
 
 def add_timed_steps(st: Dict[str, float], steps: int, seconds: float) -> None:
@@ -56,11 +80,13 @@ class StageStats:
             function that synchronises CUDA (tests pass a counting stand-in).
     """
 
-    def __init__(self, enabled: bool, sync: Callable[[], float]):
+    def __init__(self, enabled: bool, sync: Callable[[], float],
+                 process_age: Callable[[], Optional[float]] = process_age_seconds):
         self.enabled = enabled
         self.sync = sync
+        self.process_age = process_age
         self.stages: Dict[str, Dict[str, float]] = {}
-        self.notes: Dict[str, float] = {}
+        self.notes: Dict[str, Any] = {}
         self.run_dir: Optional[Path] = None
         self._stage: Optional[str] = None
         self._start: Optional[float] = None
@@ -78,6 +104,10 @@ class StageStats:
         and start timing the new one."""
         if not self.enabled or stage == self._stage:
             return
+        if self._stage is None:  # this process's first step (a resumed run's notes came with its checkpoint)
+            age = self.process_age()
+            if age is not None:
+                self.notes["startup_seconds"] = list(self.notes.get("startup_seconds", [])) + [round(age, 2)]
         self.close_window()
         self._record_peak_memory()
         if self.stages:
