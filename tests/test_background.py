@@ -36,9 +36,10 @@ def _config(**kw):
 
 
 @pytest.mark.slow
-def test_background_fills_the_cache_the_next_run_reads(tmp_path):
+@pytest.mark.parametrize("mode", ["process", "thread"])
+def test_background_fills_the_cache_the_next_run_reads(tmp_path, mode):
     images, names, masks = _inputs()
-    bg = BackgroundPreprocess.start(images, names, _config(), tmp_path / "cache", "cpu", masks, threads=1)
+    bg = BackgroundPreprocess.start(images, names, _config(), tmp_path / "cache", "cpu", masks, threads=1, mode=mode)
     waited = bg.wait(timeout=600)
     assert waited >= 0 and bg.done()
     again = preprocess_images(images, names, _config(), tmp_path / "cache", device="cpu", progress=False, masks=masks)
@@ -47,12 +48,37 @@ def test_background_fills_the_cache_the_next_run_reads(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_failing_background_reports_why(tmp_path):
+@pytest.mark.parametrize("mode", ["process", "thread"])
+def test_a_failing_background_reports_why(tmp_path, mode):
     images, names, masks = _inputs(1)
     bg = BackgroundPreprocess.start(images, names, _config(clip_model="no_such_clip_model"), tmp_path / "c", "cpu",
-                                    masks)
+                                    masks, mode=mode)
     with pytest.raises(BackgroundPreprocessError, match="no_such_clip_model"):
         bg.wait(timeout=600)
+
+
+def test_a_thread_that_fails_before_preprocessing_still_reports(tmp_path, monkeypatch):
+    """A failure in the thread before the preprocessing runs (here: the CUDA stream it makes) reaches the wait as
+    the error, instead of leaving it waiting for a word that never comes."""
+    import oig_nerfstudio.preprocess.background as background
+
+    def no_stream(*args, **kwargs):
+        raise RuntimeError("no stream today")
+
+    import contextlib
+
+    monkeypatch.setattr(background.torch.cuda, "device", lambda dev: contextlib.nullcontext())  # also without CUDA
+    monkeypatch.setattr(background.torch.cuda, "Stream", no_stream)
+    images, names, masks = _inputs(1)
+    bg = BackgroundPreprocess.start(images, names, _config(), tmp_path / "c", "cuda", masks, mode="thread")
+    with pytest.raises(BackgroundPreprocessError, match="no stream today"):
+        bg.wait(timeout=60)
+
+
+def test_an_unknown_background_mode_is_refused(tmp_path):
+    images, names, masks = _inputs(1)
+    with pytest.raises(ValueError, match="'process' or 'thread'"):
+        BackgroundPreprocess.start(images, names, _config(), tmp_path / "c", "cpu", masks, mode="fork")
 
 
 def test_the_cpu_always_has_room():
@@ -60,17 +86,20 @@ def test_the_cpu_always_has_room():
 
 
 @pytest.mark.slow
-def test_training_overlaps_preprocessing_and_waits_at_the_instance_stage(tiny_scene, tmp_path, cli):
+@pytest.mark.parametrize("mode", ["process", "thread"])
+def test_training_overlaps_preprocessing_and_waits_at_the_instance_stage(tiny_scene, tmp_path, cli, mode):
     """ns-train with SAM-style preprocessing (here CLIP on the ground-truth masks): it starts in the
-    background, the instance stage waits for it, the wait is recorded, and the binding runs on its masks."""
+    background (a process, or a thread), the instance stage waits for it, the wait is recorded, and the binding
+    runs on its masks."""
     out = tmp_path / "run"
     args = [*synthetic_args(tiny_scene, out, rgb=40, instance=20, coarse=10, fine=10, every=5),
             "--pipeline.datamanager.mask-source", "gt", "--pipeline.datamanager.cache-dir", tmp_path / "cache",
             "--pipeline.datamanager.preprocess.random-weights", "True",
-            "--pipeline.datamanager.preprocess.clip-model", SMALL_CLIP]
+            "--pipeline.datamanager.preprocess.clip-model", SMALL_CLIP,
+            "--pipeline.datamanager.background-mode", mode]
     proc = cli(["ns-train", *args])
     log = proc.stdout
-    assert "in the background while the RGB stage trains" in log
+    assert f"in the background ({mode}) while the RGB stage trains" in log
     assert "Background preprocessing done" in log
     stats = json.loads(next(out.glob("**/stage_stats.json")).read_text())
     assert stats["notes"]["preprocess_wait_seconds"] >= 0

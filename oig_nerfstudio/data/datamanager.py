@@ -141,7 +141,9 @@ class OIGDataManagerConfig(FullImageDatamanagerConfig):
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     """SAM and CLIP preprocessing settings (models, checkpoints, levels, resolution)."""
     overlap_preprocessing: bool = True
-    """Compute SAM + CLIP preprocessing in a background process while the RGB stage trains (sources sam, gt)."""
+    """Compute SAM + CLIP preprocessing in the background while the RGB stage trains (sources sam, gt)."""
+    background_mode: Literal["process", "thread"] = "process"
+    """Where the overlapped preprocessing runs: a spawned process (the GPU alternates between its context and the training's) or a thread of the training process on its own CUDA stream (one context; stage peak memory then includes the preprocessing's)."""
     view_order_seed: int = 0
     """Seed of the training views' order (a permutation per pass over the images, fixed by the step)."""
     mask_every: int = 1
@@ -196,7 +198,7 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         return bool(self.config.overlap_preprocessing) and self._resolve_source() in ("sam", "gt")
 
     def start_background_preprocessing(self) -> bool:
-        """Start the SAM + CLIP preprocessing in a background process, to overlap the RGB stage (the
+        """Start the SAM + CLIP preprocessing in the background (``background_mode``), to overlap the RGB stage (the
         pipeline calls this when training starts); :meth:`prepare_masks` waits for it. Falls back to
         preprocessing now, with a log line, when the GPU has too little free memory for both. Returns
         whether a background process was started."""
@@ -214,8 +216,9 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         # missing weights stop the run now, not at the instance stage
         check_weights(cfg, sam=needs_sam(cfg, given is not None), flags=NS_TRAIN_FLAGS)
         threads = max(1, (os.cpu_count() or 2) // 2) if torch.device(self.device).type != "cuda" else 0
-        self._background = BackgroundPreprocess.start(images, names, cfg, cache_dir, self.device, given, threads)
-        CONSOLE.log(f"Preprocessing {len(images)} images in the background while the RGB stage trains"
+        mode = self.config.background_mode
+        self._background = BackgroundPreprocess.start(images, names, cfg, cache_dir, self.device, given, threads, mode)
+        CONSOLE.log(f"Preprocessing {len(images)} images in the background ({mode}) while the RGB stage trains"
                     + self._subset_note())
         return True
 

@@ -2,9 +2,16 @@
 
 Masks and language features are first needed at the instance stage, and preprocessing needs only
 the images. So, when training starts, :class:`BackgroundPreprocess` runs
-:func:`~oig_nerfstudio.preprocess.run.preprocess_images` in a spawned process (its own CUDA
-context on the same GPU, its own Python interpreter: no lock shared with the training loop) that
-writes every image into the feature cache. At the instance stage's first step the datamanager
+:func:`~oig_nerfstudio.preprocess.run.preprocess_images` beside the training, writing every image into
+the feature cache, in one of two ways (``mode``):
+
+- ``"process"`` (the default): a spawned process, with its own CUDA context on the same GPU and its own
+  Python interpreter (no lock shared with the training loop). The GPU runs one context at a time, so the
+  two take turns on it, each in time slices.
+- ``"thread"``: a thread of the training process, on its own CUDA stream. One context: the GPU can run the
+  two's kernels side by side, but the thread's Python shares the training loop's interpreter lock, and the
+  process's allocator statistics (the stages' ``peak_memory_gb``) include the preprocessing's memory.
+ At the instance stage's first step the datamanager
 waits for it (:meth:`BackgroundPreprocess.wait`, which says how long it waited) and reads the cache,
 which then holds every image.
 
@@ -15,10 +22,11 @@ finished are cached; the sequential path then recomputes only the rest.
 from __future__ import annotations
 
 import multiprocessing as mp
+import threading
 import time
 import traceback
 from pathlib import Path
-from typing import Any, List, Optional, Sequence, Union
+from typing import Any, List, Literal, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -45,14 +53,35 @@ def _child(conn, images: List[np.ndarray], names: List[str], config: PreprocessC
         conn.close()
 
 
+BackgroundMode = Literal["process", "thread"]
+
+
+def _thread_child(conn, images: List[np.ndarray], names: List[str], config: PreprocessConfig, cache_dir: str,
+                  device: str, masks: Optional[List[np.ndarray]]) -> None:
+    """The background thread: :func:`_child` on a CUDA stream of its own (the current stream is per thread), so
+    its kernels need not wait behind the training's; its cached GPU memory is handed back at the end."""
+    try:
+        dev = torch.device(device)
+        if dev.type != "cuda":
+            _child(conn, images, names, config, cache_dir, device, masks, 0)  # torch's CPU threads are process-wide
+            return
+        with torch.cuda.device(dev), torch.cuda.stream(torch.cuda.Stream(dev)):
+            _child(conn, images, names, config, cache_dir, device, masks, 0)
+        torch.cuda.empty_cache()
+    except BaseException:  # before _child could report (it closes the pipe when it has): the waiting side hears why
+        if not conn.closed:
+            conn.send(("error", traceback.format_exc()))
+            conn.close()
+
+
 class BackgroundPreprocessError(RuntimeError):
     """The background preprocessing failed; the message holds its traceback."""
 
 
 class BackgroundPreprocess:
-    """``preprocess_images`` running in a spawned process; :meth:`wait` joins it.
+    """``preprocess_images`` running in a spawned process or a thread (module docstring); :meth:`wait` joins it.
 
-    Use :meth:`start`; the images and given masks travel to the child once, pickled.
+    Use :meth:`start`; in a process, the images and given masks travel to the child once, pickled.
     """
 
     def __init__(self, process, conn, started: float, num_images: int):
@@ -65,10 +94,24 @@ class BackgroundPreprocess:
     @classmethod
     def start(cls, images: Sequence[np.ndarray], names: Sequence[str], config: PreprocessConfig,
               cache_dir: Union[str, Path], device: Union[str, torch.device],
-              masks: Optional[Sequence[np.ndarray]] = None, threads: int = 0) -> "BackgroundPreprocess":
-        """Spawn the process. ``threads``: torch CPU threads in the child (0: torch's default)."""
+              masks: Optional[Sequence[np.ndarray]] = None, threads: int = 0,
+              mode: BackgroundMode = "process") -> "BackgroundPreprocess":
+        """Start the process or thread. ``threads``: torch CPU threads in a child process (0: torch's default; a
+        thread keeps the process's)."""
+        if mode not in ("process", "thread"):
+            raise ValueError(f"background mode must be 'process' or 'thread', got {mode!r}")
         ctx = mp.get_context("spawn")
         parent, child = ctx.Pipe(duplex=False)
+        if mode == "thread":
+            worker = threading.Thread(
+                target=_thread_child,
+                args=(child, list(images), list(names), config, str(cache_dir), str(device),
+                      None if masks is None else list(masks)),
+                name="oig-background-preprocess",
+                daemon=True,
+            )
+            worker.start()  # the thread closes its end of the pipe when it ends
+            return cls(worker, parent, time.perf_counter(), len(images))
         proc = ctx.Process(
             target=_child,
             args=(child, list(images), list(names), config, str(cache_dir), str(device),
@@ -102,10 +145,14 @@ class BackgroundPreprocess:
         self.waited_seconds = time.perf_counter() - t0
         if message is None:
             if self.process.is_alive():
+                if isinstance(self.process, threading.Thread):  # a thread cannot be stopped: it ends with the process
+                    raise BackgroundPreprocessError(f"background preprocessing did not finish within {timeout} s "
+                                                    "(its thread goes on until it ends or the process exits)")
                 self.process.terminate()
                 raise BackgroundPreprocessError(f"background preprocessing did not finish within {timeout} s")
             raise BackgroundPreprocessError(
-                f"background preprocessing died with exit code {self.process.exitcode} (killed, or out of memory?)"
+                f"background preprocessing died with exit code {getattr(self.process, 'exitcode', None)} (killed, or "
+                "out of memory?)"
             )
         status, payload = message
         if status != "ok":
