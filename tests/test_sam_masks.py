@@ -345,3 +345,19 @@ def test_out_of_memory_on_a_batch_retries_in_halves(sam, monkeypatch):
     with pytest.raises(torch.cuda.OutOfMemoryError, match="single point prompt.*sam_model_type"):
         with pytest.warns(RuntimeWarning):
             gen.generate(image, ("l",))
+
+
+def test_random_weights_leave_the_training_random_streams_alone(monkeypatch):
+    """Random-weight models are seeded on the CPU stream alone, which is restored afterwards: building them in a
+    thread beside training (background_mode thread) neither reseeds the GPU's generators (densification draws
+    there) nor moves the CPU stream."""
+    from oig_nerfstudio.preprocess.clip_features import load_clip
+
+    def no_gpu_reseed(seed):
+        raise AssertionError(f"a model build reseeded the GPU generators with {seed}")
+
+    monkeypatch.setattr(torch.cuda, "manual_seed_all", no_gpu_reseed)
+    before = torch.random.get_rng_state()
+    build_sam("vit_b", random_weights=True)
+    load_clip("convnext_tiny", device="cpu", random_weights=True)
+    assert torch.equal(torch.random.get_rng_state(), before)

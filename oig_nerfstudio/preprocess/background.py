@@ -10,7 +10,9 @@ the feature cache, in one of two ways (``mode``):
   two take turns on it, each in time slices.
 - ``"thread"``: a thread of the training process, on its own CUDA stream. One context: the GPU can run the
   two's kernels side by side, but the thread's Python shares the training loop's interpreter lock, and the
-  process's allocator statistics (the stages' ``peak_memory_gb``) include the preprocessing's memory.
+  process's allocator statistics (the stages' ``peak_memory_gb``) include the preprocessing's memory. The
+  models' builds seed only the CPU random stream and restore it, so the training's GPU random stream (which
+  densification draws from) is not touched.
  At the instance stage's first step the datamanager
 waits for it (:meth:`BackgroundPreprocess.wait`, which says how long it waited) and reads the cache,
 which then holds every image.

@@ -118,7 +118,7 @@ def load_clip(
         if model_name not in open_clip.list_models():
             raise ValueError(f"open_clip has no model {model_name!r} (see open_clip.list_models())")
         with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(0)
+            torch.random.default_generator.manual_seed(0)  # the CPU stream only (restored): not the GPU's
             model = open_clip.create_model(model_name, pretrained=None)
         tag = "random"
     else:

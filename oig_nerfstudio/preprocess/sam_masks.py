@@ -191,7 +191,7 @@ def build_sam(
         raise ValueError("random_weights=True builds SAM without a checkpoint: pass checkpoint=None")
     path = None if random_weights else resolve_sam_checkpoint(model_type, checkpoint)
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
+        torch.random.default_generator.manual_seed(0)  # the CPU stream only (restored): not the GPU's
         sam = sam_model_registry[model_type](checkpoint=None)
     if path is not None:
         try:
