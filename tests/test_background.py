@@ -105,3 +105,30 @@ def test_training_overlaps_preprocessing_and_waits_at_the_instance_stage(tiny_sc
     assert stats["notes"]["preprocess_wait_seconds"] >= 0
     assert list(stats["stages"]) == ["rgb", "instance", "coarse", "fine"]
     assert stats["language"]["num_leaves"] > 0  # the binding ran on the masks the background made
+
+
+@pytest.mark.slow
+def test_a_stopped_thread_starts_no_further_image_and_ends(tmp_path):
+    """stop() (what the interpreter's exit calls for a thread still running) ends the thread after its image in
+    progress; what it finished stays cached, and the wait then says it was stopped."""
+    images, names, masks = _inputs(6)
+    bg = BackgroundPreprocess.start(images, names, _config(), tmp_path / "cache", "cpu", masks, mode="thread")
+    bg.stop(timeout=600)
+    assert bg.done()
+    assert len(list((tmp_path / "cache").glob("*.npz"))) < 6
+    with pytest.raises(BackgroundPreprocessError, match="stopped"):
+        bg.wait(timeout=60)
+
+
+def test_preprocessing_with_its_stop_set_computes_nothing(tmp_path):
+    import threading
+
+    from oig_nerfstudio.preprocess.run import PreprocessingStopped
+
+    images, names, masks = _inputs(2)
+    stop = threading.Event()
+    stop.set()
+    with pytest.raises(PreprocessingStopped, match="frame_00000"):
+        preprocess_images(images, names, _config(), tmp_path / "cache", device="cpu", progress=False, masks=masks,
+                          stop=stop)
+    assert not list((tmp_path / "cache").glob("*.npz"))

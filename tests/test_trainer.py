@@ -154,10 +154,14 @@ def test_sigterm_during_preprocessing_says_what_the_cache_kept_and_exits_143(tin
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("mode", ["process", "thread"])
 def test_sigterm_while_waiting_for_the_background_saves_the_rgb_stage_and_prints_the_resume_command(tiny_scene,
-                                                                                                  tmp_path):
+                                                                                                  tmp_path, mode):
+    """The interrupt ends the run with its checkpoint whether the background is a process or a thread (which the
+    interpreter's exit ends mid-image)."""
     out, cache = tmp_path / "outputs", tmp_path / "cache"
-    args = _preprocessing_args(tiny_scene, out, cache, rgb=10)  # the RGB stage ends long before the preprocessing
+    args = _preprocessing_args(tiny_scene, out, cache, "--pipeline.datamanager.background-mode", mode,
+                               rgb=10)  # the RGB stage ends long before the preprocessing
     cmd = [str(Path(sys.executable).parent / "ns-train"), *map(str, args)]
     code, said, sent = _until(cmd, lambda line: "Waiting for the background preprocessing" in line, signal.SIGTERM,
                               {**os.environ, "PYTHONUNBUFFERED": "1"})

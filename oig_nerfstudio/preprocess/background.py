@@ -12,10 +12,12 @@ the feature cache, in one of two ways (``mode``):
   two's kernels side by side, but the thread's Python shares the training loop's interpreter lock, and the
   process's allocator statistics (the stages' ``peak_memory_gb``) include the preprocessing's memory. The
   models' builds seed only the CPU random stream and restore it, so the training's GPU random stream (which
-  densification draws from) is not touched.
- At the instance stage's first step the datamanager
-waits for it (:meth:`BackgroundPreprocess.wait`, which says how long it waited) and reads the cache,
-which then holds every image.
+  densification draws from) is not touched. When the process exits with the thread still running (an
+  interrupt), the thread starts no further image and the exit waits for the one in progress
+  (:meth:`BackgroundPreprocess.stop`): the images finished are cached.
+
+At the instance stage's first step the datamanager waits for it (:meth:`BackgroundPreprocess.wait`, which
+says how long it waited) and reads the cache, which then holds every image.
 
 If the process fails, the error (its traceback) is raised at that wait, after the images it
 finished are cached; the sequential path then recomputes only the rest.
@@ -23,6 +25,7 @@ finished are cached; the sequential path then recomputes only the rest.
 
 from __future__ import annotations
 
+import atexit
 import multiprocessing as mp
 import threading
 import time
@@ -36,18 +39,22 @@ import torch
 from oig_nerfstudio.preprocess.per_image import PreprocessConfig
 from oig_nerfstudio.preprocess.run import preprocess_images
 
+STOP_TIMEOUT_SECONDS = 300.0
+"""The longest a stopped background thread is waited for (its image in progress, or its models' build)."""
+
 GPU_MEMORY_NEEDED_GB = 12.0
 """Free GPU memory wanted before SAM ViT-H + CLIP start beside training (their peak with the CUDA
 defaults is about 8 GB; the rest is room for the RGB stage's growth through densification)."""
 
 
 def _child(conn, images: List[np.ndarray], names: List[str], config: PreprocessConfig, cache_dir: str,
-           device: str, masks: Optional[List[np.ndarray]], threads: int) -> None:
-    """The background process: compute every image into the cache, then report."""
+           device: str, masks: Optional[List[np.ndarray]], threads: int, stop: Optional[threading.Event] = None) -> None:
+    """The background process (or thread): compute every image into the cache, then report."""
     try:
         if threads > 0:
             torch.set_num_threads(threads)
-        preprocess_images(images, names, config, cache_dir=cache_dir, device=device, progress="log", masks=masks)
+        preprocess_images(images, names, config, cache_dir=cache_dir, device=device, progress="log", masks=masks,
+                          stop=stop)
         conn.send(("ok", len(images)))
     except BaseException:  # everything, so the parent always hears why
         conn.send(("error", traceback.format_exc()))
@@ -59,16 +66,16 @@ BackgroundMode = Literal["process", "thread"]
 
 
 def _thread_child(conn, images: List[np.ndarray], names: List[str], config: PreprocessConfig, cache_dir: str,
-                  device: str, masks: Optional[List[np.ndarray]]) -> None:
+                  device: str, masks: Optional[List[np.ndarray]], stop: threading.Event) -> None:
     """The background thread: :func:`_child` on a CUDA stream of its own (the current stream is per thread), so
     its kernels need not wait behind the training's; its cached GPU memory is handed back at the end."""
     try:
         dev = torch.device(device)
         if dev.type != "cuda":
-            _child(conn, images, names, config, cache_dir, device, masks, 0)  # torch's CPU threads are process-wide
+            _child(conn, images, names, config, cache_dir, device, masks, 0, stop)  # CPU threads are process-wide
             return
         with torch.cuda.device(dev), torch.cuda.stream(torch.cuda.Stream(dev)):
-            _child(conn, images, names, config, cache_dir, device, masks, 0)
+            _child(conn, images, names, config, cache_dir, device, masks, 0, stop)
         torch.cuda.empty_cache()
     except BaseException:  # before _child could report (it closes the pipe when it has): the waiting side hears why
         if not conn.closed:
@@ -86,12 +93,25 @@ class BackgroundPreprocess:
     Use :meth:`start`; in a process, the images and given masks travel to the child once, pickled.
     """
 
-    def __init__(self, process, conn, started: float, num_images: int):
+    def __init__(self, process, conn, started: float, num_images: int, stop: Optional[threading.Event] = None):
         self.process = process
         self.conn = conn
         self.started = started
         self.num_images = num_images
         self.waited_seconds: Optional[float] = None
+        self._stop = stop
+        if stop is not None:  # a thread still running when the interpreter exits would abort it (C++ terminate)
+            atexit.register(self.stop)
+
+    def stop(self, timeout: float = STOP_TIMEOUT_SECONDS) -> None:
+        """A thread: ask it to start no further image and wait for it (the image in progress, or the models'
+        build, ends first; at most ``timeout`` s). A process is left to end with its parent (it is a daemon)."""
+        if self._stop is None:
+            return
+        self._stop.set()
+        if self.process.is_alive():
+            self.process.join(timeout)
+        atexit.unregister(self.stop)
 
     @classmethod
     def start(cls, images: Sequence[np.ndarray], names: Sequence[str], config: PreprocessConfig,
@@ -105,15 +125,16 @@ class BackgroundPreprocess:
         ctx = mp.get_context("spawn")
         parent, child = ctx.Pipe(duplex=False)
         if mode == "thread":
+            stop = threading.Event()
             worker = threading.Thread(
                 target=_thread_child,
                 args=(child, list(images), list(names), config, str(cache_dir), str(device),
-                      None if masks is None else list(masks)),
+                      None if masks is None else list(masks), stop),
                 name="oig-background-preprocess",
                 daemon=True,
             )
             worker.start()  # the thread closes its end of the pipe when it ends
-            return cls(worker, parent, time.perf_counter(), len(images))
+            return cls(worker, parent, time.perf_counter(), len(images), stop)
         proc = ctx.Process(
             target=_child,
             args=(child, list(images), list(names), config, str(cache_dir), str(device),
@@ -145,6 +166,8 @@ class BackgroundPreprocess:
                 message = None
         self.process.join(timeout=None if message is not None else 5.0)
         self.waited_seconds = time.perf_counter() - t0
+        if self._stop is not None and not self.process.is_alive():
+            atexit.unregister(self.stop)  # nothing left to stop at exit
         if message is None:
             if self.process.is_alive():
                 if isinstance(self.process, threading.Thread):  # a thread cannot be stopped: it ends with the process

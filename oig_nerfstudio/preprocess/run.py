@@ -52,6 +52,10 @@ WAIT_TIMEOUT_SECONDS = 1800.0
 """How long to wait for another process's entries without any of them appearing before computing them here."""
 
 
+class PreprocessingStopped(RuntimeError):
+    """``preprocess_images`` ended early because its ``stop`` event was set."""
+
+
 def preprocess_images(
     images: Sequence[Any],
     names: Sequence[str],
@@ -62,6 +66,7 @@ def preprocess_images(
     progress: Union[bool, str] = True,
     masks: Optional[Sequence[Any]] = None,
     wait_timeout: float = WAIT_TIMEOUT_SECONDS,
+    stop: Optional[Any] = None,
 ) -> List[ImageFeatures]:
     """Mask maps and local + context features of every image, using the cache.
 
@@ -83,6 +88,9 @@ def preprocess_images(
         wait_timeout: seconds to wait for entries another process is computing (it holds their
             locks) without any of them appearing; then this process computes them itself. A dead
             process's locks are taken over at once.
+        stop: an optional ``threading.Event``: once set, no further image is started in this process and
+            :class:`PreprocessingStopped` is raised (the images finished by then are cached); a background
+            thread's way to end early.
 
     Returns:
         one :class:`ImageFeatures` per image, in order (tensors on the CPU; the mask map at
@@ -138,7 +146,7 @@ def preprocess_images(
     remaining, forced = todo, set()
     while remaining:
         waiting, models = _compute(remaining, forced, prepared, names, results, config, settings, cache, device,
-                                   models, progress, masks is not None)
+                                   models, progress, masks is not None, stop)
         if not waiting:
             break
         remaining, forced = _wait_for_others(waiting, prepared, names, results, config, cache, wait_timeout, progress)
@@ -158,6 +166,7 @@ def _compute(
     models: Optional[PreprocessModels],
     progress: Union[bool, str],
     given_masks: bool,
+    stop: Optional[Any] = None,
 ) -> Tuple[List[int], Optional[PreprocessModels]]:
     """Compute the images ``todo`` whose entries this process can lock, filling ``results``.
 
@@ -199,6 +208,8 @@ def _compute(
         task = bar.add_task("OpenInsGaussian preprocessing", total=len(todo))
     try:
         for i in todo:
+            if stop is not None and stop.is_set():
+                raise PreprocessingStopped(f"preprocessing stopped before {names[i]}")
             arr, key, given = prepared[i]
             lock = None
             if cache is not None:
