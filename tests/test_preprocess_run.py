@@ -378,3 +378,25 @@ def test_a_live_holder_is_waited_for_and_a_hung_one_taken_over(tmp_path, counted
                                      device="cpu", progress=False, wait_timeout=0.5)
     assert not feats.from_cache and counted == [40]
     other.release(stuck)
+
+
+def test_a_stop_ends_the_wait_for_another_holder(tmp_path, counted):
+    """Waiting for an entry another live process holds ends with PreprocessingStopped once the stop is set (a
+    background thread at the interpreter's exit), instead of waiting out the holder."""
+    import threading
+
+    from oig_nerfstudio.preprocess.feature_cache import FeatureCache
+    from oig_nerfstudio.preprocess.run import PreprocessingStopped
+
+    config = PreprocessConfig(random_weights=True, device="cpu", num_workers=1)
+    other = FeatureCache(tmp_path)
+    held = other.try_lock("e.png")
+    stop = threading.Event()
+    timer = threading.Timer(0.5, stop.set)
+    timer.start()
+    t0 = time.monotonic()
+    with pytest.raises(PreprocessingStopped, match="e.png"):
+        preprocess_images([np.full((12, 16, 3), 50, np.uint8)], ["e.png"], config, tmp_path, device="cpu",
+                          progress=False, wait_timeout=600, stop=stop)
+    assert time.monotonic() - t0 < 60 and counted == []
+    other.release(held)

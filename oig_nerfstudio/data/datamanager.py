@@ -201,7 +201,7 @@ class OIGDataManager(FullImageDatamanager[InputDataset]):
         """Start the SAM + CLIP preprocessing in the background (``background_mode``), to overlap the RGB stage (the
         pipeline calls this when training starts); :meth:`prepare_masks` waits for it. Falls back to
         preprocessing now, with a log line, when the GPU has too little free memory for both. Returns
-        whether a background process was started."""
+        whether the background preprocessing was started."""
         if self._masks_ready or self._background is not None or not self._can_overlap():
             return False
         if not gpu_has_room(self.device):

@@ -149,7 +149,8 @@ def preprocess_images(
                                    models, progress, masks is not None, stop)
         if not waiting:
             break
-        remaining, forced = _wait_for_others(waiting, prepared, names, results, config, cache, wait_timeout, progress)
+        remaining, forced = _wait_for_others(waiting, prepared, names, results, config, cache, wait_timeout, progress,
+                                             stop)
     return [r for r in results if r is not None]
 
 
@@ -270,8 +271,10 @@ def _wait_for_others(
     cache: FeatureCache,
     wait_timeout: float,
     progress: Union[bool, str],
+    stop: Optional[Any] = None,
 ) -> Tuple[List[int], set]:
-    """Wait for the entries other processes are computing, filling ``results`` as they appear.
+    """Wait for the entries other processes are computing, filling ``results`` as they appear (until ``stop`` is
+    set: :class:`PreprocessingStopped`).
 
     Returns:
         the images still to compute here, because their holder let go without a usable entry (it
@@ -307,6 +310,8 @@ def _wait_for_others(
                     CacheWarning, stacklevel=3,
                 )
                 return again + pending, set(pending)
+            if pending and stop is not None and stop.is_set():
+                raise PreprocessingStopped(f"preprocessing stopped while waiting for {names[pending[0]]}")
             if pending:
                 time.sleep(LOCK_POLL_SECONDS)
     finally:
