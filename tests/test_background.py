@@ -86,11 +86,10 @@ def test_the_cpu_always_has_room():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", ["process", "thread"])
+@pytest.mark.parametrize("mode", ["process"])  # the thread through ns-train: tests/test_trainer.py's SIGTERM case
 def test_training_overlaps_preprocessing_and_waits_at_the_instance_stage(tiny_scene, tmp_path, cli, mode):
     """ns-train with SAM-style preprocessing (here CLIP on the ground-truth masks): it starts in the
-    background (a process, or a thread), the instance stage waits for it, the wait is recorded, and the binding
-    runs on its masks."""
+    background, the instance stage waits for it, the wait is recorded, and the binding runs on its masks."""
     out = tmp_path / "run"
     args = [*synthetic_args(tiny_scene, out, rgb=40, instance=20, coarse=10, fine=10, every=5),
             "--pipeline.datamanager.mask-source", "gt", "--pipeline.datamanager.cache-dir", tmp_path / "cache",
