@@ -56,6 +56,11 @@
 #                         steps each at full resolution on the same scene, one after the other: the RGB step's ratio
 #   densified*+      430  peak memory at a densified Gaussian count: RGB to step 10000 (densification's end),
 #                         then instance 300, coarse 200, fine 200 steps
+#   startup*+        200  ns-train's start-up on the scene (the e2e command): a fresh run of STARTUP_STEPS (default 200)
+#                         steps under py-spy (record --idle; when py-spy is installed and may sample, e.g. its wheel among
+#                         WHEELS), then the same run resumed from its checkpoint for as many steps more: each process's
+#                         start-up (stage_stats.json notes.startup_seconds) and where the fresh one's went
+#                         (benchmarks/startup_profile.py: startup_profile.txt)
 #   fox*             150  fox photographs, RGB only, 3000 steps from a random start, then ns-eval PSNR / SSIM
 #   e2e*+            all  the DEFAULT schedule (70k steps) end to end, preprocessing included (random-weight SAM ViT-H
 #                         run and dropped, CLIP on the scene's ground-truth masks; overlapped with the RGB stage):
@@ -136,9 +141,9 @@ ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded inst
            association train splatfacto stages uncached profile profile_uncached profile_over_cache floor densified fox)
 declare -A ALLOW=([kmeans]=40 [query]=30 [nms]=50 [preprocess]=150 [sam_decoder]=40 [preprocess_worst]=90
                   [sharded]=120 [instance_losses]=40 [lift_graph]=200 [parity]=120 [tiny]=180 [scene]=150 [association]=120
-                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=330 [profile]=300 [profile_uncached]=240 [profile_over_cache]=240 [figure]=150 [floor]=300 [densified]=430 [fox]=150 [e2e]=100000 [whole]=100000 [lift]=100000 [lift_timing]=360 [fast]=100000)
-NEEDS_GSPLAT=" cudatests figure parity tiny association train splatfacto stages uncached profile profile_uncached profile_over_cache floor densified fox e2e whole lift lift_timing fast "
-NEEDS_SCENE=" association train splatfacto stages uncached profile profile_uncached profile_over_cache floor densified e2e "
+                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=330 [profile]=300 [profile_uncached]=240 [profile_over_cache]=240 [figure]=150 [floor]=300 [densified]=430 [startup]=200 [fox]=150 [e2e]=100000 [whole]=100000 [lift]=100000 [lift_timing]=360 [fast]=100000)
+NEEDS_GSPLAT=" cudatests figure parity tiny association train splatfacto stages uncached profile profile_uncached profile_over_cache floor densified startup fox e2e whole lift lift_timing fast "
+NEEDS_SCENE=" association train splatfacto stages uncached profile profile_uncached profile_over_cache floor densified startup e2e "
 NEEDS_FOX=" preprocess preprocess_worst sharded fox "
 
 usage() { sed -n '2,/^set -u/p' "$0" | sed '$d' | sed 's/^# \{0,1\}//'; }
@@ -408,6 +413,28 @@ part_densified() {
   train_oig 0 densified --pipeline.model.rgb-end-step 10000 --pipeline.model.instance-end-step 10300 \
     --pipeline.model.coarse-end-step 10500 --pipeline.model.fine-end-step 10700 --max-num-iterations 10700 \
     --pipeline.model.codebook-update-every 100 --optimizers.ins-feat.optimizer.lr 0.02
+}
+part_startup() {
+  local n=${STARTUP_STEPS:-200} run=$WORK/runs_startup spy=() stats
+  run_setup rm -rf "$run" "$WORK/cache_startup"
+  if command -v py-spy > /dev/null && py-spy record -r 10 --idle -f raw -o /tmp/py_spy_probe.raw -- $PY -c "import time; time.sleep(1)" > /dev/null 2>&1; then
+    spy=(py-spy record -r 50 --idle -f raw -o "$R/$PART/startup.raw" --)
+  else
+    note "startup: no py-spy that may sample here: start-ups only, no profile"
+  fi
+  local common=(--data "$SCENE_DIR" --output-dir "$run" --experiment-name startup --timestamp run --vis tensorboard
+    --steps-per-eval-image 1000000 --steps-per-eval-all-images 1000000 --pipeline.model.background-color white
+    --pipeline.datamanager.mask-source gt --pipeline.datamanager.cache-dir "$WORK/cache_startup"
+    --pipeline.datamanager.preprocess.random-weights True --pipeline.datamanager.preprocess.sam-with-given-masks True)
+  step 150 startup_fresh "${spy[@]}" ns-train openinsgaussian "${common[@]}" --max-num-iterations "$n" --steps-per-save "$n"
+  [[ -n $DRY_RUN ]] && return 0
+  [[ -f $R/$PART/startup.raw ]] && $PY benchmarks/startup_profile.py "$R/$PART/startup.raw" --rate 50 > "$R/$PART/startup_profile.txt" 2>&1
+  step 120 startup_resumed ns-train openinsgaussian "${common[@]}" --max-num-iterations $(( 2 * n )) --steps-per-save "$n" \
+    --load-dir "$(find "$run" -name nerfstudio_models -type d | head -1)"
+  stats=$(find "$run" -name stage_stats.json | head -1)
+  [[ -n $stats ]] && cp "$stats" "$R/$PART/stage_stats_startup.json" && note "startup: $($PY -c 'import json, sys
+print("start-ups (fresh, resumed):", json.load(open(sys.argv[1])).get("notes", {}).get("startup_seconds"), "s")' "$stats")"
+  grep -ahE "^\[[0-9:]{8}\]" "$LOGS/startup_fresh.log" "$LOGS/startup_resumed.log" | cut -c1-150 > "$R/$PART/startup_log_lines.txt"
 }
 part_fox() {
   run_setup rm -rf "$WORK/runs_fox"

@@ -6,6 +6,7 @@ with random weights: these tests check the plumbing, not the features.
 """
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -79,6 +80,70 @@ def test_an_unknown_background_mode_is_refused(tmp_path):
     images, names, masks = _inputs(1)
     with pytest.raises(ValueError, match="'process' or 'thread'"):
         BackgroundPreprocess.start(images, names, _config(), tmp_path / "c", "cpu", masks, mode="fork")
+
+
+def test_the_images_travel_to_the_process_by_their_own_pipe_not_as_its_arguments(tmp_path, monkeypatch):
+    """A spawned child reads its pickled arguments only after importing the parent's main module, and the parent's
+    Process.start blocks until it has: so start() must not put the images in the arguments (it would wait for the
+    child's imports). Here a stand-in Process records its arguments and starts nothing; the images and masks then
+    come, unchanged, out of the payload pipe the sender thread fills."""
+    import oig_nerfstudio.preprocess.background as background
+
+    real = background.mp.get_context("spawn")
+    started = {}
+
+    class RecordingProcess:
+        def __init__(self, target, args, name, daemon):  # keeps its own end of the payload pipe, as a child would
+            from multiprocessing.connection import Connection
+
+            own = Connection(os.dup(args[1].fileno()), writable=False)
+            started.update(target=target, args=(args[0], own, *args[2:]))
+
+        def start(self):
+            started["started"] = True
+
+        def is_alive(self):
+            return False
+
+    class Context:
+        def Pipe(self, duplex=True):
+            return real.Pipe(duplex=duplex)
+
+        Process = RecordingProcess
+
+    monkeypatch.setattr(background.mp, "get_context", lambda method: Context())
+    images, names, masks = _inputs(2)
+    images[0] = np.zeros((512, 512, 3), dtype=np.uint8) + 7  # larger than a pipe's buffer
+    BackgroundPreprocess.start(images, names, _config(), tmp_path / "c", "cpu", masks, threads=1)
+    assert started["started"] and started["target"] is background._process_child
+
+    def arrays(x):
+        if isinstance(x, np.ndarray):
+            yield x
+        elif isinstance(x, (list, tuple)):
+            for y in x:
+                yield from arrays(y)
+
+    assert not list(arrays(started["args"]))  # no image, no mask among the arguments
+    payload = started["args"][1]
+    assert payload.poll(30)
+    got_images, got_masks = payload.recv()
+    assert all(np.array_equal(a, b) for a, b in zip(got_images, images)) and len(got_images) == 2
+    assert all(np.array_equal(a, b) for a, b in zip(got_masks, masks)) and len(got_masks) == 2
+
+
+def test_a_process_whose_images_never_arrive_reports_why():
+    """The parent gone before sending (its end of the payload pipe closed): the child reports that, not a hang."""
+    import multiprocessing as mp
+
+    import oig_nerfstudio.preprocess.background as background
+
+    status_in, status_out = mp.Pipe(duplex=False)
+    payload_in, payload_out = mp.Pipe(duplex=False)
+    payload_out.close()
+    background._process_child(status_out, payload_in, ["frame_00000"], _config(), "unused", "cpu", 0)
+    status, message = status_in.recv()
+    assert status == "error" and "never arrived" in message
 
 
 def test_the_cpu_always_has_room():

@@ -56,6 +56,7 @@ from oig_nerfstudio.preprocess.clip_features import fuse_features
 from oig_nerfstudio.preprocess.per_image import PreprocessConfig, needs_sam
 from oig_nerfstudio.preprocess.background import (
     GPU_MEMORY_NEEDED_GB,
+    BackgroundMode,
     BackgroundPreprocess,
     BackgroundPreprocessError,
     gpu_has_room,
@@ -142,7 +143,7 @@ class OIGDataManagerConfig(FullImageDatamanagerConfig):
     """SAM and CLIP preprocessing settings (models, checkpoints, levels, resolution)."""
     overlap_preprocessing: bool = True
     """Compute SAM + CLIP preprocessing in the background while the RGB stage trains (sources sam, gt)."""
-    background_mode: Literal["process", "thread"] = "process"
+    background_mode: BackgroundMode = "process"
     """Where the overlapped preprocessing runs: a spawned process (the GPU alternates between its context and the training's) or a thread of the training process on its own CUDA stream (one context; stage peak memory then includes the preprocessing's)."""
     view_order_seed: int = 0
     """Seed of the training views' order (a permutation per pass over the images, fixed by the step)."""

@@ -21,11 +21,17 @@ says how long it waited) and reads the cache, which then holds every image.
 
 If the process fails, the error (its traceback) is raised at that wait, after the images it
 finished are cached; the sequential path then recomputes only the rest.
+
+A spawned process reads its arguments only after it has imported the parent's main module (``ns-train``'s, with
+all of nerfstudio), and the parent's ``Process.start`` blocks until they are read. So the images and masks (a
+gigabyte at 1080p) do not travel as the process's arguments: a helper thread sends them through a pipe of their
+own, and the training starts without waiting for the child's imports.
 """
 
 from __future__ import annotations
 
 import atexit
+import contextlib
 import multiprocessing as mp
 import threading
 import time
@@ -63,6 +69,31 @@ def _child(conn, images: List[np.ndarray], names: List[str], config: PreprocessC
 
 
 BackgroundMode = Literal["process", "thread"]
+"""Where the overlapped preprocessing runs (module docstring)."""
+
+
+def _process_child(conn, payload, names: List[str], config: PreprocessConfig, cache_dir: str, device: str,
+                   threads: int) -> None:
+    """The background process: receive the images and masks from the parent's sender thread, then :func:`_child`."""
+    try:
+        images, masks = payload.recv()
+        payload.close()
+    except BaseException:  # the parent went away before sending everything
+        conn.send(("error", "the images never arrived from the training process:\n" + traceback.format_exc()))
+        conn.close()
+        return
+    _child(conn, images, names, config, cache_dir, device, masks, threads)
+
+
+def _send_payload(payload, images: List[np.ndarray], masks: Optional[List[np.ndarray]]) -> None:
+    """The parent's sender thread: the images and masks to the child (the send blocks until the child reads them,
+    after its imports). A child that died first leaves a broken pipe, ignored here: the wait reports the death."""
+    try:
+        payload.send((images, masks))
+    except (BrokenPipeError, ConnectionError, OSError):
+        pass
+    finally:
+        payload.close()
 
 
 def _thread_child(conn, images: List[np.ndarray], names: List[str], config: PreprocessConfig, cache_dir: str,
@@ -71,12 +102,16 @@ def _thread_child(conn, images: List[np.ndarray], names: List[str], config: Prep
     its kernels need not wait behind the training's; its cached GPU memory is handed back at the end."""
     try:
         dev = torch.device(device)
-        if dev.type != "cuda":
-            _child(conn, images, names, config, cache_dir, device, masks, 0, stop)  # CPU threads are process-wide
-            return
-        with torch.cuda.device(dev), torch.cuda.stream(torch.cuda.Stream(dev)):
-            _child(conn, images, names, config, cache_dir, device, masks, 0, stop)
-        torch.cuda.empty_cache()
+        on_cuda = dev.type == "cuda"
+        with contextlib.ExitStack() as scope:
+            if on_cuda:
+                scope.enter_context(torch.cuda.device(dev))
+                scope.enter_context(torch.cuda.stream(torch.cuda.Stream(dev)))
+            try:
+                _child(conn, images, names, config, cache_dir, device, masks, 0, stop)  # CPU threads are process-wide
+            finally:
+                if on_cuda:
+                    torch.cuda.empty_cache()  # also after a failure or a stop
     except BaseException:  # before _child could report (it closes the pipe when it has): the waiting side hears why
         if not conn.closed:
             conn.send(("error", traceback.format_exc()))
@@ -90,7 +125,8 @@ class BackgroundPreprocessError(RuntimeError):
 class BackgroundPreprocess:
     """``preprocess_images`` running in a spawned process or a thread (module docstring); :meth:`wait` joins it.
 
-    Use :meth:`start`; in a process, the images and given masks travel to the child once, pickled.
+    Use :meth:`start`; in a process, the images and given masks travel to the child once, pickled, through a pipe
+    of their own (module docstring).
     """
 
     def __init__(self, process, conn, started: float, num_images: int, stop: Optional[threading.Event] = None):
@@ -135,15 +171,18 @@ class BackgroundPreprocess:
             )
             worker.start()  # the thread closes its end of the pipe when it ends
             return cls(worker, parent, time.perf_counter(), len(images), stop)
+        payload_in, payload_out = ctx.Pipe(duplex=False)
         proc = ctx.Process(
-            target=_child,
-            args=(child, list(images), list(names), config, str(cache_dir), str(device),
-                  None if masks is None else list(masks), int(threads)),
+            target=_process_child,
+            args=(child, payload_in, list(names), config, str(cache_dir), str(device), int(threads)),
             name="oig-background-preprocess",
             daemon=True,
         )
-        proc.start()
+        proc.start()  # small arguments: returns once the child is launched, not when it has imported
         child.close()
+        payload_in.close()
+        threading.Thread(target=_send_payload, args=(payload_out, list(images), None if masks is None else list(masks)),
+                         name="oig-background-send", daemon=True).start()
         return cls(proc, parent, time.perf_counter(), len(images))
 
     def done(self) -> bool:

@@ -19,6 +19,7 @@ misses are computed by worker processes, one per GPU, all saving into the same c
 
 from __future__ import annotations
 
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -66,7 +67,7 @@ def preprocess_images(
     progress: Union[bool, str] = True,
     masks: Optional[Sequence[Any]] = None,
     wait_timeout: float = WAIT_TIMEOUT_SECONDS,
-    stop: Optional[Any] = None,
+    stop: Optional[threading.Event] = None,
 ) -> List[ImageFeatures]:
     """Mask maps and local + context features of every image, using the cache.
 
@@ -167,7 +168,7 @@ def _compute(
     models: Optional[PreprocessModels],
     progress: Union[bool, str],
     given_masks: bool,
-    stop: Optional[Any] = None,
+    stop: Optional[threading.Event] = None,
 ) -> Tuple[List[int], Optional[PreprocessModels]]:
     """Compute the images ``todo`` whose entries this process can lock, filling ``results``.
 
@@ -271,7 +272,7 @@ def _wait_for_others(
     cache: FeatureCache,
     wait_timeout: float,
     progress: Union[bool, str],
-    stop: Optional[Any] = None,
+    stop: Optional[threading.Event] = None,
 ) -> Tuple[List[int], set]:
     """Wait for the entries other processes are computing, filling ``results`` as they appear (until ``stop`` is
     set: :class:`PreprocessingStopped`).
