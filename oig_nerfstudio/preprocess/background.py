@@ -79,7 +79,8 @@ def _process_child(conn, payload, names: List[str], config: PreprocessConfig, ca
         images, masks = payload.recv()
         payload.close()
     except BaseException:  # the parent went away before sending everything
-        conn.send(("error", "the images never arrived from the training process:\n" + traceback.format_exc()))
+        with contextlib.suppress(OSError):  # and it may not be there to hear it
+            conn.send(("error", "the images never arrived from the training process:\n" + traceback.format_exc()))
         conn.close()
         return
     _child(conn, images, names, config, cache_dir, device, masks, threads)
@@ -90,7 +91,7 @@ def _send_payload(payload, images: List[np.ndarray], masks: Optional[List[np.nda
     after its imports). A child that died first leaves a broken pipe, ignored here: the wait reports the death."""
     try:
         payload.send((images, masks))
-    except (BrokenPipeError, ConnectionError, OSError):
+    except OSError:  # BrokenPipeError, ConnectionResetError
         pass
     finally:
         payload.close()
