@@ -56,7 +56,7 @@
 #                         steps each at full resolution on the same scene, one after the other: the RGB step's ratio
 #   densified*+      430  peak memory at a densified Gaussian count: RGB to step 10000 (densification's end),
 #                         then instance 300, coarse 200, fine 200 steps
-#   startup*+        200  ns-train's start-up on the scene (the e2e command): a fresh run of STARTUP_STEPS (default 200)
+#   startup*+        260  ns-train's start-up on the scene (the e2e command): a fresh run of STARTUP_STEPS (default 200)
 #                         steps under py-spy (record --idle; when py-spy is installed and may sample, e.g. its wheel among
 #                         WHEELS), then the same run resumed from its checkpoint for as many steps more: each process's
 #                         start-up (stage_stats.json notes.startup_seconds) and where the fresh one's went
@@ -141,7 +141,7 @@ ALL_PARTS=(kmeans query nms preprocess sam_decoder preprocess_worst sharded inst
            association train splatfacto stages uncached profile profile_uncached profile_over_cache floor densified fox)
 declare -A ALLOW=([kmeans]=40 [query]=30 [nms]=50 [preprocess]=150 [sam_decoder]=40 [preprocess_worst]=90
                   [sharded]=120 [instance_losses]=40 [lift_graph]=200 [parity]=120 [tiny]=180 [scene]=150 [association]=120
-                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=330 [profile]=300 [profile_uncached]=240 [profile_over_cache]=240 [figure]=150 [floor]=300 [densified]=430 [startup]=200 [fox]=150 [e2e]=100000 [whole]=100000 [lift]=100000 [lift_timing]=360 [fast]=100000)
+                  [train]=330 [splatfacto]=90 [stages]=260 [uncached]=170 [cudatests]=330 [profile]=300 [profile_uncached]=240 [profile_over_cache]=240 [figure]=150 [floor]=300 [densified]=430 [startup]=260 [fox]=150 [e2e]=100000 [whole]=100000 [lift]=100000 [lift_timing]=360 [fast]=100000)
 NEEDS_GSPLAT=" cudatests figure parity tiny association train splatfacto stages uncached profile profile_uncached profile_over_cache floor densified startup fox e2e whole lift lift_timing fast "
 NEEDS_SCENE=" association train splatfacto stages uncached profile profile_uncached profile_over_cache floor densified startup e2e "
 NEEDS_FOX=" preprocess preprocess_worst sharded fox "
@@ -429,8 +429,13 @@ part_startup() {
   step 150 startup_fresh "${spy[@]}" ns-train openinsgaussian "${common[@]}" --max-num-iterations "$n" --steps-per-save "$n"
   [[ -n $DRY_RUN ]] && return 0
   [[ -f $R/$PART/startup.raw ]] && $PY benchmarks/startup_profile.py "$R/$PART/startup.raw" --rate 50 > "$R/$PART/startup_profile.txt" 2>&1
-  step 120 startup_resumed ns-train openinsgaussian "${common[@]}" --max-num-iterations $(( 2 * n )) --steps-per-save "$n" \
-    --load-dir "$(find "$run" -name nerfstudio_models -type d | head -1)"
+  local ckpt; ckpt=$(find "$run" -name nerfstudio_models -type d 2>/dev/null | head -1)
+  if [[ -n $ckpt ]] && compgen -G "$ckpt/*.ckpt" > /dev/null; then
+    step 120 startup_resumed ns-train openinsgaussian "${common[@]}" --max-num-iterations $(( 2 * n )) --steps-per-save "$n" \
+      --load-dir "$ckpt"
+  else
+    note "startup: the fresh run left no checkpoint (startup_fresh.log says why): no resumed start-up"
+  fi
   stats=$(find "$run" -name stage_stats.json | head -1)
   [[ -n $stats ]] && cp "$stats" "$R/$PART/stage_stats_startup.json" && note "startup: $($PY -c 'import json, sys
 print("start-ups (fresh, resumed):", json.load(open(sys.argv[1])).get("notes", {}).get("startup_seconds"), "s")' "$stats")"
