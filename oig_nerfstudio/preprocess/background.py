@@ -130,15 +130,28 @@ class BackgroundPreprocess:
     of their own (module docstring).
     """
 
-    def __init__(self, process, conn, started: float, num_images: int, stop: Optional[threading.Event] = None):
+    def __init__(self, process, conn, started: float, num_images: int, stop: Optional[threading.Event] = None,
+                 sender: Optional[threading.Thread] = None):
         self.process = process
         self.conn = conn
         self.started = started
         self.num_images = num_images
         self.waited_seconds: Optional[float] = None
         self._stop = stop
+        self._sender = sender
         if stop is not None:  # a thread still running when the interpreter exits would abort it (C++ terminate)
             atexit.register(self.stop)
+        if sender is not None:  # so would the sender thread, still blocked in its send
+            atexit.register(self._end_sender)
+
+    def _end_sender(self, timeout: float = 30.0) -> None:
+        """At the interpreter's exit, a process that has not read its images yet (still importing) is ended, which
+        breaks the sender's pipe, and the sender thread is joined: no thread is left in a send when the
+        interpreter finalises (that aborts it). The daemon process would be ended at exit anyway."""
+        if self._sender is not None and self._sender.is_alive():
+            if self.process.is_alive():
+                self.process.terminate()
+            self._sender.join(timeout)
 
     def stop(self, timeout: float = STOP_TIMEOUT_SECONDS) -> None:
         """A thread: ask it to start no further image and wait for it (the image in progress, or the models'
@@ -182,9 +195,11 @@ class BackgroundPreprocess:
         proc.start()  # small arguments: returns once the child is launched, not when it has imported
         child.close()
         payload_in.close()
-        threading.Thread(target=_send_payload, args=(payload_out, list(images), None if masks is None else list(masks)),
-                         name="oig-background-send", daemon=True).start()
-        return cls(proc, parent, time.perf_counter(), len(images))
+        sender = threading.Thread(target=_send_payload,
+                                  args=(payload_out, list(images), None if masks is None else list(masks)),
+                                  name="oig-background-send", daemon=True)
+        sender.start()
+        return cls(proc, parent, time.perf_counter(), len(images), sender=sender)
 
     def done(self) -> bool:
         """Whether the process has finished (successfully or not)."""
