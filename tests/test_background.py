@@ -146,6 +146,88 @@ def test_a_process_whose_images_never_arrive_reports_why():
     assert status == "error" and "never arrived" in message
 
 
+def test_the_watcher_sets_stop_once_the_parent_is_gone_and_not_before():
+    import threading
+
+    import oig_nerfstudio.preprocess.background as background
+
+    here = threading.Event()
+    watcher = threading.Thread(target=background._watch_parent, args=(os.getppid(), here, 0.01), daemon=True)
+    watcher.start()
+    assert not here.wait(0.3)  # the parent is still there
+    here.set()
+    watcher.join(5)
+    assert not watcher.is_alive()  # a set stop ends the watcher
+    gone = threading.Event()  # a pid that is not our parent: as if we had been reparented
+    threading.Thread(target=background._watch_parent, args=(os.getppid() + 1_000_000, gone, 0.01), daemon=True).start()
+    assert gone.wait(5)
+
+
+_ORPHAN_PARENT = """
+import sys, time
+import numpy as np
+from oig_nerfstudio.preprocess.background import BackgroundPreprocess
+from oig_nerfstudio.preprocess.per_image import PreprocessConfig
+if __name__ == "__main__":
+    n = int(sys.argv[2])
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 255, (48, 64, 3), dtype=np.uint8) for _ in range(n)]
+    masks = [np.zeros((48, 64), dtype=np.int32) for _ in range(n)]
+    config = PreprocessConfig(clip_model="convnext_tiny", random_weights=True, device="cpu")
+    bg = BackgroundPreprocess.start(images, [f"frame_{i:05d}" for i in range(n)], config, sys.argv[1], "cpu",
+                                    masks, threads=1)
+    print(bg.process.pid, flush=True)
+    time.sleep(3600)
+"""
+
+
+def _ended(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")  # a zombie nobody reaps has ended too
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads process states from /proc")
+def test_a_process_whose_training_process_is_killed_stops_and_keeps_what_it_cached(tmp_path):
+    """SIGKILL runs no exit handler in the training process, so nothing there ends its background child: the child
+    must notice on its own, end after its image in progress, and leave its finished images in the cache."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from oig_nerfstudio.preprocess.feature_cache import FeatureCache
+
+    n, cache_dir = 3000, tmp_path / "cache"  # far more images than the child gets through before the deadline
+    script = tmp_path / "parent.py"
+    script.write_text(_ORPHAN_PARENT)
+    parent = subprocess.Popen([sys.executable, str(script), str(cache_dir), str(n)], stdout=subprocess.PIPE, text=True)
+    child = None
+    try:
+        child = int(parent.stdout.readline())
+        deadline = time.monotonic() + 300
+        while not (cache_dir.is_dir() and any(cache_dir.rglob("*.npz"))):  # the child is through its imports
+            assert time.monotonic() < deadline and parent.poll() is None, "the child cached nothing"
+            time.sleep(0.2)
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(30)
+        deadline = time.monotonic() + 60
+        while not _ended(child):
+            assert time.monotonic() < deadline, "the orphaned child is still running"
+            time.sleep(0.2)
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        if child is not None and not _ended(child):
+            os.kill(child, signal.SIGKILL)
+    cache = FeatureCache(cache_dir)
+    done = [i for i in range(n) if cache.path_for(f"frame_{i:05d}").exists()]
+    assert 0 < len(done) < n  # stopped early, with what it had finished kept
+
+
 def test_the_cpu_always_has_room():
     assert gpu_has_room("cpu", needed_gb=1e9)
 

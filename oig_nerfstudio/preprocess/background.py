@@ -26,6 +26,9 @@ A spawned process reads its arguments only after it has imported the parent's ma
 all of nerfstudio), and the parent's ``Process.start`` blocks until they are read. So the images and masks (a
 gigabyte at 1080p) do not travel as the process's arguments: a helper thread sends them through a pipe of their
 own, and the training starts without waiting for the child's imports.
+
+A process whose training process is killed outright (SIGKILL, the out-of-memory killer: no exit handler ends the
+child) notices within :data:`PARENT_POLL_SECONDS`, starts no further image and ends; what it finished stays cached.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import multiprocessing as mp
+import os
 import threading
 import time
 import traceback
@@ -47,6 +51,9 @@ from oig_nerfstudio.preprocess.run import preprocess_images
 
 STOP_TIMEOUT_SECONDS = 300.0
 """The longest a stopped background thread is waited for (its image in progress, or its models' build)."""
+
+PARENT_POLL_SECONDS = 1.0
+"""How often a background process checks that the training process that started it is still there."""
 
 GPU_MEMORY_NEEDED_GB = 12.0
 """Free GPU memory wanted before SAM ViT-H + CLIP start beside training (their peak with the CUDA
@@ -63,7 +70,8 @@ def _child(conn, images: List[np.ndarray], names: List[str], config: PreprocessC
                           stop=stop)
         conn.send(("ok", len(images)))
     except BaseException:  # everything, so the parent always hears why
-        conn.send(("error", traceback.format_exc()))
+        with contextlib.suppress(OSError):  # unless it is gone (a process orphaned: _watch_parent)
+            conn.send(("error", traceback.format_exc()))
     finally:
         conn.close()
 
@@ -72,9 +80,22 @@ BackgroundMode = Literal["process", "thread"]
 """Where the overlapped preprocessing runs (module docstring)."""
 
 
+def _watch_parent(parent_pid: int, stop: threading.Event, poll: float = PARENT_POLL_SECONDS) -> None:
+    """A background process's watcher thread: once the training process that started it is gone (killed, out of
+    memory: no exit handler ran to end the child), set ``stop``, so the child starts no further image and ends. The
+    images it finished stay cached for the resumed run. Ends by itself once ``stop`` is set."""
+    while not stop.wait(poll):
+        if os.getppid() != parent_pid:  # reparented: to init, or to a subreaper
+            stop.set()
+
+
 def _process_child(conn, payload, names: List[str], config: PreprocessConfig, cache_dir: str, device: str,
-                   threads: int) -> None:
-    """The background process: receive the images and masks from the parent's sender thread, then :func:`_child`."""
+                   threads: int, parent_pid: Optional[int] = None) -> None:
+    """The background process: receive the images and masks from the parent's sender thread, then :func:`_child`,
+    ending early (:func:`_watch_parent`) if the parent ``parent_pid`` goes away."""
+    stop = threading.Event()
+    if parent_pid is not None:
+        threading.Thread(target=_watch_parent, args=(parent_pid, stop), name="oig-watch-parent", daemon=True).start()
     try:
         images, masks = payload.recv()
         payload.close()
@@ -82,8 +103,12 @@ def _process_child(conn, payload, names: List[str], config: PreprocessConfig, ca
         with contextlib.suppress(OSError):  # and it may not be there to hear it
             conn.send(("error", "the images never arrived from the training process:\n" + traceback.format_exc()))
         conn.close()
+        stop.set()
         return
-    _child(conn, images, names, config, cache_dir, device, masks, threads)
+    try:
+        _child(conn, images, names, config, cache_dir, device, masks, threads, stop)
+    finally:
+        stop.set()  # ends the watcher
 
 
 def _send_payload(payload, images: List[np.ndarray], masks: Optional[List[np.ndarray]]) -> None:
@@ -188,7 +213,7 @@ class BackgroundPreprocess:
         payload_in, payload_out = ctx.Pipe(duplex=False)
         proc = ctx.Process(
             target=_process_child,
-            args=(child, payload_in, list(names), config, str(cache_dir), str(device), int(threads)),
+            args=(child, payload_in, list(names), config, str(cache_dir), str(device), int(threads), os.getpid()),
             name="oig-background-preprocess",
             daemon=True,
         )
