@@ -148,6 +148,27 @@ def test_unkeyed_settings_keep_the_key():
     assert image_digest(torch.from_numpy(IMAGE)) == image_digest(IMAGE)
 
 
+def test_the_digest_is_the_sha256_of_shape_dtype_and_bytes_so_existing_caches_keep_their_keys():
+    """The digest reads the pixels without copying them; it must stay the hash of ``arr.tobytes()`` (every cache
+    written before keys its entries by it), for any shape, dtype, byte order and memory layout."""
+    import hashlib
+
+    rng = np.random.default_rng(3)
+    cases = [
+        IMAGE,
+        rng.integers(-1, 40, (37, 53), dtype=np.int32),  # a mask map
+        rng.random((5, 7, 3)).astype(np.float16),
+        rng.integers(0, 9, (4, 6)).astype(">i4"),  # big-endian
+        np.zeros((0, 4, 3), dtype=np.uint8),  # empty
+        np.asarray(7, dtype=np.int64),  # 0-d
+        rng.integers(0, 255, (20, 30, 3), dtype=np.uint8)[::2, 1::3],  # not contiguous
+    ]
+    for arr in cases:
+        c = np.ascontiguousarray(arr)
+        want = hashlib.sha256(f"{c.shape}|{c.dtype.str}|".encode() + c.tobytes()).hexdigest()
+        assert image_digest(arr) == want, (arr.shape, arr.dtype)
+
+
 @pytest.mark.parametrize("which", ["sam.encoder_precision", "sam.decoder_precision", "clip_precision"])
 def test_precisions_are_keyed_as_resolved_on_the_device(which):
     # The other two precisions pinned to float32, so only the one under test resolves per device.

@@ -239,6 +239,25 @@ def test_input_validation(models):
     assert per_image.to_uint8_rgb(floats).dtype == np.uint8
 
 
+def test_a_given_int32_map_is_used_as_it_is_and_other_maps_are_converted():
+    ids = np.full((4, 5), -1, dtype=np.int32)
+    ids[1:3, 1:4] = 2
+    assert per_image.to_mask_map(ids, (4, 5)) is ids  # no copy of each view's map
+    for other in (ids.astype(np.int64), ids.astype(np.int16), torch.from_numpy(ids)):
+        got = per_image.to_mask_map(other, (4, 5))
+        assert got.dtype == np.int32 and np.array_equal(got, ids)
+    frozen = ids.copy()
+    frozen.flags.writeable = False  # read-only (a memory-mapped file): copied, so torch.from_numpy may take it
+    got = per_image.to_mask_map(frozen, (4, 5))
+    assert got is not frozen and got.flags.writeable and np.array_equal(got, ids)
+    with pytest.raises(ValueError, match="like its image"):
+        per_image.to_mask_map(ids, (5, 4))
+    with pytest.raises(ValueError, match="integer ids"):
+        per_image.to_mask_map(ids.astype(np.float32), (4, 5))
+    with pytest.raises(ValueError, match=">= -1"):
+        per_image.to_mask_map(ids - 1, (4, 5))
+
+
 def test_importing_is_cheap():
     code = (
         "import sys, oig_nerfstudio.preprocess.run, oig_nerfstudio.preprocess.weights, "

@@ -81,7 +81,7 @@ def image_digest(image: Any) -> str:
     arr = np.ascontiguousarray(np.asarray(image))
     h = hashlib.sha256()
     h.update(f"{arr.shape}|{arr.dtype.str}|".encode())
-    h.update(arr.tobytes())
+    h.update(arr.reshape(-1).view(np.uint8))  # the pixels' bytes (arr.tobytes()), without copying them
     return h.hexdigest()
 
 

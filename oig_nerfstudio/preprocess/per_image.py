@@ -312,7 +312,8 @@ def check_models_match(config: PreprocessConfig, models: PreprocessModels, need_
 
 
 def to_mask_map(mask_map: Any, image_size: Tuple[int, int]) -> np.ndarray:
-    """A given mask map as [H, W] int32 (-1 = none), checked against its image's size."""
+    """A given mask map as [H, W] int32 (-1 = none), checked against its image's size. A writable int32 numpy map
+    is returned as it is, not copied (a copy of every view's map is a fresh allocation per view)."""
     if hasattr(mask_map, "detach"):
         mask_map = mask_map.detach().cpu().numpy()
     arr = np.asarray(mask_map)
@@ -325,6 +326,8 @@ def to_mask_map(mask_map: Any, image_size: Tuple[int, int]) -> np.ndarray:
         raise ValueError(f"a given mask map must hold integer ids (-1 = none), got dtype {arr.dtype}")
     if arr.size and arr.min() < -1:
         raise ValueError(f"mask ids must be >= -1 (-1 = no mask), got {arr.min()}")
+    if arr.dtype == np.int32 and arr.flags.writeable:
+        return arr
     return arr.astype(np.int32)
 
 
