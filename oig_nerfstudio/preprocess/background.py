@@ -70,9 +70,17 @@ def _child(conn, images: List[np.ndarray], names: List[str], config: PreprocessC
                           stop=stop)
         conn.send(("ok", len(images)))
     except BaseException:  # everything, so the parent always hears why
-        with contextlib.suppress(OSError):  # unless it is gone (a process orphaned: _watch_parent)
-            conn.send(("error", traceback.format_exc()))
+        _report_error(conn, traceback.format_exc())
     finally:
+        conn.close()
+
+
+def _report_error(conn, message: str) -> None:
+    """Send an error to the waiting side and close the pipe, unless it is closed already (the report was sent) or
+    the waiting side is gone (an orphaned process: :func:`_watch_parent`), where nobody is left to hear it."""
+    if not conn.closed:
+        with contextlib.suppress(OSError):
+            conn.send(("error", message))
         conn.close()
 
 
@@ -97,15 +105,12 @@ def _process_child(conn, payload, names: List[str], config: PreprocessConfig, ca
     if parent_pid is not None:
         threading.Thread(target=_watch_parent, args=(parent_pid, stop), name="oig-watch-parent", daemon=True).start()
     try:
-        images, masks = payload.recv()
-        payload.close()
-    except BaseException:  # the parent went away before sending everything
-        with contextlib.suppress(OSError):  # and it may not be there to hear it
-            conn.send(("error", "the images never arrived from the training process:\n" + traceback.format_exc()))
-        conn.close()
-        stop.set()
-        return
-    try:
+        try:
+            images, masks = payload.recv()
+            payload.close()
+        except BaseException:  # the parent went away before sending everything
+            _report_error(conn, "the images never arrived from the training process:\n" + traceback.format_exc())
+            return
         _child(conn, images, names, config, cache_dir, device, masks, threads, stop)
     finally:
         stop.set()  # ends the watcher
@@ -139,9 +144,7 @@ def _thread_child(conn, images: List[np.ndarray], names: List[str], config: Prep
                 if on_cuda:
                     torch.cuda.empty_cache()  # also after a failure or a stop
     except BaseException:  # before _child could report (it closes the pipe when it has): the waiting side hears why
-        if not conn.closed:
-            conn.send(("error", traceback.format_exc()))
-            conn.close()
+        _report_error(conn, traceback.format_exc())
 
 
 class BackgroundPreprocessError(RuntimeError):
